@@ -1,0 +1,22 @@
+# sgac-vla: `make demo` (the main job) and `make test` (the test suite) each create .venv (Python 3.12) if missing.
+VENV := .venv
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+.PHONY: demo test lint venv
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(VENV)/bin/python || $$(scripts/python312.sh) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install -q --upgrade pip
+	$(VENV)/bin/python -m pip install -e '.[all,dev]'
+	@rm -f $(VENV)/.installed-* && touch $@
+
+demo: $(STAMP)
+	OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1 MUJOCO_GL=egl $(VENV)/bin/sgac-eval
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check sgac_vla eval_libero tests benchmarks
+	scripts/run_tests.sh
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .

@@ -1,0 +1,221 @@
+"""Guidance maths shared by every adapter, and the registry of negative branches.
+
+Every guided prediction in sgac-vla is formed by one function, :func:`guide`:
+
+    guided = cond + w · (cond − neg)        ( = (1 + w)·cond − w·neg )
+
+written in the "cond plus a difference" form so that ``w = 0`` or ``neg == cond`` returns ``cond``
+bit-for-bit (the expanded form rounds differently). ``cond`` and ``neg`` are ε-predictions (DDPM/DDIM),
+velocities (flow matching, π0 family) or block activations (activation steering); any shape, broadcast.
+
+The *negative branch* says what ``neg`` is conditioned on. Adapters take ``negative="past"`` (or an instance)
+and resolve it through :func:`resolve_negative`:
+
+=============  =================================================================================
+``past``       self-guidance (SG): the same model on the past observation s_{t−Δt} (default)
+``noised``     NO: the current observation with Gaussian noise added, s_t + s·N(0, I), s = 0.1
+``timestep``   TSG: the current observation at a shifted noise level t̃ = t + s·t^α, s = 2, α = 1
+``weak``       AutoGuidance: a second, weaker model of the same type on the current observation
+=============  =================================================================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "guide",
+    "check_weight",
+    "NegativeBranch",
+    "PastObservation",
+    "NoisedObservation",
+    "TimestepShift",
+    "WeakModel",
+    "NEGATIVES",
+    "register_negative",
+    "resolve_negative",
+]
+
+
+def check_weight(w: float) -> float:
+    """Validate a guidance weight: a finite real number ≥ 0. Returns it as ``float``."""
+    if isinstance(w, bool) or not isinstance(w, (int, float)):
+        raise ValueError(f"guidance weight w must be a finite number >= 0, got {w!r}")
+    w = float(w)
+    if not math.isfinite(w) or w < 0:
+        raise ValueError(f"guidance weight w must be a finite number >= 0, got {w!r}")
+    return w
+
+
+def guide(cond: Tensor, neg: Tensor, w: float) -> Tensor:
+    """Guided prediction ``cond + w·(cond − neg)``; shapes broadcast, dtype/device of ``cond``.
+
+    ``w = 0`` (or ``neg`` equal to ``cond``) returns ``cond`` unchanged, bit for bit.
+    """
+    if w == 0:
+        return cond
+    return cond + w * (cond - neg)
+
+
+# ---------------------------------------------------------------------------------------------- negatives
+@dataclass
+class NegativeBranch:
+    """What the negative prediction ``neg`` is conditioned on.
+
+    ``kind`` tells the adapter which part of the call to alter:
+    ``"observation"`` (a different observation, same model and timestep), ``"timestep"`` (same observation,
+    shifted noise level) or ``"model"`` (same observation, another model).
+    """
+
+    name: ClassVar[str] = ""
+    kind: ClassVar[str] = ""
+
+    def describe(self) -> dict[str, Any]:
+        """Name and parameters, for result logs."""
+        params = {k: v for k, v in self.__dict__.items() if not k.startswith("_") and k != "model"}
+        return {"negative": self.name, **params}
+
+
+@dataclass
+class PastObservation(NegativeBranch):
+    """SG: the negative is the same model on the observation recorded ``delta_t`` steps earlier."""
+
+    name: ClassVar[str] = "past"
+    kind: ClassVar[str] = "observation"
+    delta_t: int = 1
+
+    def __post_init__(self) -> None:
+        if isinstance(self.delta_t, bool) or not isinstance(self.delta_t, int) or self.delta_t < 1:
+            raise ValueError(f"delta_t must be an int >= 1, got {self.delta_t!r}")
+
+
+@dataclass
+class NoisedObservation(NegativeBranch):
+    """NO: the negative is conditioned on s_t + scale·N(0, I) (floating-point entries only).
+
+    Noise comes from a private generator (``seed``), so the caller's global RNG stream is untouched and a
+    guided call draws the same random numbers from torch's default generator as an unguided one.
+    ``keys`` restricts the noise to some observation entries (default: every floating-point tensor whose
+    key does not contain ``"image"`` or ``"language"``).
+    """
+
+    name: ClassVar[str] = "noised"
+    kind: ClassVar[str] = "observation"
+    scale: float = 0.1
+    seed: int = 0
+    keys: tuple[str, ...] | None = None
+    _generators: dict[str, torch.Generator] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(float(self.scale)) or self.scale < 0:
+            raise ValueError(f"noise scale must be a finite number >= 0, got {self.scale!r}")
+
+    def _generator(self, device: torch.device) -> torch.Generator:
+        key = str(device)
+        if key not in self._generators:
+            gen = torch.Generator(device=device)
+            gen.manual_seed(self.seed)
+            self._generators[key] = gen
+        return self._generators[key]
+
+    def reset(self) -> None:
+        """Restart the private noise stream (episodes become reproducible)."""
+        self._generators.clear()
+
+    def _wants(self, key: str, value: Any) -> bool:
+        if not isinstance(value, Tensor) or not value.is_floating_point():
+            return False
+        if self.keys is not None:
+            return key in self.keys
+        return "image" not in key and "language" not in key
+
+    def perturb(self, obs: Mapping[str, Any] | Tensor) -> Mapping[str, Any] | Tensor:
+        """Return a copy of ``obs`` with noise added to the selected floating-point entries."""
+        if isinstance(obs, Tensor):
+            gen = self._generator(obs.device)
+            noise = torch.randn(obs.shape, generator=gen, device=obs.device, dtype=obs.dtype)
+            return obs + self.scale * noise
+        out = dict(obs)
+        for key, value in obs.items():
+            if self._wants(key, value):
+                gen = self._generator(value.device)
+                noise = torch.randn(value.shape, generator=gen, device=value.device, dtype=value.dtype)
+                out[key] = value + self.scale * noise
+        return out
+
+
+@dataclass
+class TimestepShift(NegativeBranch):
+    """TSG: the negative is evaluated at the noisier level t̃ = t + scale·t^alpha, clipped to ``t_max``.
+
+    ``t`` is in the model's own units: flow-matching time in [0, 1] (1 = pure noise, as in LeRobot's π0),
+    or a DDPM/DDIM integer timestep in [0, num_train_timesteps − 1] (rounded down after shifting).
+    """
+
+    name: ClassVar[str] = "timestep"
+    kind: ClassVar[str] = "timestep"
+    scale: float = 2.0
+    alpha: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(float(self.scale)) or self.scale < 0:
+            raise ValueError(f"timestep shift scale must be a finite number >= 0, got {self.scale!r}")
+        if not math.isfinite(float(self.alpha)) or self.alpha <= 0:
+            raise ValueError(f"timestep shift alpha must be a finite number > 0, got {self.alpha!r}")
+
+    def shift(self, t: Tensor, t_max: float) -> Tensor:
+        """Shifted timesteps, same shape and dtype as ``t``."""
+        if t.is_floating_point():
+            return torch.clamp(t + self.scale * t.pow(self.alpha), max=t_max)
+        shifted = t.double() + self.scale * t.double().pow(self.alpha)
+        return torch.clamp(shifted.floor(), max=t_max).to(t.dtype)
+
+
+@dataclass
+class WeakModel(NegativeBranch):
+    """AutoGuidance: the negative is a second, weaker model (same type and I/O) on the current observation."""
+
+    name: ClassVar[str] = "weak"
+    kind: ClassVar[str] = "model"
+    model: Any = None
+
+    def __post_init__(self) -> None:
+        if self.model is None:
+            raise ValueError("negative='weak' needs the weak model: pass weak_model=<a policy of the same type>")
+
+
+NEGATIVES: dict[str, Callable[..., NegativeBranch]] = {}
+
+
+def register_negative(name: str, factory: Callable[..., NegativeBranch]) -> None:
+    """Add a negative branch under ``name`` (a factory taking keyword parameters)."""
+    if name in NEGATIVES:
+        raise ValueError(f"negative branch {name!r} is already registered")
+    NEGATIVES[name] = factory
+
+
+for _cls in (PastObservation, NoisedObservation, TimestepShift, WeakModel):
+    register_negative(_cls.name, _cls)
+
+
+def resolve_negative(negative: str | NegativeBranch = "past", **params: Any) -> NegativeBranch:
+    """Turn ``negative`` (a registered name or an instance) into a :class:`NegativeBranch`.
+
+    ``params`` are the branch's parameters (``delta_t``, ``scale``, ``seed``, ``alpha``, ``model``);
+    ``None`` values are dropped so adapters can forward their optional arguments unconditionally.
+    """
+    if isinstance(negative, NegativeBranch):
+        return negative
+    if not isinstance(negative, str) or negative not in NEGATIVES:
+        raise ValueError(f"unknown negative branch {negative!r}; registered: {sorted(NEGATIVES)}")
+    given = {k: v for k, v in params.items() if v is not None}
+    try:
+        return NEGATIVES[negative](**given)
+    except TypeError as err:
+        raise ValueError(f"bad parameters {sorted(given)} for negative branch {negative!r}: {err}") from err
