@@ -14,7 +14,7 @@ Two ways to get the past activation ``T^i(A^i_{t−1})``:
     plain, unsteered model on the past input through the whole stack. Take the current half of the result
     with :func:`sgac_vla.hooks.batching.current_half`. Cost: one forward at batch ``2B``.
 
-``mode="cached"`` (batch-1 cost)
+``mode="cached"`` (the default; batch-1 cost)
     Each call stores the chosen blocks' outputs *before* steering, and the call ``delta_t`` calls later uses
     them as the past activation. One forward at batch ``B``, plus a copy of the steered tokens per chosen
     block. The first call of an episode (after creation or :meth:`~sgac_vla.handle.GuidanceHandle.reset`),
@@ -27,7 +27,7 @@ Two ways to get the past activation ``T^i(A^i_{t−1})``:
     ``j`` was computed from call t−1's *steered* activations (steered at ``i``, and at ``j``'s lower chosen
     blocks), whereas batched mode's past rows are never steered. Cached mode is therefore batched mode in
     which the past rows are themselves steered by their own past: exactly the activations the previous call
-    produced (tested in ``tests/test_hooks_cached.py``).
+    produced (tested in ``tests/test_hooks_steering.py``).
 
 A *call* is one pass through the lowest chosen block: its hook opens a trace entry and the higher blocks
 of the same pass add to it. A model that runs the stack several times per prediction (e.g. a diffusion
