@@ -1,0 +1,42 @@
+"""Self-guidance for LeRobot's generative policies, and the SGAC policy wrapper.
+
+==================================  =========================================================================
+:func:`apply_velocity_guidance`     π0 / π0.5 / SmolVLA (flow matching): guided velocity at every Euler step
+:func:`apply_epsilon_guidance`      DiffusionPolicy (DDPM / DDIM): guided ε at every denoising step
+:class:`SGACPolicy`                 a LeRobot-compatible policy: SG + a chunk executor (AC, τ = 0.97)
+``tiny_policies``                   real LeRobot policies at toy size, built offline (tests, benchmarks)
+==================================  =========================================================================
+
+Importing this package is cheap: LeRobot (5–9 s, ~1 GB) is imported only when one of the names above is used.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__all__ = [
+    "apply_velocity_guidance",
+    "apply_epsilon_guidance",
+    "VelocityGuidanceHandle",
+    "EpsilonGuidanceHandle",
+    "SGACPolicy",
+]
+
+_WHERE = {
+    "apply_velocity_guidance": "sgac_vla.diffusion.velocity",
+    "VelocityGuidanceHandle": "sgac_vla.diffusion.velocity",
+    "apply_epsilon_guidance": "sgac_vla.diffusion.epsilon",
+    "EpsilonGuidanceHandle": "sgac_vla.diffusion.epsilon",
+    "SGACPolicy": "sgac_vla.diffusion.sgac_policy",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(_WHERE[name]), name)
+    raise AttributeError(f"module 'sgac_vla.diffusion' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *__all__])
