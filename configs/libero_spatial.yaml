@@ -1,0 +1,38 @@
+# sgac-eval on moving-target LIBERO-Spatial: the paper's hyper-parameters and the harness defaults.
+# Every key is optional (the built-in defaults are these values); an unknown key is an error.
+# Use: sgac-eval --config configs/libero_spatial.yaml [--policy ...] [flags override the run: section]
+
+policy:
+  horizon: 16          # H, action chunk length (the scripted expert repeats its action over the chunk)
+  ddim_steps: null     # denoising steps of a LeRobot diffusion checkpoint; null = the checkpoint's own
+                       # (the paper samples with DDIM-30; the policies are trained with n_obs_steps = 2)
+  device: null         # torch device for checkpoint policies; null = CUDA when available, else CPU
+  options: {}          # keyword arguments for a py:module:factory plugin policy
+
+methods:               # parameters of each method (see eval_libero/methods.py)
+  ol: {h: 8}                                       # open loop: execute H/2 actions per chunk
+  cl: {}                                           # closed loop: replan every step
+  ema: {lam: 0.5}                                  # temporal ensembling, weight of the old plan
+  bid: {h: 8, num_samples: 15, num_modes: 3, beta: 0.99}
+  ac: {tau: 0.97, metric: cos}                     # tau 0.97 closed-loop setting; 0.99 in the open-loop one
+  sg: {w: 1.0, delta_t: 1, negative: past, executor: cl}
+  sg+ac: {w: 1.0, delta_t: 1, negative: past, tau: 0.97, metric: cos}
+  ag: {w: 1.0, weak_checkpoint: null, executor: cl}   # AutoGuidance needs a weaker checkpoint directory
+
+env:                   # OpenVLA-OFT's LIBERO conventions
+  max_steps: 220       # control steps per episode (20 Hz), after the wait steps
+  num_wait_steps: 10   # no-op steps after loading an init state (objects settle)
+  image_size: 128      # camera observations (policies with image inputs), pixels
+
+moving_target:
+  levels: [0.0, 1.0, 2.0, 3.0, 5.0]   # P: plate speed in cm/s (0.5 mm per control step per cm/s)
+  start: first_step                   # or: grasp (start once the bowl is lifted 2 cm)
+  bounds: {x_min: -0.20, x_max: 0.10, y_min: 0.00, y_max: 0.32}   # reachable table area (world, m)
+
+run:                   # defaults of the command-line flags when this config is given
+  methods: [cl, ol, ema, bid, ac, sg, sg+ac]   # guided methods are skipped for a policy without a model
+  tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+  episodes: 50         # init states per task
+  seeds: [7]
+  workers: 1
+  out: runs/sgac-eval

@@ -1,0 +1,273 @@
+"""``sgac-eval``: evaluate a policy on moving-target LIBERO-Spatial with several execution methods.
+
+With no arguments it runs a short default evaluation (:data:`eval_libero.config.QUICK_RUN`: a few tasks,
+episodes, methods and plate speeds) and prints the success table. Examples::
+
+    sgac-eval                                             # quick default run, built-in policy
+    sgac-eval --policy scripted --methods cl ol ac --P 0 2 5 --tasks 0 1 --episodes 10 --out runs/x
+    sgac-eval --policy path/to/lerobot_checkpoint --config configs/libero_spatial.yaml --workers 2
+    sgac-eval --policy py:my_oft_plugin:make_policy --methods ol ac --P 0 3
+
+All arguments are checked before any episode starts; a bad value exits with status 2 and a message naming it.
+Rerunning with the same ``--out`` resumes: finished episodes (in ``results.jsonl``) are not run again.
+Outputs in ``--out``: ``results.jsonl``, ``summary.md``, ``success_vs_P.png``, ``ac_trace.png`` (when an AC
+method ran), ``run_config.json`` and, with ``--video``, ``videos/*.mp4``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from eval_libero.config import QUICK_RUN, load_config
+from eval_libero.env import NUM_TASKS
+from eval_libero.methods import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_methods, method_spec
+from eval_libero.moving_target import Bounds
+from eval_libero.policies import PolicySource, resolve_policy
+from eval_libero.ray_backend import RayOptions, run_episodes_ray
+from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
+from eval_libero.summary import markdown_table, plot_ac_trace, plot_success_vs_level, summarize
+
+__all__ = ["build_parser", "main", "prepare_run"]
+
+_RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds")
+
+
+def _split(values: Sequence[str] | None) -> list[str] | None:
+    """Accept ``--methods cl ol`` and ``--methods cl,ol`` alike."""
+    if values is None:
+        return None
+    return [part for value in values for part in value.split(",") if part]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``sgac-eval``."""
+    parser = argparse.ArgumentParser(
+        prog="sgac-eval",
+        description="Moving-target LIBERO-Spatial evaluation of chunk policies with SG/AC and baselines.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=f"methods: {', '.join(METHOD_NAMES)}. P is the plate speed in cm/s (0 = static benchmark).",
+    )
+    parser.add_argument(
+        "--policy",
+        default="default",
+        help="'default' (built-in), 'scripted', a LeRobot checkpoint directory, or 'py:module:factory'",
+    )
+    parser.add_argument("--methods", nargs="+", help="methods to evaluate (space or comma separated)")
+    parser.add_argument("--P", nargs="+", help="perturbation levels: plate speeds in cm/s, each >= 0")
+    parser.add_argument("--tasks", nargs="+", help=f"task indices in [0, {NUM_TASKS}) or 'all'")
+    parser.add_argument("--episodes", type=int, help="init states per task (episode index = init state index)")
+    parser.add_argument("--seeds", nargs="+", help="base seeds; each gives its own episode of every init state")
+    parser.add_argument("--workers", type=int, help="worker processes (results do not depend on it)")
+    parser.add_argument("--out", help="output folder (rerun with the same folder to resume)")
+    parser.add_argument("--config", help="YAML config, e.g. configs/libero_spatial.yaml")
+    parser.add_argument("--start", choices=("first_step", "grasp"), help="when the plate starts moving")
+    parser.add_argument("--device", help="torch device for checkpoint policies (default: CUDA if available)")
+    parser.add_argument(
+        "--video", action="store_true", help="write an MP4 of each episode (agentview camera) to OUT/videos"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ray = parser.add_argument_group("distributed runs (--backend ray, docs/ray_backend.md)")
+    ray.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="where episodes run: here / local worker processes, or Ray actors (--workers of them)",
+    )
+    ray.add_argument("--address", help="a Ray cluster ('auto', 'ray://head:10001'); default: a local Ray")
+    ray.add_argument("--num-cpus-per-worker", type=float, help="CPUs reserved per Ray worker (default 1)")
+    ray.add_argument("--num-gpus-per-worker", type=float, help="GPUs reserved per Ray worker (default 0)")
+    ray.add_argument("--max-retries", type=int, help="reruns of an episode whose Ray worker died (default 2)")
+    return parser
+
+
+_RAY_FLAGS = {
+    "address": "--address",
+    "num_cpus_per_worker": "--num-cpus-per-worker",
+    "num_gpus_per_worker": "--num-gpus-per-worker",
+    "max_retries": "--max-retries",
+}
+
+
+def _ray_options(args: argparse.Namespace, workers: int) -> RayOptions | None:
+    """The Ray backend's options (``None`` for ``--backend local``, which refuses the Ray-only flags)."""
+    given = {name: getattr(args, name) for name in _RAY_FLAGS if getattr(args, name) is not None}
+    if args.backend != "ray":
+        if given:
+            raise ValueError(f"{', '.join(_RAY_FLAGS[n] for n in given)}: only used with --backend ray")
+        return None
+    try:
+        return RayOptions(num_workers=workers, **given)
+    except ValueError as exc:
+        raise ValueError(f"--backend ray: {exc}") from None
+
+
+def _ints(values: Sequence[str], what: str) -> list[int]:
+    out = []
+    for value in values:
+        try:
+            out.append(int(value))
+        except ValueError:
+            raise ValueError(f"{what}: {value!r} is not an integer") from None
+    return out
+
+
+def _floats(values: Sequence[str], what: str) -> list[float]:
+    out = []
+    for value in values:
+        try:
+            out.append(float(value))
+        except ValueError:
+            raise ValueError(f"{what}: {value!r} is not a number") from None
+    return out
+
+
+def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
+    """Validate everything and build the run (no episode runs here). Raises ``ValueError`` naming a bad value.
+
+    Returns a dict with ``source``, ``methods`` (:class:`MethodSpec` list), ``levels``, ``tasks``, ``episodes``,
+    ``seeds``, ``workers``, ``ray`` (:class:`~eval_libero.ray_backend.RayOptions` for ``--backend ray``, else
+    ``None``), ``out``, ``settings`` and ``config``.
+    """
+    config = load_config(args.config)
+    run = config["run"]
+    flags = {name: getattr(args, name) for name in _RUN_FLAGS}
+    quick = args.config is None and all(v is None for v in flags.values())
+    defaults = QUICK_RUN if quick else {**run, "levels": config["moving_target"]["levels"]}
+    pol = config["policy"]
+    source: PolicySource = resolve_policy(
+        args.policy,
+        horizon=int(pol["horizon"]),
+        device=args.device or pol["device"],
+        options=pol["options"],
+        num_inference_steps=pol["ddim_steps"],
+    )
+    names = _split(flags["methods"]) or list(defaults["methods"])
+    if flags["methods"] is None:
+        if source.guidable and quick:
+            names = [*names, "sg", "sg+ac"]
+        elif not source.guidable:
+            dropped = [n for n in names if n in GUIDED_METHODS]
+            if dropped:
+                print(f"sgac-eval: policy has no model to guide; skipping {dropped}", file=sys.stderr)
+            names = [n for n in names if n not in GUIDED_METHODS]
+    for name in names:
+        if name not in METHOD_NAMES:
+            raise ValueError(f"--methods: unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
+    methods: list[MethodSpec] = [method_spec(n, config["methods"].get(n)) for n in dict.fromkeys(names)]
+    check_methods(methods, source)
+    levels = _floats(_split(flags["P"]), "--P") if flags["P"] else [float(v) for v in defaults["levels"]]
+    for level in levels:
+        if not level >= 0 or level == float("inf"):
+            raise ValueError(f"--P: perturbation level must be a finite plate speed >= 0 cm/s, got {level!r}")
+    task_args = _split(flags["tasks"])
+    if task_args == ["all"]:
+        tasks = list(range(NUM_TASKS))
+    else:
+        tasks = _ints(task_args, "--tasks") if task_args else [int(t) for t in defaults["tasks"]]
+    for task in tasks:
+        if not 0 <= task < NUM_TASKS:
+            raise ValueError(f"--tasks: task index must lie in [0, {NUM_TASKS}), got {task}")
+    episodes = flags["episodes"] if flags["episodes"] is not None else int(defaults["episodes"])
+    if episodes < 1 or episodes > 50:
+        raise ValueError(f"--episodes: must lie in [1, 50] (LIBERO has 50 init states per task), got {episodes}")
+    seeds = _ints(_split(flags["seeds"]), "--seeds") if flags["seeds"] else [int(s) for s in defaults["seeds"]]
+    workers = args.workers if args.workers is not None else int(run["workers"])
+    if workers < 1:
+        raise ValueError(f"--workers: must be >= 1, got {workers}")
+    ray_options = _ray_options(args, workers)
+    env_cfg, mt = config["env"], config["moving_target"]
+    settings = EnvSettings(
+        max_steps=int(env_cfg["max_steps"]),
+        num_wait_steps=int(env_cfg["num_wait_steps"]),
+        image_size=int(env_cfg["image_size"]),
+        start=args.start or mt["start"],
+        bounds=Bounds(**mt["bounds"]),
+    )
+    if settings.start not in ("first_step", "grasp"):
+        raise ValueError(f"moving_target.start must be 'first_step' or 'grasp', got {settings.start!r}")
+    out = Path(args.out or defaults["out"])
+    if getattr(args, "video", False):
+        settings = replace(settings, video_dir=str(out / "videos"))
+    return {
+        "source": source,
+        "methods": methods,
+        "levels": levels,
+        "tasks": tasks,
+        "episodes": episodes,
+        "seeds": seeds,
+        "workers": workers,
+        "ray": ray_options,
+        "out": out,
+        "settings": settings,
+        "config": config,
+    }
+
+
+def _write_outputs(out: Path, records: list[dict[str, Any]]) -> str:
+    cells = summarize(records)
+    table = markdown_table(cells)
+    (out / "summary.md").write_text(table + "\n", encoding="utf-8")
+    plot_success_vs_level(cells, out / "success_vs_P.png")
+    traced = [r for r in records if r.get("trace") and r["trace"]["replanned"]]
+    if traced:
+        # the most perturbed AC episode shows replanning best
+        plot_ac_trace(max(traced, key=lambda r: (r["P"], -r["task"], -r["init"])), out / "ac_trace.png")
+    return table
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``sgac-eval`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        plan = prepare_run(args)
+        episodes = plan_episodes(plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"])
+    except (ValueError, TypeError) as exc:
+        parser.error(str(exc))
+    out: Path = plan["out"]
+    out.mkdir(parents=True, exist_ok=True)
+    run_config = {
+        "policy": plan["source"].describe(),
+        "methods": [{"name": m.name, "params": dict(m.params)} for m in plan["methods"]],
+        "P_cm_s": plan["levels"],
+        "tasks": plan["tasks"],
+        "episodes": plan["episodes"],
+        "seeds": plan["seeds"],
+        "settings": settings_dict(plan["settings"]),
+    }
+    (out / "run_config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n", encoding="utf-8")
+    if plan["ray"] is not None:
+        records = run_episodes_ray(
+            episodes,
+            plan["source"],
+            out,
+            settings=plan["settings"],
+            options=plan["ray"],
+            progress=not args.no_progress,
+        )
+    else:
+        records = run_episodes(
+            episodes,
+            plan["source"],
+            out,
+            settings=plan["settings"],
+            workers=plan["workers"],
+            progress=not args.no_progress,
+        )
+    table = _write_outputs(out, records)
+    print(table)
+    errors = sum(r.get("error") is not None for r in records)
+    if errors:
+        print(f"{errors} episode(s) ended with an error; see 'error' in {out / 'results.jsonl'}", file=sys.stderr)
+    print(f"results: {out / 'results.jsonl'}; table: {out / 'summary.md'}; plots: {out}/*.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

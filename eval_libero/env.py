@@ -1,0 +1,296 @@
+"""LIBERO-Spatial as the harness runs it: OpenVLA-OFT conventions plus the moving-target perturbation.
+
+One :class:`LiberoSpatialEnv` wraps one of the 10 LIBERO-Spatial tasks (all "pick up the black bowl … and place it
+on the plate"). Conventions (OpenVLA-OFT's LIBERO evaluation): 50 fixed init states per task, 10 no-op wait steps
+after loading one (objects settle ~7 cm), at most 220 control steps for libero_spatial, success = LIBERO's
+``check_success`` (the goal ``On(akita_black_bowl_1, plate_1)``). Control runs at 20 Hz; actions are 7-d
+(OSC pose deltas in [−1, 1]: xyz, axis-angle rotation, then the gripper: −1 open, +1 close).
+
+Observation dict (numpy, unbatched) returned by :meth:`LiberoSpatialEnv.reset` and :meth:`LiberoSpatialEnv.step`:
+
+=================================  ==========  =====================================================================
+key                                shape       content
+=================================  ==========  =====================================================================
+``observation.state``              (9,)        end-effector position (m, world) 3, quaternion (xyzw) 4, finger qpos 2
+``observation.environment_state``  (45,)       per object pos 3 + quat 4 (bowl 1, bowl 2, cookies, ramekin, plate),
+                                               then the task id one-hot (10)
+``task``                           str         the task's language instruction
+``task_index``                     int         0 … 9
+``observation.images.agentview``   (S, S, 3)   ``obs_mode="camera"`` only: uint8 RGB, upright (LIBERO renders
+``observation.images.wrist``                   images upside down; they are rotated 180° here, as OFT does)
+=================================  ==========  =====================================================================
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from functools import cache
+from typing import Any, Literal
+
+import numpy as np
+
+from eval_libero.libero_config import prepare_libero
+from eval_libero.moving_target import MovingTarget
+
+__all__ = [
+    "ACTION_DIM",
+    "ENV_STATE_DIM",
+    "MAX_STEPS",
+    "NOOP_ACTION",
+    "NUM_INIT_STATES",
+    "NUM_TASKS",
+    "NUM_WAIT_STEPS",
+    "OBJECT_NAMES",
+    "STATE_DIM",
+    "LiberoSpatialEnv",
+    "ObsMode",
+    "SimulationError",
+    "StepResult",
+    "check_task",
+    "task_language",
+]
+
+NUM_TASKS = 10
+NUM_INIT_STATES = 50
+NUM_WAIT_STEPS = 10
+MAX_STEPS = 220
+ACTION_DIM = 7
+STATE_DIM = 9
+OBJECT_NAMES: tuple[str, ...] = (
+    "akita_black_bowl_1",
+    "akita_black_bowl_2",
+    "cookies_1",
+    "glazed_rim_porcelain_ramekin_1",
+    "plate_1",
+)
+ENV_STATE_DIM = 7 * len(OBJECT_NAMES) + NUM_TASKS
+NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
+"""The wait-step action: no motion, gripper open."""
+
+ObsMode = Literal["lowdim", "camera"]
+
+
+class SimulationError(RuntimeError):
+    """The simulation produced non-finite values (the episode is recorded as a failure)."""
+
+
+def check_task(task: int) -> int:
+    """Validate a LIBERO-Spatial task index (an int in [0, 10))."""
+    if isinstance(task, bool) or not isinstance(task, (int, np.integer)) or not 0 <= int(task) < NUM_TASKS:
+        raise ValueError(f"LIBERO-Spatial task index must be an int in [0, {NUM_TASKS}), got {task!r}")
+    return int(task)
+
+
+@cache
+def _suite() -> Any:
+    prepare_libero()
+    from libero.libero import benchmark
+
+    return benchmark.get_benchmark_dict()["libero_spatial"]()
+
+
+def task_language(task: int) -> str:
+    """The language instruction of LIBERO-Spatial task ``task``."""
+    return str(_suite().get_task(check_task(task)).language)
+
+
+@cache
+def _init_states(task: int) -> np.ndarray:
+    return np.asarray(_suite().get_task_init_states(task))
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One control step's outcome."""
+
+    obs: dict[str, Any]
+    success: bool
+    done: bool
+
+
+class LiberoSpatialEnv:
+    """One LIBERO-Spatial task, offline, without stdin prompts.
+
+    Args:
+        task: task index in [0, 10).
+        obs_mode: ``"lowdim"`` (no rendering; the CPU default) or ``"camera"`` (adds agentview and wrist RGB).
+        image_size: camera height = width in pixels (``obs_mode="camera"``).
+        max_steps: control steps per episode after the wait steps (220 in OFT's libero_spatial setting).
+        num_wait_steps: no-op steps after loading an init state (not counted in ``max_steps``).
+
+    Attributes:
+        steps: control steps taken in the current episode (wait steps excluded).
+        target: the episode's :class:`MovingTarget`, or ``None`` when static.
+    """
+
+    def __init__(
+        self,
+        task: int,
+        obs_mode: ObsMode = "lowdim",
+        image_size: int = 128,
+        max_steps: int = MAX_STEPS,
+        num_wait_steps: int = NUM_WAIT_STEPS,
+    ) -> None:
+        self.task = check_task(task)
+        if obs_mode not in ("lowdim", "camera"):
+            raise ValueError(f"obs_mode must be 'lowdim' or 'camera', got {obs_mode!r}")
+        if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 8:
+            raise ValueError(f"image_size must be an int >= 8 (pixels), got {image_size!r}")
+        if not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
+        if not isinstance(num_wait_steps, int) or num_wait_steps < 0:
+            raise ValueError(f"num_wait_steps must be an int >= 0, got {num_wait_steps!r}")
+        self.obs_mode: ObsMode = obs_mode
+        self.image_size = image_size
+        self.max_steps = max_steps
+        self.num_wait_steps = num_wait_steps
+        suite = _suite()
+        from libero.libero import get_libero_path
+        from libero.libero.envs.env_wrapper import ControlEnv
+
+        info = suite.get_task(self.task)
+        self.language = str(info.language)
+        bddl = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
+        camera = obs_mode == "camera"
+        self._env = ControlEnv(
+            bddl_file_name=bddl,
+            use_camera_obs=camera,
+            has_renderer=False,
+            has_offscreen_renderer=camera,
+            camera_heights=image_size,
+            camera_widths=image_size,
+        )
+        self._init_states = _init_states(self.task)
+        self._one_hot = np.zeros(NUM_TASKS, dtype=np.float32)
+        self._one_hot[self.task] = 1.0
+        self.steps = 0
+        self.target: MovingTarget | None = None
+        self._last_raw: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ access for experts and perturbations
+    @property
+    def raw(self) -> Any:
+        """The inner robosuite/LIBERO environment (``sim``, ``objects_dict``, ``check_contact``)."""
+        return self._env.env
+
+    @property
+    def sim(self) -> Any:
+        """The MuJoCo sim wrapper of the current episode."""
+        return self._env.env.sim
+
+    @property
+    def raw_obs(self) -> dict[str, Any]:
+        """LIBERO's own observation dict from the last reset/step."""
+        return self._last_raw
+
+    @property
+    def num_init_states(self) -> int:
+        return int(self._init_states.shape[0])
+
+    def check_success(self) -> bool:
+        """LIBERO's success predicate for the current sim state."""
+        return bool(self._env.check_success())
+
+    def save_state(self) -> dict[str, Any]:
+        """Snapshot of the simulation, the gripper's smoothed command and the episode bookkeeping.
+
+        For look-ahead planning (the scripted expert rehearses grasps); see :meth:`restore_state`.
+        """
+        import mujoco
+
+        data = self.sim.data._data
+        copy = mujoco.MjData(self.sim.model._model)
+        mujoco.mj_copyData(copy, self.sim.model._model, data)
+        return {
+            "mjdata": copy,
+            "raw_obs": dict(self._last_raw),
+            "steps": self.steps,
+            "timestep": self.raw.timestep,
+            "target": self.target,
+            "grippers": [np.array(robot.gripper.current_action) for robot in self.raw.robots],
+        }
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """Return exactly to a :meth:`save_state` snapshot (all of MuJoCo's data, warm starts included, so the
+        continuation is bit-identical)."""
+        import mujoco
+
+        mujoco.mj_copyData(self.sim.data._data, self.sim.model._model, state["mjdata"])
+        self._last_raw = state["raw_obs"]
+        self.steps = state["steps"]
+        self.raw.timestep = state["timestep"]
+        self.target = state["target"]
+        for robot, action in zip(self.raw.robots, state["grippers"], strict=True):
+            robot.gripper.current_action = np.array(action)
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, init_index: int, seed: int = 0, target: MovingTarget | None = None) -> dict[str, Any]:
+        """Load init state ``init_index``, run the wait steps, attach the moving ``target``; returns the obs."""
+        if isinstance(init_index, bool) or not isinstance(init_index, (int, np.integer)):
+            raise ValueError(f"init_index must be an int, got {init_index!r}")
+        if not 0 <= int(init_index) < self.num_init_states:
+            raise ValueError(f"init_index must lie in [0, {self.num_init_states}), got {init_index!r}")
+        self._env.seed(int(seed))
+        self._env.reset()
+        raw = self._env.set_init_state(self._init_states[int(init_index)])
+        for _ in range(self.num_wait_steps):
+            raw, _, _, _ = self._env.step(NOOP_ACTION)
+        self._check_finite(raw)
+        self._last_raw = raw
+        self.steps = 0
+        self.target = target
+        if target is not None:
+            target.attach(self.raw)
+        return self._observation(raw)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        """Apply one 7-d action (clipped to [−1, 1]); moves the target first. Raises :class:`SimulationError`."""
+        act = np.asarray(action, dtype=np.float64).reshape(-1)
+        if act.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have {ACTION_DIM} values, got shape {np.shape(action)}")
+        if not np.isfinite(act).all():
+            raise SimulationError(f"non-finite action {act.tolist()}")
+        if self.target is not None:
+            self.target.before_step()
+        raw, _, done, _ = self._env.step(np.clip(act, -1.0, 1.0))
+        self._check_finite(raw)
+        self._last_raw = raw
+        self.steps += 1
+        success = bool(done) or self.check_success()
+        return StepResult(obs=self._observation(raw), success=success, done=success or self.steps >= self.max_steps)
+
+    def close(self) -> None:
+        """Free the simulator (idempotent)."""
+        env = getattr(self, "_env", None)
+        if env is not None and hasattr(env, "env"):
+            env.close()
+
+    def __enter__(self) -> LiberoSpatialEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ observations
+    @staticmethod
+    def _check_finite(raw: dict[str, Any]) -> None:
+        for key in ("robot0_eef_pos", "robot0_joint_pos", "object-state"):
+            value = raw.get(key)
+            if value is not None and not np.isfinite(value).all():
+                raise SimulationError(f"simulation diverged: {key} has non-finite values")
+
+    def _observation(self, raw: dict[str, Any]) -> dict[str, Any]:
+        state = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
+        objects = [np.concatenate([raw[f"{n}_pos"], raw[f"{n}_quat"]]) for n in OBJECT_NAMES]
+        obs: dict[str, Any] = {
+            "observation.state": state.astype(np.float32),
+            "observation.environment_state": np.concatenate([*objects, self._one_hot]).astype(np.float32),
+            "task": self.language,
+            "task_index": self.task,
+        }
+        if self.obs_mode == "camera":
+            obs["observation.images.agentview"] = np.ascontiguousarray(raw["agentview_image"][::-1, ::-1])
+            obs["observation.images.wrist"] = np.ascontiguousarray(raw["robot0_eye_in_hand_image"][::-1, ::-1])
+        return obs
+

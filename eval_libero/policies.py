@@ -1,0 +1,367 @@
+"""Policy sources for ``sgac-eval --policy``: what produces action chunks for an episode.
+
+A source is resolved once per process from the ``--policy`` string and then bound to each environment:
+
+=====================  ====================================================================================
+``--policy`` value     source
+=====================  ====================================================================================
+``default``            the built-in policy: the LeRobot checkpoint under ``eval_libero/assets/default_policy``;
+                       while none is shipped, the scripted expert (a notice is printed)
+``scripted``           :class:`~eval_libero.expert.ScriptedExpert`, its action repeated over the chunk
+a directory            a LeRobot policy checkpoint (``config.json`` + weights, saved by ``save_pretrained``)
+``py:module:factory``  a plugin: ``factory(**policy_options)`` returns a chunk policy (see below)
+=====================  ====================================================================================
+
+Every bound policy is an :class:`EpisodePolicy`: ``observe(obs)`` is called at every control step (so history-
+conditioned models see every frame even when an executor queries them only every ``h`` steps),
+``__call__(obs)`` returns a chunk ``(1, H, 7)`` (float32 tensor, on the model's device) and ``sample(obs, n)``
+returns ``(1, n, H, 7)`` for BID.
+
+A plugin factory returns either a callable ``obs -> (1, H, 7)`` array/tensor (``obs`` is the env's observation
+dict, see :mod:`eval_libero.env`) or an object that also has any of ``reset()``, ``observe(obs)``,
+``sample(obs, n)``, ``obs_mode`` (``"lowdim"``/``"camera"``) and ``model`` (a torch module that
+:func:`sgac_vla.apply_self_guidance` can guide).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from eval_libero.env import ACTION_DIM, LiberoSpatialEnv, ObsMode
+
+__all__ = [
+    "DEFAULT_POLICY_DIR",
+    "EpisodePolicy",
+    "LeRobotSource",
+    "PluginSource",
+    "PolicySource",
+    "ScriptedSource",
+    "default_policy_source",
+    "resolve_policy",
+]
+
+DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_policy"
+
+
+class EpisodePolicy(ABC):
+    """A chunk policy bound to one environment.
+
+    Attributes:
+        model: the torch module self-guidance applies to, or ``None`` (SG methods then refuse to run).
+    """
+
+    model: Any = None
+
+    def reset(self) -> None:
+        """Start a new episode."""
+
+    def observe(self, obs: Mapping[str, Any]) -> None:
+        """See the observation of the current control step (called every step, before any query)."""
+
+    @abstractmethod
+    def __call__(self, obs: Mapping[str, Any]) -> Tensor:
+        """One action chunk for the current step, ``(1, H, 7)``."""
+
+    def sample(self, obs: Mapping[str, Any], n: int) -> Tensor:
+        """``n`` chunks for the current step, ``(1, n, H, 7)``; by default ``n`` independent calls."""
+        return torch.stack([self(obs)[0] for _ in range(n)], dim=0).unsqueeze(0)
+
+
+class PolicySource(ABC):
+    """Resolved ``--policy`` value; picklable, so worker processes rebuild the policy themselves."""
+
+    obs_mode: ObsMode = "lowdim"
+
+    @abstractmethod
+    def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
+        """The policy for episodes in ``env`` (called once per environment)."""
+
+    @abstractmethod
+    def describe(self) -> dict[str, Any]:
+        """Name and parameters, for result logs."""
+
+    @property
+    def guidable(self) -> bool:
+        """Whether SG methods can run with this source (it has a model to guide)."""
+        return False
+
+
+# ---------------------------------------------------------------------------------------------- scripted
+class _ScriptedPolicy(EpisodePolicy):
+    def __init__(self, env: LiberoSpatialEnv, horizon: int) -> None:
+        from eval_libero.expert import ScriptedExpert
+
+        self.expert = ScriptedExpert(env)
+        self.horizon = horizon
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def __call__(self, obs: Mapping[str, Any]) -> Tensor:
+        action = torch.as_tensor(self.expert.act(), dtype=torch.float32)
+        return action.expand(1, self.horizon, ACTION_DIM).clone()
+
+    def sample(self, obs: Mapping[str, Any], n: int) -> Tensor:
+        return self(obs).unsqueeze(1).expand(1, n, self.horizon, ACTION_DIM).clone()
+
+
+@dataclass(frozen=True)
+class ScriptedSource(PolicySource):
+    """The scripted expert as a chunk policy: its closed-loop action for now, repeated ``horizon`` times.
+
+    Open-loop executors therefore hold the expert's action for ``h`` steps, which is what chunking does to a
+    reactive controller. It has no generative model: self-guidance does not apply to it.
+    """
+
+    horizon: int = 16
+
+    def __post_init__(self) -> None:
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1, got {self.horizon!r}")
+
+    def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
+        return _ScriptedPolicy(env, self.horizon)
+
+    def describe(self) -> dict[str, Any]:
+        return {"policy": "scripted", "horizon": self.horizon}
+
+
+# ---------------------------------------------------------------------------------------------- LeRobot
+def _to_tensor_frame(obs: Mapping[str, Any]) -> dict[str, Any]:
+    frame: dict[str, Any] = {}
+    for key, value in obs.items():
+        if key.startswith("observation.images."):
+            frame[key] = torch.from_numpy(np.ascontiguousarray(value)).permute(2, 0, 1).float() / 255.0
+        elif key.startswith("observation."):
+            frame[key] = torch.as_tensor(np.asarray(value), dtype=torch.float32)
+        elif key == "task":
+            frame[key] = value
+    return frame
+
+
+class _LeRobotPolicy(EpisodePolicy):
+    def __init__(self, policy: Any, preprocess: Callable[..., Any], postprocess: Callable[..., Any]) -> None:
+        from sgac_vla.history import ObservationHistory
+
+        self.model = policy
+        self._pre = preprocess
+        self._post = postprocess
+        self._n_obs = int(getattr(policy.config, "n_obs_steps", 1))
+        self._history = ObservationHistory(n_obs_steps=self._n_obs)
+        self._features = set(policy.config.input_features)
+        self._task: str | None = None
+
+    def reset(self) -> None:
+        self._history.reset()
+        self.model.reset()
+
+    def observe(self, obs: Mapping[str, Any]) -> None:
+        batch = self._pre(_to_tensor_frame(obs))
+        self._task = obs.get("task")
+        self._history.push({k: v for k, v in batch.items() if k in self._features and isinstance(v, Tensor)})
+
+    def _inputs(self, copies: int) -> dict[str, Any]:
+        window = self._history.window() if self._n_obs > 1 else self._history.frame()
+        inputs: dict[str, Any] = {}
+        for key, value in window.items():
+            inputs[key] = value.repeat_interleave(copies, dim=0) if copies > 1 else value
+        if self._task is not None:
+            inputs["task"] = [self._task] * copies
+        return inputs
+
+    @torch.no_grad()
+    def __call__(self, obs: Mapping[str, Any]) -> Tensor:
+        return self._chunks(1)
+
+    @torch.no_grad()
+    def sample(self, obs: Mapping[str, Any], n: int) -> Tensor:
+        return self._chunks(n).unsqueeze(0)
+
+    def _chunks(self, copies: int) -> Tensor:
+        chunk = self.model.predict_action_chunk(self._inputs(copies))  # (copies, H, D), normalised
+        actions = self._post(chunk)
+        return actions.to(torch.float32)
+
+
+@dataclass(frozen=True)
+class LeRobotSource(PolicySource):
+    """A LeRobot policy checkpoint directory (``config.json`` and weights, plus its saved processors).
+
+    The directory is read offline (``local_files_only``). The policy's input features decide the observation
+    mode: any ``observation.images.*`` feature selects ``camera``. ``num_inference_steps`` overrides the
+    checkpoint's denoising steps (the config's ``policy.ddim_steps``).
+    """
+
+    path: str
+    device: str | None = None
+    num_inference_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        steps = self.num_inference_steps
+        if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
+            raise ValueError(f"ddim_steps (denoising steps) must be an int >= 1 or null, got {steps!r}")
+        folder = Path(self.path)
+        if not folder.is_dir():
+            raise ValueError(f"policy checkpoint directory {self.path!r} does not exist")
+        if not (folder / "config.json").is_file():
+            raise ValueError(f"{self.path!r} is not a LeRobot checkpoint: no config.json in it")
+
+    @property
+    def obs_mode(self) -> ObsMode:  # type: ignore[override]
+        import json
+
+        config = json.loads((Path(self.path) / "config.json").read_text())
+        features = config.get("input_features", {})
+        return "camera" if any(k.startswith("observation.images.") for k in features) else "lowdim"
+
+    @property
+    def guidable(self) -> bool:
+        return True
+
+    def load(self) -> tuple[Any, Callable[..., Any], Callable[..., Any]]:
+        """The policy (eval mode, on ``device`` or its config's device) and its pre/post-processors."""
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        config = PreTrainedConfig.from_pretrained(self.path, local_files_only=True)
+        device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
+        config.device = device
+        if self.num_inference_steps is not None and hasattr(config, "num_inference_steps"):
+            config.num_inference_steps = self.num_inference_steps
+        policy = get_policy_class(config.type).from_pretrained(self.path, config=config, local_files_only=True)
+        policy.to(device).eval()
+        overrides = {"device_processor": {"device": device}}
+        pre, post = make_pre_post_processors(config, pretrained_path=self.path, preprocessor_overrides=overrides)
+        return policy, pre, post
+
+    def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
+        return _LeRobotPolicy(*self.load())
+
+    def describe(self) -> dict[str, Any]:
+        return {"policy": "lerobot", "path": str(Path(self.path).resolve())}
+
+
+# ---------------------------------------------------------------------------------------------- plugin
+class _PluginPolicy(EpisodePolicy):
+    def __init__(self, impl: Any) -> None:
+        if not callable(impl):
+            raise TypeError(f"the plugin factory must return a callable chunk policy, got {type(impl).__name__}")
+        self.impl = impl
+        self.model = getattr(impl, "model", None)
+
+    def reset(self) -> None:
+        if hasattr(self.impl, "reset"):
+            self.impl.reset()
+
+    def observe(self, obs: Mapping[str, Any]) -> None:
+        if hasattr(self.impl, "observe"):
+            self.impl.observe(obs)
+
+    def __call__(self, obs: Mapping[str, Any]) -> Tensor:
+        return torch.as_tensor(self.impl(obs), dtype=torch.float32)
+
+    def sample(self, obs: Mapping[str, Any], n: int) -> Tensor:
+        if hasattr(self.impl, "sample"):
+            return torch.as_tensor(self.impl.sample(obs, n), dtype=torch.float32)
+        return super().sample(obs, n)
+
+
+@dataclass(frozen=True)
+class PluginSource(PolicySource):
+    """``py:module:factory``: ``module.factory(**options)`` returns the chunk policy (called once per env)."""
+
+    module: str
+    factory: str
+    options: Mapping[str, Any] = field(default_factory=dict)
+    obs_mode: ObsMode = "lowdim"
+
+    def __post_init__(self) -> None:
+        fn = self._factory()
+        mode = getattr(fn, "obs_mode", self.obs_mode)
+        if mode not in ("lowdim", "camera"):
+            raise ValueError(f"plugin {self.module}:{self.factory} declares obs_mode {mode!r}")
+        object.__setattr__(self, "obs_mode", mode)
+
+    def _factory(self) -> Callable[..., Any]:
+        try:
+            module = importlib.import_module(self.module)
+        except ImportError as exc:
+            raise ValueError(f"--policy py:{self.module}:{self.factory}: cannot import {self.module!r}: {exc}") from exc
+        fn = getattr(module, self.factory, None)
+        if not callable(fn):
+            raise ValueError(
+                f"--policy py:{self.module}:{self.factory}: {self.module!r} has no callable {self.factory!r}"
+            )
+        return fn
+
+    @property
+    def guidable(self) -> bool:
+        return bool(getattr(self._factory(), "guidable", False))
+
+    def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
+        return _PluginPolicy(self._factory()(**dict(self.options)))
+
+    def describe(self) -> dict[str, Any]:
+        return {"policy": f"py:{self.module}:{self.factory}", "options": dict(self.options)}
+
+
+# ---------------------------------------------------------------------------------------------- resolution
+def default_policy_source(
+    horizon: int = 16, device: str | None = None, quiet: bool = False, num_inference_steps: int | None = None
+) -> PolicySource:
+    """The built-in policy: the shipped LeRobot checkpoint, or the scripted expert while none is shipped."""
+    if (DEFAULT_POLICY_DIR / "config.json").is_file():
+        return LeRobotSource(str(DEFAULT_POLICY_DIR), device=device, num_inference_steps=num_inference_steps)
+    if not quiet:
+        print(
+            f"sgac-eval: no built-in policy checkpoint at {DEFAULT_POLICY_DIR}; using the scripted expert",
+            file=sys.stderr,
+        )
+    return ScriptedSource(horizon=horizon)
+
+
+def resolve_policy(
+    spec: str | None,
+    horizon: int = 16,
+    device: str | None = None,
+    options: Mapping[str, Any] | None = None,
+    quiet: bool = False,
+    num_inference_steps: int | None = None,
+) -> PolicySource:
+    """Turn a ``--policy`` value into a :class:`PolicySource`; raises ``ValueError`` naming a bad value.
+
+    Args:
+        spec: ``None``/``"default"``, ``"scripted"``, a checkpoint directory, or ``"py:module:factory"``.
+        horizon: chunk length H for the scripted expert.
+        device: torch device for checkpoint policies (default: CUDA when available).
+        options: keyword arguments for a plugin factory.
+        quiet: suppress the fallback notice of the default policy.
+        num_inference_steps: denoising steps for checkpoint policies (``None``: the checkpoint's own).
+    """
+    if spec is None or spec == "default":
+        return default_policy_source(horizon, device, quiet, num_inference_steps)
+    if spec == "scripted":
+        return ScriptedSource(horizon=horizon)
+    if spec.startswith("py:"):
+        parts = spec.split(":")
+        if len(parts) != 3 or not all(parts[1:]):
+            raise ValueError(f"--policy {spec!r}: expected 'py:module:factory'")
+        return PluginSource(parts[1], parts[2], dict(options or {}))
+    path = Path(spec)
+    if not path.exists():
+        raise ValueError(
+            f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'scripted', a LeRobot "
+            "checkpoint directory or 'py:module:factory')"
+        )
+    return LeRobotSource(str(path), device=device, num_inference_steps=num_inference_steps)
+

@@ -1,0 +1,178 @@
+"""Demonstrations from the scripted expert, written as a local LeRobotDataset (nothing is pushed to a hub).
+
+Each recorded frame holds the observation the policy would see and the expert's action:
+
+=================================  ============  ===================================================
+feature                            shape         content
+=================================  ============  ===================================================
+``observation.state``              (9,)          eef position, quaternion, finger positions
+``observation.environment_state``  (45,)         object poses and the task one-hot
+``action``                         (7,)          OSC pose delta + gripper, in [−1, 1]
+``observation.images.agentview``   (S, S, 3)     ``cameras=True`` only (stored as images, not video)
+``observation.images.wrist``       (S, S, 3)     ``cameras=True`` only
+``task``                           text          the task's language instruction
+=================================  ============  ===================================================
+
+Only successful episodes are kept by default (a failed demonstration teaches failure). Run it as a module::
+
+    python -m eval_libero.recorder --root data/libero_spatial_expert --tasks 0 1 --episodes 50 --P 0 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, LiberoSpatialEnv, check_task
+from eval_libero.expert import ScriptedExpert
+from eval_libero.moving_target import MovingTarget, heading_from_seed
+from eval_libero.runner import episode_seed
+
+__all__ = ["RecordingSummary", "dataset_features", "main", "record_demos"]
+
+FPS = 20
+
+
+def dataset_features(cameras: bool = False, image_size: int = 128) -> dict[str, dict[str, Any]]:
+    """LeRobot feature specification of the recorded dataset."""
+    features: dict[str, dict[str, Any]] = {
+        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
+        "observation.environment_state": {"dtype": "float32", "shape": (ENV_STATE_DIM,), "names": None},
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
+    }
+    if cameras:
+        for key in ("observation.images.agentview", "observation.images.wrist"):
+            features[key] = {"dtype": "image", "shape": (image_size, image_size, 3), "names": ["h", "w", "c"]}
+    return features
+
+
+@dataclass(frozen=True)
+class RecordingSummary:
+    """What :func:`record_demos` wrote: episodes kept and attempted, frames, and the dataset root."""
+
+    root: Path
+    kept: int
+    attempted: int
+    frames: int
+
+
+def record_demos(
+    root: str | os.PathLike[str],
+    tasks: Sequence[int],
+    episodes: int,
+    levels: Sequence[float] = (0.0,),
+    seed: int = 0,
+    cameras: bool = False,
+    image_size: int = 128,
+    keep_failures: bool = False,
+    max_steps: int = 220,
+    repo_id: str = "local/libero_spatial_expert",
+) -> RecordingSummary:
+    """Run the expert over ``tasks`` × init states ``0 … episodes−1`` × ``levels`` and write the dataset.
+
+    Args:
+        root: dataset folder (must not exist yet; LeRobot creates it).
+        tasks: LIBERO-Spatial task indices.
+        episodes: init states per task.
+        levels: plate speeds P in cm/s (the plate heading comes from the episode seed).
+        seed: base seed (episode seeds as in :func:`eval_libero.runner.episode_seed`).
+        cameras: also store agentview and wrist images (rendering is slow on CPU).
+        image_size: camera size in pixels.
+        keep_failures: keep episodes the expert failed.
+        max_steps: control steps per episode.
+        repo_id: dataset name recorded in its metadata (no upload happens).
+    """
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    for task in tasks:
+        check_task(task)
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= 50:
+        raise ValueError(f"episodes must be an int in [1, 50], got {episodes!r}")
+    dataset = LeRobotDataset.create(
+        repo_id=repo_id,
+        fps=FPS,
+        features=dataset_features(cameras, image_size),
+        root=Path(root),
+        robot_type="panda",
+        use_videos=False,
+    )
+    kept = attempted = frames = 0
+    mode = "camera" if cameras else "lowdim"
+    try:
+        for task in tasks:
+            env = LiberoSpatialEnv(task, obs_mode=mode, image_size=image_size, max_steps=max_steps)
+            expert = ScriptedExpert(env)
+            try:
+                for init in range(episodes):
+                    for level in levels:
+                        ep_seed = episode_seed(seed, task, init)
+                        target = MovingTarget(level, heading_from_seed(ep_seed)) if level > 0 else None
+                        obs = env.reset(init, seed=ep_seed % (2**31), target=target)
+                        expert.reset()
+                        buffer = []
+                        while True:
+                            action = expert.act().astype(np.float32)
+                            buffer.append(_frame(obs, action))
+                            result = env.step(action)
+                            obs = result.obs
+                            if result.done:
+                                break
+                        attempted += 1
+                        if not (result.success or keep_failures):
+                            continue
+                        for frame in buffer:
+                            dataset.add_frame(frame)
+                        dataset.save_episode()
+                        kept += 1
+                        frames += len(buffer)
+            finally:
+                env.close()
+    finally:
+        dataset.finalize()
+    return RecordingSummary(root=Path(root), kept=kept, attempted=attempted, frames=frames)
+
+
+def _frame(obs: dict[str, Any], action: np.ndarray) -> dict[str, Any]:
+    frame = {
+        "observation.state": obs["observation.state"],
+        "observation.environment_state": obs["observation.environment_state"],
+        "action": action,
+        "task": obs["task"],
+    }
+    for key in ("observation.images.agentview", "observation.images.wrist"):
+        if key in obs:
+            frame[key] = obs[key]
+    return frame
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: ``python -m eval_libero.recorder --root DIR [--tasks ...] [--episodes N] [--P ...]``."""
+    parser = argparse.ArgumentParser(prog="python -m eval_libero.recorder", description=__doc__.splitlines()[0])
+    parser.add_argument("--root", required=True, help="dataset folder to create")
+    parser.add_argument("--tasks", nargs="+", type=int, default=list(range(10)))
+    parser.add_argument("--episodes", type=int, default=50, help="init states per task")
+    parser.add_argument("--P", nargs="+", type=float, default=[0.0], help="plate speeds in cm/s")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cameras", action="store_true", help="also store agentview and wrist images")
+    parser.add_argument("--image-size", type=int, default=128)
+    parser.add_argument("--keep-failures", action="store_true")
+    args = parser.parse_args(argv)
+    try:
+        summary = record_demos(
+            args.root, args.tasks, args.episodes, args.P, args.seed, args.cameras, args.image_size,
+            args.keep_failures,
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    print(f"kept {summary.kept}/{summary.attempted} episodes ({summary.frames} frames) in {summary.root}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

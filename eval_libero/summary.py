@@ -1,0 +1,178 @@
+"""Summaries of a run: success rate ± 95 % Wilson interval per method × P, and plots.
+
+:func:`summarize` groups records by method label and P; :func:`markdown_table` renders that table;
+:func:`plot_success_vs_level` draws success against P per method and :func:`plot_ac_trace` one AC episode's
+per-step replan flags and similarity.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["Cell", "markdown_table", "plot_ac_trace", "plot_success_vs_level", "summarize", "wilson_interval"]
+
+_Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, trials: int, z: float = _Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (default 95 %): ``(low, high)`` in [0, 1]."""
+    if trials < 0 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials, got successes={successes}, trials={trials}")
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One method × P cell of the summary."""
+
+    method: str
+    P: float
+    successes: int
+    trials: int
+    errors: int
+    mean_steps: float
+    mean_model_calls: float
+    mean_replans: float
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.trials if self.trials else math.nan
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.successes, self.trials)
+
+
+def _method_name(record: Mapping[str, Any], labels: Mapping[str, int]) -> str:
+    """``name`` when one parameter set of that name is present, else ``name{params}``."""
+    name = str(record["method"])
+    if labels.get(name, 0) <= 1:
+        return name
+    params = ",".join(f"{k}={v}" for k, v in sorted(record["params"].items()))
+    return f"{name}({params})"
+
+
+def summarize(records: Iterable[Mapping[str, Any]]) -> list[Cell]:
+    """Cells for every (method + parameters, P) in ``records``, sorted by method then P."""
+    rows = list(records)
+    variants: dict[str, set[str]] = {}
+    for r in rows:
+        variants.setdefault(str(r["method"]), set()).add(repr(sorted(r["params"].items())))
+    counts = {name: len(v) for name, v in variants.items()}
+    groups: dict[tuple[str, float], list[Mapping[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault((_method_name(r, counts), float(r["P"])), []).append(r)
+    cells = []
+    for (method, level), group in groups.items():
+        n = len(group)
+        cells.append(
+            Cell(
+                method=method,
+                P=level,
+                successes=sum(bool(r["success"]) for r in group),
+                trials=n,
+                errors=sum(r.get("error") is not None for r in group),
+                mean_steps=sum(r["steps"] for r in group) / n,
+                mean_model_calls=sum(r["model_calls"] for r in group) / n,
+                mean_replans=sum(r["replans"] for r in group) / n,
+            )
+        )
+    order = {name: i for i, name in enumerate(dict.fromkeys(c.method for c in cells))}
+    return sorted(cells, key=lambda c: (order[c.method], c.P))
+
+
+def markdown_table(cells: Sequence[Cell]) -> str:
+    """Markdown table: one row per method, one column per P (cm/s), ``rate % [low, high] (n)`` in each."""
+    methods = list(dict.fromkeys(c.method for c in cells))
+    levels = sorted({c.P for c in cells})
+    by = {(c.method, c.P): c for c in cells}
+    head = "| method | " + " | ".join(f"P={p:g} cm/s" for p in levels) + " |"
+    rule = "|---|" + "---|" * len(levels)
+    lines = [head, rule]
+    for m in methods:
+        row = []
+        for p in levels:
+            c = by.get((m, p))
+            if c is None:
+                row.append("–")
+                continue
+            lo, hi = c.interval
+            err = f", {c.errors} err" if c.errors else ""
+            row.append(f"{100 * c.rate:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] (n={c.trials}{err})")
+        lines.append(f"| {m} | " + " | ".join(row) + " |")
+    lines.append("")
+    lines.append("Success rate with its 95 % Wilson interval; P is the plate speed.")
+    return "\n".join(lines)
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_success_vs_level(cells: Sequence[Cell], path: str | os.PathLike[str]) -> Path:
+    """PNG of success rate (with Wilson error bars) against P, one line per method."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
+    for method in dict.fromkeys(c.method for c in cells):
+        mine = sorted((c for c in cells if c.method == method), key=lambda c: c.P)
+        xs = [c.P for c in mine]
+        ys = [c.rate for c in mine]
+        lows = [c.rate - c.interval[0] for c in mine]
+        highs = [c.interval[1] - c.rate for c in mine]
+        ax.errorbar(xs, ys, yerr=[lows, highs], marker="o", capsize=3, label=method)
+    ax.set_xlabel("P: plate speed (cm/s)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title("LIBERO-Spatial moving target")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def plot_ac_trace(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
+    """PNG of one AC episode: similarity per step (τ dashed) and the steps where the plan was replaced."""
+    trace = record.get("trace")
+    if not trace:
+        raise ValueError(f"record {record.get('key')} has no AC trace")
+    plt = _pyplot()
+    sims = [math.nan if s is None else s for s in trace["similarity"]]
+    steps = range(len(sims))
+    fig, ax = plt.subplots(figsize=(7, 3), dpi=110)
+    ax.plot(steps, sims, lw=1, label="similarity")
+    tau = record["params"].get("tau")
+    if tau is not None and math.isfinite(float(tau)):
+        ax.axhline(float(tau), ls="--", color="gray", lw=1, label=f"τ = {tau}")
+    replans = [i for i, flag in enumerate(trace["replanned"]) if flag]
+    finite = [s for s in sims if not math.isnan(s)]
+    floor = min(finite) if finite else 0.0
+    ax.scatter(replans, [floor] * len(replans), marker="|", color="red", s=80, label="replanned")
+    ax.set_xlabel("control step")
+    ax.set_ylabel("cos(queue head, new head)")
+    outcome = "success" if record["success"] else "failure"
+    ax.set_title(f"{record['method']} P={record['P']:g} task {record['task']} init {record['init']}: {outcome}")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out

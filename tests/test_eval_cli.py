@@ -1,0 +1,102 @@
+"""``sgac-eval``: a short run writes results, table and plots; bad arguments fail before any episode."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from eval_libero.cli import main
+from eval_libero.config import DEFAULT_CONFIG, load_config
+from eval_libero.runner import RESULTS_FILE, read_results
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def short_config(tmp_path: Path, max_steps: int = 30) -> Path:
+    """A config whose episodes stop after ``max_steps`` control steps (keeps tests quick)."""
+    path = tmp_path / "short.yaml"
+    path.write_text(f"env: {{max_steps: {max_steps}}}\n")
+    return path
+
+
+def test_shipped_yaml_matches_the_builtin_defaults() -> None:
+    assert load_config(REPO / "configs" / "libero_spatial.yaml") == DEFAULT_CONFIG
+
+
+def test_short_scripted_run_writes_results_table_and_plots(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    argv = ["--policy", "scripted", "--methods", "cl,ac", "--P", "0", "3", "--tasks", "0", "--episodes", "1"]
+    status = main([*argv, "--config", str(short_config(tmp_path)), "--out", str(out), "--no-progress"])
+    assert status == 0
+    records = read_results(out / RESULTS_FILE)
+    assert sorted((r["method"], r["P"]) for r in records) == [("ac", 0.0), ("ac", 3.0), ("cl", 0.0), ("cl", 3.0)]
+    for r in records:
+        assert r["error"] is None and r["steps"] == 30 and r["model_calls"] == 30
+        assert r["latency_p50_ms"] is not None and r["latency_p95_ms"] >= r["latency_p50_ms"]
+        assert {"key", "params", "task", "init", "seed", "success", "replans", "wall_s"} <= set(r)
+    assert all(len(r["trace"]["replanned"]) == 30 for r in records if r["method"] == "ac")
+    table = (out / "summary.md").read_text()
+    assert "| cl |" in table and "| ac |" in table and "P=3 cm/s" in table
+    assert (out / "success_vs_P.png").stat().st_size > 1000
+    assert (out / "ac_trace.png").stat().st_size > 1000
+    assert json.loads((out / "run_config.json").read_text())["policy"]["policy"] == "scripted"
+    assert "| cl |" in capsys.readouterr().out
+
+
+def test_plugin_policy_runs_and_a_policy_crash_is_a_recorded_failure(tmp_path: Path) -> None:
+    out = tmp_path / "plugin"
+    config = tmp_path / "crash.yaml"
+    config.write_text("env: {max_steps: 5}\npolicy: {options: {action: [0, 0, 0, 0, 0, 0]}}\n")
+    argv = ["--policy", "py:eval_libero.constant_policy:make_policy", "--methods", "cl", "--P", "0"]
+    status = main([*argv, "--tasks", "0", "1", "--episodes", "1", "--config", str(config), "--out", str(out),
+                   "--no-progress"])
+    assert status == 0
+    records = read_results(out / RESULTS_FILE)
+    assert len(records) == 2  # both episodes recorded; the run went on after the first crash
+    assert all(not r["success"] and "action must have 7 values" in r["error"] for r in records)
+
+
+@pytest.mark.slow
+def test_video_flag_writes_an_mp4_per_episode(tmp_path: Path) -> None:
+    import av
+
+    out = tmp_path / "video"
+    argv = ["--policy", "py:eval_libero.constant_policy:make_policy", "--methods", "cl", "--P", "2", "--tasks", "0"]
+    config = short_config(tmp_path, max_steps=4)
+    assert main([*argv, "--episodes", "1", "--config", str(config), "--out", str(out), "--video", "--no-progress"]) == 0
+    (record,) = read_results(out / RESULTS_FILE)
+    assert record["error"] is None and "video_error" not in record
+    with av.open(record["video"]) as container:
+        assert sum(1 for _ in container.decode(video=0)) == 4  # the frame each action was chosen on
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--methods", "cl", "warp"], "unknown method 'warp'"),
+        (["--P", "-1"], "-1"),
+        (["--tasks", "10"], "got 10"),
+        (["--policy", "/no/such/checkpoint"], "/no/such/checkpoint"),
+        (["--policy", "scripted", "--methods", "sg"], "sg"),
+        (["--episodes", "0"], "got 0"),
+        (["--workers", "0"], "got 0"),
+        (["--policy", "py:no_such_module_xyz:f"], "no_such_module_xyz"),
+    ],
+)
+def test_bad_arguments_fail_before_any_episode(tmp_path: Path, capsys, argv: list[str], message: str) -> None:
+    out = tmp_path / "bad"
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--out", str(out), "--no-progress"])
+    assert info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (out / RESULTS_FILE).exists()
+
+
+def test_unknown_config_key_is_named(tmp_path: Path, capsys) -> None:
+    config = tmp_path / "typo.yaml"
+    config.write_text("env: {max_step: 10}\n")
+    with pytest.raises(SystemExit):
+        main(["--config", str(config), "--out", str(tmp_path / "x")])
+    assert "max_step" in capsys.readouterr().err

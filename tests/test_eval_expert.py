@@ -1,0 +1,62 @@
+"""The scripted expert solves LIBERO-Spatial (static and moving plate), and its demos make a LeRobotDataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from eval_libero.env import LiberoSpatialEnv
+from eval_libero.expert import ScriptedExpert
+from eval_libero.moving_target import MovingTarget
+
+
+def _solve(task: int, init: int, target: MovingTarget | None) -> tuple[bool, int]:
+    with LiberoSpatialEnv(task) as env:
+        expert = ScriptedExpert(env)
+        env.reset(init, seed=init, target=target)
+        expert.reset()
+        while True:
+            result = env.step(expert.act())
+            if result.done:
+                return result.success, env.steps
+
+
+@pytest.mark.slow
+def test_expert_follows_a_moving_plate() -> None:
+    target = MovingTarget(3.0, heading=np.pi / 2)
+    success, _ = _solve(1, 0, target)
+    assert success
+    assert np.linalg.norm(target.displacement) > 0.01  # the plate really moved before the bowl met it
+
+
+def test_expert_actions_are_bounded_and_phases_start_at_approach() -> None:
+    with LiberoSpatialEnv(2) as env:
+        expert = ScriptedExpert(env, plan_grasps=False)
+        env.reset(0, seed=0)
+        expert.reset()
+        assert expert.phase == "approach" and expert.attempts == 1
+        assert expert.grasp_candidates(), "some rim point must be reachable"
+        for _ in range(3):
+            action = expert.act()
+            assert action.shape == (7,) and np.all(np.abs(action) <= 1.0)
+            env.step(action)
+
+
+@pytest.mark.slow
+def test_expert_solves_a_static_episode_and_the_recorder_writes_a_lerobot_dataset(tmp_path: Path) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from eval_libero.recorder import record_demos
+
+    summary = record_demos(tmp_path / "demos", tasks=[0], episodes=1)
+    assert summary.kept == 1, "the recorder keeps successful episodes only: the expert must solve this one"
+    assert 50 < summary.frames < 220
+    dataset = LeRobotDataset("local/libero_spatial_expert", root=tmp_path / "demos")
+    assert dataset.num_episodes == 1 and dataset.num_frames == summary.frames
+    item = dataset[0]
+    assert tuple(item["observation.state"].shape) == (9,)
+    assert tuple(item["observation.environment_state"].shape) == (45,)
+    assert tuple(item["action"].shape) == (7,)
+    assert item["task"].startswith("pick up the black bowl")

@@ -1,0 +1,53 @@
+"""A LeRobot checkpoint directory as ``--policy``: a tiny DiffusionPolicy, unguided and self-guided."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from eval_libero.cli import main
+from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+from eval_libero.runner import RESULTS_FILE, read_results
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    """A randomly initialised low-dim DiffusionPolicy saved with its processors, like a trained one."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from sgac_vla.diffusion.tiny_policies import make_tiny_diffusion
+
+    policy = make_tiny_diffusion(
+        state_dim=STATE_DIM, env_state_dim=ENV_STATE_DIM, action_dim=ACTION_DIM, horizon=16, n_action_steps=8,
+        num_inference_steps=3,
+    )
+    stats = {
+        key: {"mean": torch.zeros(dim), "std": torch.ones(dim), "min": -torch.ones(dim), "max": torch.ones(dim)}
+        for key, dim in (
+            ("observation.state", STATE_DIM), ("observation.environment_state", ENV_STATE_DIM),
+            ("action", ACTION_DIM),
+        )
+    }
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
+    folder = tmp_path_factory.mktemp("ckpt")
+    policy.save_pretrained(folder)
+    pre.save_pretrained(folder)
+    post.save_pretrained(folder)
+    return folder
+
+
+@pytest.mark.slow
+def test_checkpoint_policy_runs_plain_and_self_guided(checkpoint: Path, tmp_path: Path) -> None:
+    config = tmp_path / "short.yaml"
+    config.write_text("env: {max_steps: 6}\n")
+    out = tmp_path / "run"
+    argv = ["--policy", str(checkpoint), "--methods", "cl", "sg", "ol", "--P", "0", "--tasks", "0"]
+    assert main([*argv, "--episodes", "1", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    records = {r["method"]: r for r in read_results(out / RESULTS_FILE)}
+    assert set(records) == {"cl", "sg", "ol"}
+    for record in records.values():
+        assert record["error"] is None, record.get("traceback")
+        assert record["steps"] == 6
+    assert records["cl"]["model_calls"] == 6 and records["ol"]["model_calls"] == 1

@@ -1,0 +1,84 @@
+"""Summary statistics and method/config validation of the harness (no simulator)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from eval_libero.methods import check_methods, method_spec
+from eval_libero.policies import ScriptedSource, resolve_policy
+from eval_libero.runner import episode_key, episode_seed, plan_episodes
+from eval_libero.summary import markdown_table, summarize, wilson_interval
+
+
+def test_wilson_interval_matches_known_values() -> None:
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(45, 50)
+    assert lo == pytest.approx(0.7864, abs=1e-4) and hi == pytest.approx(0.9565, abs=1e-4)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes=3"):
+        wilson_interval(3, 2)
+
+
+def _record(method: str, level: float, success: bool, params: dict | None = None) -> dict:
+    return {"method": method, "params": params or {}, "P": level, "success": success, "steps": 100,
+            "model_calls": 100, "replans": 10, "error": None, "key": f"{method}{level}{success}"}
+
+
+def test_table_has_one_cell_per_method_and_level() -> None:
+    records = [_record("cl", 0, True), _record("cl", 0, False), _record("ac", 0, True), _record("cl", 3, True)]
+    cells = summarize(records)
+    assert [(c.method, c.P, c.successes, c.trials) for c in cells] == [
+        ("cl", 0.0, 1, 2), ("cl", 3.0, 1, 1), ("ac", 0.0, 1, 1)
+    ]
+    table = markdown_table(cells)
+    assert "| cl | 50 % [" in table and "| ac | 100 % [" in table and "–" in table
+
+
+def test_two_parameter_sets_of_one_method_stay_apart() -> None:
+    records = [_record("ac", 0, True, {"tau": 0.97}), _record("ac", 0, False, {"tau": 0.99})]
+    assert sorted(c.method for c in summarize(records)) == ["ac(tau=0.97)", "ac(tau=0.99)"]
+
+
+def test_method_parameters_are_validated_with_names() -> None:
+    assert method_spec("ac").params["tau"] == 0.97
+    with pytest.raises(ValueError, match="'taux'"):
+        method_spec("ac", {"taux": 0.9})
+    with pytest.raises(ValueError, match="1.5"):
+        method_spec("ac", {"tau": 1.5})
+    with pytest.raises(ValueError, match="-1"):
+        method_spec("sg", {"w": -1})
+    with pytest.raises(ValueError, match="weak_checkpoint"):
+        method_spec("ag")
+    with pytest.raises(ValueError, match="'zz'"):
+        method_spec("zz")
+
+
+def test_guided_methods_refuse_the_scripted_policy() -> None:
+    check_methods([method_spec("cl"), method_spec("ac")], ScriptedSource())
+    with pytest.raises(ValueError, match="sg"):
+        check_methods([method_spec("sg")], ScriptedSource())
+
+
+def test_missing_default_checkpoint_falls_back_to_scripted(tmp_path, monkeypatch, capsys) -> None:
+    from eval_libero import policies
+
+    monkeypatch.setattr(policies, "DEFAULT_POLICY_DIR", tmp_path / "no_checkpoint")
+    assert isinstance(resolve_policy("default"), ScriptedSource)
+    assert "scripted" in capsys.readouterr().err
+
+
+def test_episode_identity_and_seeds_do_not_depend_on_order() -> None:
+    methods = [method_spec("cl"), method_spec("ol")]
+    plan = plan_episodes(methods, [0, 2], [3, 1], 2, [7])
+    assert len(plan) == 2 * 2 * 2 * 2 and len({e.key for e in plan}) == len(plan)
+    again = plan_episodes(methods[::-1], [2, 0], [1, 3], 2, [7])
+    assert {e.key for e in again} == {e.key for e in plan}
+    assert episode_seed(7, 1, 0) == episode_seed(7, 1, 0) != episode_seed(7, 1, 1)
+    assert episode_key("cl{}", 0, 1, 2, 3) == episode_key("cl{}", 0.0, 1, 2, 3)
+    with pytest.raises(ValueError, match="-1"):
+        plan_episodes(methods, [-1.0], [0], 1, [7])
+    with pytest.raises(ValueError, match="nan"):
+        plan_episodes(methods, [math.nan], [0], 1, [7])
