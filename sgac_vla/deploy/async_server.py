@@ -1,0 +1,322 @@
+"""Self-guidance on LeRobot's gRPC async inference: ``policy_server`` side SG, ``robot_client`` side AC.
+
+LeRobot 0.6.1's async stack splits a deployment in two processes: the ``robot_client`` runs the 30 Hz control
+loop and streams observations; the ``policy_server`` answers each observation with a chunk of timed actions
+(``policy.predict_action_chunk``), which the client merges into its action queue.
+
+* :class:`SGACPolicyServer` wraps the policy the client asks for in
+  :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` (guidance in place), so every chunk is guided. **The
+  past is kept per client**: observations are tagged with the gRPC peer that sent them; the guidance history
+  belongs to one client at a time and is reset when a client calls ``Ready`` (a new episode) or when a chunk
+  is requested for a different client than the previous one, so one arm's past never guides another arm's
+  chunk. The server only sees the observations the client sends (one per chunk, when the client's queue runs
+  low), so s_{t−Δt} is the previous *sent* observation of that client; :attr:`SGACPolicyServer.trace`
+  records the actual lag in control steps for each chunk.
+* :class:`SGACRobotClient` merges incoming chunks by adaptive chunking instead of LeRobot's weighted average:
+  at the first timestep both the queue and the new chunk cover, it keeps the queued plan while
+  cos(queued, new) ≥ τ (only appending the new chunk's later timesteps) and otherwise replaces the overlap
+  by the new chunk. **AC runs on the client**: the queue lives there, so the decision costs no round trip
+  and no server state, and the server's latency is that of one guided chunk. It also clamps every action to
+  the dataset's bounds before ``robot.send_action`` (``max_relative_target`` then applies in the robot) and
+  times the loop.
+
+Run (see ``docs/deploy_so100.md``)::
+
+    python -m sgac_vla.deploy.async_server --host=127.0.0.1 --port=8080 --fps=30 --sgac.w=1.0
+    # client: SGACRobotClient(...) from Python, see docs/deploy_so100.md section 3
+
+No ``from __future__ import annotations`` here: ``draccus.wrap`` parses into the *annotation object* of
+``serve``'s parameter, which must be the dataclass itself, not its name as a string.
+"""
+
+import logging
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import draccus
+import torch
+from lerobot.async_inference.configs import PolicyServerConfig, RobotClientConfig
+from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
+from lerobot.async_inference.policy_server import PolicyServer
+from lerobot.async_inference.robot_client import RobotClient
+
+from sgac_vla.deploy.guidance_trace import chunk_was_guided
+from sgac_vla.deploy.safety import ActionBounds, ActionClamp
+from sgac_vla.deploy.timing import ControlTimer
+from sgac_vla.diffusion.sgac_policy import SGACPolicy
+
+__all__ = [
+    "SGACServerOptions",
+    "SGACPolicyServerConfig",
+    "SGACPolicyServer",
+    "ACMerge",
+    "SGACRobotClient",
+    "PolicyLoader",
+    "serve",
+]
+
+logger = logging.getLogger(__name__)
+
+PolicyLoader = Callable[[RemotePolicyConfig], tuple[Any, Any, Any]]
+"""``loader(specs) -> (policy, preprocessor, postprocessor)`` for the policy a client asks for."""
+
+
+@dataclass
+class SGACServerOptions:
+    """The server's ``--sgac.*`` flags: guidance weight, lag and method (as in ``sgac-rollout``)."""
+
+    w: float = 1.0
+    method: str = "auto"
+    layers: list[int] | None = None
+    mode: str | None = None
+    delta_t: int = 1
+
+    def __post_init__(self) -> None:
+        methods = ("auto", "velocity", "epsilon", "activation")
+        if self.method not in methods:
+            raise ValueError(f"--sgac.method must be one of {methods}, got {self.method!r}")
+        if self.method == "activation" and not self.layers:
+            raise ValueError("--sgac.method=activation needs --sgac.layers (e.g. --sgac.layers=[-1])")
+        if self.method != "activation" and self.layers:
+            raise ValueError(f"--sgac.layers={self.layers} applies to --sgac.method=activation only")
+        if self.mode not in (None, "batched", "cached"):
+            raise ValueError(f"--sgac.mode must be 'batched' or 'cached', got {self.mode!r}")
+        if isinstance(self.delta_t, bool) or not isinstance(self.delta_t, int) or self.delta_t < 1:
+            raise ValueError(f"--sgac.delta_t must be an integer ≥ 1, got {self.delta_t!r}")
+
+    def guidance_options(self) -> dict[str, Any]:
+        options: dict[str, Any] = {"delta_t": self.delta_t}
+        if self.method != "auto":
+            options["method"] = self.method
+        if self.layers:
+            options["layers"] = list(self.layers)
+        if self.mode is not None:
+            options["mode"] = self.mode
+        return options
+
+
+@dataclass
+class SGACPolicyServerConfig(PolicyServerConfig):
+    """LeRobot's ``PolicyServerConfig`` plus ``--sgac.*``."""
+
+    sgac: SGACServerOptions = field(default_factory=SGACServerOptions)
+
+
+class SGACPolicyServer(PolicyServer):
+    """LeRobot's ``PolicyServer`` serving self-guided chunks with a per-client past.
+
+    Args:
+        config: server configuration (host, port, fps, ``sgac``).
+        policy_loader: how to load the policy a client names; default: LeRobot's own (``from_pretrained``
+            on the client's ``pretrained_name_or_path`` plus its processors).
+
+    Attributes:
+        trace: one dict per chunk served: ``client``, ``timestep`` (of the observation), ``past_timestep``
+            (of the client's previous observation, ``None`` at an episode start), ``lag_steps`` and
+            ``guided``.
+        timer: latency of each guided ``predict_action_chunk``.
+    """
+
+    def __init__(self, config: SGACPolicyServerConfig, policy_loader: PolicyLoader | None = None) -> None:
+        super().__init__(config)
+        self.sgac = config.sgac
+        self.policy_loader = policy_loader
+        self.trace: list[dict[str, Any]] = []
+        self.timer = ControlTimer(config.fps)
+        self._lock = threading.Lock()
+        self._sender = threading.local()
+        self._active_client: str | None = None
+        self._last_timestep: dict[str, int] = {}
+
+    # ------------------------------------------------------------------ gRPC handlers
+    def Ready(self, request: Any, context: Any) -> Any:  # noqa: N802 - gRPC name
+        with self._lock:
+            self._forget(context.peer())
+        return super().Ready(request, context)
+
+    def SendPolicyInstructions(self, request: Any, context: Any) -> Any:  # noqa: N802 - gRPC name
+        if self.policy_loader is None:
+            reply = super().SendPolicyInstructions(request, context)
+        else:
+            reply = self._load_with(self.policy_loader, request)
+        if self.policy is not None and not isinstance(self.policy, SGACPolicy):
+            self.policy = SGACPolicy(self.policy, w=self.sgac.w, **self.sgac.guidance_options())
+            logger.info("policy server: guided %s", self.policy.describe())
+        return reply
+
+    def SendObservations(self, request_iterator: Any, context: Any) -> Any:  # noqa: N802 - gRPC name
+        self._sender.peer = context.peer()
+        try:
+            return super().SendObservations(request_iterator, context)
+        finally:
+            self._sender.peer = None
+
+    # ------------------------------------------------------------------ internals
+    def _load_with(self, loader: PolicyLoader, request: Any) -> Any:
+        import pickle  # nosec - the same trusted-client protocol as LeRobot's server
+
+        from lerobot.transport import services_pb2  # type: ignore
+
+        specs = pickle.loads(request.data)  # nosec
+        if not isinstance(specs, RemotePolicyConfig):
+            raise TypeError(f"Policy specs must be a RemotePolicyConfig. Got {type(specs)}")
+        self.device = specs.device
+        self.policy_type = specs.policy_type
+        self.lerobot_features = specs.lerobot_features
+        self.actions_per_chunk = specs.actions_per_chunk
+        self.policy, self.preprocessor, self.postprocessor = loader(specs)
+        return services_pb2.Empty()
+
+    def _enqueue_observation(self, obs: TimedObservation) -> bool:
+        obs.sgac_client = getattr(self._sender, "peer", None) or "unknown"  # type: ignore[attr-defined]
+        return super()._enqueue_observation(obs)
+
+    def _forget(self, client: str) -> None:
+        """New episode for ``client``: its recorded past is dropped."""
+        self._last_timestep.pop(client, None)
+        if client == self._active_client and isinstance(self.policy, SGACPolicy):
+            self.policy.reset()
+        self._active_client = None if client == self._active_client else self._active_client
+
+    def _predict_action_chunk(self, observation_t: TimedObservation) -> list[TimedAction]:
+        client = getattr(observation_t, "sgac_client", "unknown")
+        with self._lock:
+            if client != self._active_client:
+                if isinstance(self.policy, SGACPolicy):
+                    self.policy.reset()
+                self._active_client = client
+                self._last_timestep.pop(client, None)
+            past = self._last_timestep.get(client)
+            timestep = observation_t.get_timestep()
+            with self.timer.measure():
+                actions = super()._predict_action_chunk(observation_t)
+            trace = self.policy.guidance.trace
+            guided = bool(trace) and chunk_was_guided(trace[-1])
+            self.trace.append(
+                {
+                    "client": client,
+                    "timestep": timestep,
+                    "past_timestep": past,
+                    "lag_steps": None if past is None else timestep - past,
+                    "guided": guided,
+                }
+            )
+            self._last_timestep[client] = timestep
+            return actions
+
+
+@dataclass
+class ACMerge:
+    """Adaptive-chunking merge of a timed action queue with an incoming chunk (client side).
+
+    Args:
+        tau: keep the queued plan while the cosine similarity at the first shared timestep is ≥ ``tau``.
+
+    Attributes:
+        trace: one dict per merge: ``timestep`` (first shared one, ``None`` if none), ``similarity`` (NaN if
+            none) and ``replaced``.
+    """
+
+    tau: float = 0.97
+    trace: list[dict[str, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if (
+            isinstance(self.tau, bool)
+            or not isinstance(self.tau, (int, float))
+            or not -1.0 <= self.tau <= 1.0
+        ):
+            raise ValueError(f"tau (cosine similarity threshold) must lie in [-1, 1], got {self.tau!r}")
+
+    def merge(self, queued: list[TimedAction], incoming: list[TimedAction], latest: int) -> list[TimedAction]:
+        """The new queue: actions after timestep ``latest``, ordered by timestep."""
+        current = {a.get_timestep(): a for a in queued if a.get_timestep() > latest}
+        fresh = [a for a in incoming if a.get_timestep() > latest]
+        shared = sorted(set(current) & {a.get_timestep() for a in fresh})
+        if shared:
+            first = shared[0]
+            new_first = next(a for a in fresh if a.get_timestep() == first)
+            sim = float(
+                torch.nn.functional.cosine_similarity(
+                    current[first].get_action().double().flatten(),
+                    new_first.get_action().double().flatten(),
+                    dim=0,
+                )
+            )
+            replaced = sim < self.tau
+        else:
+            first, sim, replaced = None, math.nan, True
+        merged = dict(current)
+        for action in fresh:
+            if replaced or action.get_timestep() not in merged:
+                merged[action.get_timestep()] = action
+        self.trace.append({"timestep": first, "similarity": sim, "replaced": replaced})
+        return [merged[t] for t in sorted(merged)]
+
+
+class SGACRobotClient(RobotClient):
+    """LeRobot's ``RobotClient`` with AC merging, an action clamp and control timing.
+
+    Args:
+        config: LeRobot's client configuration.
+        tau: AC threshold (cosine similarity).
+        bounds: clamp bounds in robot units (``None``: no clamp); see
+            :class:`~sgac_vla.deploy.safety.ActionBounds`.
+
+    Attributes:
+        ac: the merge rule and its trace.
+        clamp: the clamp and its counters.
+        timer: one tick per action sent.
+    """
+
+    def __init__(
+        self, config: RobotClientConfig, *, tau: float = 0.97, bounds: ActionBounds | None = None
+    ) -> None:
+        super().__init__(config)
+        self.ac = ACMerge(tau=tau)
+        self.clamp = ActionClamp(bounds=bounds)
+        self.timer = ControlTimer(config.fps)
+
+    def _aggregate_action_queues(self, incoming_actions: list[TimedAction], aggregate_fn: Any = None) -> None:
+        from queue import Queue
+
+        with self.latest_action_lock:
+            latest = self.latest_action
+        with self.action_queue_lock:
+            queued = list(self.action_queue.queue)
+        merged = self.ac.merge(queued, incoming_actions, latest)
+        future: Queue[TimedAction] = Queue()
+        for action in merged:
+            future.put(action)
+        with self.action_queue_lock:
+            self.action_queue = future
+
+    def _action_tensor_to_action_dict(self, action_tensor: torch.Tensor) -> dict[str, float]:
+        action = super()._action_tensor_to_action_dict(action_tensor)
+        clamped = self.clamp.clamp_dict(action)
+        self.timer.tick()
+        return clamped
+
+
+@draccus.wrap()
+def serve(cfg: SGACPolicyServerConfig) -> None:
+    """``python -m sgac_vla.deploy.async_server``: LeRobot's ``serve`` with :class:`SGACPolicyServer`."""
+    from concurrent import futures
+
+    import grpc
+    from lerobot.transport import services_pb2_grpc  # type: ignore
+
+    policy_server = SGACPolicyServer(cfg)
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
+    server.add_insecure_port(f"{cfg.host}:{cfg.port}")
+    logger.info("SGAC policy server on %s:%s (w=%s)", cfg.host, cfg.port, cfg.sgac.w)
+    server.start()
+    server.wait_for_termination()
+
+
+if __name__ == "__main__":
+    serve()

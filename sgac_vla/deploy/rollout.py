@@ -1,0 +1,342 @@
+"""``sgac-rollout``: LeRobot 0.6.1's ``lerobot-rollout`` with self-guidance, adaptive chunking and a clamp.
+
+Every LeRobot flag works unchanged (``--robot.*``, ``--policy.path``, ``--inference.type=sync|rtc``,
+``--strategy.*``, ``--fps``, ``--duration``...); the ``--sgac.*`` flags (:class:`SGACDeployConfig`) add::
+
+    --sgac.w=1.0  --sgac.method=auto|velocity|epsilon|activation  --sgac.layers=[-1]  --sgac.mode=cached
+    --sgac.executor=ac  --sgac.tau=0.97  --sgac.metric=cos  --sgac.h=...  --sgac.delta_t=1
+    --sgac.clamp=minmax|quantile|mean_std|none  --sgac.clamp_margin=0.0  --sgac.report_path=report.json
+
+How it runs: LeRobot builds the rollout context as usual (policy from ``--policy.path``, its processors, the
+robot, the inference engine). :func:`install_sgac` then
+
+1. wraps the loaded policy in :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` (guidance in place +
+   executor) and rebuilds the inference engine around it. Sync engine: ``select_action`` runs the executor
+   (AC by default) on guided chunks every control step. RTC engine: RTC's own action queue executes the
+   chunks (it *is* the executor there), each chunk guided; ``--sgac.executor`` must stay ``ac`` (its
+   default) or be ``rtc``.
+2. prepends an :class:`~sgac_vla.deploy.steps.ActionClampStep` to the robot-action pipeline, bounded by the
+   action statistics of the checkpoint's postprocessor; ``max_relative_target`` still applies inside
+   ``send_action``;
+3. times every policy call and every action sent (:class:`~sgac_vla.deploy.timing.ControlTimer`).
+
+Episode resets (``engine.reset()`` between episodes, at setup and after warm-up) call ``SGACPolicy.reset()``,
+which clears the self-guidance history and the executor's plan: the first chunk of an episode is unguided.
+:func:`run_rollout` removes the guidance when the run ends (normally or not), so the loaded policy object is
+left exactly as LeRobot built it.
+
+Why an entry point and not a LeRobot policy plugin: LeRobot discovers plugins as installed distributions named
+``lerobot_policy_*`` whose config class registers a new ``--policy.type``; ``--policy.path`` then reads that
+type from the checkpoint's ``config.json``. A plugin would need its own distribution and a re-saved wrapper
+checkpoint per inner checkpoint, and ``make_pre_post_processors`` would not find the inner policy's
+processors under the new type. Wrapping the policy *after* LeRobot loaded it keeps every checkpoint,
+processor and flag as it is.
+
+This module deliberately does not use ``from __future__ import annotations``: LeRobot's ``parser.wrap`` hands
+the *annotation object* of ``_cli``'s first parameter to ``draccus.parse``, which needs the dataclass itself,
+not its name as a string.
+"""
+
+import json
+import logging
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from threading import Event
+from typing import Any
+
+import lerobot.scripts.lerobot_rollout  # noqa: F401  (registers its robot / teleop / camera types)
+from lerobot.configs import parser
+from lerobot.rollout import RolloutConfig, RTCInferenceConfig, build_rollout_context, create_strategy
+from lerobot.rollout.context import RolloutContext
+from lerobot.rollout.inference import create_inference_engine
+from lerobot.utils.import_utils import register_third_party_plugins
+from lerobot.utils.process import ProcessSignalHandler
+from lerobot.utils.utils import init_logging
+
+from sgac_vla.deploy.guidance_trace import guidance_summary
+from sgac_vla.deploy.safety import BOUNDS_SOURCES, ActionBounds, ActionClamp, action_stats_from_postprocessor
+from sgac_vla.deploy.steps import ActionClampStep, ControlTickStep, with_steps
+from sgac_vla.deploy.timing import ControlTimer, TimingReport, time_policy_calls
+from sgac_vla.diffusion.sgac_policy import SGACPolicy
+from sgac_vla.executors import EXECUTORS
+from sgac_vla.patching import PatchSet
+
+__all__ = ["SGACDeployConfig", "SGACRolloutConfig", "Deployment", "install_sgac", "run_rollout", "main"]
+
+logger = logging.getLogger(__name__)
+
+METHODS: tuple[str, ...] = ("auto", "velocity", "epsilon", "activation")
+CLAMP_CHOICES: tuple[str, ...] = (*BOUNDS_SOURCES, "none")
+
+
+@dataclass
+class SGACDeployConfig:
+    """The ``--sgac.*`` flags.
+
+    Attributes:
+        w: guidance weight (≥ 0; 0 runs the plain policy under the executor).
+        method: ``"auto"`` (velocity for π0/π0.5/SmolVLA, ε for DiffusionPolicy), ``"velocity"``,
+            ``"epsilon"`` or ``"activation"`` (activation steering on the policy's transformer blocks; needs
+            ``layers``).
+        layers: blocks to steer for ``method="activation"`` (negative indices count from the top).
+        mode: the adapter's evaluation mode: ``"batched"`` (one 2B pass) or ``"cached"`` (velocity SG reuses
+            the prefix KV cache of s_{t−Δt}; activation steering reuses the past block outputs). Default:
+            ``"cached"`` for velocity and activation (cheapest per control step), ``"batched"`` for ε.
+        negative: the negative branch (``"past"`` = SG).
+        delta_t: SG lag Δt in control steps.
+        executor: ``"ac"`` (default), ``"cl"``, ``"ol"``, ``"ema"`` (sync engine); ``"rtc"`` or ``"ac"``
+            with RTC.
+        tau: AC threshold (cosine similarity, 0.97).
+        metric: AC similarity ``"cos"``, ``"l1"`` or ``"l2"``.
+        h: actions per chunk for ``executor="ol"``.
+        lam: EMA weight for ``executor="ema"``.
+        clamp: bounds of the action clamp: ``"minmax"`` (dataset range, default), ``"quantile"`` (1st–99th
+            percentile), ``"mean_std"`` (mean ± ``clamp_num_std``·std) or ``"none"``.
+        clamp_margin: widen the clamp by this fraction of each dimension's range.
+        clamp_num_std: standard deviations for ``clamp="mean_std"``.
+        report_path: write the timing / clamp / guidance report there as JSON at the end.
+    """
+
+    w: float = 1.0
+    method: str = "auto"
+    layers: list[int] | None = None
+    mode: str | None = None
+    negative: str = "past"
+    delta_t: int = 1
+    executor: str = "ac"
+    tau: float = 0.97
+    metric: str = "cos"
+    h: int | None = None
+    lam: float = 0.5
+    clamp: str = "minmax"
+    clamp_margin: float = 0.0
+    clamp_num_std: float = 3.0
+    report_path: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"--sgac.method must be one of {METHODS}, got {self.method!r}")
+        if self.method == "activation" and not self.layers:
+            raise ValueError("--sgac.method=activation needs --sgac.layers (e.g. --sgac.layers=[-1])")
+        if self.method != "activation" and self.layers:
+            raise ValueError(f"--sgac.layers={self.layers} applies to --sgac.method=activation only")
+        if self.mode not in (None, "batched", "cached"):
+            raise ValueError(f"--sgac.mode must be 'batched' or 'cached', got {self.mode!r}")
+        if self.clamp not in CLAMP_CHOICES:
+            raise ValueError(f"--sgac.clamp must be one of {CLAMP_CHOICES}, got {self.clamp!r}")
+        if self.executor not in (*EXECUTORS, "rtc"):
+            raise ValueError(
+                f"--sgac.executor must be one of {sorted(EXECUTORS)} or 'rtc', got {self.executor!r}"
+            )
+        if self.executor == "bid":
+            raise ValueError("--sgac.executor=bid samples N chunks per step and is not offered on hardware")
+        if self.executor == "ol" and self.h is None:
+            raise ValueError("--sgac.executor=ol needs --sgac.h (actions executed per chunk)")
+
+    def guidance_options(self) -> dict[str, Any]:
+        """Keyword arguments for :func:`sgac_vla.apply_self_guidance` (through ``SGACPolicy``)."""
+        if self.method == "activation":
+            return {
+                "method": "activation",
+                "layers": list(self.layers or []),
+                "mode": self.mode or "cached",
+                "delta_t": self.delta_t,
+            }
+        options: dict[str, Any] = {"negative": self.negative, "delta_t": self.delta_t}
+        if self.method != "auto":
+            options["method"] = self.method
+        if self.mode is not None:
+            options["mode"] = self.mode
+        return options
+
+    def executor_params(self) -> tuple[str, dict[str, Any]]:
+        """Executor name and parameters for ``SGACPolicy`` (``"rtc"`` maps to AC, which RTC never steps)."""
+        if self.executor in ("ac", "rtc"):
+            return "ac", {"tau": self.tau, "metric": self.metric}
+        if self.executor == "ol":
+            return "ol", {"h": self.h}
+        if self.executor == "ema":
+            return "ema", {"lam": self.lam}
+        return self.executor, {}
+
+
+@dataclass
+class SGACRolloutConfig(RolloutConfig):
+    """``lerobot-rollout``'s configuration plus the ``--sgac.*`` flags."""
+
+    sgac: SGACDeployConfig = field(default_factory=SGACDeployConfig)
+
+
+class Deployment:
+    """What :func:`install_sgac` changed in a rollout context, and what it measured.
+
+    Attributes:
+        policy: the :class:`SGACPolicy` the inference engine now drives.
+        inner: the checkpoint's policy (guided in place).
+        clamp: the action clamp (its counters and events).
+        timer: control ticks and policy latencies.
+        engine: ``"sync"`` or ``"rtc"``.
+    """
+
+    def __init__(
+        self,
+        policy: SGACPolicy,
+        inner: Any,
+        clamp: ActionClamp,
+        timer: ControlTimer,
+        patches: PatchSet,
+        engine: str,
+    ) -> None:
+        self.policy = policy
+        self.inner = inner
+        self.clamp = clamp
+        self.timer = timer
+        self.patches = patches
+        self.engine = engine
+
+    def timing(self) -> TimingReport:
+        return self.timer.report()
+
+    def report(self) -> dict[str, Any]:
+        """Timing, clamp counts and the guidance / executor setup, JSON-serialisable."""
+        timing = self.timing().as_dict()
+        executor = self.policy.executor.describe() if self.engine == "sync" else {"executor": "rtc"}
+        return {
+            "engine": self.engine,
+            "guidance": guidance_summary(self.policy.guidance),
+            **{"executor": executor},
+            "clamp": self.clamp.summary(),
+            "timing": {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in timing.items()},
+        }
+
+    def remove(self) -> None:
+        """Undo the timing patches and the guidance; the inner policy is as LeRobot loaded it."""
+        self.patches.restore()
+        self.policy.remove()
+
+
+def _clamp_for(ctx: RolloutContext, options: SGACDeployConfig) -> ActionClamp:
+    if options.clamp == "none":
+        return ActionClamp(bounds=None)
+    stats = action_stats_from_postprocessor(ctx.policy.postprocessor)
+    names = ctx.data.dataset_features["action"]["names"]
+    bounds = ActionBounds.from_stats(
+        stats, names, source=options.clamp, margin=options.clamp_margin, num_std=options.clamp_num_std
+    )
+    return ActionClamp(bounds=bounds)
+
+
+def install_sgac(ctx: RolloutContext, options: SGACDeployConfig) -> Deployment:
+    """Make a built LeRobot rollout context self-guided, clamped and timed (see the module docstring).
+
+    Raises:
+        ValueError: an executor other than ``ac`` / ``rtc`` with the RTC engine, or missing action
+            statistics for the clamp (use ``--sgac.clamp=none`` to run without it).
+        TypeError: the checkpoint's policy is not one SGACPolicy supports.
+    """
+    cfg = ctx.runtime.cfg
+    rtc = isinstance(cfg.inference, RTCInferenceConfig)
+    if rtc and options.executor not in ("ac", "rtc"):
+        raise ValueError(
+            f"--sgac.executor={options.executor} needs --inference.type=sync: with RTC the engine's action "
+            "queue executes the chunks (use --sgac.executor=rtc)"
+        )
+    clamp = _clamp_for(ctx, options)
+    timer = ControlTimer(cfg.fps)
+    inner = ctx.policy.policy
+    name, params = options.executor_params()
+    policy = SGACPolicy(
+        inner, w=options.w, executor=name, executor_params=params, **options.guidance_options()
+    )
+    patches = PatchSet("sgac-rollout")
+    patches.on_restore("guidance", policy.remove)  # a failed install leaves the loaded policy unguided
+    with patches.installing():
+        time_policy_calls(policy, timer, patches)
+        ctx.processors.robot_action_processor = with_steps(
+            ctx.processors.robot_action_processor,
+            before=[ActionClampStep(clamp)],
+            after=[ControlTickStep(timer)],
+        )
+        ctx.policy.policy = policy
+        ctx.policy.inference = create_inference_engine(
+            cfg.inference,
+            policy=policy,
+            preprocessor=ctx.policy.preprocessor,
+            postprocessor=ctx.policy.postprocessor,
+            robot_wrapper=ctx.hardware.robot_wrapper,
+            hw_features=ctx.data.hw_features,
+            dataset_features=ctx.data.dataset_features,
+            ordered_action_keys=ctx.data.ordered_action_keys,
+            task=cfg.dataset.single_task if cfg.dataset else cfg.task,
+            fps=cfg.fps,
+            device=cfg.device,
+            use_torch_compile=cfg.use_torch_compile,
+            compile_warmup_inferences=cfg.compile_warmup_inferences,
+            shutdown_event=ctx.runtime.shutdown_event,
+        )
+    logger.info("sgac-rollout: %s", policy.describe())
+    return Deployment(policy, inner, clamp, timer, patches, engine="rtc" if rtc else "sync")
+
+
+def run_rollout(cfg: SGACRolloutConfig, shutdown_event: Event | None = None) -> dict[str, Any]:
+    """Build the LeRobot rollout, install SGAC, run the strategy to its end, remove SGAC again; returns
+    :meth:`Deployment.report`.
+
+    ``shutdown_event`` (default: a signal handler's, so Ctrl-C stops the loop) ends the run early when set.
+    """
+    if shutdown_event is None:
+        shutdown_event = ProcessSignalHandler(use_threads=True, display_pid=False).shutdown_event
+    ctx = build_rollout_context(cfg, shutdown_event)
+    deployment = install_sgac(ctx, cfg.sgac)
+    strategy = create_strategy(cfg.strategy)
+    try:
+        try:
+            strategy.setup(ctx)
+            strategy.run(ctx)
+        except KeyboardInterrupt:
+            logger.info("Interrupted by user")
+        finally:
+            strategy.teardown(ctx)
+        report = deployment.report()
+    finally:
+        deployment.remove()  # the guidance patches live on the loaded policy object: never leave them there
+    logger.info(
+        "sgac-rollout: %s | clamped %d/%d actions",
+        deployment.timing().line(),
+        deployment.clamp.actions_clamped,
+        deployment.clamp.actions_seen,
+    )
+    if cfg.sgac.report_path:
+        Path(cfg.sgac.report_path).write_text(json.dumps(report, indent=2))
+    return report
+
+
+@parser.wrap()
+def _cli(cfg: SGACRolloutConfig) -> dict[str, Any]:
+    init_logging()
+    logger.info("sgac options: %s", asdict(cfg.sgac))
+    return run_rollout(cfg)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Console entry point (``sgac-rollout`` / ``python -m sgac_vla.deploy.rollout``).
+
+    ``argv`` replaces ``sys.argv[1:]`` while parsing (LeRobot's parser reads ``--policy.path`` from
+    ``sys.argv``).
+    """
+    register_third_party_plugins()
+    if argv is None:
+        return _cli()
+    saved = sys.argv
+    sys.argv = [saved[0] if saved else "sgac-rollout", *argv]
+    try:
+        return _cli()
+    finally:
+        sys.argv = saved
+
+
+if __name__ == "__main__":
+    main()
