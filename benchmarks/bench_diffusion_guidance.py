@@ -12,8 +12,9 @@ DiffusionPolicy (DDIM-30, horizon 16) this measures
 * **FLOPs per chunk** with ``torch.utils.flop_counter.FlopCounterMode``.
 
 Every variant has its own copy of the model (same weights), and the measurements are interleaved -- one call
-of each variant per round -- so load from other processes affects all variants alike. Timings are medians
-over ``--reps`` rounds (per chunk) and means over the episode (per step). The script prints one table with
+of each variant per round -- so load from other processes affects all variants alike. Per chunk: median and
+minimum over ``--reps`` rounds (the minimum is the least disturbed by other load); per step: the mean over
+the episode. The script prints one table with
 absolute numbers and ratios to vanilla, checks the issue's targets (SG batched ≤ 1.9× vanilla per chunk,
 SG cached ≤ 1.10×, BID ≥ 8× SG + AC per step) and writes everything to JSON.
 
@@ -62,6 +63,7 @@ class Variant:
     model: str
     variant: str
     chunk_ms: float | None = None
+    chunk_min_ms: float | None = None
     step_ms: float | None = None
     gflops_per_chunk: float | None = None
     paths: list[str] = field(default_factory=list)
@@ -152,7 +154,10 @@ def measure_model(
     for i in range(2, reps + 2):
         for key, fn in chunk_fns.items():
             times[key].append(_timed_ms(lambda fn=fn, i=i: fn(i), device))
-    results = {key: Variant(name, key, chunk_ms=statistics.median(t)) for key, t in times.items()}
+    results = {
+        key: Variant(name, key, chunk_ms=statistics.median(t), chunk_min_ms=min(t))
+        for key, t in times.items()
+    }
     for key, fn in chunk_fns.items():
         results[key].gflops_per_chunk = _gflops(lambda fn=fn: fn(reps + 2))
     for key, sgac in guided.items():
@@ -219,7 +224,8 @@ def _cell(value: float | None, width: int, digits: int) -> str:
 
 def print_table(results: list[Variant]) -> None:
     header = (
-        f"{'model':<10} {'variant':<15} {'chunk ms':>9} {'x van':>6} {'step ms':>9} {'x van-OL':>8} "
+        f"{'model':<10} {'variant':<15} {'chunk ms':>9} {'x van':>6} {'min ms':>9} {'x van':>6} "
+        f"{'step ms':>9} {'x van-OL':>8} "
         f"{'GFLOP/chunk':>11} {'x van':>6}  paths"
     )
     print(header)
@@ -230,7 +236,8 @@ def print_table(results: list[Variant]) -> None:
         for r in rows:
             print(
                 f"{r.model:<10} {r.variant:<15} {_cell(r.chunk_ms, 9, 2)} "
-                f"{_cell(_ratio(r.chunk_ms, base.chunk_ms), 6, 2)} {_cell(r.step_ms, 9, 2)} "
+                f"{_cell(_ratio(r.chunk_ms, base.chunk_ms), 6, 2)} {_cell(r.chunk_min_ms, 9, 2)} "
+                f"{_cell(_ratio(r.chunk_min_ms, base.chunk_min_ms), 6, 2)} {_cell(r.step_ms, 9, 2)} "
                 f"{_cell(_ratio(r.step_ms, base.step_ms), 8, 2)} {_cell(r.gflops_per_chunk, 11, 4)} "
                 f"{_cell(_ratio(r.gflops_per_chunk, base.gflops_per_chunk), 6, 2)}  {','.join(r.paths)}"
             )
@@ -240,22 +247,15 @@ def targets(results: list[Variant]) -> list[dict[str, Any]]:
     """The issue's targets for the π0 benchmark model, measured."""
     pi0 = {r.variant: r for r in results if r.model == "pi0_7m"}
     bid, bid_weak = pi0[f"bid_n{BID_SAMPLES}"], pi0[f"bid_n{BID_SAMPLES}_weak"]
+    vanilla, batched, cached = pi0["vanilla"], pi0["sg_batched"], pi0["sg_cached"]
     checks = [
-        (
-            "sg_batched / vanilla, chunk",
-            _ratio(pi0["sg_batched"].chunk_ms, pi0["vanilla"].chunk_ms),
-            "<=",
-            1.9,
-        ),
-        (
-            "sg_cached / vanilla, chunk",
-            _ratio(pi0["sg_cached"].chunk_ms, pi0["vanilla"].chunk_ms),
-            "<=",
-            1.10,
-        ),
-        ("bid / sg_cached+AC, step", _ratio(bid.step_ms, pi0["sg_cached"].step_ms), ">=", 8.0),
-        ("bid+weak / sg_cached+AC, step", _ratio(bid_weak.step_ms, pi0["sg_cached"].step_ms), ">=", 8.0),
-        ("bid+weak / sg_batched+AC, step", _ratio(bid_weak.step_ms, pi0["sg_batched"].step_ms), ">=", 8.0),
+        ("sg_batched / vanilla, chunk median", _ratio(batched.chunk_ms, vanilla.chunk_ms), "<=", 1.9),
+        ("sg_batched / vanilla, chunk min", _ratio(batched.chunk_min_ms, vanilla.chunk_min_ms), "<=", 1.9),
+        ("sg_cached / vanilla, chunk median", _ratio(cached.chunk_ms, vanilla.chunk_ms), "<=", 1.10),
+        ("sg_cached / vanilla, chunk min", _ratio(cached.chunk_min_ms, vanilla.chunk_min_ms), "<=", 1.10),
+        ("bid / sg_cached+AC, step", _ratio(bid.step_ms, cached.step_ms), ">=", 8.0),
+        ("bid+weak / sg_cached+AC, step", _ratio(bid_weak.step_ms, cached.step_ms), ">=", 8.0),
+        ("bid+weak / sg_batched+AC, step", _ratio(bid_weak.step_ms, batched.step_ms), ">=", 8.0),
     ]
     out = []
     for label, value, op, bound in checks:
@@ -306,7 +306,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--reps", type=int, default=7, help="interleaved rounds per chunk measurement")
+    parser.add_argument("--reps", type=int, default=11, help="interleaved rounds per chunk measurement")
     parser.add_argument("--steps", type=int, default=50, help="control steps per episode measurement")
     parser.add_argument("--models", nargs="*", default=["pi0_7m", "smolvla", "dp_ddim30"])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/diffusion_guidance.json"))
@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for check in checked:
         value = "-" if check["value"] is None else f"{check['value']:.2f}"
         verdict = "met" if check["met"] else "MISSED"
-        print(f"  {check['ratio']:<32} {value:>6}  target {check['target']:<7} {verdict}")
+        print(f"  {check['ratio']:<36} {value:>6}  target {check['target']:<7} {verdict}")
     report = {
         "device": str(device),
         "device_name": (

@@ -249,7 +249,6 @@ def test_batch_that_differs_from_the_recorded_past_is_rejected(dp: Any) -> None:
         assert handle.recorder.calls == 1
 
 
-@pytest.mark.slow
 def test_guided_chunk_with_a_camera_matches_the_reference() -> None:
     policy = tiny_policy("dp_ddim", image_size=64)  # ResNet-18 encoder, random weights
     observations = episode(policy)

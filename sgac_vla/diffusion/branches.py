@@ -1,5 +1,4 @@
-"""Turning an adapter's keyword options into a negative branch, with the checks both LeRobot adapters
-share."""
+"""Adapter options → negative branch, and the checks both LeRobot adapters share."""
 
 from __future__ import annotations
 
