@@ -4,8 +4,9 @@ Both sides run the same task and init state for ``--steps`` control steps after 
 wait steps. *raw*: ``ControlEnv.step`` with a constant no-op action in a bare loop. *harness*: one
 :func:`eval_libero.runner.run_episode` with the constant-action plugin policy through the closed-loop executor
 (observation building, policy call and latency timing, executor, success check, record), at P = 0 and at
-P = 3 cm/s (moving plate). Repeats alternate raw and harness to share CPU conditions; the median of each is
-compared. Target: harness ≥ 90 % of the raw step rate.
+P = 3 cm/s (moving plate). Repeats alternate raw and harness to share CPU conditions; the best (fastest)
+repeat of each is compared, which is robust to other processes stealing the CPU. Target: harness ≥ 90 % of the
+raw step rate.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_harness_throughput.py --json runs/bench_harness.json
 """
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import time
 from pathlib import Path
 
@@ -68,7 +68,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", type=int, default=0)
     parser.add_argument("--steps", type=int, default=220)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--json", type=Path, default=Path("runs/bench_harness_throughput.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -86,9 +86,10 @@ def main() -> None:
         "task": args.task,
         "steps": args.steps,
         "repeats": args.repeats,
-        "raw_steps_per_s": statistics.median(raw),
-        "harness_P0_steps_per_s": statistics.median(static),
-        "harness_P3_steps_per_s": statistics.median(moving),
+        "raw_steps_per_s": max(raw),
+        "harness_P0_steps_per_s": max(static),
+        "harness_P3_steps_per_s": max(moving),
+        "all_repeats": {"raw": raw, "harness_P0": static, "harness_P3": moving},
     }
     result["ratio_P0"] = result["harness_P0_steps_per_s"] / result["raw_steps_per_s"]
     result["ratio_P3"] = result["harness_P3_steps_per_s"] / result["raw_steps_per_s"]

@@ -48,12 +48,12 @@ QUICK_RUN: dict[str, Any] = {
     "methods": ["cl", "ol", "ema", "ac"],
     "levels": [0.0, 3.0],
     "tasks": [0, 5],
-    "episodes": 2,
+    "episodes": 1,
     "seeds": [7],
     "out": "runs/sgac-eval-quick",
 }
-"""What ``sgac-eval`` with no arguments runs: 4 methods × 2 levels × 2 tasks × 2 init states (32 episodes, a
-few minutes on a laptop CPU with the scripted expert). Guided methods are added when the policy has a model."""
+"""What ``sgac-eval`` with no arguments runs: 4 methods × 2 levels × 2 tasks × 1 init state (16 episodes, a few
+minutes on a CPU with the scripted expert). Guided methods are added when the policy has a model."""
 
 
 def merge_config(base: Mapping[str, Any], override: Mapping[str, Any], where: str = "config") -> dict[str, Any]:

@@ -126,12 +126,16 @@ def _pyplot() -> Any:
 
 
 def plot_success_vs_level(cells: Sequence[Cell], path: str | os.PathLike[str]) -> Path:
-    """PNG of success rate (with Wilson error bars) against P, one line per method."""
+    """PNG of success rate (with Wilson error bars) against P, one line per method (dodged slightly in x)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4), dpi=110)
-    for method in dict.fromkeys(c.method for c in cells):
+    methods = list(dict.fromkeys(c.method for c in cells))
+    levels = [c.P for c in cells]
+    span = (max(levels) - min(levels)) or 1.0
+    for index, method in enumerate(methods):
         mine = sorted((c for c in cells if c.method == method), key=lambda c: c.P)
-        xs = [c.P for c in mine]
+        dodge = (index - (len(methods) - 1) / 2) * 0.012 * span  # keep overlapping lines visible
+        xs = [c.P + dodge for c in mine]
         ys = [c.rate for c in mine]
         lows = [c.rate - c.interval[0] for c in mine]
         highs = [c.interval[1] - c.rate for c in mine]
