@@ -34,20 +34,17 @@ import math
 import os
 import sys
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from eval_libero.policies import PolicySource
 from eval_libero.runner import (
-    RESULTS_FILE,
     EnvSettings,
     Episode,
-    _ResultsWriter,
     _Workspace,
-    read_results,
+    record_episodes,
     run_episode,
 )
 
@@ -411,19 +408,8 @@ def run_episodes_ray(
     settings = settings or EnvSettings()
     options = options or RayOptions()
     stats = stats if stats is not None else RaySweepStats()
-    folder = Path(out_dir)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / RESULTS_FILE
-    wanted = {e.key for e in episodes}
-    done = {r["key"]: r for r in read_results(path) if r["key"] in wanted}
-    todo = [e for e in dict((e.key, e) for e in episodes).values() if e.key not in done]
-    writer = _ResultsWriter(path)
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=len(wanted), initial=len(done), desc="episodes (ray)", unit="ep", dynamic_ncols=True)
-    try:
+    def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
         stream = schedule_on_ray(
             todo,
             functools.partial(_Workspace, source, settings),
@@ -434,18 +420,14 @@ def run_episodes_ray(
         )
         with closing(stream):  # stops the actors (and a private Ray) even if writing fails
             for _, record in stream:
-                writer.write(record)
-                done[record["key"]] = record
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix_str(
-                        f"{record['method']} P={record['P']:g} task={record['task']} "
-                        f"worker deaths={stats.worker_deaths} retries={stats.retries}"
-                    )
-                if on_record is not None:
-                    on_record(record)
-    finally:
-        writer.close()
-        if bar is not None:
-            bar.close()
-    return [done[e.key] for e in episodes if e.key in done]
+                yield record
+
+    def postfix(record: Mapping[str, Any]) -> str:
+        return (
+            f"{record['method']} P={record['P']:g} task={record['task']} "
+            f"worker deaths={stats.worker_deaths} retries={stats.retries}"
+        )
+
+    return record_episodes(
+        episodes, out_dir, run_todo, progress=progress, on_record=on_record, desc="episodes (ray)", postfix=postfix
+    )

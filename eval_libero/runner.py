@@ -27,6 +27,7 @@ import os
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import closing
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -394,6 +395,42 @@ def run_episodes(
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an int >= 1, got {workers!r}")
     settings = settings or EnvSettings()
+
+    def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
+        if workers == 1 or len(todo) <= 1:
+            return _run_serial(todo, source, settings)
+        return _run_parallel(todo, source, settings, min(workers, len(todo)))
+
+    return record_episodes(episodes, out_dir, run_todo, progress=progress, on_record=on_record)
+
+
+def _default_postfix(record: Mapping[str, Any]) -> str:
+    return f"{record['method']} P={record['P']:g} task={record['task']}"
+
+
+def record_episodes(
+    episodes: Sequence[Episode],
+    out_dir: str | os.PathLike[str],
+    run_todo: Callable[[Sequence[Episode]], Iterator[dict[str, Any]]],
+    *,
+    progress: bool = True,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
+    desc: str = "episodes",
+    postfix: Callable[[Mapping[str, Any]], str] = _default_postfix,
+) -> list[dict[str, Any]]:
+    """Resume-safe recording shared by every backend: skip what ``results.jsonl`` holds, run the rest, append.
+
+    Args:
+        episodes: the requested episodes (duplicates by key are run once).
+        out_dir: output folder (created); ``results.jsonl`` in it is appended to, one fsynced line per record.
+        run_todo: the backend: given the episodes still to run, yields their records in any order; it is
+            closed (``close()``) when recording stops, also on an error.
+        progress: show a tqdm progress bar titled ``desc`` with ``postfix(record)`` after each record.
+        on_record: called with each new record after it is written.
+
+    Returns:
+        Every record of the requested episodes (old and new), in the order of ``episodes``.
+    """
     folder = Path(out_dir)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / RESULTS_FILE
@@ -405,19 +442,17 @@ def run_episodes(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(wanted), initial=len(done), desc="episodes", unit="ep", dynamic_ncols=True)
+        bar = tqdm(total=len(wanted), initial=len(done), desc=desc, unit="ep", dynamic_ncols=True)
     try:
-        stream = _run_serial(todo, source, settings) if workers == 1 or len(todo) <= 1 else _run_parallel(
-            todo, source, settings, min(workers, len(todo))
-        )
-        for record in stream:
-            writer.write(record)
-            done[record["key"]] = record
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"{record['method']} P={record['P']:g} task={record['task']}")
-            if on_record is not None:
-                on_record(record)
+        with closing(run_todo(todo)) as stream:
+            for record in stream:
+                writer.write(record)
+                done[record["key"]] = record
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(postfix(record))
+                if on_record is not None:
+                    on_record(record)
     finally:
         writer.close()
         if bar is not None:
