@@ -177,13 +177,14 @@ class _Workspace:
             self._envs[episode.task] = (env, _TimedPolicy(self.source.bind(env)), {})
         env, policy, runs = self._envs[episode.task]
         label = episode.method.label
-        if label not in runs:
-            runs[label] = build_method(episode.method, policy)
-        # several guided methods patch the same model: only the current one may be installed
+        # several guided methods patch the same model: only the current one may be installed, and it is
+        # installed only after the others are removed (a model cannot be guided twice)
         for other, run in list(runs.items()):
             if other != label and run.handle is not None:
                 run.close()
                 del runs[other]
+        if label not in runs:
+            runs[label] = build_method(episode.method, policy)
         return env, policy, runs[label]
 
     def close(self) -> None:

@@ -43,10 +43,10 @@ def test_checkpoint_policy_runs_plain_and_self_guided(checkpoint: Path, tmp_path
     config = tmp_path / "short.yaml"
     config.write_text("env: {max_steps: 6}\n")
     out = tmp_path / "run"
-    argv = ["--policy", str(checkpoint), "--methods", "cl", "sg", "ol", "--P", "0", "--tasks", "0"]
+    argv = ["--policy", str(checkpoint), "--methods", "cl", "sg", "sg+ac", "ol", "--P", "0", "--tasks", "0"]
     assert main([*argv, "--episodes", "1", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
     records = {r["method"]: r for r in read_results(out / RESULTS_FILE)}
-    assert set(records) == {"cl", "sg", "ol"}
+    assert set(records) == {"cl", "sg", "sg+ac", "ol"}  # two guided methods in a row
     for record in records.values():
         assert record["error"] is None, record.get("traceback")
         assert record["steps"] == 6

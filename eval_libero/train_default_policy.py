@@ -1,0 +1,388 @@
+"""Train the built-in default policy: LeRobot's ``DiffusionPolicy`` on the scripted-expert demos, on CPU.
+
+A thin loop over LeRobot's own components -- ``LeRobotDataset`` (with the policy's delta timestamps, so each
+sample holds ``n_obs_steps`` observations and a ``horizon``-step action chunk with ``action_is_pad``),
+``EpisodeAwareSampler`` (drops the last ``drop_n_last_frames`` of each episode, as LeRobot's trainer does),
+the policy's pre/post-processors (min-max normalisation from the dataset statistics), its optimiser and
+cosine-with-warm-up scheduler presets -- in the paper's shape: ``n_obs_steps=2``, ``horizon=16``,
+``n_action_steps=8``, a DDIM sampler (10 inference steps). Inputs are low-dimensional: the proprio
+``observation.state`` (9) and ``observation.environment_state`` (45: object poses and the task one-hot).
+The 1-D UNet is small (``down_dims=(64, 128, 256)``, ~4.8 M parameters) so a CPU trains it in minutes::
+
+    python -m eval_libero.train_default_policy --dataset runs/demos/libero_spatial_expert \\
+        --out runs/default_policy --steps 8000 --seed 0
+
+``--out`` receives ``config.json`` + ``model.safetensors`` (``save_pretrained``), the processors with their
+normalisation statistics, and ``train_log.json`` (settings, loss curve, wall time). It is rewritten every
+``--save-every`` steps, so an interrupted run leaves a usable checkpoint. ``--time-limit-min`` stops early
+(and says so in the log) when the wall-clock budget runs out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["DemoWindows", "TrainSettings", "TrainSummary", "default_policy_config", "main", "train_default_policy"]
+
+REPO_ID = "local/libero_spatial_expert"
+DOWN_DIMS = (64, 128, 256)
+INFERENCE_STEPS = 10
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Hyper-parameters of one training run (recorded verbatim in ``train_log.json``).
+
+    Attributes:
+        steps: optimiser steps (the cosine schedule spans them).
+        batch_size: samples per step.
+        lr: peak learning rate (AdamW, LeRobot's diffusion preset otherwise).
+        warmup_steps: linear warm-up steps of the cosine schedule.
+        seed: seeds torch/numpy/python and the sampler's shuffling.
+        threads: torch intra-op threads.
+        device: torch device (``None``: CUDA when available, else CPU).
+        log_every: steps per loss-log entry (the entry is the mean loss over those steps).
+        save_every: steps between checkpoint rewrites.
+        time_limit_min: wall-clock budget in minutes; training stops (and saves) when it runs out.
+    """
+
+    steps: int = 8000
+    batch_size: int = 64
+    lr: float = 1e-4
+    warmup_steps: int = 500
+    seed: int = 0
+    threads: int = 2
+    device: str | None = None
+    log_every: int = 100
+    save_every: int = 1000
+    time_limit_min: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "threads", "log_every", "save_every"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if isinstance(self.warmup_steps, bool) or not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be an int >= 0, got {self.warmup_steps!r}")
+        if not (isinstance(self.lr, float | int) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
+        limit = self.time_limit_min
+        if limit is not None and not (isinstance(limit, float | int) and math.isfinite(limit) and limit > 0):
+            raise ValueError(f"time_limit_min must be a finite number > 0 or None, got {limit!r}")
+
+
+@dataclass
+class TrainSummary:
+    """What a run did: steps completed, final mean loss, wall time and the loss curve.
+
+    Attributes:
+        out: checkpoint folder.
+        steps_done: optimiser steps taken (fewer than planned when the time limit stopped it).
+        final_loss: mean training loss over the last log window (ε-prediction MSE, normalised units).
+        wall_min: wall-clock minutes of the training loop (data loading included).
+        stopped_early: whether the time limit ended the run.
+        loss_curve: ``(step, mean loss over the preceding window)`` pairs.
+    """
+
+    out: Path
+    steps_done: int
+    final_loss: float
+    wall_min: float
+    stopped_early: bool
+    loss_curve: list[tuple[int, float]] = field(default_factory=list)
+
+
+class DemoWindows:
+    """The dataset's frames held as tensors, gathered into training windows by index arithmetic.
+
+    It returns what ``LeRobotDataset.__getitem__`` returns with ``delta_timestamps`` (offsets clamped to the
+    episode, ``<key>_is_pad`` flags where they fall outside it) for a whole batch at once, so a batch costs
+    microseconds instead of ~12 ms per sample; :meth:`check_against` compares it with LeRobot's own items.
+
+    Attributes:
+        columns: ``key -> (num_frames, dim)`` float32 tensors (frames in dataset order).
+        episode_start / episode_end: ``(num_frames,)`` first and one-past-last frame index of each frame's episode.
+        offsets: ``key -> (K,)`` frame offsets of that key's window (e.g. ``[-1, 0]`` for 2 observations).
+    """
+
+    def __init__(
+        self,
+        columns: dict[str, torch.Tensor],
+        episode_start: torch.Tensor,
+        episode_end: torch.Tensor,
+        offsets: dict[str, list[int]],
+    ) -> None:
+        missing = sorted(set(offsets) - set(columns))
+        if missing:
+            raise ValueError(f"offsets name keys {missing} that are not dataset columns {sorted(columns)}")
+        self.columns = columns
+        self.episode_start = episode_start
+        self.episode_end = episode_end
+        self.offsets = {key: torch.tensor(value, dtype=torch.long) for key, value in offsets.items()}
+
+    @classmethod
+    def from_dataset(cls, dataset: Any, offsets: dict[str, list[int]]) -> DemoWindows:
+        """Read every float column named in ``offsets`` of a ``LeRobotDataset`` into memory."""
+        table = dataset.hf_dataset.data
+        columns = {}
+        for key in offsets:
+            column = table.column(key).combine_chunks()
+            width = column.type.list_size
+            columns[key] = torch.from_numpy(column.flatten().to_numpy().reshape(-1, width).astype("float32"))
+        episodes = torch.from_numpy(table.column("episode_index").to_numpy().astype("int64"))
+        start = torch.as_tensor(list(dataset.meta.episodes["dataset_from_index"]), dtype=torch.long)
+        end = torch.as_tensor(list(dataset.meta.episodes["dataset_to_index"]), dtype=torch.long)
+        return cls(columns, start[episodes], end[episodes], offsets)
+
+    @classmethod
+    def concat(cls, parts: Sequence[DemoWindows]) -> DemoWindows:
+        """Pool several datasets' frames (frame indices of later parts are shifted past the earlier ones)."""
+        if not parts:
+            raise ValueError("concat needs at least one DemoWindows")
+        offsets = {key: value.tolist() for key, value in parts[0].offsets.items()}
+        columns = {key: torch.cat([part.columns[key] for part in parts]) for key in parts[0].columns}
+        shift, starts, ends = 0, [], []
+        for part in parts:
+            if {key: value.tolist() for key, value in part.offsets.items()} != offsets:
+                raise ValueError("concat needs parts with the same window offsets")
+            starts.append(part.episode_start + shift)
+            ends.append(part.episode_end + shift)
+            shift += len(part.episode_start)
+        return cls(columns, torch.cat(starts), torch.cat(ends), offsets)
+
+    def episode_bounds(self) -> tuple[list[int], list[int]]:
+        """First and one-past-last frame index of every episode, in frame order."""
+        first = torch.ones_like(self.episode_start, dtype=torch.bool)
+        first[1:] = self.episode_start[1:] != self.episode_start[:-1]
+        return self.episode_start[first].tolist(), self.episode_end[first].tolist()
+
+    def gather(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Windows for frames ``index`` (B,): ``key -> (B, K, dim)`` and ``key_is_pad -> (B, K)`` bool."""
+        batch: dict[str, torch.Tensor] = {}
+        start = self.episode_start[index].unsqueeze(1)
+        end = self.episode_end[index].unsqueeze(1)
+        for key, offsets in self.offsets.items():
+            query = index.unsqueeze(1) + offsets.unsqueeze(0)
+            batch[f"{key}_is_pad"] = (query < start) | (query >= end)
+            batch[key] = self.columns[key][torch.maximum(torch.minimum(query, end - 1), start)]
+        return batch
+
+    def check_against(self, dataset: Any, indices: Sequence[int]) -> None:
+        """Raise ``RuntimeError`` unless :meth:`gather` equals ``dataset[i]`` for each of ``indices``."""
+        for i in indices:
+            item = dataset[i]
+            mine = self.gather(torch.tensor([i]))
+            for key, value in mine.items():
+                if not torch.equal(value[0], item[key].to(value.dtype)):
+                    raise RuntimeError(f"DemoWindows differs from LeRobotDataset at frame {i}, key {key!r}")
+
+
+def default_policy_config(
+    input_features: dict[str, Any], output_features: dict[str, Any], settings: TrainSettings
+) -> Any:
+    """The ``DiffusionConfig`` of the built-in policy (paper shape, small UNet, DDIM-10 sampling)."""
+    from lerobot.configs.types import NormalizationMode
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    device = settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    return DiffusionConfig(
+        input_features=input_features,
+        output_features=output_features,
+        n_obs_steps=2,
+        horizon=16,
+        n_action_steps=8,
+        drop_n_last_frames=16 - 8 - 2 + 1,
+        down_dims=DOWN_DIMS,
+        noise_scheduler_type="DDIM",
+        num_train_timesteps=100,
+        num_inference_steps=INFERENCE_STEPS,
+        pretrained_backbone_weights=None,
+        normalization_mapping={
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        },
+        optimizer_lr=float(settings.lr),
+        scheduler_warmup_steps=settings.warmup_steps,
+        device=device,
+        push_to_hub=False,
+    )
+
+
+def _save(policy: Any, pre: Any, post: Any, out: Path, log: dict[str, Any]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(out)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    (out / "train_log.json").write_text(json.dumps(log, indent=1) + "\n")
+
+
+def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, settings: TrainSettings) -> TrainSummary:
+    """Train the default ``DiffusionPolicy`` on the LeRobotDatasets at ``dataset_roots``; write it to ``out``.
+
+    Args:
+        dataset_roots: local LeRobotDatasets written by :mod:`eval_libero.generate_demos` (same features); their
+            frames are pooled and their statistics aggregated with LeRobot's ``aggregate_stats``.
+        out: checkpoint folder (created; files in it are overwritten).
+        settings: hyper-parameters.
+
+    Returns:
+        the run's :class:`TrainSummary` (also in ``out/train_log.json``).
+    """
+    from lerobot.configs.types import FeatureType
+    from lerobot.datasets import EpisodeAwareSampler
+    from lerobot.datasets.compute_stats import aggregate_stats
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+    from lerobot.utils.random_utils import set_seed
+    from tqdm import tqdm
+
+    roots = [Path(root) for root in dataset_roots]
+    if not roots:
+        raise ValueError("dataset_roots must name at least one LeRobotDataset folder")
+    for root in roots:
+        if not (root / "meta" / "info.json").is_file():
+            raise ValueError(f"dataset root {str(root)!r} is not a LeRobotDataset (no meta/info.json)")
+    out = Path(out)
+    torch.set_num_threads(settings.threads)
+    set_seed(settings.seed)
+
+    metas = [LeRobotDatasetMetadata(REPO_ID, root=root) for root in roots]
+    features = dataset_to_policy_features(metas[0].features)
+    for root, meta in zip(roots, metas, strict=True):
+        if dataset_to_policy_features(meta.features) != features:
+            raise ValueError(f"dataset {str(root)!r} has other features than {str(roots[0])!r}")
+    outputs = {k: f for k, f in features.items() if f.type is FeatureType.ACTION}
+    inputs = {k: f for k, f in features.items() if k not in outputs}
+    config = default_policy_config(inputs, outputs, settings)
+    parts = []
+    for root, meta in zip(roots, metas, strict=True):
+        dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=resolve_delta_timestamps(config, meta))
+        part = DemoWindows.from_dataset(dataset, {k: list(v) for k, v in dataset.reader.delta_indices.items()})
+        part.check_against(dataset, [0, len(dataset) // 2, len(dataset) - 1])
+        parts.append(part)
+    windows = DemoWindows.concat(parts)
+    starts, ends = windows.episode_bounds()
+    sampler = EpisodeAwareSampler(
+        starts, ends, drop_n_last_frames=config.drop_n_last_frames, shuffle=True, seed=settings.seed
+    )
+    stats = aggregate_stats([meta.stats for meta in metas]) if len(metas) > 1 else metas[0].stats
+    policy = DiffusionPolicy(config).to(config.device)
+    policy.train()
+    pre, post = make_pre_post_processors(config, dataset_stats=stats)
+    optimizer = config.get_optimizer_preset().build(policy.get_optim_params())
+    scheduler = config.get_scheduler_preset().build(optimizer, settings.steps)
+    params = sum(p.numel() for p in policy.parameters())
+
+    log: dict[str, Any] = {
+        "settings": asdict(settings),
+        "datasets": [
+            {"root": str(root), "episodes": meta.total_episodes, "frames": meta.total_frames}
+            for root, meta in zip(roots, metas, strict=True)
+        ],
+        "parameters": params,
+        "loss": [],
+    }
+    start = time.perf_counter()
+    limit_s = None if settings.time_limit_min is None else 60.0 * settings.time_limit_min
+    window: list[float] = []
+    step = 0
+    stopped_early = False
+    bar = tqdm(total=settings.steps, desc="train", unit="step", dynamic_ncols=True)
+    while step < settings.steps and not stopped_early:
+        order = torch.tensor(list(iter(sampler)), dtype=torch.long)
+        for first in range(0, len(order) - settings.batch_size + 1, settings.batch_size):
+            batch = windows.gather(order[first : first + settings.batch_size])
+            loss, _ = policy.forward(pre(batch))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            window.append(float(loss.detach()))
+            bar.update(1)
+            if step % settings.log_every == 0 or step == settings.steps:
+                mean = sum(window) / len(window)
+                window.clear()
+                elapsed = time.perf_counter() - start
+                log["loss"].append({"step": step, "loss": mean, "lr": scheduler.get_last_lr()[0], "s": elapsed})
+                bar.set_postfix(loss=f"{mean:.4f}")
+                stopped_early = limit_s is not None and elapsed > limit_s and step < settings.steps
+            if step % settings.save_every == 0 or step == settings.steps or stopped_early:
+                log.update(steps_done=step, wall_min=(time.perf_counter() - start) / 60, stopped_early=stopped_early)
+                _save(policy, pre, post, out, log)
+            if step >= settings.steps or stopped_early:
+                break
+    bar.close()
+    curve = [(entry["step"], entry["loss"]) for entry in log["loss"]]
+    return TrainSummary(
+        out=out,
+        steps_done=step,
+        final_loss=curve[-1][1] if curve else float("nan"),
+        wall_min=(time.perf_counter() - start) / 60,
+        stopped_early=stopped_early,
+        loss_curve=curve,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line: ``python -m eval_libero.train_default_policy --dataset DIR --out DIR [options]``."""
+    defaults = TrainSettings()
+    parser = argparse.ArgumentParser(
+        prog="python -m eval_libero.train_default_policy", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "--dataset", required=True, nargs="+", help="LeRobotDataset folder(s) written by eval_libero.generate_demos"
+    )
+    parser.add_argument("--out", required=True, help="checkpoint folder to write")
+    parser.add_argument("--steps", type=int, default=defaults.steps)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--lr", type=float, default=defaults.lr)
+    parser.add_argument("--warmup-steps", type=int, default=defaults.warmup_steps)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--threads", type=int, default=defaults.threads)
+    parser.add_argument("--device", default=None, help="torch device (default: cuda when available)")
+    parser.add_argument("--log-every", type=int, default=defaults.log_every)
+    parser.add_argument("--save-every", type=int, default=defaults.save_every)
+    parser.add_argument("--time-limit-min", type=float, default=None, help="stop (and save) after this long")
+    args = parser.parse_args(argv)
+    try:
+        settings = TrainSettings(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            warmup_steps=args.warmup_steps,
+            seed=args.seed,
+            threads=args.threads,
+            device=args.device,
+            log_every=args.log_every,
+            save_every=args.save_every,
+            time_limit_min=args.time_limit_min,
+        )
+        summary = train_default_policy(args.dataset, args.out, settings)
+    except ValueError as exc:
+        parser.error(str(exc))
+    note = " (time limit reached)" if summary.stopped_early else ""
+    print(
+        f"trained {summary.steps_done} steps in {summary.wall_min:.1f} min{note}; "
+        f"final loss {summary.final_loss:.4f}; checkpoint in {summary.out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

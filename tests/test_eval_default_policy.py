@@ -1,0 +1,80 @@
+"""The shipped default policy (``eval_libero/assets/default_policy``): intact, loads offline, and acts.
+
+The checkpoint is LeRobot's ``DiffusionPolicy`` trained by :mod:`eval_libero.train_default_policy` on the
+scripted-expert demos (see ``docs/default_policy.md``). The checksum pins the exact weights the measured
+results in ``docs/RESULTS.md`` came from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from eval_libero.env import ACTION_DIM, LiberoSpatialEnv
+from eval_libero.policies import DEFAULT_POLICY_DIR, LeRobotSource, resolve_policy
+
+WEIGHTS_SHA256 = "2a7abf57ccfd1b6ce309333ca55b2f9e74a9a302a28f520fad97d8353a44670e"
+MAX_FOLDER_BYTES = 20 * 1024 * 1024
+
+
+def test_default_policy_folder_is_intact_and_small() -> None:
+    weights = DEFAULT_POLICY_DIR / "model.safetensors"
+    assert hashlib.sha256(weights.read_bytes()).hexdigest() == WEIGHTS_SHA256
+    total = sum(path.stat().st_size for path in DEFAULT_POLICY_DIR.rglob("*") if path.is_file())
+    assert total <= MAX_FOLDER_BYTES, f"default policy folder is {total} bytes"
+    config = json.loads((DEFAULT_POLICY_DIR / "config.json").read_text())
+    assert config["type"] == "diffusion"
+    assert (config["n_obs_steps"], config["horizon"], config["n_action_steps"]) == (2, 16, 8)
+    assert config["noise_scheduler_type"] == "DDIM"
+    assert set(config["input_features"]) == {"observation.state", "observation.environment_state"}
+
+
+@pytest.mark.slow
+def test_default_policy_loads_offline_and_moves_the_hand_towards_the_bowl(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    source = resolve_policy(None, device="cpu", quiet=True)
+    assert isinstance(source, LeRobotSource)
+    policy = source.bind(None)  # type: ignore[arg-type]  # a LeRobot source ignores the env
+    with LiberoSpatialEnv(0, max_steps=40) as env:
+        obs = env.reset(0, seed=0)
+        start = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
+        policy.reset()
+        torch.manual_seed(0)
+        policy.observe(obs)
+        for _ in range(2):
+            chunk = policy(obs)
+            assert chunk.shape == (1, 8, ACTION_DIM) and chunk.dtype == torch.float32
+            assert torch.isfinite(chunk).all() and chunk.abs().max() <= 1.0 + 1e-5
+            for action in chunk[0].cpu().numpy():
+                obs = env.step(action).obs
+                policy.observe(obs)
+        end = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
+    assert end < start - 0.02, f"hand-to-bowl distance went from {start:.3f} m to {end:.3f} m"
+
+
+def test_demo_windows_clamp_to_the_episode_and_flag_padding() -> None:
+    from eval_libero.train_default_policy import DemoWindows
+
+    # two episodes of 3 frames each; value = frame index
+    column = torch.arange(6, dtype=torch.float32).unsqueeze(1)
+    start = torch.tensor([0, 0, 0, 3, 3, 3])
+    end = torch.tensor([3, 3, 3, 6, 6, 6])
+    windows = DemoWindows({"action": column}, start, end, {"action": [-1, 0, 1, 2]})
+    batch = windows.gather(torch.tensor([0, 4]))
+    assert batch["action"][..., 0].tolist() == [[0, 0, 1, 2], [3, 4, 5, 5]]
+    assert batch["action_is_pad"].tolist() == [[True, False, False, False], [False, False, False, True]]
+    pooled = DemoWindows.concat([windows, windows])
+    assert pooled.episode_bounds() == ([0, 3, 6, 9], [3, 6, 9, 12])
+
+
+def test_split_tasks_deals_round_robin_and_rejects_bad_worker_counts() -> None:
+    from eval_libero.generate_demos import split_tasks
+
+    assert split_tasks([0, 1, 2, 3, 4], 2) == [[0, 2, 4], [1, 3]]
+    assert split_tasks([7], 4) == [[7]]
+    with pytest.raises(ValueError, match="workers must be an int >= 1, got 0"):
+        split_tasks([0], 0)
