@@ -25,8 +25,6 @@ import math
 import platform
 import sys
 import tempfile
-import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +34,7 @@ import torch
 TESTS = Path(__file__).resolve().parents[1] / "tests"
 sys.path.insert(0, str(TESTS))
 
-from fake_so_hardware import patch_robot_factories  # noqa: E402
+from fake_so_hardware import patch_robot_factories, run_rollout_until_writes  # noqa: E402
 from tiny_so101_policies import (  # noqa: E402
     build_tiny_so101_pi0,
     offline_paligemma_tokenizer,
@@ -82,26 +80,6 @@ def _config(checkpoint: Path, engine: str, w: float, fps: int, device: str) -> A
     )
 
 
-def _run_until(cfg: Any, robots: list[Any], steps: int) -> dict[str, Any]:
-    from sgac_vla.deploy.rollout import run_rollout
-
-    stop = threading.Event()
-
-    def watch() -> None:
-        while not stop.is_set():
-            if robots and len(robots[0].bus.goal_writes) >= steps:
-                stop.set()
-            time.sleep(0.005)
-
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
-    try:
-        return run_rollout(cfg, stop)
-    finally:
-        stop.set()
-        watcher.join(timeout=5)
-
-
 def _ratio(a: float, b: float) -> float:
     return a / b if b and math.isfinite(a) and math.isfinite(b) else math.nan
 
@@ -126,7 +104,9 @@ def main() -> None:
         for engine, w in VARIANTS:
             with pytest.MonkeyPatch.context() as robot_mp:
                 robots = patch_robot_factories(robot_mp)
-                report = _run_until(_config(checkpoint, engine, w, args.fps, args.device), robots, args.steps)
+                report = run_rollout_until_writes(
+                    _config(checkpoint, engine, w, args.fps, args.device), robots, args.steps, poll_s=0.005
+                )
             timing = report["timing"]
             rows.append(
                 {

@@ -18,6 +18,8 @@ runs.
 from __future__ import annotations
 
 import contextlib
+import threading
+import time
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -163,3 +165,27 @@ def patch_robot_factories(
 
         monkeypatch.setattr(robot_client, "make_robot_from_config", make)
     return built
+
+
+def run_rollout_until_writes(cfg: Any, robots: list[Any], steps: int, poll_s: float = 0.01) -> dict[str, Any]:
+    """Run ``sgac_vla.deploy.rollout.run_rollout(cfg)`` until the first fake bus received ``steps`` goal writes.
+
+    The config's ``duration`` still caps the run. Returns the rollout's report.
+    """
+    from sgac_vla.deploy.rollout import run_rollout
+
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.is_set():
+            if robots and len(robots[0].bus.goal_writes) >= steps:
+                stop.set()
+            time.sleep(poll_s)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        return run_rollout(cfg, stop)
+    finally:
+        stop.set()
+        watcher.join(timeout=5)

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
-from fake_so_hardware import patch_robot_factories
+from fake_so_hardware import patch_robot_factories, run_rollout_until_writes
 from tiny_so101_policies import (
     ACTION_NAMES,
     build_tiny_so101_diffusion,
@@ -79,23 +78,7 @@ def _config(
 
 def _run(cfg: Any, robots: list[Any], steps: int = STEPS) -> dict[str, Any]:
     """Run until the bus received ``steps`` goal writes (``duration`` caps the run)."""
-    from sgac_vla.deploy.rollout import run_rollout
-
-    stop = threading.Event()
-
-    def watch() -> None:
-        while not stop.is_set():
-            if robots and len(robots[0].bus.goal_writes) >= steps:
-                stop.set()
-            time.sleep(0.01)
-
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
-    try:
-        return run_rollout(cfg, stop)
-    finally:
-        stop.set()
-        watcher.join(timeout=5)
+    return run_rollout_until_writes(cfg, robots, steps)
 
 
 def _sent(bus: Any) -> torch.Tensor:
