@@ -7,11 +7,15 @@ episodes, methods and plate speeds) and prints the success table. Examples::
     sgac-eval --policy scripted --methods cl ol ac --P 0 2 5 --tasks 0 1 --episodes 10 --out runs/x
     sgac-eval --policy path/to/lerobot_checkpoint --config configs/libero_spatial.yaml --workers 2
     sgac-eval --policy py:my_oft_plugin:make_policy --methods ol ac --P 0 3
+    sgac-eval --methods sg --sweep sg.w=0,0.5,1,1.5,2,3 --P 0 2 --tasks all --episodes 5 --out runs/w_sweep
 
 All arguments are checked before any episode starts; a bad value exits with status 2 and a message naming it.
 Rerunning with the same ``--out`` resumes: finished episodes (in ``results.jsonl``) are not run again.
 Outputs in ``--out``: ``results.jsonl``, ``summary.md``, ``success_vs_P.png``, ``ac_trace.png`` (when an AC
-method ran), ``run_config.json`` and, with ``--video``, ``videos/*.mp4``.
+method ran), ``sweeps.png`` (with ``--sweep``), ``run_config.json`` and, with ``--video``, ``videos/*.mp4``.
+
+``--sweep METHOD.PARAM=V1,V2,...`` (repeatable) evaluates that method once per value of one parameter (the
+other parameters keep their config values); ``sweeps.png`` draws success against the value, one line per P.
 """
 
 from __future__ import annotations
@@ -31,9 +35,9 @@ from eval_libero.moving_target import Bounds
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.ray_backend import RayOptions, run_episodes_ray
 from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
-from eval_libero.summary import markdown_table, plot_ac_trace, plot_success_vs_level, summarize
+from eval_libero.summary import markdown_table, plot_ac_trace, plot_success_vs_level, plot_sweeps, summarize
 
-__all__ = ["build_parser", "main", "prepare_run"]
+__all__ = ["build_parser", "main", "parse_sweep", "prepare_run"]
 
 _RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds")
 
@@ -72,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--video", action="store_true", help="write an MP4 of each episode (agentview camera) to OUT/videos"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--sweep",
+        action="append",
+        metavar="METHOD.PARAM=V1,V2,...",
+        help="evaluate METHOD once per value of PARAM (repeatable), e.g. sg.w=0,0.5,1 or ema.lam=0.1,0.5,0.9",
+    )
     ray = parser.add_argument_group("distributed runs (--backend ray, docs/ray_backend.md)")
     ray.add_argument(
         "--backend",
@@ -127,6 +137,57 @@ def _floats(values: Sequence[str], what: str) -> list[float]:
     return out
 
 
+def _sweep_value(text: str) -> Any:
+    """``"3"`` → 3, ``"0.5"`` → 0.5, ``"inf"`` → inf, ``"cos"`` → ``"cos"``, ``"null"`` → None."""
+    if text == "null":
+        return None
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            continue
+    return text
+
+
+def parse_sweep(text: str) -> tuple[str, str, list[Any]]:
+    """``"sg.w=0,0.5,1"`` → ``("sg", "w", [0, 0.5, 1])``; a malformed sweep raises ``ValueError`` naming it."""
+    target, sep, values = text.partition("=")
+    method, dot, param = target.rpartition(".")
+    parsed = [_sweep_value(v.strip()) for v in values.split(",") if v.strip()]
+    if not sep or not dot or not method or not param or not parsed:
+        raise ValueError(f"--sweep {text!r}: expected METHOD.PARAM=V1,V2,... (e.g. sg.w=0,0.5,1)")
+    if len(set(map(repr, parsed))) != len(parsed):
+        raise ValueError(f"--sweep {text!r}: repeated values")
+    return method, param, parsed
+
+
+def _apply_sweeps(methods: list[MethodSpec], sweeps: Sequence[str], config: dict[str, Any]) -> list[MethodSpec]:
+    """Replace each swept method's spec by one spec per value (in the method's place in the list)."""
+    out = list(methods)
+    seen: set[str] = set()
+    for text in sweeps:
+        name, param, values = parse_sweep(text)
+        if name in seen:
+            raise ValueError(f"--sweep {text!r}: method {name!r} is swept twice; sweep one parameter per method")
+        seen.add(name)
+        if name not in METHOD_NAMES:
+            raise ValueError(f"--sweep {text!r}: unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
+        base = dict(config["methods"].get(name) or {})
+        variants = []
+        for value in values:
+            try:
+                variants.append(method_spec(name, {**base, param: value}))
+            except ValueError as exc:
+                raise ValueError(f"--sweep {text!r}: {exc}") from None
+        names = [m.name for m in out]
+        if name in names:
+            at = names.index(name)
+            out[at : at + 1] = variants
+        else:
+            out.extend(variants)
+    return out
+
+
 def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the run (no episode runs here). Raises ``ValueError`` naming a bad value.
 
@@ -160,6 +221,8 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         if name not in METHOD_NAMES:
             raise ValueError(f"--methods: unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
     methods: list[MethodSpec] = [method_spec(n, config["methods"].get(n)) for n in dict.fromkeys(names)]
+    sweeps = list(getattr(args, "sweep", None) or [])
+    methods = _apply_sweeps(methods, sweeps, config)
     check_methods(methods, source)
     levels = _floats(_split(flags["P"]), "--P") if flags["P"] else [float(v) for v in defaults["levels"]]
     for level in levels:
@@ -206,14 +269,17 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         "out": out,
         "settings": settings,
         "config": config,
+        "sweeps": [parse_sweep(text)[:2] for text in sweeps],
     }
 
 
-def _write_outputs(out: Path, records: list[dict[str, Any]]) -> str:
+def _write_outputs(out: Path, records: list[dict[str, Any]], sweeps: Sequence[tuple[str, str]] = ()) -> str:
     cells = summarize(records)
     table = markdown_table(cells)
     (out / "summary.md").write_text(table + "\n", encoding="utf-8")
     plot_success_vs_level(cells, out / "success_vs_P.png")
+    if sweeps:
+        plot_sweeps(records, sweeps, out / "sweeps.png")
     traced = [r for r in records if r.get("trace") and r["trace"]["replanned"]]
     if traced:
         # the most perturbed AC episode shows replanning best
@@ -240,6 +306,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "episodes": plan["episodes"],
         "seeds": plan["seeds"],
         "settings": settings_dict(plan["settings"]),
+        "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
     }
     (out / "run_config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n", encoding="utf-8")
     if plan["ray"] is not None:
@@ -260,7 +327,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             workers=plan["workers"],
             progress=not args.no_progress,
         )
-    table = _write_outputs(out, records)
+    table = _write_outputs(out, records, plan["sweeps"])
     print(table)
     errors = sum(r.get("error") is not None for r in records)
     if errors:

@@ -38,15 +38,23 @@ def split_tasks(tasks: Sequence[int], workers: int) -> list[list[int]]:
     return [group for group in groups if group]
 
 
-def _record_share(args: tuple[str, list[int], int, int]) -> RecordingSummary:
-    root, tasks, per_task, seed = args
-    return record_demos(root, tasks, per_task, levels=(0.0,), seed=seed, repo_id=f"{REPO_ID}_{Path(root).name}")
+def _record_share(args: tuple[str, list[int], int, int, int]) -> RecordingSummary:
+    root, tasks, per_task, seed, first_init = args
+    return record_demos(
+        root, tasks, per_task, levels=(0.0,), seed=seed, repo_id=f"{REPO_ID}_{Path(root).name}", first_init=first_init
+    )
 
 
 def generate_demos(
-    out: str | Path, per_task: int, tasks: Sequence[int] = tuple(range(10)), workers: int = 1, seed: int = 0
+    out: str | Path,
+    per_task: int,
+    tasks: Sequence[int] = tuple(range(10)),
+    workers: int = 1,
+    seed: int = 0,
+    first_init: int = 0,
 ) -> RecordingSummary:
-    """Record ``per_task`` expert episodes (init states ``0 … per_task−1``) of each task at P = 0 into ``out``.
+    """Record ``per_task`` expert episodes (init states ``first_init … first_init+per_task−1``) of each task at
+    P = 0 into ``out``.
 
     Args:
         out: dataset folder to create (must not exist).
@@ -54,6 +62,7 @@ def generate_demos(
         tasks: LIBERO-Spatial task indices.
         workers: recording processes (each gets a round-robin share of the tasks).
         seed: base episode seed (as in :func:`eval_libero.runner.episode_seed`).
+        first_init: first init state (``first_init + per_task`` must not exceed 50).
 
     Returns:
         the merged dataset's summary (kept/attempted episodes and frames over all shares).
@@ -65,12 +74,14 @@ def generate_demos(
         check_task(task)
     if isinstance(per_task, bool) or not isinstance(per_task, int) or not 1 <= per_task <= 50:
         raise ValueError(f"per_task must be an int in [1, 50], got {per_task!r}")
+    if isinstance(first_init, bool) or not isinstance(first_init, int) or not 0 <= first_init <= 50 - per_task:
+        raise ValueError(f"first_init must be an int in [0, {50 - per_task}] for per_task {per_task}: {first_init!r}")
     groups = split_tasks(list(tasks), workers)
     parts_dir = out.parent / f"{out.name}.parts"
     if parts_dir.exists():
         shutil.rmtree(parts_dir)
     parts_dir.mkdir(parents=True)
-    jobs = [(str(parts_dir / f"part-{k}"), group, per_task, seed) for k, group in enumerate(groups)]
+    jobs = [(str(parts_dir / f"part-{k}"), group, per_task, seed, first_init) for k, group in enumerate(groups)]
     if len(jobs) == 1:
         summaries = [_record_share(jobs[0])]
     else:
@@ -104,10 +115,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--tasks", nargs="+", type=int, default=list(range(10)))
     parser.add_argument("--workers", type=int, default=2, help="recording processes")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--first-init", type=int, default=0, help="first init state (to extend a dataset)")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        summary = generate_demos(args.out, args.per_task, args.tasks, args.workers, args.seed)
+        summary = generate_demos(args.out, args.per_task, args.tasks, args.workers, args.seed, args.first_init)
     except ValueError as exc:
         parser.error(str(exc))
     minutes = (time.perf_counter() - start) / 60

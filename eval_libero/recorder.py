@@ -73,8 +73,9 @@ def record_demos(
     keep_failures: bool = False,
     max_steps: int = 220,
     repo_id: str = "local/libero_spatial_expert",
+    first_init: int = 0,
 ) -> RecordingSummary:
-    """Run the expert over ``tasks`` × init states ``0 … episodes−1`` × ``levels`` and write the dataset.
+    """Run the expert over ``tasks`` × init states ``first_init … first_init+episodes−1`` × ``levels``.
 
     Args:
         root: dataset folder (must not exist yet; LeRobot creates it).
@@ -87,6 +88,7 @@ def record_demos(
         keep_failures: keep episodes the expert failed.
         max_steps: control steps per episode.
         repo_id: dataset name recorded in its metadata (no upload happens).
+        first_init: first init state recorded (so a second dataset can extend a first one).
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -94,6 +96,8 @@ def record_demos(
         check_task(task)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= 50:
         raise ValueError(f"episodes must be an int in [1, 50], got {episodes!r}")
+    if isinstance(first_init, bool) or not isinstance(first_init, int) or not 0 <= first_init <= 50 - episodes:
+        raise ValueError(f"first_init must be an int in [0, {50 - episodes}] for {episodes} episodes: {first_init!r}")
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=FPS,
@@ -109,7 +113,7 @@ def record_demos(
             env = LiberoSpatialEnv(task, obs_mode=mode, image_size=image_size, max_steps=max_steps)
             expert = ScriptedExpert(env)
             try:
-                for init in range(episodes):
+                for init in range(first_init, first_init + episodes):
                     for level in levels:
                         ep_seed = episode_seed(seed, task, init)
                         target = MovingTarget(level, heading_from_seed(ep_seed)) if level > 0 else None
@@ -157,6 +161,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--root", required=True, help="dataset folder to create")
     parser.add_argument("--tasks", nargs="+", type=int, default=list(range(10)))
     parser.add_argument("--episodes", type=int, default=50, help="init states per task")
+    parser.add_argument("--first-init", type=int, default=0, help="first init state")
     parser.add_argument("--P", nargs="+", type=float, default=[0.0], help="plate speeds in cm/s")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cameras", action="store_true", help="also store agentview and wrist images")
@@ -166,7 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         summary = record_demos(
             args.root, args.tasks, args.episodes, args.P, args.seed, args.cameras, args.image_size,
-            args.keep_failures,
+            args.keep_failures, first_init=args.first_init,
         )
     except ValueError as exc:
         parser.error(str(exc))

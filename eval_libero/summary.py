@@ -1,8 +1,9 @@
 """Summaries of a run: success rate ± 95 % Wilson interval per method × P, and plots.
 
 :func:`summarize` groups records by method label and P; :func:`markdown_table` renders that table;
-:func:`plot_success_vs_level` draws success against P per method and :func:`plot_ac_trace` one AC episode's
-per-step replan flags and similarity.
+:func:`plot_success_vs_level` draws success against P per method, :func:`plot_sweeps` success against a swept
+parameter (one panel per sweep, one line per P) and :func:`plot_ac_trace` one AC episode's per-step replan flags
+and similarity.
 """
 
 from __future__ import annotations
@@ -14,7 +15,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["Cell", "markdown_table", "plot_ac_trace", "plot_success_vs_level", "summarize", "wilson_interval"]
+__all__ = [
+    "Cell",
+    "markdown_table",
+    "plot_ac_trace",
+    "plot_success_vs_level",
+    "plot_sweeps",
+    "summarize",
+    "sweep_points",
+    "wilson_interval",
+]
 
 _Z95 = 1.959963984540054
 
@@ -175,6 +185,49 @@ def plot_ac_trace(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Pa
     outcome = "success" if record["success"] else "failure"
     ax.set_title(f"{record['method']} P={record['P']:g} task {record['task']} init {record['init']}: {outcome}")
     ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def sweep_points(
+    records: Iterable[Mapping[str, Any]], method: str, param: str
+) -> dict[float, list[tuple[Any, int, int]]]:
+    """Per P, ``(value, successes, trials)`` of ``method``'s records grouped by ``params[param]`` (sorted)."""
+    groups: dict[tuple[float, Any], list[bool]] = {}
+    for r in records:
+        if r["method"] != method or param not in r["params"]:
+            continue
+        groups.setdefault((float(r["P"]), r["params"][param]), []).append(bool(r["success"]))
+    out: dict[float, list[tuple[Any, int, int]]] = {}
+    for (level, value), outcomes in groups.items():
+        out.setdefault(level, []).append((value, sum(outcomes), len(outcomes)))
+    for points in out.values():
+        points.sort(key=lambda point: (not isinstance(point[0], int | float), point[0]))
+    return dict(sorted(out.items()))
+
+
+def plot_sweeps(
+    records: Sequence[Mapping[str, Any]], sweeps: Sequence[tuple[str, str]], path: str | os.PathLike[str]
+) -> Path:
+    """PNG with one panel per ``(method, param)`` sweep: success (Wilson bars) against the value, a line per P."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(sweeps), figsize=(4.5 * len(sweeps), 3.6), dpi=110, squeeze=False)
+    for ax, (method, param) in zip(axes[0], sweeps, strict=True):
+        for level, points in sweep_points(records, method, param).items():
+            xs = [float(v) for v, _, _ in points]
+            rates = [s / n for _, s, n in points]
+            bounds = [wilson_interval(s, n) for _, s, n in points]
+            yerr = [[r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
+                    [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)]]
+            ax.errorbar(xs, rates, yerr=yerr, marker="o", capsize=3, label=f"P={level:g} cm/s")
+        ax.set_xlabel(f"{method}: {param}")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
     fig.tight_layout()
     out = Path(path)
     fig.savefig(out)

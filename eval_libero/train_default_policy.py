@@ -24,14 +24,23 @@ import argparse
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
-__all__ = ["DemoWindows", "TrainSettings", "TrainSummary", "default_policy_config", "main", "train_default_policy"]
+__all__ = [
+    "DemoWindows",
+    "TrainSettings",
+    "TrainSummary",
+    "WeightAverage",
+    "default_policy_config",
+    "main",
+    "train_default_policy",
+]
 
 REPO_ID = "local/libero_spatial_expert"
 DOWN_DIMS = (64, 128, 256)
@@ -53,6 +62,11 @@ class TrainSettings:
         log_every: steps per loss-log entry (the entry is the mean loss over those steps).
         save_every: steps between checkpoint rewrites.
         time_limit_min: wall-clock budget in minutes; training stops (and saves) when it runs out.
+        ema_decay: decay of the exponential moving average of the weights that is saved as the checkpoint
+            (Chi et al.'s diffusion policy evaluates its EMA model); the decay ramps up as
+            ``min(ema_decay, (1 + step) / (10 + step))``. ``0`` saves the raw weights.
+        snapshot_every: also keep a copy of the checkpoint every this many steps in ``out/snapshots/step_NNNNNN``
+            (early snapshots are the "weak" checkpoints of BID and AutoGuidance); ``None`` keeps none.
     """
 
     steps: int = 8000
@@ -65,6 +79,8 @@ class TrainSettings:
     log_every: int = 100
     save_every: int = 1000
     time_limit_min: float | None = None
+    ema_decay: float = 0.999
+    snapshot_every: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "threads", "log_every", "save_every"):
@@ -78,6 +94,12 @@ class TrainSettings:
         limit = self.time_limit_min
         if limit is not None and not (isinstance(limit, float | int) and math.isfinite(limit) and limit > 0):
             raise ValueError(f"time_limit_min must be a finite number > 0 or None, got {limit!r}")
+        decay = self.ema_decay
+        if isinstance(decay, bool) or not (isinstance(decay, float | int) and 0.0 <= decay < 1.0):
+            raise ValueError(f"ema_decay must be a number in [0, 1), got {decay!r}")
+        snap = self.snapshot_every
+        if snap is not None and (isinstance(snap, bool) or not isinstance(snap, int) or snap < 1):
+            raise ValueError(f"snapshot_every must be an int >= 1 or None, got {snap!r}")
 
 
 @dataclass
@@ -186,6 +208,37 @@ class DemoWindows:
                     raise RuntimeError(f"DemoWindows differs from LeRobotDataset at frame {i}, key {key!r}")
 
 
+class WeightAverage:
+    """Exponential moving average of a module's floating-point parameters and buffers.
+
+    ``update(step)`` blends the live weights in with decay ``min(decay, (1 + step) / (10 + step))``;
+    ``swapped_in(module)`` is a context manager that puts the averaged weights into the module (for saving or
+    evaluating) and always puts the live ones back.
+    """
+
+    def __init__(self, module: torch.nn.Module, decay: float) -> None:
+        self.decay = float(decay)
+        self.shadow = {k: v.detach().clone() for k, v in module.state_dict().items() if v.is_floating_point()}
+
+    @torch.no_grad()
+    def update(self, module: torch.nn.Module, step: int) -> None:
+        """Blend in the module's current weights after optimiser step ``step`` (1-based)."""
+        decay = min(self.decay, (1.0 + step) / (10.0 + step))
+        for key, value in module.state_dict().items():
+            if key in self.shadow:
+                self.shadow[key].lerp_(value.detach(), 1.0 - decay)
+
+    @contextmanager
+    def swapped_in(self, module: torch.nn.Module) -> Iterator[None]:
+        """Within the block ``module`` holds the averaged weights; the live ones are restored on exit."""
+        live = {k: v.detach().clone() for k, v in module.state_dict().items() if k in self.shadow}
+        module.load_state_dict(self.shadow, strict=False)
+        try:
+            yield
+        finally:
+            module.load_state_dict(live, strict=False)
+
+
 def default_policy_config(
     input_features: dict[str, Any], output_features: dict[str, Any], settings: TrainSettings
 ) -> Any:
@@ -219,9 +272,10 @@ def default_policy_config(
     )
 
 
-def _save(policy: Any, pre: Any, post: Any, out: Path, log: dict[str, Any]) -> None:
+def _save(policy: Any, pre: Any, post: Any, out: Path, log: dict[str, Any], average: WeightAverage | None) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    policy.save_pretrained(out)
+    with average.swapped_in(policy) if average is not None else nullcontext():
+        policy.save_pretrained(out)
     pre.save_pretrained(out)
     post.save_pretrained(out)
     (out / "train_log.json").write_text(json.dumps(log, indent=1) + "\n")
@@ -286,6 +340,7 @@ def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, s
     optimizer = config.get_optimizer_preset().build(policy.get_optim_params())
     scheduler = config.get_scheduler_preset().build(optimizer, settings.steps)
     params = sum(p.numel() for p in policy.parameters())
+    average = WeightAverage(policy, settings.ema_decay) if settings.ema_decay > 0 else None
 
     log: dict[str, Any] = {
         "settings": asdict(settings),
@@ -313,6 +368,8 @@ def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, s
             optimizer.step()
             scheduler.step()
             step += 1
+            if average is not None:
+                average.update(policy, step)
             window.append(float(loss.detach()))
             bar.update(1)
             if step % settings.log_every == 0 or step == settings.steps:
@@ -324,7 +381,9 @@ def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, s
                 stopped_early = limit_s is not None and elapsed > limit_s and step < settings.steps
             if step % settings.save_every == 0 or step == settings.steps or stopped_early:
                 log.update(steps_done=step, wall_min=(time.perf_counter() - start) / 60, stopped_early=stopped_early)
-                _save(policy, pre, post, out, log)
+                _save(policy, pre, post, out, log, average)
+            if settings.snapshot_every is not None and step % settings.snapshot_every == 0:
+                _save(policy, pre, post, out / "snapshots" / f"step_{step:06d}", log, average)
             if step >= settings.steps or stopped_early:
                 break
     bar.close()
@@ -359,6 +418,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--log-every", type=int, default=defaults.log_every)
     parser.add_argument("--save-every", type=int, default=defaults.save_every)
     parser.add_argument("--time-limit-min", type=float, default=None, help="stop (and save) after this long")
+    parser.add_argument("--ema-decay", type=float, default=defaults.ema_decay, help="0 saves the raw weights")
+    parser.add_argument("--snapshot-every", type=int, default=None, help="keep out/snapshots/step_N every N steps")
     args = parser.parse_args(argv)
     try:
         settings = TrainSettings(
@@ -372,6 +433,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             log_every=args.log_every,
             save_every=args.save_every,
             time_limit_min=args.time_limit_min,
+            ema_decay=args.ema_decay,
+            snapshot_every=args.snapshot_every,
         )
         summary = train_default_policy(args.dataset, args.out, settings)
     except ValueError as exc:

@@ -83,6 +83,11 @@ def test_video_flag_writes_an_mp4_per_episode(tmp_path: Path) -> None:
         (["--episodes", "0"], "got 0"),
         (["--workers", "0"], "got 0"),
         (["--policy", "py:no_such_module_xyz:f"], "no_such_module_xyz"),
+        (["--policy", "scripted", "--sweep", "ac.tau=2"], "tau"),
+        (["--policy", "scripted", "--sweep", "ac.nope=1,2"], "'nope'"),
+        (["--policy", "scripted", "--sweep", "actau=1"], "'actau=1'"),
+        (["--policy", "scripted", "--sweep", "warp.w=1"], "unknown method 'warp'"),
+        (["--policy", "scripted", "--sweep", "ema.lam=0.5,0.5"], "repeated values"),
     ],
 )
 def test_bad_arguments_fail_before_any_episode(tmp_path: Path, capsys, argv: list[str], message: str) -> None:
@@ -100,3 +105,27 @@ def test_unknown_config_key_is_named(tmp_path: Path, capsys) -> None:
     with pytest.raises(SystemExit):
         main(["--config", str(config), "--out", str(tmp_path / "x")])
     assert "max_step" in capsys.readouterr().err
+
+
+def test_sweep_runs_one_variant_per_value_and_plots_them(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    argv = ["--policy", "scripted", "--methods", "cl,ema", "--sweep", "ema.lam=0.1,0.9", "--P", "0", "2"]
+    config = short_config(tmp_path, max_steps=6)
+    assert main([*argv, "--tasks", "0", "--episodes", "1", "--config", str(config), "--out", str(out),
+                 "--no-progress"]) == 0
+    records = read_results(out / RESULTS_FILE)
+    got = sorted((r["method"], r["params"].get("lam"), r["P"]) for r in records)
+    assert got == [("cl", None, 0.0), ("cl", None, 2.0), ("ema", 0.1, 0.0), ("ema", 0.1, 2.0),
+                   ("ema", 0.9, 0.0), ("ema", 0.9, 2.0)]
+    table = (out / "summary.md").read_text()
+    assert "| ema(lam=0.1) |" in table and "| ema(lam=0.9) |" in table and "| cl |" in table
+    assert (out / "sweeps.png").stat().st_size > 1000
+    assert json.loads((out / "run_config.json").read_text())["sweeps"] == ["ema.lam"]
+
+
+def test_parse_sweep_reads_numbers_and_names() -> None:
+    from eval_libero.cli import parse_sweep
+
+    assert parse_sweep("sg+ac.tau=0.9,0.97,inf") == ("sg+ac", "tau", [0.9, 0.97, float("inf")])
+    assert parse_sweep("ol.h=4,8") == ("ol", "h", [4, 8])
+    assert parse_sweep("ac.metric=cos,l2") == ("ac", "metric", ["cos", "l2"])

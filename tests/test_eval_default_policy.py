@@ -78,3 +78,48 @@ def test_split_tasks_deals_round_robin_and_rejects_bad_worker_counts() -> None:
     assert split_tasks([7], 4) == [[7]]
     with pytest.raises(ValueError, match="workers must be an int >= 1, got 0"):
         split_tasks([0], 0)
+
+
+def test_weight_average_tracks_with_warm_up_and_swaps_back_exactly() -> None:
+    from eval_libero.train_default_policy import WeightAverage
+
+    module = torch.nn.Linear(2, 1)
+    with torch.no_grad():
+        module.weight.fill_(0.0)
+        module.bias.fill_(0.0)
+    average = WeightAverage(module, decay=0.9)
+    with torch.no_grad():
+        module.weight.fill_(1.0)
+        module.bias.fill_(1.0)
+    average.update(module, step=1)  # warm-up decay min(0.9, 2/11) = 2/11
+    expected = 1.0 - 2.0 / 11.0
+    assert torch.allclose(average.shadow["weight"], torch.full((1, 2), expected))
+    with average.swapped_in(module):
+        assert torch.allclose(module.weight, torch.full((1, 2), expected))
+    assert torch.equal(module.weight, torch.ones(1, 2)), "the live weights come back after the block"
+    with pytest.raises(RuntimeError, match="boom"), average.swapped_in(module):
+        raise RuntimeError("boom")
+    assert torch.equal(module.bias, torch.ones(1)), "an exception inside the block still restores the live weights"
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("ema_decay", 1.0, "ema_decay must be a number in \\[0, 1\\), got 1.0"),
+        ("ema_decay", -0.1, "ema_decay must be a number in \\[0, 1\\), got -0.1"),
+        ("snapshot_every", 0, "snapshot_every must be an int >= 1 or None, got 0"),
+        ("steps", 0, "steps must be an int >= 1, got 0"),
+    ],
+)
+def test_train_settings_name_the_bad_value(field: str, value: object, message: str) -> None:
+    from eval_libero.train_default_policy import TrainSettings
+
+    with pytest.raises(ValueError, match=message):
+        TrainSettings(**{field: value})  # type: ignore[arg-type]
+
+
+def test_demo_generation_rejects_init_ranges_past_the_fifty_init_states(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from eval_libero.generate_demos import generate_demos
+
+    with pytest.raises(ValueError, match="first_init must be an int in \\[0, 15\\] for per_task 35: 20"):
+        generate_demos(tmp_path / "demos", per_task=35, first_init=20)

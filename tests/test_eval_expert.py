@@ -60,3 +60,16 @@ def test_expert_solves_a_static_episode_and_the_recorder_writes_a_lerobot_datase
     assert tuple(item["observation.environment_state"].shape) == (45,)
     assert tuple(item["action"].shape) == (7,)
     assert item["task"].startswith("pick up the black bowl")
+
+    # the training command runs on it: EMA weights saved, a snapshot kept, and the checkpoint loads and acts
+    from eval_libero.policies import LeRobotSource
+    from eval_libero.train_default_policy import TrainSettings, train_default_policy
+
+    settings = TrainSettings(
+        steps=4, batch_size=4, warmup_steps=0, threads=1, device="cpu", log_every=2, save_every=4, snapshot_every=2
+    )
+    result = train_default_policy([tmp_path / "demos"], tmp_path / "ckpt", settings)
+    assert result.steps_done == 4 and not result.stopped_early and len(result.loss_curve) == 2
+    assert sorted(p.name for p in (tmp_path / "ckpt" / "snapshots").iterdir()) == ["step_000002", "step_000004"]
+    policy, _, _ = LeRobotSource(str(tmp_path / "ckpt"), device="cpu").load()
+    assert policy.config.n_action_steps == 8
