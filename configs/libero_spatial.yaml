@@ -13,7 +13,7 @@ methods:               # parameters of each method (see eval_libero/methods.py)
   ol: {h: 8}                                       # open loop: execute H/2 actions per chunk
   cl: {}                                           # closed loop: replan every step
   ema: {lam: 0.5}                                  # temporal ensembling, weight of the old plan
-  bid: {h: 8, num_samples: 15, num_modes: 3, beta: 0.99}
+  bid: {h: 8, num_samples: 15, num_modes: 3, beta: 0.99, weak_checkpoint: null}   # null: strong samples only
   ac: {tau: 0.97, metric: cos}                     # tau 0.97 closed-loop setting; 0.99 in the open-loop one
   sg: {w: 1.0, delta_t: 1, negative: past, executor: cl}
   sg+ac: {w: 1.0, delta_t: 1, negative: past, tau: 0.97, metric: cos}

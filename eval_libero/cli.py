@@ -240,7 +240,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     if episodes < 1 or episodes > 50:
         raise ValueError(f"--episodes: must lie in [1, 50] (LIBERO has 50 init states per task), got {episodes}")
     seeds = _ints(_split(flags["seeds"]), "--seeds") if flags["seeds"] else [int(s) for s in defaults["seeds"]]
-    workers = args.workers if args.workers is not None else int(run["workers"])
+    workers = args.workers if args.workers is not None else int(defaults.get("workers", run["workers"]))
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
     ray_options = _ray_options(args, workers)

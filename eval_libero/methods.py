@@ -6,7 +6,8 @@ method      what runs (parameters from the config's ``methods:`` section)
 ``ol``      :class:`~sgac_vla.executors.OpenLoop` ``(h)``: query every ``h`` steps (``h = H/2 = 8``)
 ``cl``      :func:`~sgac_vla.executors.ClosedLoop`: query every step, execute the first action
 ``ema``     :class:`~sgac_vla.executors.TemporalEnsemble` ``(lam)``
-``bid``     :class:`~sgac_vla.executors.BidirectionalDecoding` ``(h, num_samples, num_modes, beta)``
+``bid``     :class:`~sgac_vla.executors.BidirectionalDecoding` ``(h, num_samples, num_modes, beta)``, with
+            ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: strong only
 ``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric)``
 ``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``) with the ``executor`` named (``cl``)
 ``sg+ac``   self-guidance with adaptive chunking (``w``, ``tau``, ``metric``)
@@ -49,7 +50,7 @@ DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "ol": {"h": 8},
     "cl": {},
     "ema": {"lam": 0.5},
-    "bid": {"h": 8, "num_samples": 15, "num_modes": 3, "beta": 0.99},
+    "bid": {"h": 8, "num_samples": 15, "num_modes": 3, "beta": 0.99, "weak_checkpoint": None},
     "ac": {"tau": 0.97, "metric": "cos"},
     "sg": {"w": 1.0, "delta_t": 1, "negative": "past", "executor": "cl"},
     "sg+ac": {"w": 1.0, "delta_t": 1, "negative": "past", "tau": 0.97, "metric": "cos"},
@@ -97,17 +98,16 @@ def _validate(spec: MethodSpec) -> None:
         raise ValueError(
             f"method {spec.name!r}: executor must be one of {sorted(_EXECUTOR_PARAMS)}, got {p['executor']!r}"
         )
-    if spec.name == "ag":
-        weak = p["weak_checkpoint"]
-        if weak is None:
-            raise ValueError("method 'ag' needs methods.ag.weak_checkpoint: a weaker LeRobot checkpoint directory")
-        if not (Path(str(weak)) / "config.json").is_file():
-            raise ValueError(f"methods.ag.weak_checkpoint {weak!r} is not a LeRobot checkpoint directory")
+    weak = p.get("weak_checkpoint")
+    if spec.name == "ag" and weak is None:
+        raise ValueError("method 'ag' needs methods.ag.weak_checkpoint: a weaker LeRobot checkpoint directory")
+    if weak is not None and not (Path(str(weak)) / "config.json").is_file():
+        raise ValueError(f"methods.{spec.name}.weak_checkpoint {weak!r} is not a LeRobot checkpoint directory")
     # building the executor on a dummy policy checks every executor parameter's range
     _executor(spec, lambda obs: None)
 
 
-def _executor(spec: MethodSpec, chunk_policy: Any) -> ChunkExecutor:
+def _executor(spec: MethodSpec, chunk_policy: Any, weak: Any = None) -> ChunkExecutor:
     p = dict(spec.params)
     name = spec.name
     if name in ("sg", "ag"):
@@ -118,7 +118,8 @@ def _executor(spec: MethodSpec, chunk_policy: Any) -> ChunkExecutor:
         keys: Sequence[str] = ("h", "num_samples", "num_modes", "beta")
     else:
         keys = _EXECUTOR_PARAMS[name]
-    return make_executor(name, chunk_policy, **{k: p[k] for k in keys if k in p})
+    extra = {"weak": weak} if weak is not None else {}
+    return make_executor(name, chunk_policy, **{k: p[k] for k in keys if k in p}, **extra)
 
 
 def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
@@ -173,7 +174,12 @@ def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
             handle = apply_self_guidance(policy.model, w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
     if spec.name == "bid":
         num_samples = int(spec.params["num_samples"])
-        executor = _executor(spec, lambda obs: policy.sample(obs, num_samples))
+        weak_path = spec.params.get("weak_checkpoint")
+        weak = None
+        if weak_path is not None:
+            weak_model = _weak_model(str(weak_path))
+            weak = lambda obs: policy.sample_with(weak_model, obs, num_samples)  # noqa: E731
+        executor = _executor(spec, lambda obs: policy.sample(obs, num_samples), weak=weak)
     else:
         executor = _executor(spec, policy)
     return MethodRun(spec=spec, executor=executor, handle=handle)

@@ -76,6 +76,13 @@ class EpisodePolicy(ABC):
         """``n`` chunks for the current step, ``(1, n, H, 7)``; by default ``n`` independent calls."""
         return torch.stack([self(obs)[0] for _ in range(n)], dim=0).unsqueeze(0)
 
+    def sample_with(self, model: Any, obs: Mapping[str, Any], n: int) -> Tensor:
+        """``n`` chunks from another ``model`` (BID's weak policy) on this policy's inputs, ``(1, n, H, 7)``."""
+        raise ValueError(
+            f"{type(self).__name__} cannot sample from a second model; BID's weak checkpoint needs a LeRobot "
+            "checkpoint policy (--policy DIR or the built-in one)"
+        )
+
 
 class PolicySource(ABC):
     """Resolved ``--policy`` value; picklable, so worker processes rebuild the policy themselves."""
@@ -187,8 +194,14 @@ class _LeRobotPolicy(EpisodePolicy):
     def sample(self, obs: Mapping[str, Any], n: int) -> Tensor:
         return self._chunks(n).unsqueeze(0)
 
-    def _chunks(self, copies: int) -> Tensor:
-        chunk = self.model.predict_action_chunk(self._inputs(copies))  # (copies, H, D), normalised
+    @torch.no_grad()
+    def sample_with(self, model: Any, obs: Mapping[str, Any], n: int) -> Tensor:
+        # the weak checkpoint comes from the same training run: same features and normalisation statistics
+        return self._chunks(n, model).unsqueeze(0)
+
+    def _chunks(self, copies: int, model: Any = None) -> Tensor:
+        model = self.model if model is None else model
+        chunk = model.predict_action_chunk(self._inputs(copies))  # (copies, H, D), normalised
         actions = self._post(chunk)
         return actions.to(torch.float32)
 
@@ -200,11 +213,18 @@ class LeRobotSource(PolicySource):
     The directory is read offline (``local_files_only``). The policy's input features decide the observation
     mode: any ``observation.images.*`` feature selects ``camera``. ``num_inference_steps`` overrides the
     checkpoint's denoising steps (the config's ``policy.ddim_steps``).
+
+    ``full_chunk`` (default): a DiffusionPolicy returns its whole predicted future, ``horizon − n_obs_steps + 1``
+    actions (15 for H = 16, two observations), instead of the ``n_action_steps`` it was trained to execute. The
+    executors then decide how much of it runs, as in the paper: OL executes ``h = 8``, AC appends the chunk's
+    last action, EMA blends the whole overlap, and BID's backward coherence has a prior (the unexecuted tail).
+    The first 8 actions are the same either way, so OL and CL behave exactly as with the trained setting.
     """
 
     path: str
     device: str | None = None
     num_inference_steps: int | None = None
+    full_chunk: bool = True
 
     def __post_init__(self) -> None:
         steps = self.num_inference_steps
@@ -238,6 +258,8 @@ class LeRobotSource(PolicySource):
         config.device = device
         if self.num_inference_steps is not None and hasattr(config, "num_inference_steps"):
             config.num_inference_steps = self.num_inference_steps
+        if self.full_chunk and config.type == "diffusion":
+            config.n_action_steps = config.horizon - config.n_obs_steps + 1
         policy = get_policy_class(config.type).from_pretrained(self.path, config=config, local_files_only=True)
         policy.to(device).eval()
         overrides = {"device_processor": {"device": device}}

@@ -155,6 +155,17 @@ class _TimedPolicy(EpisodePolicy):
         self.latencies.append(time.perf_counter() - start)
         return out
 
+    def sample_with(self, model: Any, obs: Mapping[str, Any], n: int) -> torch.Tensor:
+        # BID's weak samples belong to the same query as the strong ones: their time joins that query's
+        start = time.perf_counter()
+        out = self.inner.sample_with(model, obs, n)
+        elapsed = time.perf_counter() - start
+        if self.latencies:
+            self.latencies[-1] += elapsed
+        else:
+            self.latencies.append(elapsed)
+        return out
+
 
 class _Workspace:
     """Per-process cache: one environment, bound policy and method runs per task."""

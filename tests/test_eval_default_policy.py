@@ -47,9 +47,10 @@ def test_default_policy_loads_offline_and_moves_the_hand_towards_the_bowl(monkey
         policy.observe(obs)
         for _ in range(2):
             chunk = policy(obs)
-            assert chunk.shape == (1, 8, ACTION_DIM) and chunk.dtype == torch.float32
+            # the full predicted future (horizon 16 − 2 observations + 1); the trained setting executes 8 of it
+            assert chunk.shape == (1, 15, ACTION_DIM) and chunk.dtype == torch.float32
             assert torch.isfinite(chunk).all() and chunk.abs().max() <= 1.0 + 1e-5
-            for action in chunk[0].cpu().numpy():
+            for action in chunk[0, :8].cpu().numpy():
                 obs = env.step(action).obs
                 policy.observe(obs)
         end = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))

@@ -72,4 +72,5 @@ def test_expert_solves_a_static_episode_and_the_recorder_writes_a_lerobot_datase
     assert result.steps_done == 4 and not result.stopped_early and len(result.loss_curve) == 2
     assert sorted(p.name for p in (tmp_path / "ckpt" / "snapshots").iterdir()) == ["step_000002", "step_000004"]
     policy, _, _ = LeRobotSource(str(tmp_path / "ckpt"), device="cpu").load()
-    assert policy.config.n_action_steps == 8
+    assert policy.config.n_action_steps == 15  # the harness reads the full predicted future (16 − 2 + 1)
+    assert LeRobotSource(str(tmp_path / "ckpt"), full_chunk=False).load()[0].config.n_action_steps == 8

@@ -51,3 +51,48 @@ def test_checkpoint_policy_runs_plain_and_self_guided(checkpoint: Path, tmp_path
         assert record["error"] is None, record.get("traceback")
         assert record["steps"] == 6
     assert records["cl"]["model_calls"] == 6 and records["ol"]["model_calls"] == 1
+
+
+@pytest.mark.slow
+def test_bid_and_autoguidance_use_a_weak_checkpoint(checkpoint: Path, tmp_path: Path) -> None:
+    import numpy as np
+
+    from eval_libero.methods import build_method, method_spec
+    from eval_libero.policies import LeRobotSource
+
+    policy = LeRobotSource(str(checkpoint), device="cpu").bind(None)  # type: ignore[arg-type]
+    obs = {
+        "observation.state": np.zeros(STATE_DIM, np.float32),
+        "observation.environment_state": np.zeros(ENV_STATE_DIM, np.float32),
+        "task": "t",
+    }
+    policy.reset()
+    policy.observe(obs)
+    run = build_method(method_spec("bid", {"num_samples": 4, "num_modes": 2, "weak_checkpoint": str(checkpoint)}),
+                       policy)
+    assert run.executor.weak is not None
+    # the full predicted future: horizon − n_obs_steps + 1 actions
+    chunk = 16 - policy.model.config.n_obs_steps + 1
+    assert tuple(run.executor.weak(obs).shape) == (1, 4, chunk, ACTION_DIM)
+    assert tuple(policy.sample(obs, 3).shape) == (1, 3, chunk, ACTION_DIM)
+    assert tuple(run.executor.step(obs).shape) == (1, ACTION_DIM)
+    assert build_method(method_spec("bid", {"num_samples": 4, "num_modes": 2}), policy).executor.weak is None
+
+    config = tmp_path / "weak.yaml"
+    config.write_text(
+        f"env: {{max_steps: 4}}\nmethods: {{bid: {{num_samples: 4, num_modes: 2, weak_checkpoint: '{checkpoint}'}}, "
+        f"ag: {{weak_checkpoint: '{checkpoint}'}}}}\n"
+    )
+    out = tmp_path / "run"
+    argv = ["--policy", str(checkpoint), "--methods", "bid", "ag", "--P", "0", "--tasks", "0", "--episodes", "1"]
+    assert main([*argv, "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    records = {r["method"]: r for r in read_results(out / RESULTS_FILE)}
+    assert set(records) == {"bid", "ag"}
+    assert all(r["error"] is None and r["steps"] == 4 for r in records.values()), records
+
+
+def test_a_weak_checkpoint_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:
+    from eval_libero.methods import method_spec
+
+    with pytest.raises(ValueError, match="methods.bid.weak_checkpoint '/no/such/dir' is not a LeRobot checkpoint"):
+        method_spec("bid", {"weak_checkpoint": "/no/such/dir"})
