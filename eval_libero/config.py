@@ -45,15 +45,18 @@ DEFAULT_CONFIG: dict[str, Any] = {
 """Built-in defaults; ``configs/libero_spatial.yaml`` spells out the same values."""
 
 QUICK_RUN: dict[str, Any] = {
-    "methods": ["cl", "ol", "ema", "ac"],
-    "levels": [0.0, 3.0],
-    "tasks": [0, 5],
-    "episodes": 1,
+    "methods": ["ol", "cl", "ema", "bid", "ac"],
+    "levels": [0.0, 2.0],
+    "tasks": [0, 3, 6],
+    "episodes": 3,
     "seeds": [7],
+    "workers": 2,
     "out": "runs/sgac-eval-quick",
 }
-"""What ``sgac-eval`` with no arguments runs: 4 methods × 2 levels × 2 tasks × 1 init state (16 episodes, a few
-minutes on a CPU with the scripted expert). Guided methods are added when the policy has a model."""
+"""What ``sgac-eval`` with no arguments runs (the main job, ``make demo``): methods ol, cl, ema, bid, ac — plus
+sg and sg+ac when the policy has a model to guide — × P ∈ {0, 2} cm/s × tasks 0, 3, 6 × init states 0–2, on 2
+worker processes: 126 episodes with the built-in policy, sized to finish in well under 20 minutes on a 2-core
+CPU (measured time in ``docs/RESULTS.md``)."""
 
 
 def merge_config(base: Mapping[str, Any], override: Mapping[str, Any], where: str = "config") -> dict[str, Any]:

@@ -129,3 +129,17 @@ def test_parse_sweep_reads_numbers_and_names() -> None:
     assert parse_sweep("sg+ac.tau=0.9,0.97,inf") == ("sg+ac", "tau", [0.9, 0.97, float("inf")])
     assert parse_sweep("ol.h=4,8") == ("ol", "h", [4, 8])
     assert parse_sweep("ac.metric=cos,l2") == ("ac", "metric", ["cos", "l2"])
+
+
+def test_the_main_job_plan_is_the_quick_run_with_guided_methods_for_the_built_in_policy() -> None:
+    from eval_libero.cli import build_parser, prepare_run
+    from eval_libero.config import QUICK_RUN
+    from eval_libero.runner import plan_episodes
+
+    plan = prepare_run(build_parser().parse_args([]))
+    assert plan["source"].guidable, "the built-in policy is a LeRobot checkpoint with a model"
+    assert [m.name for m in plan["methods"]] == [*QUICK_RUN["methods"], "sg", "sg+ac"]
+    assert (plan["levels"], plan["tasks"], plan["episodes"]) == (QUICK_RUN["levels"], QUICK_RUN["tasks"], 3)
+    assert plan["workers"] == QUICK_RUN["workers"] == 2
+    episodes = plan_episodes(plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"])
+    assert len(episodes) == 7 * 2 * 3 * 3
