@@ -11,8 +11,9 @@ episodes, methods and plate speeds) and prints the success table. Examples::
 
 All arguments are checked before any episode starts; a bad value exits with status 2 and a message naming it.
 Rerunning with the same ``--out`` resumes: finished episodes (in ``results.jsonl``) are not run again.
-Outputs in ``--out``: ``results.jsonl``, ``summary.md``, ``success_vs_P.png``, ``ac_trace.png`` (when an AC
-method ran), ``sweeps.png`` (with ``--sweep``), ``run_config.json`` and, with ``--video``, ``videos/*.mp4``.
+Outputs in ``--out``: ``results.jsonl``, ``summary.md``, ``summary_by_task.md``, ``success_vs_P.png``,
+``ac_trace.png`` (when an AC method ran), ``sweeps.png`` (with ``--sweep``), ``run_config.json`` and, with
+``--video``, ``videos/*.mp4``.
 
 ``--sweep METHOD.PARAM=V1,V2,...`` (repeatable) evaluates that method once per value of one parameter (the
 other parameters keep their config values); ``sweeps.png`` draws success against the value, one line per P.
@@ -35,7 +36,14 @@ from eval_libero.moving_target import Bounds
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.ray_backend import RayOptions, run_episodes_ray
 from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
-from eval_libero.summary import markdown_table, plot_ac_trace, plot_success_vs_level, plot_sweeps, summarize
+from eval_libero.summary import (
+    markdown_table,
+    plot_ac_trace,
+    plot_success_vs_level,
+    plot_sweeps,
+    summarize,
+    task_table,
+)
 
 __all__ = ["build_parser", "main", "parse_sweep", "prepare_run"]
 
@@ -277,6 +285,7 @@ def _write_outputs(out: Path, records: list[dict[str, Any]], sweeps: Sequence[tu
     cells = summarize(records)
     table = markdown_table(cells)
     (out / "summary.md").write_text(table + "\n", encoding="utf-8")
+    (out / "summary_by_task.md").write_text(task_table(records) + "\n", encoding="utf-8")
     plot_success_vs_level(cells, out / "success_vs_P.png")
     if sweeps:
         plot_sweeps(records, sweeps, out / "sweeps.png")

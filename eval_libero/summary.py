@@ -22,6 +22,7 @@ __all__ = [
     "plot_success_vs_level",
     "plot_sweeps",
     "summarize",
+    "task_table",
     "sweep_points",
     "wilson_interval",
 ]
@@ -123,6 +124,36 @@ def markdown_table(cells: Sequence[Cell]) -> str:
         lines.append(f"| {m} | " + " | ".join(row) + " |")
     lines.append("")
     lines.append("Success rate with its 95 % Wilson interval; P is the plate speed.")
+    return "\n".join(lines)
+
+
+def task_table(records: Iterable[Mapping[str, Any]]) -> str:
+    """Markdown table of successes per task: one row per task, one column per (method, P), plus a pooled row."""
+    rows = list(records)
+    variants: dict[str, set[str]] = {}
+    for r in rows:
+        variants.setdefault(str(r["method"]), set()).add(repr(sorted(r["params"].items())))
+    counts = {name: len(v) for name, v in variants.items()}
+    columns = list(dict.fromkeys((_method_name(r, counts), float(r["P"])) for r in rows))
+    columns.sort(key=lambda c: c[1])
+    tasks = sorted({int(r["task"]) for r in rows})
+    tally: dict[tuple[int, str, float], list[bool]] = {}
+    for r in rows:
+        tally.setdefault((int(r["task"]), _method_name(r, counts), float(r["P"])), []).append(bool(r["success"]))
+    head = "| task | " + " | ".join(f"{m} P={p:g}" for m, p in columns) + " |"
+    lines = [head, "|---|" + "---|" * len(columns)]
+    for task in tasks:
+        cells = []
+        for m, p in columns:
+            got = tally.get((task, m, p), [])
+            cells.append(f"{sum(got)}/{len(got)}" if got else "–")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    pooled = []
+    for m, p in columns:
+        got = [ok for task in tasks for ok in tally.get((task, m, p), [])]
+        lo, hi = wilson_interval(sum(got), len(got))
+        pooled.append(f"**{sum(got)}/{len(got)}** [{100 * lo:.0f}, {100 * hi:.0f}] %")
+    lines.append("| all | " + " | ".join(pooled) + " |")
     return "\n".join(lines)
 
 

@@ -9,7 +9,7 @@ import pytest
 from eval_libero.methods import check_methods, method_spec
 from eval_libero.policies import ScriptedSource, resolve_policy
 from eval_libero.runner import episode_key, episode_seed, plan_episodes
-from eval_libero.summary import markdown_table, summarize, wilson_interval
+from eval_libero.summary import markdown_table, summarize, sweep_points, task_table, wilson_interval
 
 
 def test_wilson_interval_matches_known_values() -> None:
@@ -40,6 +40,24 @@ def test_table_has_one_cell_per_method_and_level() -> None:
 def test_two_parameter_sets_of_one_method_stay_apart() -> None:
     records = [_record("ac", 0, True, {"tau": 0.97}), _record("ac", 0, False, {"tau": 0.99})]
     assert sorted(c.method for c in summarize(records)) == ["ac(tau=0.97)", "ac(tau=0.99)"]
+
+
+def test_task_table_counts_per_task_and_pools_with_an_interval() -> None:
+    records = [
+        {**_record("ol", 0, True), "task": 0}, {**_record("ol", 0, False), "task": 0},
+        {**_record("ol", 0, True), "task": 4}, {**_record("cl", 2, False), "task": 4},
+    ]
+    lines = task_table(records).splitlines()
+    assert lines[0] == "| task | ol P=0 | cl P=2 |"
+    assert lines[2] == "| 0 | 1/2 | – |" and lines[3] == "| 4 | 1/1 | 0/1 |"
+    lo, hi = wilson_interval(2, 3)
+    assert lines[4] == f"| all | **2/3** [{100 * lo:.0f}, {100 * hi:.0f}] % | **0/1** [0, 79] % |"
+
+
+def test_sweep_points_group_by_value_per_level_in_value_order() -> None:
+    records = [_record("sg", 0, True, {"w": 1.5}), _record("sg", 0, False, {"w": 0.0}),
+               _record("sg", 0, True, {"w": 0.0}), _record("sg", 2, False, {"w": 1.5}), _record("cl", 0, True)]
+    assert sweep_points(records, "sg", "w") == {0.0: [(0.0, 1, 2), (1.5, 1, 1)], 2.0: [(1.5, 0, 1)]}
 
 
 def test_method_parameters_are_validated_with_names() -> None:
