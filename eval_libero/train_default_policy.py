@@ -65,6 +65,7 @@ class TrainSettings:
         ema_decay: decay of the exponential moving average of the weights that is saved as the checkpoint
             (Chi et al.'s diffusion policy evaluates its EMA model); the decay ramps up as
             ``min(ema_decay, (1 + step) / (10 + step))``. ``0`` saves the raw weights.
+        down_dims: channel widths of the 1-D UNet's levels (LeRobot's ``DiffusionConfig.down_dims``).
         snapshot_every: also keep a copy of the checkpoint every this many steps in ``out/snapshots/step_NNNNNN``
             (early snapshots are the "weak" checkpoints of BID and AutoGuidance); ``None`` keeps none.
     """
@@ -81,6 +82,7 @@ class TrainSettings:
     time_limit_min: float | None = None
     ema_decay: float = 0.999
     snapshot_every: int | None = None
+    down_dims: tuple[int, ...] = DOWN_DIMS
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "threads", "log_every", "save_every"):
@@ -97,6 +99,9 @@ class TrainSettings:
         decay = self.ema_decay
         if isinstance(decay, bool) or not (isinstance(decay, float | int) and 0.0 <= decay < 1.0):
             raise ValueError(f"ema_decay must be a number in [0, 1), got {decay!r}")
+        dims = self.down_dims
+        if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d < 8 for d in dims):
+            raise ValueError(f"down_dims must be a non-empty tuple of ints >= 8, got {dims!r}")
         snap = self.snapshot_every
         if snap is not None and (isinstance(snap, bool) or not isinstance(snap, int) or snap < 1):
             raise ValueError(f"snapshot_every must be an int >= 1 or None, got {snap!r}")
@@ -254,7 +259,7 @@ def default_policy_config(
         horizon=16,
         n_action_steps=8,
         drop_n_last_frames=16 - 8 - 2 + 1,
-        down_dims=DOWN_DIMS,
+        down_dims=tuple(settings.down_dims),
         noise_scheduler_type="DDIM",
         num_train_timesteps=100,
         num_inference_steps=INFERENCE_STEPS,
@@ -419,6 +424,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--save-every", type=int, default=defaults.save_every)
     parser.add_argument("--time-limit-min", type=float, default=None, help="stop (and save) after this long")
     parser.add_argument("--ema-decay", type=float, default=defaults.ema_decay, help="0 saves the raw weights")
+    parser.add_argument("--down-dims", type=int, nargs="+", default=list(DOWN_DIMS), help="UNet channel widths")
     parser.add_argument("--snapshot-every", type=int, default=None, help="keep out/snapshots/step_N every N steps")
     args = parser.parse_args(argv)
     try:
@@ -435,6 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             time_limit_min=args.time_limit_min,
             ema_decay=args.ema_decay,
             snapshot_every=args.snapshot_every,
+            down_dims=tuple(args.down_dims),
         )
         summary = train_default_policy(args.dataset, args.out, settings)
     except ValueError as exc:

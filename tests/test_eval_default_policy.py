@@ -110,6 +110,7 @@ def test_weight_average_tracks_with_warm_up_and_swaps_back_exactly() -> None:
         ("ema_decay", -0.1, "ema_decay must be a number in \\[0, 1\\), got -0.1"),
         ("snapshot_every", 0, "snapshot_every must be an int >= 1 or None, got 0"),
         ("steps", 0, "steps must be an int >= 1, got 0"),
+        ("down_dims", (64, 4), "down_dims must be a non-empty tuple of ints >= 8, got \\(64, 4\\)"),
     ],
 )
 def test_train_settings_name_the_bad_value(field: str, value: object, message: str) -> None:
