@@ -7,10 +7,11 @@ the policy's pre/post-processors (min-max normalisation from the dataset statist
 cosine-with-warm-up scheduler presets -- in the paper's shape: ``n_obs_steps=2``, ``horizon=16``,
 ``n_action_steps=8``, a DDIM sampler (10 inference steps). Inputs are low-dimensional: the proprio
 ``observation.state`` (9) and ``observation.environment_state`` (45: object poses and the task one-hot).
-The 1-D UNet is small (``down_dims=(64, 128, 256)``, ~4.8 M parameters) so a CPU trains it in minutes::
+The 1-D UNet is small (``down_dims=(32, 64, 128)``, ~1.5 M parameters): one CPU thread trains the shipped
+policy (30 000 steps, batch 64, with an EMA of the weights) in ~45 minutes::
 
     python -m eval_libero.train_default_policy --dataset runs/demos/libero_spatial_expert \\
-        --out runs/default_policy --steps 8000 --seed 0
+        --out runs/default_policy --snapshot-every 5000 --time-limit-min 59
 
 ``--out`` receives ``config.json`` + ``model.safetensors`` (``save_pretrained``), the processors with their
 normalisation statistics, and ``train_log.json`` (settings, loss curve, wall time). It is rewritten every
@@ -43,7 +44,7 @@ __all__ = [
 ]
 
 REPO_ID = "local/libero_spatial_expert"
-DOWN_DIMS = (64, 128, 256)
+DOWN_DIMS = (32, 64, 128)
 INFERENCE_STEPS = 10
 
 
@@ -70,12 +71,12 @@ class TrainSettings:
             (early snapshots are the "weak" checkpoints of BID and AutoGuidance); ``None`` keeps none.
     """
 
-    steps: int = 8000
+    steps: int = 30000
     batch_size: int = 64
-    lr: float = 1e-4
+    lr: float = 3e-4
     warmup_steps: int = 500
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
     device: str | None = None
     log_every: int = 100
     save_every: int = 1000

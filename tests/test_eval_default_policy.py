@@ -17,7 +17,7 @@ import torch
 from eval_libero.env import ACTION_DIM, LiberoSpatialEnv
 from eval_libero.policies import DEFAULT_POLICY_DIR, LeRobotSource, resolve_policy
 
-WEIGHTS_SHA256 = "2a7abf57ccfd1b6ce309333ca55b2f9e74a9a302a28f520fad97d8353a44670e"
+WEIGHTS_SHA256 = "5ddef72c880378dfc4a0a3f0638adf80f4b8555fbca5c1511f27af01dccd9337"
 MAX_FOLDER_BYTES = 20 * 1024 * 1024
 
 

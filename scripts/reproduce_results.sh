@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Re-run every evaluation in docs/RESULTS.md, in the order they were run (each is resumable: rerun to continue).
+#   scripts/reproduce_results.sh [POLICY_DIR] [WEAK_DIR]
+# POLICY_DIR defaults to the shipped policy; WEAK_DIR (BID's and AutoGuidance's weak checkpoint) to the early
+# snapshot that `python -m eval_libero.train_default_policy ... --snapshot-every 5000` keeps (docs/default_policy.md).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+POLICY=${1:-eval_libero/assets/default_policy}
+WEAK=${2:-runs/default_policy/snapshots/step_005000}
+OUT=${OUT:-runs/results}
+export OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1
+EVAL=(.venv/bin/sgac-eval --policy "$POLICY" --workers "${WORKERS:-2}" --no-progress)
+WEAK_CFG="$OUT/weak.yaml"
+mkdir -p "$OUT"
+printf 'methods:\n  bid: {weak_checkpoint: %s}\n  ag: {weak_checkpoint: %s}\n' "$WEAK" "$WEAK" > "$WEAK_CFG"
+
+# 1. vanilla open loop at P = 0, every task (the acceptance number)
+"${EVAL[@]}" --methods ol --P 0 --tasks all --episodes 10 --out "$OUT/ol_p0"
+# 2. every method at P = 0 and 2 cm/s, every task
+"${EVAL[@]}" --config "$WEAK_CFG" --methods ol cl ema bid ac sg sg+ac ag --P 0 2 --tasks all --episodes 2 \
+    --out "$OUT/methods_p0_p2"
+# 3. the paper's headline rows at P = 1 and 3 cm/s
+"${EVAL[@]}" --methods ol cl sg+ac --P 1 3 --tasks all --episodes 2 --out "$OUT/methods_p1_p3"
+# 4. w sweep of SG (closed loop) at two P levels
+"${EVAL[@]}" --methods sg --sweep sg.w=0,0.5,1,1.5,2,3 --P 0 2 --tasks 0 2 4 6 8 --episodes 1 --out "$OUT/w_sweep"
+# 5. AC's tau next to EMA's lambda
+"${EVAL[@]}" --methods ac ema --sweep ac.tau=0.9,0.95,0.97,0.99 --sweep ema.lam=0.1,0.3,0.5,0.7,0.9 --P 0 2 \
+    --tasks 0 2 4 6 8 --episodes 1 --out "$OUT/tau_lambda_sweep"
