@@ -378,10 +378,11 @@ def _run_parallel(
     episodes: Sequence[Episode], source: PolicySource, settings: EnvSettings, workers: int
 ) -> Iterator[dict[str, Any]]:
     ctx = mp.get_context("spawn")
-    # contiguous blocks per worker keep each worker on few tasks (few environment builds)
-    chunk = max(1, math.ceil(len(episodes) / (workers * 4)))
+    # one episode per hand-out, so each record is written (and survives a kill) as soon as it finishes; handing
+    # them out in task order keeps the workers on the same task, so environments are rarely rebuilt
+    ordered = sorted(episodes, key=lambda e: e.task)
     with ctx.Pool(workers, initializer=_worker_init, initargs=(source, settings)) as pool:
-        yield from pool.imap_unordered(_worker_run, episodes, chunksize=chunk)
+        yield from pool.imap_unordered(_worker_run, ordered, chunksize=1)
 
 
 def run_episodes(

@@ -7,6 +7,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 POLICY=${1:-eval_libero/assets/default_policy}
 WEAK=${2:-runs/default_policy/snapshots/step_005000}
+# the main job (`make demo`, runs/sgac-eval-quick) ran first; its episodes with init states 0-1 are copied into
+# step 2's folder when present (same episode identities and seeds), so they are not run twice
 OUT=${OUT:-runs/results}
 export OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1
 EVAL=(.venv/bin/sgac-eval --policy "$POLICY" --workers "${WORKERS:-2}" --no-progress)
@@ -17,12 +19,23 @@ printf 'methods:\n  bid: {weak_checkpoint: %s}\n  ag: {weak_checkpoint: %s}\n' "
 # 1. vanilla open loop at P = 0, every task (the acceptance number)
 "${EVAL[@]}" --methods ol --P 0 --tasks all --episodes 10 --out "$OUT/ol_p0"
 # 2. every method at P = 0 and 2 cm/s, every task
+mkdir -p "$OUT/methods_p0_p2"
+if [ -f runs/sgac-eval-quick/results.jsonl ] && [ ! -f "$OUT/methods_p0_p2/results.jsonl" ]; then
+    .venv/bin/python - "$OUT/methods_p0_p2/results.jsonl" <<'PY'
+import json, sys
+with open("runs/sgac-eval-quick/results.jsonl") as src, open(sys.argv[1], "w") as dst:
+    for line in src:
+        record = json.loads(line)
+        if record["init"] < 2 and record["method"] != "bid":  # bid here has a weak checkpoint, so it differs
+            dst.write(line)
+PY
+fi
 "${EVAL[@]}" --config "$WEAK_CFG" --methods ol cl ema bid ac sg sg+ac ag --P 0 2 --tasks all --episodes 2 \
     --out "$OUT/methods_p0_p2"
 # 3. the paper's headline rows at P = 1 and 3 cm/s
-"${EVAL[@]}" --methods ol cl sg+ac --P 1 3 --tasks all --episodes 2 --out "$OUT/methods_p1_p3"
+"${EVAL[@]}" --methods ol cl sg+ac --P 1 3 --tasks all --episodes 1 --out "$OUT/methods_p1_p3"
 # 4. w sweep of SG (closed loop) at two P levels
-"${EVAL[@]}" --methods sg --sweep sg.w=0,0.5,1,1.5,2,3 --P 0 2 --tasks 0 2 4 6 8 --episodes 1 --out "$OUT/w_sweep"
+"${EVAL[@]}" --methods sg --sweep sg.w=0,0.5,1,1.5,2,3 --P 0 2 --tasks 0 4 8 --episodes 1 --out "$OUT/w_sweep"
 # 5. AC's tau next to EMA's lambda
 "${EVAL[@]}" --methods ac ema --sweep ac.tau=0.9,0.95,0.97,0.99 --sweep ema.lam=0.1,0.3,0.5,0.7,0.9 --P 0 2 \
-    --tasks 0 2 4 6 8 --episodes 1 --out "$OUT/tau_lambda_sweep"
+    --tasks 0 4 8 --episodes 1 --out "$OUT/tau_lambda_sweep"
