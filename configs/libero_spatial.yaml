@@ -6,6 +6,7 @@ policy:
   horizon: 16          # H, action chunk length (the scripted expert repeats its action over the chunk)
   ddim_steps: null     # denoising steps of a LeRobot diffusion checkpoint; null = the checkpoint's own
                        # (the paper samples with DDIM-30; the policies are trained with n_obs_steps = 2)
+  full_chunk: true     # a diffusion checkpoint returns its whole predicted future (15 of H = 16), not n_action_steps
   device: null         # torch device for checkpoint policies; null = CUDA when available, else CPU
   options: {}          # keyword arguments for a py:module:factory plugin policy
 

@@ -215,6 +215,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         device=args.device or pol["device"],
         options=pol["options"],
         num_inference_steps=pol["ddim_steps"],
+        full_chunk=pol["full_chunk"],
     )
     names = _split(flags["methods"]) or list(defaults["methods"])
     if flags["methods"] is None:

@@ -3,7 +3,8 @@
 Sections (every key optional; unknown keys are errors so a typo cannot silently fall back to a default):
 
 ``policy``         ``horizon`` (H = 16, the scripted expert's chunk length), ``ddim_steps`` (denoising steps of
-                   a LeRobot diffusion checkpoint; ``null`` keeps the checkpoint's), ``device``, ``options``
+                   a LeRobot diffusion checkpoint; ``null`` keeps the checkpoint's), ``full_chunk`` (a diffusion
+                   checkpoint returns its whole predicted future, not only ``n_action_steps``), ``device``, ``options``
                    (keyword arguments for a ``py:module:factory`` plugin)
 ``methods``        per method name, its parameters (see :data:`eval_libero.methods.DEFAULT_METHOD_PARAMS`)
 ``env``            ``max_steps`` (220), ``num_wait_steps`` (10), ``image_size`` (128)
@@ -25,7 +26,7 @@ from eval_libero.methods import DEFAULT_METHOD_PARAMS, METHOD_NAMES
 __all__ = ["DEFAULT_CONFIG", "QUICK_RUN", "load_config", "merge_config"]
 
 DEFAULT_CONFIG: dict[str, Any] = {
-    "policy": {"horizon": 16, "ddim_steps": None, "device": None, "options": {}},
+    "policy": {"horizon": 16, "ddim_steps": None, "full_chunk": True, "device": None, "options": {}},
     "methods": copy.deepcopy(DEFAULT_METHOD_PARAMS),
     "env": {"max_steps": 220, "num_wait_steps": 10, "image_size": 128},
     "moving_target": {

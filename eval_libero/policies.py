@@ -339,11 +339,17 @@ class PluginSource(PolicySource):
 
 # ---------------------------------------------------------------------------------------------- resolution
 def default_policy_source(
-    horizon: int = 16, device: str | None = None, quiet: bool = False, num_inference_steps: int | None = None
+    horizon: int = 16,
+    device: str | None = None,
+    quiet: bool = False,
+    num_inference_steps: int | None = None,
+    full_chunk: bool = True,
 ) -> PolicySource:
     """The built-in policy: the shipped LeRobot checkpoint, or the scripted expert while none is shipped."""
     if (DEFAULT_POLICY_DIR / "config.json").is_file():
-        return LeRobotSource(str(DEFAULT_POLICY_DIR), device=device, num_inference_steps=num_inference_steps)
+        return LeRobotSource(
+            str(DEFAULT_POLICY_DIR), device=device, num_inference_steps=num_inference_steps, full_chunk=full_chunk
+        )
     if not quiet:
         print(
             f"sgac-eval: no built-in policy checkpoint at {DEFAULT_POLICY_DIR}; using the scripted expert",
@@ -359,6 +365,7 @@ def resolve_policy(
     options: Mapping[str, Any] | None = None,
     quiet: bool = False,
     num_inference_steps: int | None = None,
+    full_chunk: bool = True,
 ) -> PolicySource:
     """Turn a ``--policy`` value into a :class:`PolicySource`; raises ``ValueError`` naming a bad value.
 
@@ -369,9 +376,12 @@ def resolve_policy(
         options: keyword arguments for a plugin factory.
         quiet: suppress the fallback notice of the default policy.
         num_inference_steps: denoising steps for checkpoint policies (``None``: the checkpoint's own).
+        full_chunk: a diffusion checkpoint returns its whole predicted future (see :class:`LeRobotSource`).
     """
+    if not isinstance(full_chunk, bool):
+        raise ValueError(f"policy.full_chunk must be true or false, got {full_chunk!r}")
     if spec is None or spec == "default":
-        return default_policy_source(horizon, device, quiet, num_inference_steps)
+        return default_policy_source(horizon, device, quiet, num_inference_steps, full_chunk)
     if spec == "scripted":
         return ScriptedSource(horizon=horizon)
     if spec.startswith("py:"):
@@ -385,5 +395,5 @@ def resolve_policy(
             f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'scripted', a LeRobot "
             "checkpoint directory or 'py:module:factory')"
         )
-    return LeRobotSource(str(path), device=device, num_inference_steps=num_inference_steps)
+    return LeRobotSource(str(path), device=device, num_inference_steps=num_inference_steps, full_chunk=full_chunk)
 
