@@ -166,6 +166,22 @@ def _pyplot() -> Any:
     return plt
 
 
+def _success_axes(ax: Any) -> None:
+    """y axis of a success-rate plot: [0, 1] with a little margin, grid and legend."""
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def _save(plt: Any, fig: Any, path: str | os.PathLike[str]) -> Path:
+    fig.tight_layout()
+    out = Path(path)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
 def plot_success_vs_level(cells: Sequence[Cell], path: str | os.PathLike[str]) -> Path:
     """PNG of success rate (with Wilson error bars) against P, one line per method (dodged slightly in x)."""
     plt = _pyplot()
@@ -182,16 +198,9 @@ def plot_success_vs_level(cells: Sequence[Cell], path: str | os.PathLike[str]) -
         highs = [c.interval[1] - c.rate for c in mine]
         ax.errorbar(xs, ys, yerr=[lows, highs], marker="o", capsize=3, label=method)
     ax.set_xlabel("P: plate speed (cm/s)")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
     ax.set_title("LIBERO-Spatial moving target")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    _success_axes(ax)
+    return _save(plt, fig, path)
 
 
 def plot_ac_trace(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
@@ -216,11 +225,7 @@ def plot_ac_trace(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Pa
     outcome = "success" if record["success"] else "failure"
     ax.set_title(f"{record['method']} P={record['P']:g} task {record['task']} init {record['init']}: {outcome}")
     ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, path)
 
 
 def sweep_points(
@@ -255,12 +260,5 @@ def plot_sweeps(
                     [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)]]
             ax.errorbar(xs, rates, yerr=yerr, marker="o", capsize=3, label=f"P={level:g} cm/s")
         ax.set_xlabel(f"{method}: {param}")
-        ax.set_ylabel("success rate")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    out = Path(path)
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+        _success_axes(ax)
+    return _save(plt, fig, path)
