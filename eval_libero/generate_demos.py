@@ -21,7 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from eval_libero.env import check_task
-from eval_libero.recorder import RecordingSummary, record_demos
+from eval_libero.recorder import RecordingSummary, check_init_range, record_demos
 
 __all__ = ["generate_demos", "main", "split_tasks"]
 
@@ -72,10 +72,7 @@ def generate_demos(
         raise ValueError(f"out {str(out)!r} already exists; choose a new dataset folder")
     for task in tasks:
         check_task(task)
-    if isinstance(per_task, bool) or not isinstance(per_task, int) or not 1 <= per_task <= 50:
-        raise ValueError(f"per_task must be an int in [1, 50], got {per_task!r}")
-    if isinstance(first_init, bool) or not isinstance(first_init, int) or not 0 <= first_init <= 50 - per_task:
-        raise ValueError(f"first_init must be an int in [0, {50 - per_task}] for per_task {per_task}: {first_init!r}")
+    check_init_range(per_task, first_init, "per_task")
     groups = split_tasks(list(tasks), workers)
     parts_dir = out.parent / f"{out.name}.parts"
     if parts_dir.exists():

@@ -34,9 +34,17 @@ from eval_libero.expert import ScriptedExpert
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.runner import episode_seed
 
-__all__ = ["RecordingSummary", "dataset_features", "main", "record_demos"]
+__all__ = ["RecordingSummary", "check_init_range", "dataset_features", "main", "record_demos"]
 
 FPS = 20
+
+
+def check_init_range(count: int, first_init: int, count_name: str) -> None:
+    """``count`` init states from ``first_init`` must fit LIBERO's 50 per task; a bad value raises ``ValueError``."""
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 50:
+        raise ValueError(f"{count_name} must be an int in [1, 50], got {count!r}")
+    if isinstance(first_init, bool) or not isinstance(first_init, int) or not 0 <= first_init <= 50 - count:
+        raise ValueError(f"first_init must be an int in [0, {50 - count}] for {count_name} {count}: {first_init!r}")
 
 
 def dataset_features(cameras: bool = False, image_size: int = 128) -> dict[str, dict[str, Any]]:
@@ -94,10 +102,7 @@ def record_demos(
 
     for task in tasks:
         check_task(task)
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or not 1 <= episodes <= 50:
-        raise ValueError(f"episodes must be an int in [1, 50], got {episodes!r}")
-    if isinstance(first_init, bool) or not isinstance(first_init, int) or not 0 <= first_init <= 50 - episodes:
-        raise ValueError(f"first_init must be an int in [0, {50 - episodes}] for {episodes} episodes: {first_init!r}")
+    check_init_range(episodes, first_init, "episodes")
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=FPS,

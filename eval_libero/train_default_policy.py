@@ -27,7 +27,7 @@ import math
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, nullcontext
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -429,21 +429,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--snapshot-every", type=int, default=None, help="keep out/snapshots/step_N every N steps")
     args = parser.parse_args(argv)
     try:
-        settings = TrainSettings(
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            warmup_steps=args.warmup_steps,
-            seed=args.seed,
-            threads=args.threads,
-            device=args.device,
-            log_every=args.log_every,
-            save_every=args.save_every,
-            time_limit_min=args.time_limit_min,
-            ema_decay=args.ema_decay,
-            snapshot_every=args.snapshot_every,
-            down_dims=tuple(args.down_dims),
-        )
+        values = {f.name: getattr(args, f.name) for f in fields(TrainSettings)}
+        settings = TrainSettings(**{**values, "down_dims": tuple(args.down_dims)})
         summary = train_default_policy(args.dataset, args.out, settings)
     except ValueError as exc:
         parser.error(str(exc))
