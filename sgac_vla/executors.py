@@ -23,6 +23,7 @@ queried the policy, whether it replaced its plan, and the similarity AC measured
 
 from __future__ import annotations
 
+import inspect
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping, Sequence
@@ -39,14 +40,22 @@ __all__ = [
     "OpenLoop",
     "ClosedLoop",
     "TemporalEnsemble",
+    "ACRule",
     "AdaptiveChunking",
     "BidirectionalDecoding",
+    "DEFAULT_TAU",
+    "METRICS",
     "ActionStats",
     "EXECUTORS",
+    "executor_defaults",
     "make_executor",
 ]
 
 ChunkPolicy = Callable[[Any], Tensor]
+
+DEFAULT_TAU: float = 0.97
+"""AC's cosine threshold in the paper's closed-loop setting (0.99 in its open-loop setting); the one place it is
+written: :class:`ACRule`, :class:`AdaptiveChunking`, the deploy flags and the harness take it from here."""
 
 
 @dataclass(frozen=True)
@@ -123,6 +132,8 @@ def _rows_mask(rows: Sequence[int] | Tensor | None, batch: int) -> Tensor:
         if idx.shape != (batch,):
             raise ValueError(f"row mask has shape {tuple(idx.shape)}, expected ({batch},)")
         return idx.clone().cpu()
+    if idx.is_floating_point() or idx.is_complex():
+        raise ValueError(f"rows must be integer row indices or a ({batch},) bool mask, got {rows!r}")
     idx = idx.long().flatten()
     if idx.numel() and (idx.min() < 0 or idx.max() >= batch):
         raise ValueError(f"rows {idx.tolist()} out of range for batch size {batch}")
@@ -148,6 +159,7 @@ class ChunkExecutor(ABC):
             raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
         self.policy = policy
         self.horizon = horizon
+        self.action_dim: int | None = None  # D, from the first chunk since the last full reset
         self.trace: list[StepTrace] = []
         self.num_queries = 0
         self._queue: Tensor | None = None  # (B, L, D) actions not yet executed; L may vary only through resets
@@ -163,6 +175,7 @@ class ChunkExecutor(ABC):
             self.trace.clear()
             self.num_queries = 0
             self._step = 0
+            self.action_dim = None
             self._reset_state(None)
             return
         mask = _rows_mask(rows, self._fresh.shape[0])
@@ -174,12 +187,19 @@ class ChunkExecutor(ABC):
 
     def _query(self, obs: Any) -> Tensor:
         chunk = _check_chunk(self.policy(obs), self.chunk_rank, self.name)
-        horizon = chunk.shape[-2]
+        horizon, dim = chunk.shape[-2], chunk.shape[-1]
         if self.horizon is None:
+            self._validate_horizon(horizon)  # before storing it: a rejected chunk leaves H unset
             self.horizon = horizon
-            self._validate_horizon(horizon)
         elif horizon != self.horizon:
             raise ValueError(f"{self.name}: chunk horizon {horizon} differs from the expected H={self.horizon}")
+        if self.action_dim is None:
+            self.action_dim = dim
+        elif dim != self.action_dim:
+            raise ValueError(
+                f"{self.name}: chunk action dimension D={dim} differs from the D={self.action_dim} of the "
+                "earlier chunks; call reset() between episodes with different action spaces"
+            )
         if self._queue is not None and chunk.shape[0] != self._queue.shape[0]:
             raise ValueError(
                 f"{self.name}: batch size changed from {self._queue.shape[0]} to {chunk.shape[0]}; call reset()"
@@ -235,7 +255,7 @@ class _IntervalExecutor(ChunkExecutor):
         elif self._left is not None:
             self._left[mask] = 0
 
-    def _select(self, chunk: Tensor, need: Tensor) -> Tensor:
+    def _select(self, chunk: Tensor, need: Tensor, obs: Any) -> Tensor:
         """The plan (B, H, D) to adopt for rows in ``need`` (rows outside may be arbitrary)."""
         return chunk
 
@@ -251,12 +271,12 @@ class _IntervalExecutor(ChunkExecutor):
             if self._left is None:
                 need = torch.ones(batch, dtype=torch.bool)
                 self._left = torch.zeros(batch, dtype=torch.long)
-            plan = self._select(chunk, need)
+            plan = self._select(chunk, need, obs)
             if self._queue is None:
                 self._queue = plan[:, : self.h].clone()
             else:
                 sel = need.to(plan.device)
-                self._queue = torch.where(sel.view(-1, 1, 1), plan[:, : self.h], self._queue_padded())
+                self._queue = torch.where(sel.view(-1, 1, 1), plan[:, : self.h], self._queue)
             self._left[need] = self.h
         else:
             need = torch.zeros_like(self._left, dtype=torch.bool)
@@ -269,16 +289,6 @@ class _IntervalExecutor(ChunkExecutor):
         nan = torch.full((batch,), math.nan)
         return action, need.clone(), need.clone(), nan
 
-    def _queue_padded(self) -> Tensor:
-        assert self._queue is not None
-        return self._queue
-
-    @property
-    def queue(self) -> Tensor | None:
-        if self._queue is None or self._left is None:
-            return None
-        # remaining actions per row differ; expose the full h-slot plan
-        return self._queue
 
 
 class OpenLoop(_IntervalExecutor):
@@ -290,15 +300,22 @@ class OpenLoop(_IntervalExecutor):
         horizon: expected chunk length H (optional; checked against every chunk).
     """
 
-    name = "open_loop"
+    name = "ol"
 
     def describe(self) -> dict[str, Any]:
         return {"executor": self.name, "h": self.h}
 
 
-def ClosedLoop(policy: ChunkPolicy, horizon: int | None = None) -> OpenLoop:  # noqa: N802 - reads as a class
+class ClosedLoop(OpenLoop):
     """Closed-loop control: replan every step and execute only the first action (``OpenLoop(h=1)``)."""
-    return OpenLoop(policy, h=1, horizon=horizon)
+
+    name = "cl"
+
+    def __init__(self, policy: ChunkPolicy, horizon: int | None = None) -> None:
+        super().__init__(policy, h=1, horizon=horizon)
+
+    def describe(self) -> dict[str, Any]:
+        return {"executor": self.name}
 
 
 class TemporalEnsemble(ChunkExecutor):
@@ -343,6 +360,54 @@ class TemporalEnsemble(ChunkExecutor):
 
 
 Metric = Literal["cos", "l1", "l2"]
+METRICS: tuple[str, ...] = ("cos", "l1", "l2")
+
+
+@dataclass(frozen=True)
+class ACRule:
+    """AC's keep-or-replace decision, shared by :class:`AdaptiveChunking` and the async client's merge.
+
+    With q the planned action and n the new chunk's action for the same control step, both ``(B, D)``:
+    ``cos`` keeps the plan where cos(q, n) ≥ τ; ``l1`` / ``l2`` keep it where the mean absolute / Euclidean
+    distance is ≤ τ. ``tau=math.inf`` with ``cos`` never keeps (exactly closed loop).
+
+    Args:
+        tau: threshold τ: for ``cos`` in [−1, 1] or ±inf, for ``l1``/``l2`` a distance ≥ 0.
+        metric: ``"cos"``, ``"l1"`` or ``"l2"``.
+        stats: compare in a normalised action space (:class:`ActionStats` or a stats mapping) instead of raw.
+    """
+
+    tau: float = DEFAULT_TAU
+    metric: Metric = "cos"
+    stats: ActionStats | Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise ValueError(f"metric must be 'cos', 'l1' or 'l2', got {self.metric!r}")
+        tau = self.tau
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or math.isnan(tau):
+            raise ValueError(f"tau must be a number, got {tau!r}")
+        if self.metric == "cos" and not (-1.0 <= tau <= 1.0 or math.isinf(tau)):
+            raise ValueError(f"tau for cosine similarity must lie in [-1, 1] (or be ±inf), got {tau!r}")
+        if self.metric != "cos" and tau < 0:
+            raise ValueError(f"tau for the {self.metric} distance must be >= 0, got {tau!r}")
+        object.__setattr__(self, "tau", float(tau))
+        if isinstance(self.stats, Mapping):
+            object.__setattr__(self, "stats", ActionStats.from_mapping(self.stats))
+
+    def similarity(self, a: Tensor, b: Tensor) -> Tensor:
+        """Similarity (``cos``) or distance (``l1``/``l2``) between actions ``(B, D)`` and ``(B, D)`` → ``(B,)``."""
+        if isinstance(self.stats, ActionStats):
+            a, b = self.stats.normalize(a), self.stats.normalize(b)
+        if self.metric == "cos":
+            return torch.nn.functional.cosine_similarity(a, b, dim=-1, eps=1e-8)
+        if self.metric == "l1":
+            return (a - b).abs().mean(dim=-1)
+        return torch.linalg.vector_norm(a - b, dim=-1)
+
+    def keep(self, similarity: Tensor) -> Tensor:
+        """Where the plan is kept, given :meth:`similarity`'s values (same shape, bool)."""
+        return similarity >= self.tau if self.metric == "cos" else similarity <= self.tau
 
 
 class AdaptiveChunking(ChunkExecutor):
@@ -367,34 +432,32 @@ class AdaptiveChunking(ChunkExecutor):
     def __init__(
         self,
         policy: ChunkPolicy,
-        tau: float = 0.97,
+        tau: float = DEFAULT_TAU,
         metric: Metric = "cos",
         stats: ActionStats | Mapping[str, Any] | None = None,
         horizon: int | None = None,
     ) -> None:
         super().__init__(policy, horizon)
-        if metric not in ("cos", "l1", "l2"):
-            raise ValueError(f"metric must be 'cos', 'l1' or 'l2', got {metric!r}")
-        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or math.isnan(tau):
-            raise ValueError(f"tau must be a number, got {tau!r}")
-        tau = float(tau)
-        if metric == "cos" and not (-1.0 <= tau <= 1.0 or math.isinf(tau)):
-            raise ValueError(f"tau for cosine similarity must lie in [-1, 1] (or be ±inf), got {tau!r}")
-        if metric != "cos" and tau < 0:
-            raise ValueError(f"tau for the {metric} distance must be >= 0, got {tau!r}")
-        self.tau = tau
-        self.metric: Metric = metric
-        self.stats = ActionStats.from_mapping(stats) if isinstance(stats, Mapping) else stats
+        self.rule = ACRule(tau=tau, metric=metric, stats=stats)
+
+    @property
+    def tau(self) -> float:
+        """The threshold τ (see :class:`ACRule`)."""
+        return self.rule.tau
+
+    @property
+    def metric(self) -> Metric:
+        """``"cos"``, ``"l1"`` or ``"l2"``."""
+        return self.rule.metric
+
+    @property
+    def stats(self) -> ActionStats | None:
+        """The normalisation the comparison uses, or ``None`` (raw actions)."""
+        return self.rule.stats  # type: ignore[return-value]
 
     def similarity(self, a: Tensor, b: Tensor) -> Tensor:
-        """Similarity (``cos``) or distance (``l1``/``l2``) between actions ``(B, D)`` and ``(B, D)`` → ``(B,)``."""
-        if self.stats is not None:
-            a, b = self.stats.normalize(a), self.stats.normalize(b)
-        if self.metric == "cos":
-            return torch.nn.functional.cosine_similarity(a, b, dim=-1, eps=1e-8)
-        if self.metric == "l1":
-            return (a - b).abs().mean(dim=-1)
-        return torch.linalg.vector_norm(a - b, dim=-1)
+        """:meth:`ACRule.similarity`: ``(B, D)`` × ``(B, D)`` → ``(B,)``."""
+        return self.rule.similarity(a, b)
 
     def _step_impl(self, obs: Any) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         new = self._query(obs)
@@ -406,9 +469,8 @@ class AdaptiveChunking(ChunkExecutor):
         else:
             assert self._fresh is not None
             head = self._queue[:, 0]
-            sim = self.similarity(head, new[:, 0]).float().cpu()
-            similar = sim >= self.tau if self.metric == "cos" else sim <= self.tau
-            replace = ~similar | self._fresh
+            sim = self.rule.similarity(head, new[:, 0]).float().cpu()
+            replace = ~self.rule.keep(sim) | self._fresh
             kept = torch.cat([self._queue, new[:, -1:]], dim=1)  # (B, H, D)
             plan = torch.where(replace.to(new.device).view(-1, 1, 1), new, kept)
             sim = torch.where(self._fresh, torch.full_like(sim, math.nan), sim)
@@ -476,8 +538,6 @@ class BidirectionalDecoding(_IntervalExecutor):
         self.weak = weak
         self._prior: Tensor | None = None  # (B, H - h, D) unexecuted tail of the last selection
         self._has_prior: Tensor | None = None  # (B,)
-        self.last_scores: Tensor | None = None
-        self._obs: Any = None
 
     def _reset_state(self, mask: Tensor | None) -> None:
         super()._reset_state(mask)
@@ -486,13 +546,6 @@ class BidirectionalDecoding(_IntervalExecutor):
             self._has_prior = None
         elif self._has_prior is not None:
             self._has_prior[mask] = False
-
-    def _step_impl(self, obs: Any) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        self._obs = obs
-        try:
-            return super()._step_impl(obs)
-        finally:
-            self._obs = None
 
     def select(self, candidates: Tensor, prior: Tensor | None, weak: Tensor | None = None) -> Tensor:
         """Indices ``(B,)`` of the chosen candidates.
@@ -523,15 +576,14 @@ class BidirectionalDecoding(_IntervalExecutor):
             neg = _pairwise_chunk_distance(candidates, weak)  # (B, N, M)
             k = max(1, weak.shape[1] // 2)
             score = score - torch.topk(neg, k, dim=-1, largest=False).values.mean(dim=-1)
-        self.last_scores = score
         return torch.argmin(score, dim=1)
 
-    def _select(self, chunk: Tensor, need: Tensor) -> Tensor:
+    def _select(self, chunk: Tensor, need: Tensor, obs: Any) -> Tensor:
         if chunk.shape[1] != self.num_samples:
             raise ValueError(f"bid: the policy returned {chunk.shape[1]} samples per row, expected {self.num_samples}")
         weak = None
         if self.weak is not None:
-            weak = _check_chunk(self.weak(self._obs), 4, "bid (weak policy)")
+            weak = _check_chunk(self.weak(obs), 4, "bid (weak policy)")
             if weak.shape[0] != chunk.shape[0] or weak.shape[2:] != chunk.shape[2:]:
                 raise ValueError(
                     f"bid: weak samples {tuple(weak.shape)} do not match strong samples {tuple(chunk.shape)}"
@@ -564,17 +616,44 @@ class BidirectionalDecoding(_IntervalExecutor):
         }
 
 
-EXECUTORS: dict[str, Callable[..., ChunkExecutor]] = {
-    "ol": OpenLoop,
-    "cl": ClosedLoop,
-    "ema": TemporalEnsemble,
-    "ac": AdaptiveChunking,
-    "bid": BidirectionalDecoding,
+EXECUTORS: dict[str, type[ChunkExecutor]] = {
+    cls.name: cls for cls in (OpenLoop, ClosedLoop, TemporalEnsemble, AdaptiveChunking, BidirectionalDecoding)
 }
+"""Executors by short name; the key is each class's ``name`` (what ``describe()`` and traces report)."""
+
+_RUNTIME_PARAMS = ("policy", "horizon", "weak")
+
+
+def executor_defaults(name: str) -> dict[str, Any]:
+    """The parameters of executor ``name`` and their defaults (``inspect.Parameter.empty``: required).
+
+    Read off the class's signature, so each default (e.g. ``tau``) is written only there. Runtime arguments
+    (``policy``, ``horizon``, BID's ``weak`` policy) are not parameters.
+
+    Raises:
+        ValueError: unknown ``name``.
+    """
+    if name not in EXECUTORS:
+        raise ValueError(f"unknown executor {name!r}; registered: {sorted(EXECUTORS)}")
+    signature = inspect.signature(EXECUTORS[name].__init__)
+    return {
+        key: param.default
+        for key, param in signature.parameters.items()
+        if key != "self" and key not in _RUNTIME_PARAMS
+    }
 
 
 def make_executor(name: str, policy: ChunkPolicy, **params: Any) -> ChunkExecutor:
-    """Build an executor by short name (``ol``, ``cl``, ``ema``, ``ac``, ``bid``) with its parameters."""
-    if name not in EXECUTORS:
-        raise ValueError(f"unknown executor {name!r}; registered: {sorted(EXECUTORS)}")
+    """Build an executor by short name (``ol``, ``cl``, ``ema``, ``ac``, ``bid``) with its parameters.
+
+    Raises:
+        ValueError: unknown ``name``, a parameter it does not take, a missing required one, or a bad value.
+    """
+    known = executor_defaults(name)
+    unknown = sorted(set(params) - set(known) - set(_RUNTIME_PARAMS))
+    if unknown:
+        raise ValueError(f"executor {name!r} has no parameter {unknown}; its parameters: {sorted(known)}")
+    missing = sorted(k for k, v in known.items() if v is inspect.Parameter.empty and k not in params)
+    if missing:
+        raise ValueError(f"executor {name!r} needs {missing}")
     return EXECUTORS[name](policy, **params)
