@@ -6,7 +6,10 @@ after loading one (objects settle ~7 cm), at most 220 control steps for libero_s
 ``check_success`` (the goal ``On(akita_black_bowl_1, plate_1)``). Control runs at 20 Hz; actions are 7-d
 (OSC pose deltas in [−1, 1]: xyz, axis-angle rotation, then the gripper: −1 open, +1 close).
 
-Observation dict (numpy, unbatched) returned by :meth:`LiberoSpatialEnv.reset` and :meth:`LiberoSpatialEnv.step`:
+The observation dict returned by :meth:`LiberoSpatialEnv.reset` and :meth:`LiberoSpatialEnv.step` follows the
+env's observation ``convention`` (:mod:`eval_libero.conventions`): ``lowdim`` (below, the default), ``lerobot``
+(exactly what LeRobot's LIBERO env and processor hand a policy) or ``oft`` (OpenVLA-OFT's inputs). The ``lowdim``
+dict (numpy, unbatched):
 
 =================================  ==========  =====================================================================
 key                                shape       content
@@ -30,6 +33,14 @@ from typing import Any, Literal
 
 import numpy as np
 
+from eval_libero.conventions import (
+    CONVENTION_DEFAULTS,
+    Convention,
+    LeRobotObservation,
+    check_convention,
+    lowdim_observation,
+    oft_observation,
+)
 from eval_libero.libero_config import prepare_libero
 from eval_libero.moving_target import MovingTarget
 
@@ -115,29 +126,42 @@ class LiberoSpatialEnv:
     Args:
         task: task index in [0, 10).
         obs_mode: ``"lowdim"`` (no rendering; the CPU default) or ``"camera"`` (adds agentview and wrist RGB).
-        image_size: camera height = width in pixels (``obs_mode="camera"``).
-        max_steps: control steps per episode after the wait steps (220 in OFT's libero_spatial setting).
+            The ``lerobot`` and ``oft`` conventions always render: they need ``"camera"``.
+        image_size: camera height = width in pixels; ``None``: the convention's (128 lowdim, 360 lerobot,
+            256 oft).
+        max_steps: control steps per episode after the wait steps; ``None``: the convention's (220 lowdim and
+            oft, as OFT's libero_spatial setting; 280 lerobot, as LeRobot's).
         num_wait_steps: no-op steps after loading an init state (not counted in ``max_steps``).
+        convention: the observation layout (:mod:`eval_libero.conventions`).
 
     Attributes:
         steps: control steps taken in the current episode (wait steps excluded).
         target: the episode's :class:`MovingTarget`, or ``None`` when static.
+        convention: the observation convention.
     """
 
     def __init__(
         self,
         task: int,
         obs_mode: ObsMode = "lowdim",
-        image_size: int = 128,
-        max_steps: int = MAX_STEPS,
+        image_size: int | None = None,
+        max_steps: int | None = None,
         num_wait_steps: int = NUM_WAIT_STEPS,
+        convention: Convention = "lowdim",
     ) -> None:
         self.task = check_task(task)
+        self.convention: Convention = check_convention(convention, "convention")
+        defaults = CONVENTION_DEFAULTS[convention]
         if obs_mode not in ("lowdim", "camera"):
             raise ValueError(f"obs_mode must be 'lowdim' or 'camera', got {obs_mode!r}")
+        if defaults.renders and obs_mode != "camera":
+            raise ValueError(f"the {convention!r} observation convention renders both cameras: obs_mode must be "
+                             f"'camera', got {obs_mode!r}")
+        image_size = defaults.render_size if image_size is None else image_size
+        max_steps = defaults.max_steps if max_steps is None else max_steps
         if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 8:
             raise ValueError(f"image_size must be an int >= 8 (pixels), got {image_size!r}")
-        if not isinstance(max_steps, int) or max_steps < 1:
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
         if not isinstance(num_wait_steps, int) or num_wait_steps < 0:
             raise ValueError(f"num_wait_steps must be an int >= 0, got {num_wait_steps!r}")
@@ -162,8 +186,7 @@ class LiberoSpatialEnv:
             camera_widths=image_size,
         )
         self._init_states = _init_states(self.task)
-        self._one_hot = np.zeros(NUM_TASKS, dtype=np.float32)
-        self._one_hot[self.task] = 1.0
+        self._lerobot = LeRobotObservation(self.task, self._env, image_size) if convention == "lerobot" else None
         self.steps = 0
         self.target: MovingTarget | None = None
         self._last_raw: dict[str, Any] = {}
@@ -260,8 +283,17 @@ class LiberoSpatialEnv:
         success = bool(done) or self.check_success()
         return StepResult(obs=self._observation(raw), success=success, done=success or self.steps >= self.max_steps)
 
+    def video_frame(self) -> np.ndarray | None:
+        """The agentview camera of the last reset/step, upright (S, S, 3) uint8, in every convention (``None``
+        when the env does not render)."""
+        image = self._last_raw.get("agentview_image")
+        return None if image is None else np.ascontiguousarray(image[::-1, ::-1])
+
     def close(self) -> None:
         """Free the simulator (idempotent)."""
+        lerobot = getattr(self, "_lerobot", None)
+        if lerobot is not None:
+            lerobot.detach()
         env = getattr(self, "_env", None)
         if env is not None and hasattr(env, "env"):
             env.close()
@@ -281,16 +313,8 @@ class LiberoSpatialEnv:
                 raise SimulationError(f"simulation diverged: {key} has non-finite values")
 
     def _observation(self, raw: dict[str, Any]) -> dict[str, Any]:
-        state = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
-        objects = [np.concatenate([raw[f"{n}_pos"], raw[f"{n}_quat"]]) for n in OBJECT_NAMES]
-        obs: dict[str, Any] = {
-            "observation.state": state.astype(np.float32),
-            "observation.environment_state": np.concatenate([*objects, self._one_hot]).astype(np.float32),
-            "task": self.language,
-            "task_index": self.task,
-        }
-        if self.obs_mode == "camera":
-            obs["observation.images.agentview"] = np.ascontiguousarray(raw["agentview_image"][::-1, ::-1])
-            obs["observation.images.wrist"] = np.ascontiguousarray(raw["robot0_eye_in_hand_image"][::-1, ::-1])
-        return obs
-
+        if self._lerobot is not None:
+            return self._lerobot(raw)
+        if self.convention == "oft":
+            return oft_observation(raw, self.language, self.task)
+        return lowdim_observation(raw, self.language, self.task, OBJECT_NAMES, self.obs_mode == "camera")

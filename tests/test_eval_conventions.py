@@ -1,0 +1,165 @@
+"""Observation conventions: detection from a checkpoint's features, and parity with LeRobot's / OFT's pipelines."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from eval_libero.conventions import (
+    CONVENTION_DEFAULTS,
+    check_features,
+    detect_convention,
+)
+
+LEROBOT_LIBERO = {
+    "observation.images.image": {"type": "VISUAL", "shape": [3, 256, 256]},
+    "observation.images.image2": {"type": "VISUAL", "shape": [3, 256, 256]},
+    "observation.state": {"type": "STATE", "shape": [8]},
+}
+HARNESS_LOWDIM = {
+    "observation.state": {"type": "STATE", "shape": [9]},
+    "observation.environment_state": {"type": "ENV", "shape": [45]},
+}
+
+
+def test_detection_reads_the_feature_layout() -> None:
+    assert detect_convention(LEROBOT_LIBERO) == "lerobot"
+    assert detect_convention(HARNESS_LOWDIM) == "lowdim"
+    assert detect_convention({"observation.state": {"shape": [8]}}) == "lerobot"  # state-only LeRobot LIBERO
+    camera = {"observation.images.agentview": {"shape": [3, 128, 128]}, "observation.state": {"shape": [9]}}
+    assert detect_convention(camera) == "lowdim"
+    # a checkpoint with other camera names is detected through the rename map (env key -> policy key)
+    renamed = {"observation.images.base_0_rgb": {"shape": [3, 224, 224]}, "observation.state": {"shape": [8]}}
+    rename = {"observation.images.image": "observation.images.base_0_rgb"}
+    assert detect_convention(renamed, rename) == "lerobot"
+    assert CONVENTION_DEFAULTS["lerobot"].max_steps == 280 and CONVENTION_DEFAULTS["oft"].max_steps == 220
+    assert CONVENTION_DEFAULTS["lerobot"].render_size == 360 and CONVENTION_DEFAULTS["oft"].render_size == 256
+
+
+def test_a_feature_the_convention_lacks_is_named() -> None:
+    check_features(LEROBOT_LIBERO, "lerobot")
+    check_features(HARNESS_LOWDIM, "lowdim")
+    with pytest.raises(ValueError, match=r"'observation.images.image'.*'lowdim' observation convention"):
+        check_features(LEROBOT_LIBERO, "lowdim", where="ckpt")
+    with pytest.raises(ValueError, match=r"expects 'observation.state' of shape \[9\].*provides \[8\]"):
+        check_features(HARNESS_LOWDIM | {"observation.images.image": {"shape": [3, 8, 8]}}, "lerobot")
+    renamed = {"observation.images.cam": {"shape": [3, 8, 8]}, "observation.state": {"shape": [8]}}
+    with pytest.raises(ValueError, match="policy.rename_map"):
+        check_features(renamed, "lerobot")
+    check_features(renamed, "lerobot", {"observation.images.image": "observation.images.cam"})
+    with pytest.raises(ValueError, match="py:module:factory"):
+        check_features(LEROBOT_LIBERO, "oft")
+
+
+def _lerobot_vector_env(task: int, init: int, size: int, wait: int):
+    """LeRobot's own LIBERO env in its own vector env, on the suite's init states.
+
+    LeRobot's ``get_task_init_states`` ``torch.load``-s ``<task>.pruned_init``, a file libero-pro ships as NumPy
+    (``.npz``): so the env is built without init states and then given the suite's (the same 50 states, loaded by
+    LIBERO's own ``get_task_init_states``), after which LeRobot's ``reset`` runs its usual path (hard reset, seed,
+    ``set_init_state``, the no-op wait steps).
+    """
+    import gymnasium as gym
+    from lerobot.envs.libero import LiberoEnv
+
+    from eval_libero.env import _suite
+
+    def make() -> LiberoEnv:
+        env = LiberoEnv(
+            task_suite=_suite(), task_id=task, task_suite_name="libero_spatial", obs_type="pixels_agent_pos",
+            observation_width=size, observation_height=size, init_states=False, num_steps_wait=wait,
+            episode_index=init,
+        )
+        env.init_states = True
+        env._init_states = np.asarray(_suite().get_task_init_states(task))
+        return env
+
+    return gym.vector.SyncVectorEnv([make], autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
+
+
+def _lerobot_policy_input(vec, observation) -> dict:
+    """What ``lerobot-eval``'s ``rollout`` hands the policy preprocessor (same calls, same order)."""
+    from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
+    from lerobot.envs.utils import preprocess_observation
+
+    env_pre, _ = LiberoEnvConfig(task="libero_spatial").get_env_processors()
+    obs = preprocess_observation(observation)
+    obs["task"] = list(vec.call("task_description"))
+    return env_pre(obs)
+
+
+def _assert_same(ours: dict, theirs: dict) -> None:
+    assert set(ours) == set(theirs)
+    for key, value in theirs.items():
+        if isinstance(value, torch.Tensor):
+            assert ours[key].dtype == value.dtype and ours[key].shape == value.shape, key
+            assert torch.equal(ours[key], value), key
+        else:
+            assert ours[key] == value, key
+
+
+@pytest.mark.slow
+def test_lerobot_convention_is_lerobots_env_plus_processor() -> None:
+    from eval_libero.env import LiberoSpatialEnv
+
+    size, wait, init, seed = 48, 2, 3, 11
+    vec = _lerobot_vector_env(0, init, size, wait)
+    env = LiberoSpatialEnv(0, "camera", image_size=size, num_wait_steps=wait, convention="lerobot")
+    try:
+        theirs_raw, _ = vec.reset(seed=[seed])
+        ours = env.reset(init, seed=seed)
+        theirs = _lerobot_policy_input(vec, theirs_raw)
+        _assert_same(ours, theirs)
+        assert ours["observation.images.image"].shape == (1, 3, size, size)
+        assert ours["observation.state"].shape == (1, 8)
+        image = ours["observation.images.image"]
+        assert image.dtype == torch.float32 and float(image.min()) >= 0.0 and float(image.max()) <= 1.0
+        # the 180° rotation: LeRobot's pixels are LIBERO's raw render, flipped in H and W by the processor
+        raw = torch.from_numpy(env.raw_obs["agentview_image"].copy()).permute(2, 0, 1).float() / 255
+        assert torch.equal(image[0], torch.flip(raw, dims=[1, 2]))
+        for action in ([0.3, 0.0, -0.2, 0.0, 0.1, 0.0, -1.0], [0.0, -0.4, 0.2, 0.05, 0.0, 0.0, 1.0]):
+            theirs_raw, _, _, _, _ = vec.step(np.asarray([action], dtype=np.float32))
+            ours = env.step(np.asarray(action, dtype=np.float32)).obs
+            _assert_same(ours, _lerobot_policy_input(vec, theirs_raw))
+    finally:
+        env.close()
+        vec.close()
+
+
+@pytest.mark.slow
+def test_oft_convention_is_ofts_prepare_observation() -> None:
+    from eval_libero.env import LiberoSpatialEnv
+
+    env = LiberoSpatialEnv(0, "camera", image_size=32, num_wait_steps=1, convention="oft")
+    try:
+        obs = env.reset(0, seed=7)
+        assert env.image_size == 32 and env.max_steps == 220
+        raw = env.raw_obs
+        assert set(obs) == {"full_image", "wrist_image", "state", "task", "task_index"}
+        np.testing.assert_array_equal(obs["full_image"], raw["agentview_image"][::-1, ::-1])
+        np.testing.assert_array_equal(obs["wrist_image"], raw["robot0_eye_in_hand_image"][::-1, ::-1])
+        assert obs["full_image"].dtype == np.uint8 and obs["full_image"].shape == (32, 32, 3)
+        # OFT: eef pos, quat2axisangle(quat) (angle·axis from the xyzw quaternion), gripper qpos
+        x, y, z, w = raw["robot0_eef_quat"]
+        angle = 2 * np.arccos(np.clip(w, -1, 1))
+        axis = np.array([x, y, z]) / np.sqrt(1 - min(w * w, 1.0))
+        expected = np.concatenate([raw["robot0_eef_pos"], axis * angle, raw["robot0_gripper_qpos"]])
+        np.testing.assert_allclose(obs["state"], expected, rtol=1e-12, atol=1e-12)
+        assert obs["task"] == env.language
+        # LeRobot's state is the same composition (float32): the two conventions agree on it
+        from lerobot.processor.env_processor import LiberoProcessorStep
+
+        axis_angle = LiberoProcessorStep()._quat2axisangle(torch.as_tensor(raw["robot0_eef_quat"])[None])
+        np.testing.assert_allclose(obs["state"][3:6], axis_angle[0].numpy(), atol=1e-5)
+    finally:
+        env.close()
+
+
+def test_conventions_that_render_need_camera_mode() -> None:
+    from eval_libero.env import LiberoSpatialEnv
+
+    with pytest.raises(ValueError, match="'lerobot' observation convention renders both cameras"):
+        LiberoSpatialEnv(0, "lowdim", convention="lerobot")
+    with pytest.raises(ValueError, match="convention must be one of lowdim, lerobot, oft"):
+        LiberoSpatialEnv(0, "camera", convention="openvla")  # type: ignore[arg-type]
