@@ -24,7 +24,7 @@ import torch
 from eval_libero.env import NOOP_ACTION, NUM_WAIT_STEPS
 from eval_libero.methods import method_spec
 from eval_libero.policies import PluginSource
-from eval_libero.runner import EnvSettings, Episode, _Workspace, run_episode
+from eval_libero.runner import EnvSettings, Episode, Workspace, run_episode
 
 
 def make_raw_env(task: int):  # noqa: ANN201 - LIBERO's ControlEnv
@@ -54,7 +54,7 @@ def raw_rate(env, task: int, init: int, steps: int) -> float:  # noqa: ANN001
     return steps / (time.perf_counter() - start)
 
 
-def harness_rate(workspace: _Workspace, task: int, init: int, level: float) -> float:
+def harness_rate(workspace: Workspace, task: int, init: int, level: float) -> float:
     """Steps per second of one harness episode (a constant policy never succeeds: it runs max_steps)."""
     episode = Episode(method=method_spec("cl"), P=level, task=task, init=init, seed=0)
     workspace.get(episode)  # build the env outside the timed region, as the raw side builds its own
@@ -73,7 +73,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     source = PluginSource("eval_libero.constant_policy", "make_policy")
-    workspace = _Workspace(source, EnvSettings(max_steps=args.steps))
+    workspace = Workspace(source, EnvSettings(max_steps=args.steps))
     raw_env = make_raw_env(args.task)
     raw, static, moving = [], [], []
     for rep in range(args.repeats):

@@ -19,8 +19,9 @@ returns ``(1, n, H, 7)`` for BID.
 
 A plugin factory returns either a callable ``obs -> (1, H, 7)`` array/tensor (``obs`` is the env's observation
 dict, see :mod:`eval_libero.env`) or an object that also has any of ``reset()``, ``observe(obs)``,
-``sample(obs, n)``, ``obs_mode`` (``"lowdim"``/``"camera"``) and ``model`` (a torch module that
-:func:`sgac_vla.apply_self_guidance` can guide).
+``sample(obs, n)``, ``obs_mode`` (``"lowdim"``/``"camera"``), ``model`` (a torch module that
+:func:`sgac_vla.apply_self_guidance` can guide) and ``horizon`` (its chunk length H, so executor parameters are
+checked before the first episode). The factory is called once per worker process, for the whole run.
 """
 
 from __future__ import annotations
@@ -47,10 +48,14 @@ __all__ = [
     "PolicySource",
     "ScriptedSource",
     "default_policy_source",
+    "files_sha256",
     "resolve_policy",
 ]
 
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_policy"
+_CHECKPOINT_FILES = ("*.json", "*.safetensors", "*.bin", "*.pt", "*.pth", "*.model")
+"""The checkpoint files whose bytes identify a policy (config, weights, processors, tokenizers)."""
+_NOT_IDENTITY = frozenset({"train_log.json"})
 
 
 class EpisodePolicy(ABC):
@@ -85,22 +90,66 @@ class EpisodePolicy(ABC):
 
 
 class PolicySource(ABC):
-    """Resolved ``--policy`` value; picklable, so worker processes rebuild the policy themselves."""
+    """Resolved ``--policy`` value; picklable, so worker processes rebuild the policy themselves.
+
+    A worker calls :meth:`load_shared` once for a whole run (the model: for a multi-GB VLA the load costs more
+    than the episodes) and then :meth:`bind_shared` once per environment (per task).
+    """
 
     obs_mode: ObsMode = "lowdim"
 
     @abstractmethod
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
-        """The policy for episodes in ``env`` (called once per environment)."""
+        """The policy for episodes in ``env`` (loads whatever it needs)."""
+
+    def load_shared(self) -> Any:
+        """What a worker loads once and shares between its environments (the model); ``None`` by default.
+
+        Raises whatever loading raises (a corrupt checkpoint): the CLI calls it before the first episode.
+        """
+        return None
+
+    def bind_shared(self, env: LiberoSpatialEnv, shared: Any) -> EpisodePolicy:
+        """The policy for episodes in ``env`` built on ``shared`` (from :meth:`load_shared`, not reloaded)."""
+        return self.bind(env)
+
+    def chunk_horizon(self, shared: Any) -> int | None:
+        """The chunk length H the policy returns (``None`` when it cannot be known before the first call)."""
+        return None
 
     @abstractmethod
     def describe(self) -> dict[str, Any]:
         """Name and parameters, for result logs."""
 
+    def identity(self) -> dict[str, Any]:
+        """Everything about the policy that changes an episode's outcome, as plain data (for the run's setup).
+
+        By default :meth:`describe`; checkpoints add the hash of their files.
+        """
+        return self.describe()
+
     @property
     def guidable(self) -> bool:
         """Whether SG methods can run with this source (it has a model to guide)."""
         return False
+
+
+def files_sha256(folder: str | Path, patterns: tuple[str, ...] = _CHECKPOINT_FILES) -> str:
+    """SHA-256 over the names and bytes of the files in ``folder`` matching ``patterns`` (sorted by name)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    root = Path(folder)
+    names = sorted(
+        {p.name for pattern in patterns for p in root.glob(pattern) if p.is_file() and p.name not in _NOT_IDENTITY}
+    )
+    for name in names:
+        digest.update(name.encode() + b"\0")
+        with (root / name).open("rb") as stream:
+            for block in iter(lambda: stream.read(1 << 20), b""):
+                digest.update(block)
+        digest.update(b"\0")
+    return digest.hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------- scripted
@@ -138,6 +187,9 @@ class ScriptedSource(PolicySource):
 
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
         return _ScriptedPolicy(env, self.horizon)
+
+    def chunk_horizon(self, shared: Any) -> int | None:
+        return self.horizon
 
     def describe(self) -> dict[str, Any]:
         return {"policy": "scripted", "horizon": self.horizon}
@@ -269,8 +321,32 @@ class LeRobotSource(PolicySource):
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
         return _LeRobotPolicy(*self.load())
 
+    def load_shared(self) -> tuple[Any, Callable[..., Any], Callable[..., Any]]:
+        return self.load()
+
+    def bind_shared(self, env: LiberoSpatialEnv, shared: Any) -> EpisodePolicy:
+        return _LeRobotPolicy(*shared)
+
+    def chunk_horizon(self, shared: Any) -> int | None:
+        config = shared[0].config
+        if config.type == "diffusion":  # predict_action_chunk returns n_action_steps actions
+            return int(config.n_action_steps)
+        if config.type in ("pi0", "pi05", "smolvla"):  # ... and these their whole chunk
+            return int(config.chunk_size)
+        return None
+
     def describe(self) -> dict[str, Any]:
         return {"policy": "lerobot", "path": str(Path(self.path).resolve())}
+
+    def identity(self) -> dict[str, Any]:
+        device = self.device or ("cuda" if torch.cuda.is_available() else "cpu")
+        return {
+            **self.describe(),
+            "files_sha256": files_sha256(self.path),
+            "ddim_steps": self.num_inference_steps,
+            "full_chunk": self.full_chunk,
+            "device": torch.device(device).type,
+        }
 
 
 # ---------------------------------------------------------------------------------------------- plugin
@@ -331,10 +407,28 @@ class PluginSource(PolicySource):
         return bool(getattr(self._factory(), "guidable", False))
 
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
-        return _PluginPolicy(self._factory()(**dict(self.options)))
+        return _PluginPolicy(self.load_shared())
+
+    def load_shared(self) -> Any:
+        return self._factory()(**dict(self.options))
+
+    def bind_shared(self, env: LiberoSpatialEnv, shared: Any) -> EpisodePolicy:
+        return _PluginPolicy(shared)
+
+    def chunk_horizon(self, shared: Any) -> int | None:
+        horizon = getattr(shared, "horizon", None)
+        return horizon if isinstance(horizon, int) and not isinstance(horizon, bool) else None
 
     def describe(self) -> dict[str, Any]:
         return {"policy": f"py:{self.module}:{self.factory}", "options": dict(self.options)}
+
+    def identity(self) -> dict[str, Any]:
+        import hashlib
+
+        module = sys.modules.get(self.module) or importlib.import_module(self.module)
+        path = getattr(module, "__file__", None)
+        code = hashlib.sha256(Path(path).read_bytes()).hexdigest() if path else None
+        return {**self.describe(), "module_sha256": code}
 
 
 # ---------------------------------------------------------------------------------------------- resolution

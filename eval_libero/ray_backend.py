@@ -2,19 +2,21 @@
 
 The local backend (:func:`eval_libero.runner.run_episodes`) runs episodes in this process or in a pool of
 ``spawn``-ed processes. This backend only changes *where* episodes run: on Ray actors, each holding its own
-environments and bound policy (the runner's per-process workspace) for its whole life, with its own
+:class:`~eval_libero.workspace.Workspace` (the model loaded once, one environment at a time) for its whole life,
+with its own
 resources (``num_cpus_per_worker``, ``num_gpus_per_worker``: a GPU worker gets that share of a GPU through
 ``CUDA_VISIBLE_DEVICES``, and checkpoint policies default to CUDA when one is visible). Everything else is
 the runner's: the episode function, the episode identity and seeds, the ``results.jsonl`` writer (one
-complete line per episode, flushed and fsynced by the driver alone), resume, and the records' fields — so
+complete line per episode, flushed and fsynced by the driver alone), the setup check, resume and error retries
+(:func:`eval_libero.records.record_episodes`), and the records' fields — so
 per-episode results do not depend on the backend, the worker count or which actor ran which episode.
 
 Worker deaths. An actor whose process dies mid-episode (killed, segfault, out of memory, its node lost)
 returns nothing for that episode; the episode goes back to the head of the queue and runs again on another
 actor, at most ``max_retries`` more times, and a replacement actor is started so the pool keeps its size.
 Only the driver records, and only a *returned* result, so every episode is recorded exactly once. An
-episode that kills its worker on every attempt is recorded as a failure, through the runner's own failure
-path, with the error ``WorkerLostError: …``; the sweep goes on, as it does for an episode that raises.
+episode that kills its worker on every attempt gets the runner's error record (:func:`lost_record`, error
+``WorkerLostError: …``); the sweep goes on, as it does for an episode that raises, and a resume retries it.
 
 Cluster. ``address=None`` starts a private local Ray on the loopback interface (``num_workers ×
 num_cpus_per_worker`` logical CPUs, no dashboard) and stops it afterwards; its workers get the driver's
@@ -39,19 +41,16 @@ from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource
-from eval_libero.runner import (
-    EnvSettings,
-    Episode,
-    _Workspace,
-    record_episodes,
-    run_episode,
-)
+from eval_libero.records import MAX_ATTEMPTS, record_episodes, run_setup
+from eval_libero.workspace import Workspace, error_record, run_episode
 
 __all__ = [
     "RayOptions",
     "RaySweepStats",
     "WorkerLostError",
+    "lost_record",
     "ray_session",
     "run_episodes_ray",
     "schedule_on_ray",
@@ -362,21 +361,15 @@ def schedule_on_ray[ItemT, StateT, ResultT](
 
 
 # ---------------------------------------------------------------------------------------------- harness
-def _run_in_workspace(workspace: _Workspace, episode: Episode) -> dict[str, Any]:
+def _run_in_workspace(workspace: Workspace, episode: Episode) -> dict[str, Any]:
     """Actor side: the runner's episode function on the actor's workspace."""
     return run_episode(episode, workspace)
 
 
-class _LostWorker(_Workspace):
-    """A workspace stand-in whose ``get`` raises: the runner's own failure path then builds the lost episode's
-    record (same fields as any crashed episode, ``error`` = ``WorkerLostError: …``)."""
-
-    def __init__(self, source: PolicySource, settings: EnvSettings, message: str) -> None:
-        super().__init__(source, settings)
-        self.message = message
-
-    def get(self, episode: Episode) -> Any:
-        raise WorkerLostError(self.message)
+def lost_record(episode: Episode, message: str) -> dict[str, Any]:
+    """The record of an episode whose every attempt killed its worker: the runner's error record, with the
+    error ``WorkerLostError: message`` (retried on resume like any error)."""
+    return error_record(episode, f"{WorkerLostError.__name__}: {message}")
 
 
 def run_episodes_ray(
@@ -388,6 +381,9 @@ def run_episodes_ray(
     progress: bool = True,
     on_record: Callable[[dict[str, Any]], None] | None = None,
     stats: RaySweepStats | None = None,
+    *,
+    max_attempts: int = MAX_ATTEMPTS,
+    setup: Mapping[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """:func:`eval_libero.runner.run_episodes` with the episodes run on Ray actors.
 
@@ -404,18 +400,22 @@ def run_episodes_ray(
         progress: show a tqdm progress bar (worker deaths and retries in its postfix).
         on_record: called with each new record after it is written.
         stats: filled in with the workers' pids, deaths and retries.
+        max_attempts: attempts in all (over resumes) of an episode that keeps ending in an error.
+        setup: the run's setup (default: :func:`eval_libero.records.run_setup`); see
+            :func:`eval_libero.records.check_resume`.
     """
     settings = settings or EnvSettings()
+    setup = setup if setup is not None else run_setup(source, settings, episodes)
     options = options or RayOptions()
     stats = stats if stats is not None else RaySweepStats()
 
     def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
         stream = schedule_on_ray(
             todo,
-            functools.partial(_Workspace, source, settings),
+            functools.partial(Workspace, source, settings),
             _run_in_workspace,
             options,
-            lost_result=lambda episode, message: run_episode(episode, _LostWorker(source, settings, message)),
+            lost_result=lost_record,
             stats=stats,
         )
         with closing(stream):  # stops the actors (and a private Ray) even if writing fails
@@ -429,5 +429,13 @@ def run_episodes_ray(
         )
 
     return record_episodes(
-        episodes, out_dir, run_todo, progress=progress, on_record=on_record, desc="episodes (ray)", postfix=postfix
+        episodes,
+        out_dir,
+        run_todo,
+        setup=setup,
+        max_attempts=max_attempts,
+        progress=progress,
+        on_record=on_record,
+        desc="episodes (ray)",
+        postfix=postfix,
     )

@@ -3,7 +3,8 @@
 :func:`summarize` groups records by method label and P; :func:`markdown_table` renders that table;
 :func:`plot_success_vs_level` draws success against P per method, :func:`plot_sweeps` success against a swept
 parameter (one panel per sweep, one line per P) and :func:`plot_ac_trace` one AC episode's per-step replan flags
-and similarity.
+and similarity. Every count is over distinct episodes (one record per key: the current one), and an episode that
+ended in an error is counted apart from the failures (``err`` in the table), never as a trial.
 """
 
 from __future__ import annotations
@@ -74,9 +75,27 @@ def _method_name(record: Mapping[str, Any], labels: Mapping[str, int]) -> str:
     return f"{name}({params})"
 
 
+def _distinct(records: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """One record per episode key (the last one: an episode's current record), keyless records kept as given."""
+    by_key: dict[Any, Mapping[str, Any]] = {}
+    for index, r in enumerate(records):
+        by_key[r.get("key", ("#", index))] = r
+    return list(by_key.values())
+
+
+def _ran(record: Mapping[str, Any]) -> bool:
+    """The episode reached an outcome (success or failure), as opposed to ending in an error."""
+    return record.get("error") is None
+
+
 def summarize(records: Iterable[Mapping[str, Any]]) -> list[Cell]:
-    """Cells for every (method + parameters, P) in ``records``, sorted by method then P."""
-    rows = list(records)
+    """Cells for every (method + parameters, P) in ``records``, sorted by method then P.
+
+    One record counts per episode key (the last). ``trials`` counts the episodes that reached an outcome; an
+    episode that ended in an error is not a failure: it is counted in ``errors`` only, and the step/call means
+    are over the trials.
+    """
+    rows = _distinct(records)
     variants: dict[str, set[str]] = {}
     for r in rows:
         variants.setdefault(str(r["method"]), set()).add(repr(sorted(r["params"].items())))
@@ -86,17 +105,18 @@ def summarize(records: Iterable[Mapping[str, Any]]) -> list[Cell]:
         groups.setdefault((_method_name(r, counts), float(r["P"])), []).append(r)
     cells = []
     for (method, level), group in groups.items():
-        n = len(group)
+        ran = [r for r in group if _ran(r)]
+        n = len(ran)
         cells.append(
             Cell(
                 method=method,
                 P=level,
-                successes=sum(bool(r["success"]) for r in group),
+                successes=sum(bool(r["success"]) for r in ran),
                 trials=n,
-                errors=sum(r.get("error") is not None for r in group),
-                mean_steps=sum(r["steps"] for r in group) / n,
-                mean_model_calls=sum(r["model_calls"] for r in group) / n,
-                mean_replans=sum(r["replans"] for r in group) / n,
+                errors=len(group) - n,
+                mean_steps=sum(r["steps"] for r in ran) / n if n else math.nan,
+                mean_model_calls=sum(r["model_calls"] for r in ran) / n if n else math.nan,
+                mean_replans=sum(r["replans"] for r in ran) / n if n else math.nan,
             )
         )
     order = {name: i for i, name in enumerate(dict.fromkeys(c.method for c in cells))}
@@ -118,18 +138,25 @@ def markdown_table(cells: Sequence[Cell]) -> str:
             if c is None:
                 row.append("–")
                 continue
-            lo, hi = c.interval
             err = f", {c.errors} err" if c.errors else ""
+            if c.trials == 0:
+                row.append(f"– (n=0{err})")
+                continue
+            lo, hi = c.interval
             row.append(f"{100 * c.rate:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] (n={c.trials}{err})")
         lines.append(f"| {m} | " + " | ".join(row) + " |")
     lines.append("")
-    lines.append("Success rate with its 95 % Wilson interval; P is the plate speed.")
+    lines.append(
+        "Success rate with its 95 % Wilson interval over n episodes that reached an outcome; episodes that ended "
+        "in an error (err) are not counted as failures. P is the plate speed."
+    )
     return "\n".join(lines)
 
 
 def task_table(records: Iterable[Mapping[str, Any]]) -> str:
-    """Markdown table of successes per task: one row per task, one column per (method, P), plus a pooled row."""
-    rows = list(records)
+    """Markdown table of successes per task: one row per task, one column per (method, P), plus a pooled row
+    (episodes that ended in an error are left out, as in :func:`summarize`)."""
+    rows = [r for r in _distinct(records) if _ran(r)]
     variants: dict[str, set[str]] = {}
     for r in rows:
         variants.setdefault(str(r["method"]), set()).add(repr(sorted(r["params"].items())))
@@ -231,10 +258,11 @@ def plot_ac_trace(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Pa
 def sweep_points(
     records: Iterable[Mapping[str, Any]], method: str, param: str
 ) -> dict[float, list[tuple[Any, int, int]]]:
-    """Per P, ``(value, successes, trials)`` of ``method``'s records grouped by ``params[param]`` (sorted)."""
+    """Per P, ``(value, successes, trials)`` of ``method``'s records grouped by ``params[param]`` (sorted;
+    errors left out)."""
     groups: dict[tuple[float, Any], list[bool]] = {}
-    for r in records:
-        if r["method"] != method or param not in r["params"]:
+    for r in _distinct(records):
+        if not _ran(r) or r["method"] != method or param not in r["params"]:
             continue
         groups.setdefault((float(r["P"]), r["params"][param]), []).append(bool(r["success"]))
     out: dict[float, list[tuple[Any, int, int]]] = {}

@@ -31,7 +31,7 @@ from eval_libero.policies import EpisodePolicy, ScriptedSource
 from eval_libero.ray_backend import (
     RayOptions,
     RaySweepStats,
-    _LostWorker,
+    lost_record,
     ray_session,
     run_episodes_ray,
     schedule_on_ray,
@@ -41,7 +41,6 @@ from eval_libero.runner import (
     EnvSettings,
     plan_episodes,
     read_results,
-    run_episode,
     run_episodes,
 )
 
@@ -367,7 +366,7 @@ def test_cli_rejects_bad_backend_flags_before_any_episode(
 def test_a_lost_episode_is_recorded_as_a_failure_with_the_runner_fields() -> None:
     (episode,) = plan_episodes([method_spec("cl")], [2.0], [3], episodes=1, seeds=[7])
     message = "the Ray worker running this episode died 3 time(s); last: ActorDiedError: gone"
-    record = run_episode(episode, _LostWorker(ScriptedSource(), EnvSettings(), message))
+    record = lost_record(episode, message)
     assert record["error"] == f"WorkerLostError: {message}"
     assert (record["key"], record["task"], record["P"], record["seed"]) == (episode.key, 3, 2.0, episode.seed)
     assert (record["success"], record["steps"], record["model_calls"], record["replans"]) == (False, 0, 0, 0)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from eval_libero.runner import RESULTS_FILE, _repair_tail, read_results
+from eval_libero.runner import RESULTS_FILE, ResultsFileWarning, _repair_tail, read_results
 
 REPO = Path(__file__).resolve().parents[1]
 _VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback")
@@ -35,12 +35,19 @@ def _env() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO)}
 
 
+def _line(key: str) -> bytes:
+    record = {"key": key, "method": "cl", "params": {}, "P": 0.0, "task": 0, "init": 0, "seed": 1, "success": True,
+              "steps": 3, "model_calls": 3, "replans": 3, "error": None}
+    return json.dumps(record).encode() + b"\n"
+
+
 def test_truncated_last_line_is_ignored_and_repaired(tmp_path: Path) -> None:
     path = tmp_path / RESULTS_FILE
-    path.write_bytes(b'{"key": "a", "success": true}\n{"key": "b", "succ')
-    assert [r["key"] for r in read_results(path)] == ["a"]
+    path.write_bytes(_line("a") + _line("b")[:20])
+    with pytest.warns(ResultsFileWarning, match=":2: skipped"):
+        assert [r["key"] for r in read_results(path)] == ["a"]
     _repair_tail(path)
-    assert path.read_bytes() == b'{"key": "a", "success": true}\n'
+    assert path.read_bytes() == _line("a")
 
 
 @pytest.mark.slow

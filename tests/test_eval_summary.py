@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -22,9 +23,13 @@ def test_wilson_interval_matches_known_values() -> None:
         wilson_interval(3, 2)
 
 
+_EPISODES = itertools.count()
+
+
 def _record(method: str, level: float, success: bool, params: dict | None = None) -> dict:
+    """A record of a new, distinct episode (its own key)."""
     return {"method": method, "params": params or {}, "P": level, "success": success, "steps": 100,
-            "model_calls": 100, "replans": 10, "error": None, "key": f"{method}{level}{success}"}
+            "model_calls": 100, "replans": 10, "error": None, "key": f"{method}{level}{success}#{next(_EPISODES)}"}
 
 
 def test_table_has_one_cell_per_method_and_level() -> None:

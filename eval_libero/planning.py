@@ -1,0 +1,159 @@
+"""Planning a run: the episodes it holds, their identity and seeds, and the settings they share.
+
+An episode is identified by (method + parameters, P, task, init index, seed): :func:`episode_key` turns that into
+the string stored with its record. :func:`plan_episodes` lists a run's episodes task-major (workers then rebuild
+environments rarely) with **every episode once**: repeated levels, tasks, seeds or methods in the request, and
+two base seeds that derive the same episode seed, collapse to one episode, so ``n`` in every table counts
+distinct episodes.
+
+Episode seeds are derived from (base seed, task, init) alone (:func:`episode_seed`), never from the run order or
+the worker count.
+
+:class:`EnvSettings` holds the environment and perturbation settings every episode of a run shares; they are
+validated on construction (a bad value raises ``ValueError`` naming the setting), so no episode starts with them.
+What else decides an episode's outcome (the policy's identity, e.g. its weights) is gathered with these settings
+into the run's *setup* by :func:`eval_libero.records.run_setup`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from eval_libero.env import MAX_STEPS, NUM_WAIT_STEPS, check_task
+from eval_libero.methods import MethodSpec
+from eval_libero.moving_target import Bounds, StartRule
+
+__all__ = [
+    "EnvSettings",
+    "Episode",
+    "episode_key",
+    "episode_seed",
+    "plan_episodes",
+    "settings_dict",
+]
+
+_START_RULES = ("first_step", "grasp")
+
+
+def _check_int(value: Any, name: str, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class EnvSettings:
+    """Environment and perturbation settings shared by all episodes of a run (validated on construction).
+
+    Attributes:
+        max_steps: control steps per episode after the wait steps (>= 1; 220 in OFT's libero_spatial setting).
+        num_wait_steps: no-op steps after loading an init state (>= 0).
+        image_size: camera height = width, pixels (>= 8; camera policies and videos).
+        start: when the plate starts moving, ``"first_step"`` or ``"grasp"``.
+        bounds: the rectangle the plate centre stays in (world frame, m).
+        video_dir: write an MP4 of the agentview camera per episode here (renders cameras even for low-dim
+            policies). Not part of the run's setup: it does not change an episode's outcome.
+    """
+
+    max_steps: int = MAX_STEPS
+    num_wait_steps: int = NUM_WAIT_STEPS
+    image_size: int = 128
+    start: StartRule = "first_step"
+    bounds: Bounds = field(default_factory=Bounds)
+    video_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        _check_int(self.max_steps, "max_steps", 1)
+        _check_int(self.num_wait_steps, "num_wait_steps", 0)
+        _check_int(self.image_size, "image_size", 8)
+        if self.start not in _START_RULES:
+            raise ValueError(f"start must be 'first_step' or 'grasp', got {self.start!r}")
+        if not isinstance(self.bounds, Bounds):
+            raise ValueError(f"bounds must be a Bounds, got {self.bounds!r}")
+        if self.video_dir is not None and not isinstance(self.video_dir, str):
+            raise ValueError(f"video_dir must be a path string or None, got {self.video_dir!r}")
+
+    def outcome_fields(self) -> dict[str, Any]:
+        """The settings that change an episode's outcome, as plain data (all but ``video_dir``)."""
+        return {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "video_dir"}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Bounds):
+        return {k: float(v) for k, v in asdict(value).items()}
+    return value
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode to run: its identity fields."""
+
+    method: MethodSpec
+    P: float
+    task: int
+    init: int
+    seed: int
+
+    @property
+    def key(self) -> str:
+        return episode_key(self.method.label, self.P, self.task, self.init, self.seed)
+
+
+def episode_key(method_label: str, P: float, task: int, init: int, seed: int) -> str:  # noqa: N803 - P is the paper's name
+    """The identity string of an episode (stable across runs and processes)."""
+    return json.dumps([method_label, float(P), int(task), int(init), int(seed)])
+
+
+def episode_seed(base_seed: int, task: int, init: int) -> int:
+    """The per-episode seed derived from a ``--seeds`` value: independent of run order and worker count.
+
+    Raises ``ValueError`` for a base seed that is not an int >= 0.
+    """
+    _check_int(base_seed, "base seed", 0)
+    return int(np.random.SeedSequence([int(base_seed), int(task), int(init)]).generate_state(1)[0])
+
+
+def plan_episodes(
+    methods: Sequence[MethodSpec],
+    levels: Sequence[float],
+    tasks: Sequence[int],
+    episodes: int,
+    seeds: Sequence[int],
+) -> list[Episode]:
+    """All episodes of a run, each once, ordered task-major (workers then reuse their environments).
+
+    Args:
+        methods: method specs (two specs with the same label are one method).
+        levels: P values in cm/s (finite, >= 0; repeats are dropped).
+        tasks: task indices in [0, 10) (repeats are dropped).
+        episodes: init states per task, ``0 … episodes − 1`` (int >= 1).
+        seeds: base seeds (ints >= 0; repeats are dropped).
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes (init states per task) must be an int >= 1, got {episodes!r}")
+    for level in levels:
+        if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level) or level < 0:
+            raise ValueError(f"perturbation level P must be a finite number >= 0 (cm/s), got {level!r}")
+    for base in seeds:
+        _check_int(base, "base seed", 0)
+    specs = list({spec.label: spec for spec in methods}.values())  # one spec per label, in first-seen order
+    out: dict[str, Episode] = {}
+    for task in dict.fromkeys(check_task(t) for t in tasks):
+        for init in range(episodes):
+            for base in dict.fromkeys(int(s) for s in seeds):
+                seed = episode_seed(base, task, init)
+                for level in dict.fromkeys(float(v) for v in levels):
+                    for spec in specs:
+                        episode = Episode(method=spec, P=level, task=task, init=init, seed=seed)
+                        out.setdefault(episode.key, episode)
+    return list(out.values())
+
+
+def settings_dict(settings: EnvSettings) -> dict[str, Any]:
+    """``settings`` as plain data (for the run's ``run_config.json``)."""
+    return asdict(settings)

@@ -1,0 +1,366 @@
+"""``results.jsonl``: the run's append-only record file, its setup, and resume.
+
+Writing. One JSON line per finished episode attempt, written whole, flushed and fsynced by one process (the
+driver) alone, so a run killed at any instant — SIGKILL included — loses at most the episodes in flight.
+
+Reading (:func:`read_history`, :func:`read_results`) survives any byte sequence: a line that is not a complete
+record (a torn write, NUL bytes left by a crash, invalid UTF-8, JSON that is not a record or lacks a field) is
+skipped with a :class:`ResultsFileWarning` giving its line number; NUL bytes and blanks around a record are
+ignored; a complete last record that only lacks its newline is kept (and the newline is added before the next
+append, while a torn last line is cut off).
+
+Records (one JSON object per line): ``key, method, params, P, task, init, seed, success, steps, model_calls,
+replans, wall_s, latency_p50_ms, latency_p95_ms, error`` (``null`` or the exception text), ``traceback`` (with an
+error), ``trace`` (AC methods: per-step ``replanned``, ``similarity``), ``video`` (with ``--video``), and, written
+by :func:`record_episodes`: ``setup`` (the id of the run setup), ``attempt`` (1, 2, …) and, on a retry,
+``previous_errors``. Records written before ``setup``/``attempt`` existed still load.
+
+Setup. Everything that changes an episode's outcome and is not in its key — the policy's identity (for a
+checkpoint the SHA-256 of its config, weights and processor files), the environment and perturbation settings,
+the contents of weak checkpoints — is the run's *setup* (:func:`run_setup`), stored in ``setup.json`` beside the
+records. Resuming into a folder whose records came from another setup raises :class:`SetupMismatchError` naming
+every field that differs; records are never mixed.
+
+Resume (:func:`record_episodes`). An episode whose latest record has no error is done and is not run again. An
+episode whose latest record is an error is run again, up to ``max_attempts`` attempts in all; every attempt stays in
+the file, and the new record lists the earlier errors in ``previous_errors``. An episode's *current* record is its
+latest one.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import closing
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from eval_libero.planning import EnvSettings, Episode
+from eval_libero.policies import PolicySource, files_sha256
+from eval_libero.progress import Progress
+
+__all__ = [
+    "MAX_ATTEMPTS",
+    "RESULTS_FILE",
+    "SETUP_FILE",
+    "ResultsFileWarning",
+    "ResultsWriter",
+    "SetupMismatchError",
+    "check_resume",
+    "read_history",
+    "read_results",
+    "record_episodes",
+    "repair_tail",
+    "run_setup",
+    "setup_id",
+]
+
+RESULTS_FILE = "results.jsonl"
+SETUP_FILE = "setup.json"
+MAX_ATTEMPTS = 3
+"""Attempts of an episode that keeps ending in an error (its first run and two retries on resume)."""
+
+_REQUIRED: dict[str, tuple[type, ...]] = {
+    "key": (str,),
+    "method": (str,),
+    "params": (dict,),
+    "P": (int, float),
+    "task": (int,),
+    "init": (int,),
+    "seed": (int,),
+    "success": (bool,),
+    "steps": (int,),
+    "model_calls": (int,),
+    "replans": (int,),
+}
+"""Fields every record has (and their JSON types); a line without them is not a record."""
+_STRIP = b"\x00 \t\r\n"
+
+
+class ResultsFileWarning(UserWarning):
+    """A line of ``results.jsonl`` was skipped (its line number and the reason are in the message)."""
+
+
+class SetupMismatchError(ValueError):
+    """The output folder holds records of another setup (the message names what differs)."""
+
+
+# ---------------------------------------------------------------------------------------------- reading
+def _parse(line: bytes) -> tuple[dict[str, Any] | None, str]:
+    """``(record, "")`` or ``(None, reason)`` for one raw line."""
+    text = line.strip(_STRIP)
+    try:
+        value = json.loads(text)
+    except UnicodeDecodeError:
+        return None, "not UTF-8"
+    except (ValueError, RecursionError):
+        return None, "not a complete JSON value" + (" (NUL bytes)" if b"\x00" in line else "")
+    if not isinstance(value, dict):
+        return None, f"a JSON {type(value).__name__}, not a record"
+    missing = [k for k in _REQUIRED if k not in value]
+    if missing:
+        return None, f"a record without {', '.join(missing)}"
+    bad = [
+        k for k, kinds in _REQUIRED.items()
+        if not isinstance(value[k], kinds) or (isinstance(value[k], bool) and bool not in kinds)
+    ]
+    if bad:
+        return None, f"a record with fields of the wrong type: {', '.join(bad)}"
+    if value.get("error") is not None and not isinstance(value["error"], str):
+        return None, "a record whose error is not text"
+    return value, ""
+
+
+def read_history(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Every record in the file, in file order (several per episode when it was retried).
+
+    Unreadable lines are skipped with a :class:`ResultsFileWarning` naming the file and line number.
+    """
+    file = Path(path)
+    if not file.is_file():
+        return []
+    out = []
+    for number, line in enumerate(file.read_bytes().split(b"\n"), start=1):
+        if not line.strip(b" \t\r"):
+            continue
+        record, reason = _parse(line)
+        if record is None:
+            warnings.warn(f"{file}:{number}: skipped a line that is {reason}", ResultsFileWarning, stacklevel=2)
+            continue
+        out.append(record)
+    return out
+
+
+def _current(history: Sequence[Mapping[str, Any]]) -> dict[str, list[Mapping[str, Any]]]:
+    """Records per key, in the order keys first appear (the last of each list is the key's current record)."""
+    by_key: dict[str, list[Mapping[str, Any]]] = {}
+    for record in history:
+        by_key.setdefault(record["key"], []).append(record)
+    return by_key
+
+
+def read_results(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The current (latest) record of every episode in the file, in the order episodes first appear.
+
+    Survives any content; unreadable lines are skipped with a :class:`ResultsFileWarning`.
+    """
+    return [dict(records[-1]) for records in _current(read_history(path)).values()]
+
+
+def repair_tail(path: str | os.PathLike[str]) -> None:
+    """Make the file end with a newline before appending: a complete last record lacking only its newline gets
+    one; a torn last line (a kill mid-write) is cut off."""
+    file = Path(path)
+    if not file.is_file():
+        return
+    data = file.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return
+    cut = data.rfind(b"\n") + 1
+    record, _ = _parse(data[cut:])
+    with file.open("r+b") as stream:
+        if record is not None:
+            stream.seek(0, os.SEEK_END)
+            stream.write(b"\n")
+        else:
+            stream.truncate(cut)
+        stream.flush()
+        os.fsync(stream.fileno())
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to results.jsonl")
+
+
+class ResultsWriter:
+    """Appends records to ``path``, one complete line each (written, flushed and fsynced before returning)."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        repair_tail(path)
+        self._stream = Path(path).open("ab")  # noqa: SIM115 - closed by close()
+
+    def write(self, record: Mapping[str, Any]) -> None:
+        line = json.dumps(record, allow_nan=False, default=_json_default) + "\n"
+        self._stream.write(line.encode())
+        self._stream.flush()
+        os.fsync(self._stream.fileno())
+
+    def close(self) -> None:
+        self._stream.close()
+
+
+# ---------------------------------------------------------------------------------------------- setup
+def run_setup(source: PolicySource, settings: EnvSettings, episodes: Sequence[Episode] = ()) -> dict[str, Any]:
+    """The run's setup: policy identity, environment settings and the weak checkpoints ``episodes`` use.
+
+    Returns ``{"policy": ..., "env": ..., "weak_checkpoints": {path: sha256}}`` (plain JSON data).
+    """
+    weak: dict[str, str] = {}
+    for episode in episodes:
+        path = episode.method.params.get("weak_checkpoint")
+        if path is not None and str(path) not in weak:
+            weak[str(path)] = files_sha256(str(path))
+    return {"policy": source.identity(), "env": settings.outcome_fields(), "weak_checkpoints": weak}
+
+
+def setup_id(setup: Mapping[str, Any]) -> str:
+    """Short stable id of a setup's policy and environment (written into each record as ``setup``)."""
+    core = {"policy": setup["policy"], "env": setup["env"]}
+    return hashlib.sha256(json.dumps(core, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _flat(value: Any, prefix: str) -> dict[str, Any]:
+    if isinstance(value, Mapping):
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(_flat(item, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    return {prefix: value}
+
+
+def _differences(old: Mapping[str, Any], new: Mapping[str, Any], weak_paths: bool) -> list[str]:
+    a, b = _flat(old, ""), _flat(new, "")
+    out = []
+    for key in dict.fromkeys([*a, *b]):
+        if key.startswith("weak_checkpoints.") and not (key in a and key in b) and not weak_paths:
+            continue  # a weak checkpoint only one side uses is not a difference
+        if a.get(key, "(absent)") != b.get(key, "(absent)"):
+            out.append(f"{key}: {a.get(key, '(absent)')!r} -> {b.get(key, '(absent)')!r}")
+    return out
+
+
+def check_resume(out_dir: str | os.PathLike[str], setup: Mapping[str, Any]) -> None:
+    """Refuse to add records of ``setup`` to a folder whose records come from another setup; else record it.
+
+    Raises :class:`SetupMismatchError` naming each differing field (recorded -> now). On success ``setup.json``
+    holds the setup (the union of the weak checkpoints seen), written atomically.
+    """
+    folder = Path(out_dir)
+    setup_file, results = folder / SETUP_FILE, folder / RESULTS_FILE
+    stored: dict[str, Any] | None = None
+    if setup_file.is_file():
+        try:
+            stored = json.loads(setup_file.read_bytes())
+            if not isinstance(stored, dict) or not {"policy", "env"} <= set(stored):
+                raise ValueError("not a setup")
+        except (ValueError, RecursionError):
+            raise SetupMismatchError(
+                f"{setup_file} is unreadable, so the records in {folder} cannot be checked against this run's "
+                "setup; use another output folder, or remove that folder's results.jsonl and setup.json"
+            ) from None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResultsFileWarning)  # reported when the records are read for the run
+        history = read_history(results)
+    current = setup_id(setup)
+    if stored is not None:
+        diffs = _differences(stored, setup, weak_paths=False)
+        if diffs:
+            raise SetupMismatchError(
+                f"{folder} holds records of another setup; what differs (recorded -> now): {'; '.join(diffs)}. "
+                "Use another output folder (records of two setups are never mixed)"
+            )
+    unknown = [r for r in history if r.get("setup") != current]
+    if unknown:
+        legacy = sum(1 for r in unknown if "setup" not in r)
+        why = (
+            f"{legacy} record(s) written without a setup (an older sgac-eval), so they cannot be checked against "
+            "this run's policy and settings"
+            if legacy
+            else f"{len(unknown)} record(s) of setup {unknown[0]['setup']!r}, this run's is {current!r}"
+        )
+        raise SetupMismatchError(
+            f"{folder} holds {why}. Use another output folder (the old records stay readable with read_results)"
+        )
+    merged = dict(setup)
+    if stored is not None:
+        merged["weak_checkpoints"] = {**stored.get("weak_checkpoints", {}), **setup.get("weak_checkpoints", {})}
+    if merged != stored:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / (SETUP_FILE + ".tmp")
+        tmp.write_text(json.dumps(merged, indent=2, sort_keys=True, default=str) + "\n", encoding="utf-8")
+        os.replace(tmp, setup_file)
+
+
+# ---------------------------------------------------------------------------------------------- resume
+def _default_postfix(record: Mapping[str, Any]) -> str:
+    return f"{record['method']} P={record['P']:g} task={record['task']}"
+
+
+def record_episodes(
+    episodes: Sequence[Episode],
+    out_dir: str | os.PathLike[str],
+    run_todo: Callable[[Sequence[Episode]], Iterator[dict[str, Any]]],
+    *,
+    setup: Mapping[str, Any] | None = None,
+    max_attempts: int = MAX_ATTEMPTS,
+    progress: bool = True,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
+    desc: str = "episodes",
+    postfix: Callable[[Mapping[str, Any]], str] = _default_postfix,
+) -> list[dict[str, Any]]:
+    """Resume-safe recording shared by every backend: skip what is done, run the rest, append their records.
+
+    Args:
+        episodes: the requested episodes (duplicates by key are run once).
+        out_dir: output folder (created); ``results.jsonl`` in it is appended to, one fsynced line per record.
+        run_todo: the backend: given the episodes still to run, yields one record per episode in any order; it
+            is closed (``close()``) when recording stops, also on an error.
+        setup: the run's setup (:func:`run_setup`): checked against the folder (:func:`check_resume`) and its id
+            written into each record; ``None`` skips the check.
+        max_attempts: attempts in all of an episode whose records are errors (>= 1).
+        progress: show a progress bar titled ``desc`` with ``postfix(record)`` after each record.
+        on_record: called with each new record after it is written.
+
+    Returns:
+        The current record of every requested episode (old and new), in the order of ``episodes``.
+    """
+    if isinstance(max_attempts, bool) or not isinstance(max_attempts, int) or max_attempts < 1:
+        raise ValueError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
+    folder = Path(out_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / RESULTS_FILE
+    sid = None
+    if setup is not None:
+        check_resume(folder, setup)
+        sid = setup_id(setup)
+    unique = list({e.key: e for e in episodes}.values())
+    wanted = {e.key for e in unique}
+    history = {k: v for k, v in _current(read_history(path)).items() if k in wanted}
+
+    def finished(key: str) -> bool:
+        attempts = history.get(key)
+        return bool(attempts) and (attempts[-1].get("error") is None or len(attempts) >= max_attempts)
+
+    done = {k: dict(v[-1]) for k, v in history.items() if finished(k)}
+    todo = [e for e in unique if e.key not in done]
+    writer = ResultsWriter(path)
+    bar = Progress(total=len(wanted), initial=len(done), desc=desc, enabled=progress)
+    try:
+        with closing(run_todo(todo)) as stream:
+            for record in stream:
+                earlier = history.get(record["key"], [])
+                record = {**record, "attempt": len(earlier) + 1}
+                if sid is not None:
+                    record["setup"] = sid
+                if earlier:
+                    record["previous_errors"] = [str(r.get("error")) for r in earlier]
+                writer.write(record)
+                done[record["key"]] = record
+                bar.update(postfix(record))
+                if on_record is not None:
+                    on_record(record)
+    finally:
+        writer.close()
+        bar.close()
+    return [done[e.key] for e in unique if e.key in done]
