@@ -248,15 +248,24 @@ class LiberoSpatialEnv:
             robot.gripper.current_action = np.array(action)
 
     # ------------------------------------------------------------------ episode
-    def reset(self, init_index: int, seed: int = 0, target: MovingTarget | None = None) -> dict[str, Any]:
-        """Load init state ``init_index``, run the wait steps, attach the moving ``target``; returns the obs."""
-        if isinstance(init_index, bool) or not isinstance(init_index, (int, np.integer)):
-            raise ValueError(f"init_index must be an int, got {init_index!r}")
-        if not 0 <= int(init_index) < self.num_init_states:
-            raise ValueError(f"init_index must lie in [0, {self.num_init_states}), got {init_index!r}")
+    def reset(self, init_index: int | None, seed: int = 0, target: MovingTarget | None = None) -> dict[str, Any]:
+        """Load init state ``init_index``, run the wait steps, attach the moving ``target``; returns the obs.
+
+        ``init_index=None`` loads none of LIBERO's 50 fixed init states: the object placements are sampled from the
+        task's BDDL regions by LIBERO's own placement samplers, seeded by ``seed`` (so the scene is reproducible).
+        Training demonstrations use these, so that every fixed init state stays held out for evaluation.
+        """
+        if init_index is not None:
+            if isinstance(init_index, bool) or not isinstance(init_index, (int, np.integer)):
+                raise ValueError(f"init_index must be an int or None, got {init_index!r}")
+            if not 0 <= int(init_index) < self.num_init_states:
+                raise ValueError(f"init_index must lie in [0, {self.num_init_states}), got {init_index!r}")
         self._env.seed(int(seed))
-        self._env.reset()
-        raw = self._env.set_init_state(self._init_states[int(init_index)])
+        if init_index is None:
+            np.random.seed(int(seed) % (2**32))  # robosuite's placement samplers draw from numpy's global generator
+        raw = self._env.reset()
+        if init_index is not None:
+            raw = self._env.set_init_state(self._init_states[int(init_index)])
         for _ in range(self.num_wait_steps):
             raw, _, _, _ = self._env.step(NOOP_ACTION)
         self._check_finite(raw)

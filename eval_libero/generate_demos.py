@@ -38,10 +38,17 @@ def split_tasks(tasks: Sequence[int], workers: int) -> list[list[int]]:
     return [group for group in groups if group]
 
 
-def _record_share(args: tuple[str, list[int], int, int, int]) -> RecordingSummary:
-    root, tasks, per_task, seed, first_init = args
+def _record_share(args: tuple[str, list[int], int, int, int, bool]) -> RecordingSummary:
+    root, tasks, per_task, seed, first_init, sampled = args
     return record_demos(
-        root, tasks, per_task, levels=(0.0,), seed=seed, repo_id=f"{REPO_ID}_{Path(root).name}", first_init=first_init
+        root,
+        tasks,
+        per_task,
+        levels=(0.0,),
+        seed=seed,
+        repo_id=f"{REPO_ID}_{Path(root).name}",
+        first_init=first_init,
+        sampled=sampled,
     )
 
 
@@ -52,6 +59,7 @@ def generate_demos(
     workers: int = 1,
     seed: int = 0,
     first_init: int = 0,
+    sampled: bool = False,
 ) -> RecordingSummary:
     """Record ``per_task`` expert episodes (init states ``first_init … first_init+per_task−1``) of each task at
     P = 0 into ``out``.
@@ -62,7 +70,10 @@ def generate_demos(
         tasks: LIBERO-Spatial task indices.
         workers: recording processes (each gets a round-robin share of the tasks).
         seed: base episode seed (as in :func:`eval_libero.runner.episode_seed`).
-        first_init: first init state (``first_init + per_task`` must not exceed 50).
+        first_init: first init state (``first_init + per_task`` must not exceed 50); with ``sampled``, the first
+            sampled placement index.
+        sampled: sample object placements (seeded) instead of LIBERO's fixed init states, which then all stay held
+            out; ``per_task`` may exceed 50.
 
     Returns:
         the merged dataset's summary (kept/attempted episodes and frames over all shares).
@@ -72,13 +83,18 @@ def generate_demos(
         raise ValueError(f"out {str(out)!r} already exists; choose a new dataset folder")
     for task in tasks:
         check_task(task)
-    check_init_range(per_task, first_init, "per_task")
+    if not sampled:
+        check_init_range(per_task, first_init, "per_task")
+    elif isinstance(per_task, bool) or not isinstance(per_task, int) or per_task < 1 or first_init < 0:
+        raise ValueError(f"per_task must be an int >= 1 and first_init >= 0, got {per_task!r}, {first_init!r}")
     groups = split_tasks(list(tasks), workers)
     parts_dir = out.parent / f"{out.name}.parts"
     if parts_dir.exists():
         shutil.rmtree(parts_dir)
     parts_dir.mkdir(parents=True)
-    jobs = [(str(parts_dir / f"part-{k}"), group, per_task, seed, first_init) for k, group in enumerate(groups)]
+    jobs = [
+        (str(parts_dir / f"part-{k}"), group, per_task, seed, first_init, sampled) for k, group in enumerate(groups)
+    ]
     if len(jobs) == 1:
         summaries = [_record_share(jobs[0])]
     else:
@@ -113,10 +129,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="recording processes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--first-init", type=int, default=0, help="first init state (to extend a dataset)")
+    parser.add_argument(
+        "--sampled",
+        action="store_true",
+        help="sample seeded object placements instead of LIBERO's 50 fixed init states (which then stay held out)",
+    )
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
-        summary = generate_demos(args.out, args.per_task, args.tasks, args.workers, args.seed, args.first_init)
+        summary = generate_demos(
+            args.out, args.per_task, args.tasks, args.workers, args.seed, args.first_init, args.sampled
+        )
     except ValueError as exc:
         parser.error(str(exc))
     minutes = (time.perf_counter() - start) / 60

@@ -37,6 +37,8 @@ from eval_libero.runner import episode_seed
 __all__ = ["RecordingSummary", "check_init_range", "dataset_features", "main", "record_demos"]
 
 FPS = 20
+SAMPLED_BASE = 100_000
+"""Offset of sampled-placement indices in the episode-seed space (fixed init states are 0–49)."""
 
 
 def check_init_range(count: int, first_init: int, count_name: str) -> None:
@@ -82,8 +84,14 @@ def record_demos(
     max_steps: int = 220,
     repo_id: str = "local/libero_spatial_expert",
     first_init: int = 0,
+    sampled: bool = False,
 ) -> RecordingSummary:
     """Run the expert over ``tasks`` × init states ``first_init … first_init+episodes−1`` × ``levels``.
+
+    With ``sampled=True`` no fixed init state is used: episode ``k`` of a task starts from object placements that
+    LIBERO's placement samplers draw with seed ``episode_seed(seed, task, SAMPLED_BASE + first_init + k)``
+    (:data:`SAMPLED_BASE` keeps these seeds apart from the fixed init states' 0–49), so a policy trained on them is
+    evaluated on init states it never saw.
 
     Args:
         root: dataset folder (must not exist yet; LeRobot creates it).
@@ -96,13 +104,21 @@ def record_demos(
         keep_failures: keep episodes the expert failed.
         max_steps: control steps per episode.
         repo_id: dataset name recorded in its metadata (no upload happens).
-        first_init: first init state recorded (so a second dataset can extend a first one).
+        first_init: first init state recorded (so a second dataset can extend a first one); with ``sampled``,
+            the first sampled placement index.
+        sampled: sample placements instead of loading LIBERO's fixed init states (``episodes`` is then any int ≥ 1).
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     for task in tasks:
         check_task(task)
-    check_init_range(episodes, first_init, "episodes")
+    if sampled:
+        if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+            raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+        if isinstance(first_init, bool) or not isinstance(first_init, int) or first_init < 0:
+            raise ValueError(f"first_init must be an int >= 0, got {first_init!r}")
+    else:
+        check_init_range(episodes, first_init, "episodes")
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=FPS,
@@ -120,9 +136,9 @@ def record_demos(
             try:
                 for init in range(first_init, first_init + episodes):
                     for level in levels:
-                        ep_seed = episode_seed(seed, task, init)
+                        ep_seed = episode_seed(seed, task, SAMPLED_BASE + init if sampled else init)
                         target = MovingTarget(level, heading_from_seed(ep_seed)) if level > 0 else None
-                        obs = env.reset(init, seed=ep_seed % (2**31), target=target)
+                        obs = env.reset(None if sampled else init, seed=ep_seed % (2**31), target=target)
                         expert.reset()
                         buffer = []
                         while True:

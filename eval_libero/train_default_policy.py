@@ -17,6 +17,11 @@ policy (30 000 steps, batch 64, with an EMA of the weights) in ~45 minutes::
 normalisation statistics, and ``train_log.json`` (settings, loss curve, wall time). It is rewritten every
 ``--save-every`` steps, so an interrupted run leaves a usable checkpoint. ``--time-limit-min`` stops early
 (and says so in the log) when the wall-clock budget runs out.
+
+Resuming: every save also writes ``out/training_state.pt`` (live weights, optimiser, scheduler, the weight average,
+the step, the sampler's epoch and offset, torch's RNG state). ``--resume`` continues from it with the same settings
+(a different setting is refused), sample for sample: the data order is a pure function of ``(seed, epoch)``
+(LeRobot's ``EpisodeAwareSampler``), so a killed and resumed run sees the same batches as an unbroken one.
 """
 
 from __future__ import annotations
@@ -278,6 +283,9 @@ def default_policy_config(
     )
 
 
+STATE_FILE = "training_state.pt"
+
+
 def _save(policy: Any, pre: Any, post: Any, out: Path, log: dict[str, Any], average: WeightAverage | None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     with average.swapped_in(policy) if average is not None else nullcontext():
@@ -287,7 +295,16 @@ def _save(policy: Any, pre: Any, post: Any, out: Path, log: dict[str, Any], aver
     (out / "train_log.json").write_text(json.dumps(log, indent=1) + "\n")
 
 
-def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, settings: TrainSettings) -> TrainSummary:
+def _save_state(out: Path, state: dict[str, Any]) -> None:
+    """Write the resumable training state atomically (a kill mid-write leaves the previous one)."""
+    tmp = out / (STATE_FILE + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(out / STATE_FILE)
+
+
+def train_default_policy(
+    dataset_roots: Sequence[str | Path], out: str | Path, settings: TrainSettings, resume: bool = False
+) -> TrainSummary:
     """Train the default ``DiffusionPolicy`` on the LeRobotDatasets at ``dataset_roots``; write it to ``out``.
 
     Args:
@@ -295,6 +312,8 @@ def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, s
             frames are pooled and their statistics aggregated with LeRobot's ``aggregate_stats``.
         out: checkpoint folder (created; files in it are overwritten).
         settings: hyper-parameters.
+        resume: continue from ``out/training_state.pt`` (written at every save); its settings must equal
+            ``settings`` except ``time_limit_min``, which may change between sessions.
 
     Returns:
         the run's :class:`TrainSummary` (also in ``out/train_log.json``).
@@ -357,15 +376,39 @@ def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, s
         "parameters": params,
         "loss": [],
     }
-    start = time.perf_counter()
-    limit_s = None if settings.time_limit_min is None else 60.0 * settings.time_limit_min
+    step = epoch = skip = 0
+    wall_before = 0.0
+    if resume:
+        state_path = out / STATE_FILE
+        if not state_path.is_file():
+            raise ValueError(f"--resume: no {STATE_FILE} in {str(out)!r} to resume from")
+        state = torch.load(state_path, map_location=config.device, weights_only=False)
+        saved = {k: v for k, v in state["log"]["settings"].items() if k != "time_limit_min"}
+        wanted = {k: v for k, v in json.loads(json.dumps(asdict(settings))).items() if k != "time_limit_min"}
+        saved = json.loads(json.dumps(saved))
+        if saved != wanted:
+            diff = {k: (saved.get(k), wanted.get(k)) for k in wanted if saved.get(k) != wanted.get(k)}
+            raise ValueError(f"--resume: {str(state_path)!r} was trained with other settings (saved, given): {diff}")
+        policy.load_state_dict(state["policy"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        if average is not None:
+            average.shadow = state["average"]
+        torch.set_rng_state(state["torch_rng"])
+        step, epoch, skip = state["step"], state["epoch"], state["offset"]
+        log = state["log"]
+        log["settings"] = asdict(settings)
+        log.setdefault("resumed_at", []).append(step)
+        wall_before = float(log.get("wall_min", 0.0)) * 60.0
+    start = time.perf_counter() - wall_before
+    limit_s = None if settings.time_limit_min is None else 60.0 * settings.time_limit_min + wall_before
     window: list[float] = []
-    step = 0
     stopped_early = False
-    bar = tqdm(total=settings.steps, desc="train", unit="step", dynamic_ncols=True)
+    bar = tqdm(total=settings.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
     while step < settings.steps and not stopped_early:
+        sampler.set_epoch(epoch)
         order = torch.tensor(list(iter(sampler)), dtype=torch.long)
-        for first in range(0, len(order) - settings.batch_size + 1, settings.batch_size):
+        for first in range(skip, len(order) - settings.batch_size + 1, settings.batch_size):
             batch = windows.gather(order[first : first + settings.batch_size])
             loss, _ = policy.forward(pre(batch))
             optimizer.zero_grad(set_to_none=True)
@@ -388,10 +431,26 @@ def train_default_policy(dataset_roots: Sequence[str | Path], out: str | Path, s
             if step % settings.save_every == 0 or step == settings.steps or stopped_early:
                 log.update(steps_done=step, wall_min=(time.perf_counter() - start) / 60, stopped_early=stopped_early)
                 _save(policy, pre, post, out, log, average)
+                _save_state(
+                    out,
+                    {
+                        "policy": policy.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "scheduler": scheduler.state_dict(),
+                        "average": average.shadow if average is not None else None,
+                        "torch_rng": torch.get_rng_state(),
+                        "step": step,
+                        "epoch": epoch,
+                        "offset": first + settings.batch_size,
+                        "log": log,
+                    },
+                )
             if settings.snapshot_every is not None and step % settings.snapshot_every == 0:
                 _save(policy, pre, post, out / "snapshots" / f"step_{step:06d}", log, average)
             if step >= settings.steps or stopped_early:
                 break
+        epoch += 1
+        skip = 0
     bar.close()
     curve = [(entry["step"], entry["loss"]) for entry in log["loss"]]
     return TrainSummary(
@@ -427,11 +486,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--ema-decay", type=float, default=defaults.ema_decay, help="0 saves the raw weights")
     parser.add_argument("--down-dims", type=int, nargs="+", default=list(DOWN_DIMS), help="UNet channel widths")
     parser.add_argument("--snapshot-every", type=int, default=None, help="keep out/snapshots/step_N every N steps")
+    parser.add_argument("--resume", action="store_true", help=f"continue from OUT/{STATE_FILE} (same settings)")
     args = parser.parse_args(argv)
     try:
         values = {f.name: getattr(args, f.name) for f in fields(TrainSettings)}
         settings = TrainSettings(**{**values, "down_dims": tuple(args.down_dims)})
-        summary = train_default_policy(args.dataset, args.out, settings)
+        summary = train_default_policy(args.dataset, args.out, settings, resume=args.resume)
     except ValueError as exc:
         parser.error(str(exc))
     note = " (time limit reached)" if summary.stopped_early else ""

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from eval_libero.env import LiberoSpatialEnv
 from eval_libero.expert import ScriptedExpert
@@ -74,3 +75,44 @@ def test_expert_solves_a_static_episode_and_the_recorder_writes_a_lerobot_datase
     policy, _, _ = LeRobotSource(str(tmp_path / "ckpt"), device="cpu").load()
     assert policy.config.n_action_steps == 15  # the harness reads the full predicted future (16 − 2 + 1)
     assert LeRobotSource(str(tmp_path / "ckpt"), full_chunk=False).load()[0].config.n_action_steps == 8
+
+    # a run stopped by its time limit and resumed with --resume ends with the unbroken run's weights, bit for bit
+    from dataclasses import replace
+
+    from safetensors.torch import load_file
+
+    stopped = train_default_policy(
+        [tmp_path / "demos"], tmp_path / "ckpt2", replace(settings, save_every=2, time_limit_min=1e-9)
+    )
+    assert stopped.stopped_early and stopped.steps_done == 2
+    resumed = train_default_policy(
+        [tmp_path / "demos"], tmp_path / "ckpt2", replace(settings, save_every=2), resume=True
+    )
+    assert resumed.steps_done == 4 and not resumed.stopped_early
+    unbroken, continued = (load_file(tmp_path / d / "model.safetensors") for d in ("ckpt", "ckpt2"))
+    assert unbroken.keys() == continued.keys()
+    assert all(torch.equal(unbroken[k], continued[k]) for k in unbroken)
+    with pytest.raises(ValueError, match="other settings"):
+        train_default_policy([tmp_path / "demos"], tmp_path / "ckpt2", replace(settings, lr=1e-3), resume=True)
+
+
+@pytest.mark.slow
+def test_sampled_placements_are_seeded_and_differ_from_the_fixed_init_states(tmp_path: Path) -> None:
+    from eval_libero.env import LiberoSpatialEnv
+    from eval_libero.recorder import record_demos
+
+    env = LiberoSpatialEnv(0)
+    try:
+        first = env.reset(None, seed=5)["observation.environment_state"]
+        again = env.reset(None, seed=5)["observation.environment_state"]
+        other = env.reset(None, seed=6)["observation.environment_state"]
+        fixed = [env.reset(k, seed=5)["observation.environment_state"] for k in range(50)]
+    finally:
+        env.close()
+    assert np.array_equal(first, again), "the same seed must give the same placements"
+    assert not np.allclose(first, other)
+    assert min(float(np.abs(first - f).max()) for f in fixed) > 1e-3, "a sampled scene must not be a fixed init state"
+    summary = record_demos(tmp_path / "sampled", tasks=[1], episodes=1, sampled=True, first_init=60)
+    assert summary.attempted == 1 and summary.kept == 1
+    with pytest.raises(ValueError, match="episodes must be an int >= 1"):
+        record_demos(tmp_path / "bad", tasks=[1], episodes=0, sampled=True)
