@@ -7,13 +7,21 @@ One call makes a policy self-guided, an executor decides when to replan::
     handle = apply_self_guidance(vla, w=0.5, layers=[-2]) # a transformer VLA (activation steering)
     executor = AdaptiveChunking(chunk_policy, tau=0.97)
 
+and one typed configuration composes the two (what the harness, ``sgac-rollout`` and the policy server run)::
+
+    from sgac_vla import SGACConfig, GuidanceConfig, ExecutorConfig
+    run = SGACConfig(GuidanceConfig(w=1.0), ExecutorConfig("ac")).compose(source, model=policy)
+    action = run.step(obs)
+
 Only torch and numpy are needed to import this package; LeRobot, transformers and LIBERO are imported by the
 adapters that use them, when they are used.
 """
 
 from sgac_vla.adapters import ADAPTERS, apply_self_guidance, register_adapter
+from sgac_vla.composition import ChunkSource, Composition, ExecutorConfig, GuidanceConfig, SGACConfig
 from sgac_vla.executors import (
     EXECUTORS,
+    ACRule,
     ActionStats,
     AdaptiveChunking,
     BidirectionalDecoding,
@@ -22,10 +30,20 @@ from sgac_vla.executors import (
     OpenLoop,
     StepTrace,
     TemporalEnsemble,
+    executor_defaults,
     make_executor,
 )
-from sgac_vla.guidance import NEGATIVES, NegativeBranch, guide, register_negative, resolve_negative
-from sgac_vla.handle import GuidanceHandle
+from sgac_vla.guidance import (
+    NEGATIVES,
+    ModelNegative,
+    NegativeBranch,
+    ObservationNegative,
+    TimestepNegative,
+    guide,
+    register_negative,
+    resolve_negative,
+)
+from sgac_vla.handle import GuidanceHandle, GuidanceTrace
 from sgac_vla.history import ObservationHistory
 
 __version__ = "0.1.0"
@@ -34,18 +52,29 @@ __all__ = [
     "ADAPTERS",
     "EXECUTORS",
     "NEGATIVES",
+    "ACRule",
     "ActionStats",
     "AdaptiveChunking",
     "BidirectionalDecoding",
     "ChunkExecutor",
+    "ChunkSource",
     "ClosedLoop",
+    "Composition",
+    "ExecutorConfig",
+    "GuidanceConfig",
     "GuidanceHandle",
+    "GuidanceTrace",
+    "ModelNegative",
     "NegativeBranch",
     "ObservationHistory",
+    "ObservationNegative",
     "OpenLoop",
+    "SGACConfig",
     "StepTrace",
     "TemporalEnsemble",
+    "TimestepNegative",
     "apply_self_guidance",
+    "executor_defaults",
     "guide",
     "make_executor",
     "register_adapter",

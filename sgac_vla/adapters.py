@@ -23,15 +23,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from sgac_vla.diffusion.base import lerobot_class, supported_names
 from sgac_vla.guidance import check_weight
 from sgac_vla.handle import GuidanceHandle
 
-__all__ = ["Adapter", "ADAPTERS", "register_adapter", "apply_self_guidance", "class_names"]
-
-
-def class_names(model: Any) -> set[str]:
-    """Names of ``type(model)`` and its bases (lets matchers recognise LeRobot classes without importing it)."""
-    return {cls.__name__ for cls in type(model).__mro__}
+__all__ = ["Adapter", "ADAPTERS", "register_adapter", "apply_self_guidance"]
 
 
 @dataclass(frozen=True)
@@ -78,16 +74,12 @@ def register_adapter(
     return adapter
 
 
-_FLOW = {"PI0Policy", "PI05Policy", "SmolVLAPolicy"}
-_EPS = {"DiffusionPolicy"}
-
-
 def _is_flow(model: Any, options: dict[str, Any]) -> bool:
-    return bool(class_names(model) & _FLOW)
+    return lerobot_class(model, "velocity") is not None
 
 
 def _is_eps(model: Any, options: dict[str, Any]) -> bool:
-    return bool(class_names(model) & _EPS)
+    return lerobot_class(model, "epsilon") is not None
 
 
 def _has_blocks(model: Any, options: dict[str, Any]) -> bool:
@@ -104,14 +96,14 @@ def _has_blocks(model: Any, options: dict[str, Any]) -> bool:
 
 register_adapter(
     "velocity",
-    kinds=("LeRobot PI0Policy", "PI05Policy", "SmolVLAPolicy"),
+    kinds=(f"LeRobot {supported_names('velocity')}",),
     matches=_is_flow,
     target="sgac_vla.diffusion.velocity:apply_velocity_guidance",
     priority=20,
 )
 register_adapter(
     "epsilon",
-    kinds=("LeRobot DiffusionPolicy",),
+    kinds=(f"LeRobot {supported_names('epsilon')}",),
     matches=_is_eps,
     target="sgac_vla.diffusion.epsilon:apply_epsilon_guidance",
     priority=20,

@@ -22,9 +22,10 @@ and resolve it through :func:`resolve_negative`:
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import Tensor
@@ -32,7 +33,12 @@ from torch import Tensor
 __all__ = [
     "guide",
     "check_weight",
+    "NEGATIVE_KINDS",
     "NegativeBranch",
+    "NegativeKind",
+    "ObservationNegative",
+    "TimestepNegative",
+    "ModelNegative",
     "PastObservation",
     "NoisedObservation",
     "TimestepShift",
@@ -40,6 +46,7 @@ __all__ = [
     "NEGATIVES",
     "register_negative",
     "resolve_negative",
+    "check_negative",
 ]
 
 
@@ -64,39 +71,101 @@ def guide(cond: Tensor, neg: Tensor, w: float) -> Tensor:
 
 
 # ---------------------------------------------------------------------------------------------- negatives
+NegativeKind = Literal["observation", "timestep", "model"]
+NEGATIVE_KINDS: tuple[str, ...] = ("observation", "timestep", "model")
+
+
 @dataclass
-class NegativeBranch:
+class NegativeBranch(ABC):  # noqa: B024 - the kinds below declare the abstract part
     """What the negative prediction ``neg`` is conditioned on.
 
-    ``kind`` tells the adapter which part of the call to alter:
-    ``"observation"`` (a different observation, same model and timestep), ``"timestep"`` (same observation,
-    shifted noise level) or ``"model"`` (same observation, another model).
+    A branch owns its behaviour; adapters dispatch on its ``kind`` and call the method that kind defines:
+
+    ===============  ============================================  ==========================================
+    ``kind``         subclass and method                            adapters
+    ===============  ============================================  ==========================================
+    ``observation``  :class:`ObservationNegative` ``.condition``    velocity, ε (activation: ``past`` only)
+    ``timestep``     :class:`TimestepNegative` ``.shift``           velocity, ε
+    ``model``        :class:`ModelNegative` ``.model``              velocity, ε
+    ===============  ============================================  ==========================================
+
+    Register a new one with :func:`register_negative` (a subclass of one of the three kinds).
     """
 
     name: ClassVar[str] = ""
     kind: ClassVar[str] = ""
+    uses_past: ClassVar[bool] = False
+    """True when the branch conditions on the recorded past s_{t−Δt} (only then does a call need history)."""
 
-    def describe(self) -> dict[str, Any]:
-        """Name and parameters, for result logs."""
-        params = {k: v for k, v in self.__dict__.items() if not k.startswith("_") and k != "model"}
-        return {"negative": self.name, **params}
+    @property
+    def lag(self) -> int:
+        """How many calls back the adapter's history must reach (Δt for the past, else 1)."""
+        return 1
+
+    def reset(self) -> None:
+        """New episode (e.g. restart a private noise stream); by default nothing."""
 
 
 @dataclass
-class PastObservation(NegativeBranch):
+class ObservationNegative(NegativeBranch):
+    """A negative conditioned on another observation: same model, same noise level."""
+
+    kind: ClassVar[str] = "observation"
+
+    @abstractmethod
+    def condition(self, current: Mapping[str, Any], past: Mapping[str, Any] | None) -> Mapping[str, Any]:
+        """The negative's observation, in the layout (keys, shapes, B rows) of ``current``.
+
+        Args:
+            current: the observation the policy is conditioned on now (the adapter's own layout, e.g. a
+                DiffusionPolicy observation window ``(B, n_obs_steps, ...)``).
+            past: s_{t−Δt} in the same layout when :attr:`uses_past`, else ``None``.
+        """
+
+
+@dataclass
+class TimestepNegative(NegativeBranch):
+    """A negative evaluated on the current observation at another noise level."""
+
+    kind: ClassVar[str] = "timestep"
+
+    @abstractmethod
+    def shift(self, t: Tensor, t_max: float) -> Tensor:
+        """The negative's timesteps for ``t`` (same shape and dtype), at most ``t_max`` (the model's units)."""
+
+
+@dataclass
+class ModelNegative(NegativeBranch):
+    """A negative from another model of the same type on the current observation (``model``)."""
+
+    kind: ClassVar[str] = "model"
+    model: Any = None
+
+
+@dataclass
+class PastObservation(ObservationNegative):
     """SG: the negative is the same model on the observation recorded ``delta_t`` steps earlier."""
 
     name: ClassVar[str] = "past"
-    kind: ClassVar[str] = "observation"
+    uses_past: ClassVar[bool] = True
     delta_t: int = 1
 
     def __post_init__(self) -> None:
         if isinstance(self.delta_t, bool) or not isinstance(self.delta_t, int) or self.delta_t < 1:
             raise ValueError(f"delta_t must be an int >= 1, got {self.delta_t!r}")
 
+    @property
+    def lag(self) -> int:
+        return self.delta_t
+
+    def condition(self, current: Mapping[str, Any], past: Mapping[str, Any] | None) -> Mapping[str, Any]:
+        if past is None:
+            raise ValueError("negative='past' needs the recorded past observation")
+        return past
+
 
 @dataclass
-class NoisedObservation(NegativeBranch):
+class NoisedObservation(ObservationNegative):
     """NO: the negative is conditioned on s_t + scale·N(0, I) (floating-point entries only).
 
     Noise comes from a private generator (``seed``), so the caller's global RNG stream is untouched and a
@@ -106,7 +175,6 @@ class NoisedObservation(NegativeBranch):
     """
 
     name: ClassVar[str] = "noised"
-    kind: ClassVar[str] = "observation"
     scale: float = 0.1
     seed: int = 0
     keys: tuple[str, ...] | None = None
@@ -149,9 +217,14 @@ class NoisedObservation(NegativeBranch):
                 out[key] = value + self.scale * noise
         return out
 
+    def condition(self, current: Mapping[str, Any], past: Mapping[str, Any] | None) -> Mapping[str, Any]:
+        noised = self.perturb(current)
+        assert isinstance(noised, Mapping)
+        return noised
+
 
 @dataclass
-class TimestepShift(NegativeBranch):
+class TimestepShift(TimestepNegative):
     """TSG: the negative is evaluated at the noisier level t̃ = t + scale·t^alpha, clipped to ``t_max``.
 
     ``t`` is in the model's own units: flow-matching time in [0, 1] (1 = pure noise, as in LeRobot's π0),
@@ -159,7 +232,6 @@ class TimestepShift(NegativeBranch):
     """
 
     name: ClassVar[str] = "timestep"
-    kind: ClassVar[str] = "timestep"
     scale: float = 2.0
     alpha: float = 1.0
 
@@ -178,12 +250,10 @@ class TimestepShift(NegativeBranch):
 
 
 @dataclass
-class WeakModel(NegativeBranch):
+class WeakModel(ModelNegative):
     """AutoGuidance: the negative is a second, weaker model (same type and I/O) on the current observation."""
 
     name: ClassVar[str] = "weak"
-    kind: ClassVar[str] = "model"
-    model: Any = None
 
     def __post_init__(self) -> None:
         if self.model is None:
@@ -194,9 +264,15 @@ NEGATIVES: dict[str, Callable[..., NegativeBranch]] = {}
 
 
 def register_negative(name: str, factory: Callable[..., NegativeBranch]) -> None:
-    """Add a negative branch under ``name`` (a factory taking keyword parameters)."""
+    """Add a negative branch under ``name``: a factory taking keyword parameters that returns an instance of
+    :class:`ObservationNegative`, :class:`TimestepNegative` or :class:`ModelNegative` (its ``kind`` tells the
+    adapters what to call)."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a negative branch needs a non-empty string name, got {name!r}")
     if name in NEGATIVES:
         raise ValueError(f"negative branch {name!r} is already registered")
+    if not callable(factory):
+        raise TypeError(f"negative branch {name!r}: the factory must be callable, got {type(factory).__name__}")
     NEGATIVES[name] = factory
 
 
@@ -211,11 +287,28 @@ def resolve_negative(negative: str | NegativeBranch = "past", **params: Any) -> 
     ``None`` values are dropped so adapters can forward their optional arguments unconditionally.
     """
     if isinstance(negative, NegativeBranch):
-        return negative
+        return check_negative(negative)
     if not isinstance(negative, str) or negative not in NEGATIVES:
         raise ValueError(f"unknown negative branch {negative!r}; registered: {sorted(NEGATIVES)}")
     given = {k: v for k, v in params.items() if v is not None}
     try:
-        return NEGATIVES[negative](**given)
+        branch = NEGATIVES[negative](**given)
     except TypeError as err:
         raise ValueError(f"bad parameters {sorted(given)} for negative branch {negative!r}: {err}") from err
+    check_negative(branch)
+    return branch
+
+
+def check_negative(branch: Any) -> NegativeBranch:
+    """``branch`` itself, if it is a branch of one of the three kinds.
+
+    Raises:
+        TypeError: not an instance of :class:`ObservationNegative`, :class:`TimestepNegative` or
+            :class:`ModelNegative` (adapters would not know what to call).
+    """
+    if not isinstance(branch, (ObservationNegative, TimestepNegative, ModelNegative)):
+        raise TypeError(
+            f"a negative branch must be an ObservationNegative, TimestepNegative or ModelNegative, got "
+            f"{type(branch).__name__}"
+        )
+    return branch

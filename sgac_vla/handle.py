@@ -8,13 +8,50 @@ forgotten, so the next call is unguided.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
 
 from sgac_vla.guidance import check_weight
 from sgac_vla.patching import PatchSet
 
-__all__ = ["GuidanceHandle"]
+__all__ = ["GuidanceHandle", "GuidanceTrace", "GUIDED_MARKER", "guidance_of"]
+
+GUIDED_MARKER = "_sgac_guidance_handle"
+"""Instance attribute naming the live handle that guides a model (set by the adapters, undone on remove)."""
+
+
+@dataclass
+class GuidanceTrace:
+    """One guided (or deliberately unguided) model call, as every adapter records it.
+
+    Attributes:
+        call: index of the call since the last reset (velocity / ε: the recorded observation, 1-based;
+            activation steering: the pass through the lowest chosen block, 0-based).
+        rows: batch rows of the call.
+        w: the guidance weight used.
+        path: how the call ran: ``"unguided"``, ``"batched"`` (one 2B pass), ``"cached"`` (reused past
+            prefix / activations) or the negative branch's name (``"noised"``, ``"timestep"``, ``"weak"``...).
+        guided: whether the output differs from the unguided model's by construction (False for ``w = 0``, the
+            first call of an episode, a steering pass whose stored past did not fit).
+        layers: blocks actually steered (activation steering; empty otherwise).
+        reason: why a call that was asked to be guided was not (``"w=0"``, ``"first call of the episode"``,
+            ``"no past yet"``, ``"shape changed: ..."``), else ``None``.
+    """
+
+    call: int
+    rows: int
+    w: float
+    path: str
+    guided: bool
+    layers: list[int] = field(default_factory=list)
+    reason: str | None = None
+
+
+def guidance_of(model: Any) -> GuidanceHandle | None:
+    """The live handle guiding ``model`` (through any adapter), or ``None``."""
+    handle = getattr(model, "__dict__", {}).get(GUIDED_MARKER)
+    return handle if isinstance(handle, GuidanceHandle) and handle.active else None
 
 
 class GuidanceHandle:
@@ -26,7 +63,8 @@ class GuidanceHandle:
         w: guidance weight (finite, ≥ 0); settable later through :attr:`w`.
         max_trace: per-call trace entries kept (oldest dropped first).
 
-    Subclasses override :meth:`_reset` for their per-episode state and append dicts to :attr:`trace`.
+    Subclasses override :meth:`_reset` for their per-episode state and :meth:`record` a
+    :class:`GuidanceTrace` per call.
     """
 
     method: str = "base"
@@ -36,7 +74,7 @@ class GuidanceHandle:
         self.patches = patches
         self._w = check_weight(w)
         self.max_trace = max_trace
-        self.trace: list[dict[str, Any]] = []
+        self.trace: list[GuidanceTrace] = []
         self._active = True
 
     # -------------------------------------------------------------- weight
@@ -55,11 +93,26 @@ class GuidanceHandle:
         return self._active
 
     # -------------------------------------------------------------- lifecycle
-    def record(self, **entry: Any) -> None:
-        """Append one trace entry (bounded by ``max_trace``)."""
+    def claim(self, model: Any) -> None:
+        """Mark ``model`` as guided by this handle (undone with the other patches).
+
+        Raises:
+            ValueError: ``model`` is already guided by a live handle (stacking two would guide the negative
+                half again, or steer already-steered activations); ``remove()`` that handle first.
+        """
+        existing = guidance_of(model)
+        if existing is not None:
+            raise ValueError(
+                f"{type(model).__name__} is already guided by {existing!r}; call remove() on that handle first"
+            )
+        self.patches.setattr(model, GUIDED_MARKER, self)
+
+    def record(self, entry: GuidanceTrace) -> GuidanceTrace:
+        """Append one trace entry (bounded by ``max_trace``); returns it."""
         self.trace.append(entry)
         if len(self.trace) > self.max_trace:
             del self.trace[: len(self.trace) - self.max_trace]
+        return entry
 
     def reset(self) -> None:
         """Start a new episode: forget the past so the next call is unguided; clears the trace."""

@@ -90,7 +90,7 @@ def test_guided_chunk_matches_hand_written_guided_sampler(dp: Any) -> None:
     observations = episode(dp)  # n_action_steps 4: the model runs at steps 0 and 4
     with apply_self_guidance(dp, w=W) as handle:
         actions = run_episode(dp, observations)
-        assert [(e["call"], e["path"]) for e in handle.trace] == [(1, "unguided"), (5, "batched")]
+        assert [(e.call, e.path) for e in handle.trace] == [(1, "unguided"), (5, "batched")]
     # step 4: current window (o3, o4); the window one step older is (o2, o3)
     expected = reference_sample(
         dp, window(observations, 4), condition_eps(dp, window(observations, 3)), W, 104
@@ -142,7 +142,7 @@ def test_one_ddim_step_is_the_weighted_difference_of_two_unguided_chunks() -> No
     with apply_self_guidance(policy, w=W) as handle:
         policy.predict_action_chunk(previous, noise=noise)
         guided = policy.predict_action_chunk(current, noise=noise)
-        assert handle.trace[-1]["path"] == "batched"
+        assert handle.trace[-1].path == "batched"
     expected = (1 + W) * unguided_current - W * unguided_previous
     torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
 
@@ -164,7 +164,7 @@ def test_timestep_negative_matches_the_reference(dp: Any) -> None:
     with apply_self_guidance(dp, w=W, negative="timestep", scale=0.5) as handle:
         torch.manual_seed(7)
         guided = dp.predict_action_chunk(batch)
-        assert handle.trace[-1]["path"] == "timestep"
+        assert handle.trace[-1].path == "timestep"
     eps = condition_eps(dp, batch)
     last = dp.diffusion.noise_scheduler.config.num_train_timesteps - 1
 
@@ -180,7 +180,7 @@ def test_weak_negative_matches_the_reference(dp: Any) -> None:
     with apply_self_guidance(dp, w=W, negative="weak", weak_model=weak) as handle:
         torch.manual_seed(8)
         guided = dp.predict_action_chunk(batch)
-        assert handle.trace[-1]["path"] == "weak"
+        assert handle.trace[-1].path == "weak"
     expected = reference_sample(dp, batch, condition_eps(weak, batch), W, seed=8)
     torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
     assert_unpatched(weak)
@@ -193,7 +193,7 @@ def test_noised_negative_perturbs_only_the_negative_half(dp: Any) -> None:
     with apply_self_guidance(dp, w=W, negative="noised", scale=0.2, seed=4) as handle:
         torch.manual_seed(9)
         guided = dp.predict_action_chunk(batch)
-        assert handle.trace[-1]["path"] == "noised"
+        assert handle.trace[-1].path == "noised"
     noised = NoisedObservation(scale=0.2, seed=4).perturb(batch)
     assert isinstance(noised, Mapping)
     expected = reference_sample(dp, batch, condition_eps(dp, noised), W, seed=9)
@@ -260,7 +260,7 @@ def test_guided_chunk_with_a_camera_matches_the_reference() -> None:
 
     with apply_self_guidance(policy, w=W) as handle:
         actions = run_episode(policy, observations)
-        assert [e["path"] for e in handle.trace] == ["unguided", "batched"]
+        assert [e.path for e in handle.trace] == ["unguided", "batched"]
     expected = reference_sample(policy, condition(4), condition_eps(policy, condition(3)), W, 104)
     torch.testing.assert_close(actions[4:6].transpose(0, 1), expected[:, :2], rtol=0, atol=1e-5)
     policy.reset()

@@ -84,7 +84,7 @@ def test_wrapper_records_every_control_step_and_reset_isolates_episodes(pi0: Any
         first = run()
         recorder = sgac.guidance.recorder  # type: ignore[attr-defined]
         assert recorder.calls == 5  # every step recorded, although the policy ran at steps 0, 2, 4 only
-        assert [e["call"] for e in sgac.guidance.trace] == [1, 3, 5]
+        assert [e.call for e in sgac.guidance.trace] == [1, 3, 5]
         assert torch.equal(run(), first)
     finally:
         sgac.remove()
@@ -103,8 +103,8 @@ def test_bid_executor_samples_n_chunks_per_row_in_one_call(kind: str) -> None:
         for step in range(3):
             action = sgac.select_action(dict(make_batch(policy, 2, seed=step)))
         assert action.shape == (2, policy.config.action_feature.shape[0])
-        assert [e["rows"] for e in sgac.guidance.trace] == [6, 6]
-        assert [e["path"] for e in sgac.guidance.trace] == ["unguided", "batched"]
+        assert [e.rows for e in sgac.guidance.trace] == [6, 6]
+        assert [e.path for e in sgac.guidance.trace] == ["unguided", "batched"]
     finally:
         sgac.remove()
         policy.reset()
@@ -122,7 +122,7 @@ def test_diffusion_wrapper_feeds_the_observation_window_every_step(dp: Any) -> N
             [observations[1]["observation.state"], observations[2]["observation.state"]], 1
         )
         assert torch.equal(window, expected)
-        assert [e["path"] for e in sgac.guidance.trace] == ["unguided", "batched", "batched"]
+        assert [e.path for e in sgac.guidance.trace] == ["unguided", "batched", "batched"]
     finally:
         sgac.remove()
 
@@ -197,7 +197,7 @@ def test_wrapper_runs_inside_lerobots_eval_rollout(pi0: Any) -> None:
             postprocessor=lambda action: action,
             seeds=[0, 1],
         )
-        paths = [e["path"] for e in sgac.guidance.trace]
+        paths = [e.path for e in sgac.guidance.trace]
     finally:
         sgac.remove()
         env.close()
@@ -254,7 +254,7 @@ def test_wrapper_runs_inside_lerobots_sync_rollout_engine(pi0: Any) -> None:
             }
             actions.append(engine.get_action(frame))
         engine.stop()
-        paths = [e["path"] for e in sgac.guidance.trace]
+        paths = [e.path for e in sgac.guidance.trace]
     finally:
         sgac.remove()
     assert all(a is not None and a.shape == (6,) and torch.isfinite(a).all() for a in actions)

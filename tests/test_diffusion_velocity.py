@@ -150,7 +150,7 @@ def test_guided_chunk_matches_hand_written_guided_loop(flow_policy: Any, mode: s
     with apply_self_guidance(flow_policy, w=W, mode=mode) as handle:
         seeded_chunk(flow_policy, first, seed=10)
         guided = seeded_chunk(flow_policy, second, seed=11)
-        assert [entry["path"] for entry in handle.trace] == ["unguided", mode]
+        assert [entry.path for entry in handle.trace] == ["unguided", mode]
     expected = reference_chunk(
         flow_policy, second, past_velocity(flow_policy, first), W, prior_noise(flow_policy, 2, seed=11)
     )
@@ -237,7 +237,7 @@ def test_select_action_records_every_observation_and_uses_the_one_dt_calls_back(
             torch.manual_seed(200 + i)
             policy.select_action(dict(obs))
         assert handle.recorder.calls == 6
-        assert [(e["call"], e["path"]) for e in handle.trace] == [(1, "unguided"), (6, "batched")]
+        assert [(e.call, e.path) for e in handle.trace] == [(1, "unguided"), (6, "batched")]
         queued = torch.stack(
             list(policy._action_queue), dim=1
         )  # (1, 4, D): the chunk of call 6 minus its head
@@ -256,13 +256,13 @@ def test_cached_mode_reuses_the_previous_prefix_and_falls_back_when_it_cannot(pi
         batched = [seeded_chunk(policy, b, seed=400 + i) for i, b in enumerate(steps)]
     with apply_self_guidance(policy, w=W, mode="cached") as handle:
         cached = [seeded_chunk(policy, b, seed=400 + i) for i, b in enumerate(steps)]
-        assert [e["path"] for e in handle.trace] == ["unguided", "cached", "cached"]
+        assert [e.path for e in handle.trace] == ["unguided", "cached", "cached"]
         handle.reset()
         seeded_chunk(policy, steps[0], seed=1)
         policy.select_action(dict(steps[1]))  # the model runs: prefix of this call kept
         policy.select_action(dict(steps[2]))  # queue not empty: recorded, no model call
         seeded_chunk(policy, steps[0], seed=2)  # no model call happened at t-1: falls back
-        assert [e["path"] for e in handle.trace] == ["unguided", "cached", "batched"]
+        assert [e.path for e in handle.trace] == ["unguided", "cached", "batched"]
     for a, b in zip(batched, cached, strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
     policy.reset()
@@ -274,7 +274,7 @@ def test_noised_negative_matches_the_reference(pi0: Any) -> None:
     policy.reset()
     with apply_self_guidance(policy, w=W, negative="noised", scale=0.3, seed=7) as handle:
         guided = seeded_chunk(policy, batch, seed=70)
-        assert handle.trace[-1]["path"] == "noised"
+        assert handle.trace[-1].path == "noised"
     noised = NoisedObservation(scale=0.3, seed=7).perturb(batch)
     assert isinstance(noised, Mapping)
     expected = reference_chunk(
@@ -288,7 +288,7 @@ def test_timestep_negative_matches_the_reference(pi05: Any) -> None:
     policy.reset()
     with apply_self_guidance(policy, w=W, negative="timestep", scale=0.5) as handle:
         guided = seeded_chunk(policy, batch, seed=71)
-        assert handle.trace[-1]["path"] == "timestep"
+        assert handle.trace[-1].path == "timestep"
     context = denoise_context(policy, batch)
 
     def shifted(x: Tensor, t: Tensor) -> Tensor:
@@ -304,7 +304,7 @@ def test_weak_negative_matches_the_reference(pi0: Any) -> None:
     policy.reset()
     with apply_self_guidance(policy, w=W, negative="weak", weak_model=weak) as handle:
         guided = seeded_chunk(policy, batch, seed=72)
-        assert handle.trace[-1]["path"] == "weak"
+        assert handle.trace[-1].path == "weak"
     expected = reference_chunk(policy, batch, past_velocity(weak, batch), W, prior_noise(policy, 2, seed=72))
     torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
     assert_unpatched(weak)
@@ -337,7 +337,7 @@ def test_self_guidance_runs_inside_lerobots_rtc_path(mode: str) -> None:
             handle.w = W
             seeded_chunk(policy, past, seed=78, **rtc)
             guided = seeded_chunk(policy, current, seed=81, **rtc)
-            assert handle.trace[-1]["path"] == mode
+            assert handle.trace[-1].path == mode
     finally:
         del processor.denoise_step
     assert calls and calls[-1] == (4 if mode == "batched" else 2)  # RTC guides the rows the sampler runs

@@ -95,7 +95,7 @@ def test_dispatch_picks_activation_and_validates_options() -> None:
         ({"w": -0.1, "layers": 0}, "w must be a finite number >= 0, got -0.1"),
         ({"w": 1.0, "layers": 3}, "out of range for a stack of 3 blocks"),
         ({"w": 1.0, "layers": 0, "mode": "lazy"}, "mode='lazy' is not one of"),
-        ({"w": 1.0, "layers": 0, "negative": "noised"}, "negative='noised'"),
+        ({"w": 1.0, "layers": 0, "negative": "noised"}, r"negative 'noised' \(kind 'observation'\) cannot apply"),
         ({"w": 1.0, "layers": 0, "mode": "batched", "delta_t": 2}, "delta_t=2 applies to mode='cached'"),
         ({"w": 1.0, "layers": 0, "mode": "cached", "delta_t": 0}, "delta_t must be an int >= 1"),
         ({"w": 1.0, "layers": 0, "tap": "input"}, "tap='input' is not one of"),

@@ -58,7 +58,7 @@ def check_policy(
     with apply_self_guidance(policy, w=1.5, layers=[layer], method="activation", mode="cached") as handle:
         chunk(policy, first)
         cached = chunk(policy, second)
-    assert handle.trace[1]["steered"] and not torch.allclose(cached, plain, atol=1e-4)
+    assert handle.trace[1].guided and not torch.allclose(cached, plain, atol=1e-4)
     with apply_self_guidance(policy, w=1.5, layers=[layer], method="activation", mode="batched"):
         batched = current_half(chunk(policy, stack_current_past(second, first)))
     assert torch.allclose(cached, batched, atol=1e-5, rtol=0)
@@ -77,7 +77,7 @@ def test_pi0_last_vlm_block_does_not_reach_the_actions(pi0: Any) -> None:
     with apply_self_guidance(pi0, w=3.0, layers=[-1], method="activation", mode="cached") as handle:
         chunk(pi0, first)
         steered = chunk(pi0, second)
-    assert handle.trace[1]["steered"] and torch.equal(steered, plain)
+    assert handle.trace[1].guided and torch.equal(steered, plain)
 
 
 def test_pi05_vlm_blocks() -> None:

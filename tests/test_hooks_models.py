@@ -155,7 +155,7 @@ def test_openvla_standin_layout_and_call() -> None:
     with apply_self_guidance(vla, w=1.0, layers=[0], mode="cached", positions=positions) as handle:
         call(0)
         steered, _ = call(1)
-    assert handle.trace[1]["steered"] and not torch.allclose(
+    assert handle.trace[1].guided and not torch.allclose(
         torch.as_tensor(steered), torch.as_tensor(plain), atol=1e-4
     )
     with apply_self_guidance(vla, w=0.0, layers="all", mode="cached", positions=positions):

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from sgac_vla import apply_self_guidance
+from sgac_vla import GuidanceTrace, apply_self_guidance
 from sgac_vla.hooks import ActivationSteeringHandle, current_half, stack_current_past
 from sgac_vla.hooks.reference_vla import ReferenceVLA, ReferenceVLAConfig, reference_inputs
 
@@ -100,8 +100,8 @@ def test_w0_is_bit_identical_to_no_hooks(vla: ReferenceVLA, mode: str) -> None:
     with apply_self_guidance(vla, w=0.0, layers="all", mode=mode) as handle:
         first, second = vla.predict_action(**inputs), vla.predict_action(**inputs)
     assert torch.equal(first, plain) and torch.equal(second, plain)
-    assert [entry["steered"] for entry in handle.trace] == [False, False]
-    assert handle.trace[-1]["reason"] == "w=0"
+    assert [entry.guided for entry in handle.trace] == [False, False]
+    assert handle.trace[-1].reason == "w=0"
 
 
 @pytest.mark.parametrize("mode", ["batched", "cached"])
@@ -156,13 +156,14 @@ def test_removes_exactly_its_own_hooks(vla: ReferenceVLA) -> None:
     others = list(block._forward_hooks)  # transformers' recorder and ours
     try:
         first = apply_self_guidance(vla, w=1.0, layers=[1], mode="cached")
-        second = apply_self_guidance(vla, w=1.0, layers=[1, 2], mode="cached")
-        assert first.label(1) != second.label(1)
+        first_labels = first.hook_labels
         first.remove()
-        assert first.label(1) not in second.hook_labels and len(second.hook_labels) == 2
+        second = apply_self_guidance(vla, w=1.0, layers=[1, 2], mode="cached")
+        assert first.label(1) != second.label(1) and first.hook_labels == []
+        assert not set(first_labels) & set(second.hook_labels) and len(second.hook_labels) == 2
         vla.predict_action(**obs(0))
         vla.predict_action(**obs(1))
-        assert second.trace[-1]["layers"] == [1, 2] and len(seen) == 2
+        assert second.trace[-1].layers == [1, 2] and len(seen) == 2
         second.remove()
         assert list(block._forward_hooks) == others
     finally:
@@ -178,9 +179,7 @@ def test_batched_equals_manual_two_pass(vla: ReferenceVLA, layers: list[int]) ->
         got = current_half(vla.predict_action(**stack_current_past(current, past)))
     assert torch.allclose(got, expected, atol=1e-5, rtol=0)
     assert not torch.allclose(got, vla.predict_action(**current), atol=1e-4)
-    assert handle.trace == [
-        {"call": 0, "mode": "batched", "rows": 2, "steered": True, "layers": layers, "reason": None}
-    ]
+    assert handle.trace == [GuidanceTrace(call=0, rows=2, w=w, path="batched", guided=True, layers=layers)]
 
 
 def test_batched_past_rows_are_the_plain_model(vla: ReferenceVLA) -> None:
@@ -235,8 +234,8 @@ def test_cached_single_layer_equals_batched_with_previous_input(vla: ReferenceVL
     with apply_self_guidance(vla, w=w, layers=[2], mode="cached") as handle:
         chunks = [vla.predict_action(**o) for o in episode]
     assert torch.equal(chunks[0], vla.predict_action(**episode[0]))
-    assert handle.trace[0]["steered"] is False and handle.trace[0]["reason"] == "first call of the episode"
-    assert [entry["steered"] for entry in handle.trace[1:]] == [True, True]
+    assert handle.trace[0].guided is False and handle.trace[0].reason == "first call of the episode"
+    assert [entry.guided for entry in handle.trace[1:]] == [True, True]
     with apply_self_guidance(vla, w=w, layers=[2], mode="batched"):
         for t in (1, 2):
             batched = current_half(vla.predict_action(**stack_current_past(episode[t], episode[t - 1])))
@@ -264,13 +263,13 @@ def test_cached_reset_and_shape_change_are_unsteered(vla: ReferenceVLA) -> None:
         vla.predict_action(**short)
         changed = vla.predict_action(**long_prompt)
         assert torch.equal(changed, plain_long)
-        assert handle.trace[1]["steered"] is False and handle.trace[1]["reason"].startswith("shape changed")
+        assert handle.trace[1].guided is False and handle.trace[1].reason.startswith("shape changed")
         handle.reset()
         assert handle.trace == []
         after_reset = vla.predict_action(**short)
-        assert handle.trace[0]["reason"] == "first call of the episode"
+        assert handle.trace[0].reason == "first call of the episode"
         steered_again = vla.predict_action(**obs(2))
-        assert handle.trace[1]["steered"] is True
+        assert handle.trace[1].guided is True
     assert torch.equal(after_reset, vla.predict_action(**short))
     assert not torch.allclose(steered_again, vla.predict_action(**obs(2)), atol=1e-4)
 
@@ -338,7 +337,7 @@ def test_bfloat16_model_keeps_dtype(vla: ReferenceVLA) -> None:
     with apply_self_guidance(half, w=1.0, layers=[0, 2], mode="cached") as handle:
         half.predict_action(**episode[0])
         steered = half.predict_action(**episode[1])
-    assert steered.dtype == torch.bfloat16 and handle.trace[1]["steered"]
+    assert steered.dtype == torch.bfloat16 and handle.trace[1].guided
     assert not torch.equal(steered, plain)
 
 

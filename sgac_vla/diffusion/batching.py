@@ -13,7 +13,17 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["NOT_RECORDED", "batch_size", "snapshot", "stack_rows", "repeat_rows", "signature", "tile_rows"]
+__all__ = [
+    "NOT_RECORDED",
+    "IMAGES_KEY",
+    "batch_size",
+    "snapshot",
+    "stack_rows",
+    "repeat_rows",
+    "signature",
+    "tile_rows",
+    "stack_cameras",
+]
 
 NOT_RECORDED = frozenset({"action", "action_is_pad"})
 """Batch keys that are not part of the observation (training targets in offline batches)."""
@@ -112,4 +122,22 @@ def stack_rows(current: Mapping[str, Any], negative: Mapping[str, Any]) -> dict[
             out[key] = value + other
         else:
             out[key] = value
+    return out
+
+
+IMAGES_KEY = "observation.images"
+"""DiffusionPolicy's key for all cameras stacked."""
+
+
+def stack_cameras(batch: Mapping[str, Any], image_keys: list[str], *, windowed: bool = False) -> dict[str, Any]:
+    """``batch`` plus DiffusionPolicy's camera stack under :data:`IMAGES_KEY` (as its ``select_action`` builds it).
+
+    Per-camera images (B, 3, S, S) stack to (B, N_cam, 3, S, S); with ``windowed``, observation windows
+    (B, T, 3, S, S) stack to (B, T, N_cam, 3, S, S) (a single frame (B, 3, S, S) counts as T = 1). No
+    ``image_keys``: ``batch`` unchanged (a copy).
+    """
+    out = dict(batch)
+    if image_keys:
+        frames = [out[k].unsqueeze(1) if windowed and out[k].dim() == 4 else out[k] for k in image_keys]
+        out[IMAGES_KEY] = torch.stack(frames, dim=-4)
     return out

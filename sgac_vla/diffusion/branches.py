@@ -5,13 +5,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from sgac_vla.guidance import NegativeBranch, PastObservation, WeakModel, resolve_negative
-from sgac_vla.handle import GuidanceHandle
-from sgac_vla.patching import PatchSet
+from sgac_vla.guidance import NegativeBranch, WeakModel, resolve_negative
 
-__all__ = ["resolve_branch", "check_weak_model", "reject_layers", "guidance_lag", "claim_policy"]
-
-GUIDED_MARKER = "_sgac_guidance_handle"
+__all__ = ["resolve_branch", "check_weak_model", "reject_layers"]
 
 
 def reject_layers(layers: Any) -> None:
@@ -74,23 +70,3 @@ def check_weak_model(policy: Any, branch: NegativeBranch, fields: Sequence[str])
         mine, theirs = getattr(policy.config, field), getattr(weak.config, field)
         if mine != theirs:
             raise ValueError(f"weak_model has {field}={theirs!r} but the guided policy has {field}={mine!r}")
-
-
-def guidance_lag(branch: NegativeBranch) -> int:
-    """Δt for the observation history: the branch's own for SG, 1 otherwise."""
-    return branch.delta_t if isinstance(branch, PastObservation) else 1
-
-
-def claim_policy(policy: Any, patches: PatchSet, handle: GuidanceHandle) -> None:
-    """Mark ``policy`` as guided by ``handle`` (undone with the other patches).
-
-    Raises:
-        ValueError: ``policy`` is already guided by a live handle (stacking two would record every observation
-            twice and guide the negative half again); ``remove()`` that handle first.
-    """
-    existing = policy.__dict__.get(GUIDED_MARKER)
-    if isinstance(existing, GuidanceHandle) and existing.active:
-        raise ValueError(
-            f"{type(policy).__name__} is already guided by {existing!r}; call remove() on that handle first"
-        )
-    patches.setattr(policy, GUIDED_MARKER, handle)

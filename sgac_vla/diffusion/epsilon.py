@@ -29,55 +29,29 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from sgac_vla.adapters import class_names
-from sgac_vla.diffusion.batching import batch_size, repeat_rows, stack_rows, tile_rows
-from sgac_vla.diffusion.branches import (
-    check_weak_model,
-    claim_policy,
-    guidance_lag,
-    reject_layers,
-    resolve_branch,
-)
-from sgac_vla.diffusion.recording import CallRecorder
-from sgac_vla.guidance import NegativeBranch, NoisedObservation, PastObservation, TimestepShift, guide
-from sgac_vla.handle import GuidanceHandle
+from sgac_vla.diffusion.base import LeRobotGuidanceHandle, lerobot_class
+from sgac_vla.diffusion.batching import batch_size, repeat_rows, stack_cameras, stack_rows, tile_rows
+from sgac_vla.diffusion.branches import check_weak_model, reject_layers, resolve_branch
+from sgac_vla.guidance import ModelNegative, NegativeBranch, ObservationNegative, TimestepNegative, guide
 from sgac_vla.history import ObservationHistory
 from sgac_vla.patching import PatchSet
 
 __all__ = ["EpsilonGuidanceHandle", "apply_epsilon_guidance"]
 
-IMAGES_KEY = "observation.images"
 STATE_KEY = "observation.state"
 
 
-class EpsilonGuidanceHandle(GuidanceHandle):
+class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
     """Handle of ε guidance on a ``DiffusionPolicy`` (see module docstring).
 
     Attributes:
         negative: the negative branch.
         recorder: the observations recorded since the last reset.
-        trace: one dict per sampled chunk: ``call``, ``path`` (``"unguided"``, ``"batched"``, ``"noised"``,
-            ``"timestep"`` or ``"weak"``), ``rows`` (B) and ``w``.
+        trace: one :class:`~sgac_vla.handle.GuidanceTrace` per sampled chunk (``path``: ``"unguided"``,
+            ``"batched"`` or the negative's name).
     """
 
     method = "epsilon"
-
-    def __init__(
-        self, policy: Any, patches: PatchSet, w: float, *, negative: NegativeBranch, recorder: CallRecorder
-    ) -> None:
-        super().__init__(policy, patches, w)
-        self.negative = negative
-        self.recorder = recorder
-
-    @property
-    def history(self) -> ObservationHistory:
-        """The recorded observations of the current episode (frames ``(B, ...)``)."""
-        return self.recorder.history
-
-    def _reset(self) -> None:
-        self.recorder.reset()
-        if isinstance(self.negative, NoisedObservation):
-            self.negative.reset()
 
     # ------------------------------------------------------------------ one chunk
     def generate(
@@ -85,8 +59,8 @@ class EpsilonGuidanceHandle(GuidanceHandle):
     ) -> Tensor:
         """Guided ``DiffusionModel.generate_actions(batch, noise)`` through ``original`` (unpatched)."""
         rows = batch_size(batch)
-        path = self._choose_path()
-        self.record(call=self.recorder.calls, path=path, rows=rows, w=self.w)
+        path = self.open_call(rows).path
+        kind = self.negative.kind
         if path == "unguided":
             return original(batch, noise=noise)
         diffusion = self.model.diffusion
@@ -95,15 +69,15 @@ class EpsilonGuidanceHandle(GuidanceHandle):
             with call_patches.installing():
                 prepare = diffusion._prepare_global_conditioning
                 unet_forward = diffusion.unet.forward
-                if path in ("batched", "noised"):
-                    negative_batch = self._negative_batch(path, batch)
+                if kind == "observation":
+                    negative_batch = self._negative_batch(batch)
                     call_patches.setattr(
                         diffusion,
                         "_prepare_global_conditioning",
                         self._stacked_condition(prepare, negative_batch),
                     )
                     call_patches.setattr(diffusion.unet, "forward", self._stacked_unet(unet_forward))
-                elif path == "timestep":
+                elif kind == "timestep":
                     call_patches.setattr(diffusion.unet, "forward", self._timestep_unet(unet_forward))
                 else:
                     weak_condition: list[Tensor] = []
@@ -119,35 +93,21 @@ class EpsilonGuidanceHandle(GuidanceHandle):
         finally:
             call_patches.restore()
 
-    def _choose_path(self) -> str:
-        if self.w == 0:
-            return "unguided"
-        if isinstance(self.negative, PastObservation):
-            if not self.recorder.inside_call or not self.recorder.has_past():
-                return "unguided"
-            return "batched"
-        if isinstance(self.negative, NoisedObservation):
-            return "noised"
-        if isinstance(self.negative, TimestepShift):
-            return "timestep"
-        return "weak"
+    def _negative_batch(self, batch: Mapping[str, Any]) -> dict[str, Any]:
+        """The negative condition (an observation-kind branch) in ``generate_actions``' layout:
+        (B, n_obs_steps, ...) per key; for SG the window one guidance step older."""
+        branch = self.negative
+        assert isinstance(branch, ObservationNegative)
+        past = self._past_window(batch) if branch.uses_past else None
+        return dict(branch.condition(batch, past))
 
-    def _negative_batch(self, path: str, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """The negative condition in ``generate_actions``' layout: (B, n_obs_steps, ...) per key."""
-        if path == "noised":
-            assert isinstance(self.negative, NoisedObservation)
-            noised = self.negative.perturb(batch)
-            assert isinstance(noised, Mapping)
-            return dict(noised)
+    def _past_window(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         history = self.recorder.history
         newest = history.frame(0)
         assert isinstance(newest, Mapping)
         windowed = isinstance(newest.get(STATE_KEY), Tensor) and newest[STATE_KEY].dim() == 3
         past = dict(history.frame(history.delta_t) if windowed else history.window(history.delta_t))
-        image_keys = list(self.model.config.image_features)
-        if image_keys:
-            frames = [past[k].unsqueeze(1) if past[k].dim() == 4 else past[k] for k in image_keys]
-            past[IMAGES_KEY] = torch.stack(frames, dim=-4)
+        past = stack_cameras(past, list(self.model.config.image_features), windowed=True)
         missing = sorted(set(batch) - set(past))
         if missing:
             raise ValueError(f"the recorded past has no {missing} for the diffusion condition")
@@ -179,7 +139,7 @@ class EpsilonGuidanceHandle(GuidanceHandle):
     def _timestep_unet(self, forward: Callable[..., Tensor]) -> Callable[..., Tensor]:
         """One 2B UNet pass over [t; t̃] with the same x and condition."""
         shift = self.negative
-        assert isinstance(shift, TimestepShift)
+        assert isinstance(shift, TimestepNegative)
         last = self.model.diffusion.noise_scheduler.config.num_train_timesteps - 1
 
         def unet(x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
@@ -193,7 +153,8 @@ class EpsilonGuidanceHandle(GuidanceHandle):
         return unet
 
     def _weak_condition(self, prepare: Callable[..., Tensor], out: list[Tensor]) -> Callable[..., Tensor]:
-        weak = self.negative.model  # type: ignore[attr-defined]
+        assert isinstance(self.negative, ModelNegative)
+        weak = self.negative.model
 
         def condition(batch: Mapping[str, Any]) -> Tensor:
             out.append(weak.diffusion._prepare_global_conditioning(batch))
@@ -204,7 +165,8 @@ class EpsilonGuidanceHandle(GuidanceHandle):
     def _weak_unet(
         self, forward: Callable[..., Tensor], weak_condition: list[Tensor]
     ) -> Callable[..., Tensor]:
-        weak = self.negative.model  # type: ignore[attr-defined]
+        assert isinstance(self.negative, ModelNegative)
+        weak = self.negative.model
 
         def unet(x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
             eps = forward(x, timestep, global_cond=global_cond)
@@ -257,7 +219,7 @@ def apply_epsilon_guidance(
         TypeError: ``model`` is not a ``DiffusionPolicy``.
     """
     reject_layers(layers)
-    if "DiffusionPolicy" not in class_names(model):
+    if lerobot_class(model, "epsilon") is None:
         raise TypeError(f"epsilon guidance supports LeRobot DiffusionPolicy, got {type(model).__name__}")
     if mode != "batched":
         raise ValueError(f"DiffusionPolicy guidance has only mode='batched' (no prefix cache), got {mode!r}")
@@ -265,26 +227,18 @@ def apply_epsilon_guidance(
         negative, delta_t=delta_t, scale=scale, seed=seed, alpha=alpha, keys=keys, weak_model=weak_model
     )
     check_weak_model(model, branch, ("horizon", "n_obs_steps", "n_action_steps", "input_features"))
-    history = ObservationHistory(n_obs_steps=model.config.n_obs_steps, delta_t=guidance_lag(branch))
-    recorder = CallRecorder(history)
+    history = ObservationHistory(n_obs_steps=model.config.n_obs_steps, delta_t=branch.lag)
     patches = PatchSet(f"epsilon guidance on {type(model).__name__}")
-    handle = EpsilonGuidanceHandle(model, patches, w, negative=branch, recorder=recorder)
+    handle = EpsilonGuidanceHandle(model, patches, w, negative=branch, history=history)
     with patches.installing():
-        claim_policy(model, patches, handle)
+        handle.claim(model)
         original_generate = model.diffusion.generate_actions
 
         def generate_actions(batch: Mapping[str, Any], noise: Tensor | None = None) -> Tensor:
             return handle.generate(original_generate, batch, noise)
 
         patches.setattr(model.diffusion, "generate_actions", generate_actions)
-        patches.setattr(model, "predict_action_chunk", recorder.wrap(model.predict_action_chunk))
-        patches.setattr(model, "select_action", recorder.wrap(model.select_action))
-        original_reset = model.reset
-
-        def reset() -> None:
-            original_reset()
-            if handle.active:
-                handle.reset()
-
-        patches.setattr(model, "reset", reset)
+        handle.install_recording(
+            {"predict_action_chunk": model.predict_action_chunk, "select_action": model.select_action}
+        )
     return handle

@@ -10,7 +10,8 @@ episode.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any
 
 from sgac_vla.diffusion.batching import snapshot
@@ -44,22 +45,40 @@ class CallRecorder:
         """True while a recorded call is running (inner calls are not recorded again)."""
         return self._depth > 0
 
-    def wrap(self, entry: Callable[..., Any]) -> Callable[..., Any]:
+    def record(self, batch: Mapping[str, Any]) -> None:
+        """Record ``batch`` as the observation of a new call (a copy; targets dropped).
+
+        Raises:
+            ValueError: keys or shapes differ from the recorded past (nothing is recorded).
+        """
+        self.history.push(snapshot(batch))
+        self.calls += 1
+
+    @contextmanager
+    def inside(self) -> Iterator[None]:
+        """Calls made inside are part of the current recorded call (not recorded again)."""
+        self._depth += 1
+        try:
+            yield
+        finally:
+            self._depth -= 1
+
+    def wrap(
+        self, entry: Callable[..., Any], check: Callable[[Mapping[str, Any]], None] | None = None
+    ) -> Callable[..., Any]:
         """``entry`` (``fn(batch, *args, **kwargs)``) recording ``batch`` first when called from outside.
 
-        A batch whose keys or shapes differ from the recorded past raises ``ValueError`` before the policy
-        runs and is not recorded.
+        ``check(batch)`` runs before recording and may refuse the batch by raising. A batch whose keys or
+        shapes differ from the recorded past raises ``ValueError`` before the policy runs and is not recorded.
         """
 
         def recorded(batch: Mapping[str, Any], *args: Any, **kwargs: Any) -> Any:
             if self._depth == 0:
-                self.history.push(snapshot(batch))
-                self.calls += 1
-            self._depth += 1
-            try:
+                if check is not None:
+                    check(batch)
+                self.record(batch)
+            with self.inside():
                 return entry(batch, *args, **kwargs)
-            finally:
-                self._depth -= 1
 
         recorded.__wrapped__ = entry  # type: ignore[attr-defined]
         recorded.__doc__ = getattr(entry, "__doc__", None)

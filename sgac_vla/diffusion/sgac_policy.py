@@ -8,10 +8,12 @@ surface -- ``select_action``, ``predict_action_chunk``, ``reset``, ``config``, `
 it drops into LeRobot's loops (``lerobot_eval``'s rollout, the rollout engines, the async policy server)
 unchanged.
 
-``select_action(batch)`` → executor step → (B, D) action; every control step's observation is recorded for
-self-guidance, also under executors that do not sample every step (open loop, BID), so s_{t−Δt} is always the
-observation Δt control steps back. ``predict_action_chunk(batch, **kwargs)`` is the guided policy's own
-(B, H, D) chunk, RTC keyword arguments included.
+It is the :class:`~sgac_vla.composition.Composition` of an :class:`~sgac_vla.composition.SGACConfig` over
+the shared :class:`~sgac_vla.diffusion.source.LeRobotChunks` source (the harness runs its LeRobot checkpoints
+through the same source). ``select_action(batch)`` → ``Composition.step`` → (B, D) action; every control
+step's observation is recorded for self-guidance, also under executors that do not sample every step (open
+loop, BID), so s_{t−Δt} is always the observation Δt control steps back. ``predict_action_chunk(batch,
+**kwargs)`` is the guided policy's own (B, H, D) chunk, RTC keyword arguments included.
 """
 
 from __future__ import annotations
@@ -22,15 +24,27 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from sgac_vla.adapters import apply_self_guidance, class_names
-from sgac_vla.diffusion.batching import batch_size, repeat_rows
-from sgac_vla.executors import ChunkExecutor, make_executor
+from sgac_vla.composition import Composition, ExecutorConfig, GuidanceConfig, SGACConfig
+from sgac_vla.diffusion.base import lerobot_class, supported_names
+from sgac_vla.diffusion.source import LeRobotChunks
+from sgac_vla.executors import ChunkExecutor
 from sgac_vla.handle import GuidanceHandle
 
 __all__ = ["SGACPolicy"]
 
-_DEFAULT_EXECUTOR_PARAMS: dict[str, dict[str, Any]] = {"ac": {"tau": 0.97}}
-_SUPPORTED = ("PI0Policy", "PI05Policy", "SmolVLAPolicy", "DiffusionPolicy")
+_GUIDANCE_FIELDS = ("negative", "delta_t", "mode", "layers")
+
+
+def _config_from_keywords(
+    w: float, executor: str, executor_params: Mapping[str, Any] | None, options: Mapping[str, Any]
+) -> SGACConfig:
+    """The keyword form (``w=``, ``executor=``, ``executor_params=``, ``apply_self_guidance`` options)."""
+    options = dict(options)
+    fields = {k: options.pop(k) for k in _GUIDANCE_FIELDS if options.get(k) is not None}
+    if "layers" in fields and not isinstance(fields["layers"], (list, tuple)):
+        fields["layers"] = (fields["layers"],)
+    guidance = GuidanceConfig(w=w, kind=options.pop("method", None) or "auto", **fields, options=options)
+    return SGACConfig(guidance=guidance, executor=ExecutorConfig(executor, dict(executor_params or {})))
 
 
 class SGACPolicy(nn.Module):
@@ -39,42 +53,58 @@ class SGACPolicy(nn.Module):
     Args:
         policy: a LeRobot ``PI0Policy``, ``PI05Policy``, ``SmolVLAPolicy`` or ``DiffusionPolicy``; it is
             guided in place until :meth:`remove`.
+        config: the composition (:class:`~sgac_vla.composition.SGACConfig`); its guidance must not be
+            ``None``. Without it, the keyword form below builds one.
         w: guidance weight (finite, ≥ 0; ``0`` = the plain policy under the executor).
         executor: executor short name (``"ac"``, ``"cl"``, ``"ol"``, ``"ema"``, ``"bid"``).
-        executor_params: its parameters (default for ``"ac"``: ``tau=0.97``; ``"ol"`` needs ``h``; ``"bid"``
-            takes ``num_samples`` and gets that many samples per row from one batched policy call).
-        **guidance_options: forwarded to :func:`~sgac_vla.apply_self_guidance` (``negative``, ``delta_t``,
-            ``mode``...).
+        executor_params: its parameters (defaults: the executor's own, e.g. AC's ``tau=0.97``; ``"ol"`` needs
+            ``h``; ``"bid"`` takes ``num_samples`` and gets that many samples per row from one batched call).
+        **guidance_options: :func:`~sgac_vla.apply_self_guidance` options (``method``, ``negative``,
+            ``delta_t``, ``mode``, ``layers``...).
 
     Raises:
         TypeError: ``policy`` is not one of the supported LeRobot policies.
-        ValueError: bad ``w``, executor name or parameters.
+        ValueError: bad ``w``, executor name or parameters, or a configuration without guidance.
     """
 
     def __init__(
         self,
         policy: Any,
+        config: SGACConfig | None = None,
         *,
         w: float = 1.0,
         executor: str = "ac",
         executor_params: Mapping[str, Any] | None = None,
         **guidance_options: Any,
     ) -> None:
-        names = class_names(policy)
-        if not names & set(_SUPPORTED):
-            raise TypeError(
-                f"SGACPolicy supports LeRobot {', '.join(_SUPPORTED)}; got {type(policy).__name__}"
-            )
+        if lerobot_class(policy) is None:
+            raise TypeError(f"SGACPolicy supports LeRobot {supported_names()}; got {type(policy).__name__}")
+        if config is None:
+            config = _config_from_keywords(w, executor, executor_params, guidance_options)
+        elif guidance_options or executor_params:
+            raise ValueError("pass either config= or the keyword form (w=, executor=, ...), not both")
+        if config.guidance is None:
+            raise ValueError("SGACPolicy guides its policy: config.guidance must not be None")
         super().__init__()
-        params = dict(_DEFAULT_EXECUTOR_PARAMS.get(executor, {}))
-        params.update(executor_params or {})
-        self.num_samples = int(params.get("num_samples", 15)) if executor == "bid" else 1
-        self.executor: ChunkExecutor = make_executor(executor, self._sample_chunks, **params)
         self.policy = policy
-        self.guidance: GuidanceHandle = apply_self_guidance(policy, w=w, **guidance_options)
-        self._is_diffusion = "DiffusionPolicy" in names
-        recorder = getattr(self.guidance, "recorder", None)  # velocity / ε handles record observations
-        self._step = self._control_step if recorder is None else recorder.wrap(self._control_step)
+        self.run: Composition = config.compose(LeRobotChunks(policy), model=policy)
+
+    # ------------------------------------------------------------------ composed parts
+    @property
+    def executor(self) -> ChunkExecutor:
+        """The chunk executor (its trace says which steps queried and replanned)."""
+        return self.run.executor
+
+    @property
+    def guidance(self) -> GuidanceHandle:
+        """The guidance handle on the wrapped policy."""
+        assert self.run.guidance is not None, "SGACPolicy.remove() was called"
+        return self.run.guidance
+
+    @property
+    def sgac_config(self) -> SGACConfig:
+        """The composition's configuration."""
+        return self.run.config
 
     # ------------------------------------------------------------------ LeRobot policy surface
     @property
@@ -104,14 +134,13 @@ class SGACPolicy(nn.Module):
     def reset(self) -> None:
         """New episode: the policy's queues, the guidance history and the executor's plans are cleared."""
         self.policy.reset()
-        self.guidance.reset()
-        self.executor.reset()
+        self.run.reset()
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any]) -> Tensor:
         """One control step: the executor's action for the observation ``batch``, shape (B, action_dim)."""
         self.policy.eval()
-        return self._step(batch)
+        return self.run.step(batch)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], **kwargs: Any) -> Tensor:
@@ -126,46 +155,8 @@ class SGACPolicy(nn.Module):
 
     def remove(self) -> None:
         """Undo the guidance patches; the wrapped policy is exactly as before. Idempotent."""
-        self.guidance.remove()
-
-    # ------------------------------------------------------------------ chunk source of the executor
-    def _sample_chunks(self, batch: Mapping[str, Any]) -> Tensor:
-        """(B, H, D) chunks, or (B, N, H, D) for BID (N copies of each row in one batched call)."""
-        if self.num_samples == 1:
-            return self._one_chunk(dict(batch))
-        rows = batch_size(batch)
-        repeated = {k: repeat_rows(v, self.num_samples) for k, v in batch.items()}
-        chunks = self._one_chunk(repeated)  # (N·B, H, D), sample-major
-        return chunks.view(self.num_samples, rows, *chunks.shape[1:]).transpose(0, 1)
-
-    def _control_step(self, batch: Mapping[str, Any]) -> Tensor:
-        if self._is_diffusion:
-            self._queue_diffusion_observation(batch)
-        return self.executor.step(batch)
-
-    def _one_chunk(self, batch: dict[str, Any]) -> Tensor:
-        if self._is_diffusion:
-            batch = self._diffusion_layout(batch)
-        return self.policy.predict_action_chunk(batch)
-
-    def _diffusion_layout(self, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """The batch as DiffusionPolicy's ``select_action`` shapes it: no action, cameras stacked."""
-        from lerobot.utils.constants import ACTION, OBS_IMAGES
-
-        out = {k: v for k, v in batch.items() if k != ACTION}
-        if self.policy.config.image_features:
-            out[OBS_IMAGES] = torch.stack([out[k] for k in self.policy.config.image_features], dim=-4)
-        return out
-
-    def _queue_diffusion_observation(self, batch: Mapping[str, Any]) -> None:
-        """Feed DiffusionPolicy's observation window every control step, as its ``select_action`` does (the
-        executor owns the actions). With BID the window holds the N copies of each row the sampler uses."""
-        from lerobot.policies.utils import populate_queues
-
-        layout = self._diffusion_layout(batch)
-        if self.num_samples > 1:
-            layout = {k: repeat_rows(v, self.num_samples) for k, v in layout.items()}
-        self.policy._queues = populate_queues(self.policy._queues, layout)
+        if self.run.guidance is not None:
+            self.run.guidance.remove()
 
     def describe(self) -> dict[str, Any]:
         """Guidance and executor parameters, for result logs."""

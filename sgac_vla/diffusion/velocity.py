@@ -35,25 +35,17 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from sgac_vla.adapters import class_names
+from sgac_vla.diffusion.base import LeRobotGuidanceHandle, lerobot_class, supported_names
 from sgac_vla.diffusion.batching import batch_size, repeat_rows, signature, stack_rows, tile_rows
-from sgac_vla.diffusion.branches import (
-    check_weak_model,
-    claim_policy,
-    guidance_lag,
-    reject_layers,
-    resolve_branch,
-)
+from sgac_vla.diffusion.branches import check_weak_model, reject_layers, resolve_branch
 from sgac_vla.diffusion.kv_cache import cache_rows, cache_signature, concat_caches, repeat_cache
-from sgac_vla.diffusion.recording import CallRecorder
 from sgac_vla.guidance import (
+    ModelNegative,
     NegativeBranch,
-    NoisedObservation,
-    PastObservation,
-    TimestepShift,
+    ObservationNegative,
+    TimestepNegative,
     guide,
 )
-from sgac_vla.handle import GuidanceHandle
 from sgac_vla.history import ObservationHistory
 from sgac_vla.patching import PatchSet
 
@@ -94,14 +86,11 @@ def flow_family(policy: Any) -> FlowFamily:
     Raises:
         TypeError: ``policy`` is not a LeRobot π0 / π0.5 / SmolVLA policy.
     """
-    names = class_names(policy)
+    entry = lerobot_class(policy, "velocity")
     for family in FLOW_FAMILIES:
-        if family.policy_class in names:
+        if entry is not None and family.policy_class == entry.name:
             return family
-    raise TypeError(
-        f"velocity guidance supports LeRobot PI0Policy, PI05Policy and SmolVLAPolicy, got "
-        f"{type(policy).__name__}"
-    )
+    raise TypeError(f"velocity guidance supports LeRobot {supported_names('velocity')}, got {type(policy).__name__}")
 
 
 @dataclass
@@ -173,7 +162,7 @@ def _require_x_t(args: tuple[Any, ...], kwargs: Mapping[str, Any]) -> Tensor:
     return kwargs["x_t"]
 
 
-class VelocityGuidanceHandle(GuidanceHandle):
+class VelocityGuidanceHandle(LeRobotGuidanceHandle):
     """Handle of velocity guidance on a π0 / π0.5 / SmolVLA policy (see module docstring).
 
     Attributes:
@@ -181,8 +170,8 @@ class VelocityGuidanceHandle(GuidanceHandle):
         negative: the negative branch.
         mode: ``"batched"`` or ``"cached"``.
         recorder: the observations recorded since the last reset.
-        trace: one dict per sampled chunk: ``call`` (index since reset), ``path`` (``"unguided"``,
-            ``"batched"``, ``"cached"``, ``"noised"``, ``"timestep"`` or ``"weak"``), ``rows`` (B) and ``w``.
+        trace: one :class:`~sgac_vla.handle.GuidanceTrace` per sampled chunk (``path``: ``"unguided"``,
+            ``"batched"``, ``"cached"`` or the negative's name).
     """
 
     method = "velocity"
@@ -196,26 +185,17 @@ class VelocityGuidanceHandle(GuidanceHandle):
         family: FlowFamily,
         negative: NegativeBranch,
         mode: Mode,
-        recorder: CallRecorder,
+        history: ObservationHistory,
     ) -> None:
-        super().__init__(policy, patches, w)
+        super().__init__(policy, patches, w, negative=negative, history=history)
         self.family = family
-        self.negative = negative
         self.mode: Mode = mode
-        self.recorder = recorder
         self._prefixes: dict[int, tuple[_PrefixContext, dict[str, tuple[Any, ...]]]] = {}
 
     # ------------------------------------------------------------------ episode state
-    @property
-    def history(self) -> ObservationHistory:
-        """The recorded observations of the current episode (frames ``(B, ...)``)."""
-        return self.recorder.history
-
     def _reset(self) -> None:
-        self.recorder.reset()
+        super()._reset()
         self._prefixes.clear()
-        if isinstance(self.negative, NoisedObservation):
-            self.negative.reset()
 
     # ------------------------------------------------------------------ one chunk
     def sample_chunk(
@@ -224,8 +204,8 @@ class VelocityGuidanceHandle(GuidanceHandle):
         """Sample one guided chunk through ``original`` (the policy's unpatched chunk entry)."""
         rows = batch_size(batch)
         call = self.recorder.calls
-        path = self._choose_path(call)
-        self.record(call=call, path=path, rows=rows, w=self.w)
+        path = self.open_call(rows).path
+        kind = self.negative.kind
         inner = self.model.model
         call_patches = PatchSet(f"velocity guidance call {call}")
         try:
@@ -235,17 +215,17 @@ class VelocityGuidanceHandle(GuidanceHandle):
                     if self.mode == "cached":
                         call_patches.setattr(inner, "denoise_step", self._capturing_step(denoise, call, rows))
                     return original(batch, *args, **kwargs)
-                if path in ("batched", "noised"):
-                    big = stack_rows(batch, self._negative_batch(path, batch))
-                    args, kwargs = self._tile_arguments(args, kwargs, rows)
-                    call_patches.setattr(inner, "sample_noise", self._shared_noise(inner.sample_noise, rows))
-                    call_patches.setattr(inner, "denoise_step", self._stacked_step(denoise, call, rows))
-                    return original(big, *args, **kwargs)[:rows]
                 if path == "cached":
                     past = self._prefixes[call - self.recorder.delta_t][0]
                     call_patches.setattr(inner, "denoise_step", self._cached_step(denoise, call, rows, past))
                     return original(batch, *args, **kwargs)
-                if path == "timestep":
+                if kind == "observation":
+                    big = stack_rows(batch, self._negative_batch(batch))
+                    args, kwargs = self._tile_arguments(args, kwargs, rows)
+                    call_patches.setattr(inner, "sample_noise", self._shared_noise(inner.sample_noise, rows))
+                    call_patches.setattr(inner, "denoise_step", self._stacked_step(denoise, call, rows))
+                    return original(big, *args, **kwargs)[:rows]
+                if kind == "timestep":
                     call_patches.setattr(inner, "denoise_step", self._timestep_step(denoise))
                     return original(batch, *args, **kwargs)
                 weak_context = self._weak_context(batch, args, kwargs, rows)
@@ -255,32 +235,22 @@ class VelocityGuidanceHandle(GuidanceHandle):
             call_patches.restore()
             self._prune(call)
 
-    def _negative_batch(self, path: str, batch: Mapping[str, Any]) -> Mapping[str, Any]:
-        """The observation of the negative half: s_{t−Δt} (SG) or the noised s_t."""
-        if path == "batched":
-            past = self.recorder.history.past()
-            assert isinstance(past, Mapping)
-            return tile_rows(past, batch_size(batch))
-        assert isinstance(self.negative, NoisedObservation)
-        noised = self.negative.perturb(batch)
-        assert isinstance(noised, Mapping)
-        return noised
+    def _negative_batch(self, batch: Mapping[str, Any]) -> Mapping[str, Any]:
+        """The observation of the negative half (an observation-kind branch): s_{t−Δt} for SG."""
+        branch = self.negative
+        assert isinstance(branch, ObservationNegative)
+        past = None
+        if branch.uses_past:
+            recorded = self.recorder.history.past()
+            assert isinstance(recorded, Mapping)
+            past = tile_rows(recorded, batch_size(batch))
+        return branch.condition(batch, past)
 
-    def _choose_path(self, call: int) -> str:
-        if self.w == 0:
-            return "unguided"
-        if isinstance(self.negative, PastObservation):
-            if not self.recorder.inside_call or not self.recorder.has_past():
-                return "unguided"
-            stored = self._prefixes.get(call - self.recorder.delta_t)
-            if self.mode == "cached" and stored is not None and stored[1] == self._recorded_signature():
-                return "cached"
-            return "batched"
-        if isinstance(self.negative, NoisedObservation):
-            return "noised"
-        if isinstance(self.negative, TimestepShift):
-            return "timestep"
-        return "weak"
+    def _past_path(self, call: int) -> str:
+        stored = self._prefixes.get(call - self.recorder.delta_t)
+        if self.mode == "cached" and stored is not None and stored[1] == self._recorded_signature():
+            return "cached"
+        return "batched"
 
     def _prune(self, call: int) -> None:
         oldest = call - self.recorder.delta_t
@@ -377,7 +347,7 @@ class VelocityGuidanceHandle(GuidanceHandle):
     def _timestep_step(self, denoise: Callable[..., Tensor]) -> Callable[..., Tensor]:
         """B rows in; one 2B pass over [t; t̃] on the same observation and x_t."""
         shift = self.negative
-        assert isinstance(shift, TimestepShift)
+        assert isinstance(shift, TimestepNegative)
         doubled: _PrefixContext | None = None
 
         def step(*args: Any, **kwargs: Any) -> Tensor:
@@ -409,7 +379,8 @@ class VelocityGuidanceHandle(GuidanceHandle):
         self, batch: Mapping[str, Any], args: tuple[Any, ...], kwargs: dict[str, Any], rows: int
     ) -> tuple[Callable[..., Tensor], _PrefixContext]:
         """Run the weak policy's prefix on ``batch`` and stop at its first denoising step."""
-        weak = self.negative.model  # type: ignore[attr-defined]
+        assert isinstance(self.negative, ModelNegative)
+        weak = self.negative.model
         inner = weak.model
         denoise = inner.denoise_step
         entry = getattr(weak, self.family.chunk_entry)
@@ -499,42 +470,30 @@ def apply_velocity_guidance(
     branch = resolve_branch(
         negative, delta_t=delta_t, scale=scale, seed=seed, alpha=alpha, keys=keys, weak_model=weak_model
     )
-    if mode == "cached" and not isinstance(branch, PastObservation):
+    if mode == "cached" and not branch.uses_past:
         raise ValueError(
             f"mode='cached' reuses the past prefix and needs negative='past', got {branch.name!r}"
         )
     check_weak_model(model, branch, ("chunk_size", "max_action_dim"))
-    lag = guidance_lag(branch)
-    recorder = CallRecorder(ObservationHistory(n_obs_steps=1, delta_t=lag))
+    history = ObservationHistory(n_obs_steps=1, delta_t=branch.lag)
     patches = PatchSet(f"velocity guidance on {type(model).__name__}")
-    handle = VelocityGuidanceHandle(
-        model, patches, w, family=family, negative=branch, mode=mode, recorder=recorder
-    )
+    handle = VelocityGuidanceHandle(model, patches, w, family=family, negative=branch, mode=mode, history=history)
     with patches.installing():
-        claim_policy(model, patches, handle)
+        handle.claim(model)
         _install_entry_points(model, family, handle)
     return handle
 
 
 def _install_entry_points(policy: Any, family: FlowFamily, handle: VelocityGuidanceHandle) -> None:
     """Patch the chunk entry (guidance), the public entry points (recording) and ``reset``."""
-    patches, recorder = handle.patches, handle.recorder
     original_chunk = getattr(policy, family.chunk_entry)
 
     def guided_chunk(batch: Mapping[str, Any], *args: Any, **kwargs: Any) -> Tensor:
         return handle.sample_chunk(original_chunk, batch, *args, **kwargs)
 
     if family.chunk_entry == "predict_action_chunk":
-        patches.setattr(policy, "predict_action_chunk", recorder.wrap(guided_chunk))
+        predict = guided_chunk
     else:
-        patches.setattr(policy, family.chunk_entry, guided_chunk)
-        patches.setattr(policy, "predict_action_chunk", recorder.wrap(policy.predict_action_chunk))
-    patches.setattr(policy, "select_action", recorder.wrap(policy.select_action))
-    original_reset = policy.reset
-
-    def reset() -> None:
-        original_reset()
-        if handle.active:
-            handle.reset()
-
-    patches.setattr(policy, "reset", reset)
+        handle.patches.setattr(policy, family.chunk_entry, guided_chunk)
+        predict = policy.predict_action_chunk
+    handle.install_recording({"predict_action_chunk": predict, "select_action": policy.select_action})

@@ -46,8 +46,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
-from sgac_vla.guidance import NegativeBranch, PastObservation, guide
-from sgac_vla.handle import GuidanceHandle
+from sgac_vla.guidance import NEGATIVES, NegativeBranch, PastObservation, check_negative, guide
+from sgac_vla.handle import GuidanceHandle, GuidanceTrace
 from sgac_vla.hooks.blocks import BlockStack, resolve_blocks, select_layers
 from sgac_vla.hooks.positions import PositionSpec, TokenPositions
 from sgac_vla.hooks.taps import TAP_KINDS, default_tap, install_tap
@@ -82,9 +82,10 @@ class ActivationSteeringHandle(GuidanceHandle):
         positions: the token selection steered at each block.
         delta_t: cached mode's lag in calls.
         tap: how block outputs are read and rewritten (:mod:`sgac_vla.hooks.taps`).
-        trace: one dict per call: ``call`` (index since reset), ``mode``, ``rows`` (batch rows seen),
-            ``steered`` (bool), ``layers`` (blocks actually steered) and ``reason`` (why a chosen block
-            was not steered: ``"w=0"``, ``"first call of the episode"``, ``"shape changed: ..."``, ...;
+        trace: one :class:`~sgac_vla.handle.GuidanceTrace` per call: ``call`` (index since reset),
+            ``path`` (the mode), ``rows`` (batch rows seen), ``guided`` (some block was steered), ``layers``
+            (blocks actually steered) and ``reason`` (why a chosen block was not steered: ``"w=0"``,
+            ``"first call of the episode"``, ``"shape changed: ..."``, ``"the previous call raised ..."``;
             else None).
     """
 
@@ -113,14 +114,15 @@ class ActivationSteeringHandle(GuidanceHandle):
         self.name = f"activation-steering#{next(_handle_ids)}"
         self._first_layer = layers[0]
         self._call = -1
-        self._entry: dict[str, Any] = {}
+        self._entry: GuidanceTrace | None = None
+        self._seen: set[int] = set()  # chosen blocks the current call has passed
         self._stored: dict[int, deque[_StoredOutput]] = {i: deque(maxlen=delta_t) for i in layers}
 
     # -------------------------------------------------------------- introspection
     @property
     def hook_labels(self) -> list[str]:
         """Names of the hooks this handle installed (empty after :meth:`remove`)."""
-        return self.patches.labels
+        return [label for label in self.patches.labels if label.startswith(f"{self.name}:")]
 
     def label(self, layer: int) -> str:
         """Name of the hook(s) on block ``layer``."""
@@ -128,27 +130,45 @@ class ActivationSteeringHandle(GuidanceHandle):
 
     def _reset(self) -> None:
         self._call = -1
-        self._entry = {}
+        self._entry = None
+        self._seen = set()
         for stored in self._stored.values():
             stored.clear()
 
     # -------------------------------------------------------------- per-call bookkeeping
-    def _open_call(self, layer: int, rows: int) -> dict[str, Any]:
-        if layer == self._first_layer or not self._entry:
+    def _open_call(self, layer: int, rows: int) -> GuidanceTrace:
+        if layer == self._first_layer or self._entry is None:
+            self._drop_incomplete_call()
             self._call += 1
-            self.record(call=self._call, mode=self.mode, rows=rows, steered=False, layers=[], reason=None)
-            self._entry = self.trace[-1]
+            self._seen = set()
+            self._entry = self.record(
+                GuidanceTrace(call=self._call, rows=rows, w=self._w, path=self.mode, guided=False)
+            )
+        self._seen.add(layer)
         return self._entry
 
-    @staticmethod
-    def _not_steered(entry: dict[str, Any], reason: str) -> None:
-        if entry["reason"] is None:
-            entry["reason"] = reason
+    def _drop_incomplete_call(self) -> None:
+        """A pass that stopped before its last chosen block (the forward raised mid-stack) never happened:
+        its stored outputs are dropped and its index reused, so every block's past stays the same call."""
+        if self._entry is None or self._seen == set(self.layers):
+            return
+        missing = sorted(set(self.layers) - self._seen)
+        for stored in self._stored.values():
+            while stored and stored[-1].call == self._call:
+                stored.pop()
+        self._entry.guided, self._entry.layers = False, []
+        self._entry.reason = f"the call raised before block(s) {missing}; its activations were discarded"
+        self._call -= 1
 
     @staticmethod
-    def _steered(entry: dict[str, Any], layer: int) -> None:
-        entry["steered"] = True
-        entry["layers"].append(layer)
+    def _not_steered(entry: GuidanceTrace, reason: str) -> None:
+        if entry.reason is None:
+            entry.reason = reason
+
+    @staticmethod
+    def _steered(entry: GuidanceTrace, layer: int) -> None:
+        entry.guided = True
+        entry.layers.append(layer)
 
     # -------------------------------------------------------------- steering
     def _steer_output(self, layer: int, hidden: Tensor) -> Tensor | None:
@@ -227,18 +247,25 @@ class ActivationSteeringHandle(GuidanceHandle):
 
 
 def _check_negative(negative: str | NegativeBranch, delta_t: int | None) -> int:
+    """The lag Δt; activation steering's negative is the block's own past activation, so only the ``past``
+    branch applies: another registered branch (another observation, timestep or model) has no activation to
+    steer against."""
     if isinstance(negative, PastObservation):
         if delta_t is not None and delta_t != negative.delta_t:
             raise ValueError(f"delta_t={delta_t} contradicts negative={negative!r}")
         return negative.delta_t
-    if negative != "past":
-        raise ValueError(
-            "activation steering's negative is the past activation (negative='past'); "
-            f"got negative={negative!r}"
-        )
-    if delta_t is None:
-        return 1
-    return PastObservation(delta_t=delta_t).delta_t
+    if negative == "past":
+        return 1 if delta_t is None else PastObservation(delta_t=delta_t).delta_t
+    if isinstance(negative, str):
+        if negative not in NEGATIVES:
+            raise ValueError(f"unknown negative branch {negative!r}; registered: {sorted(NEGATIVES)}")
+        name, kind = negative, getattr(NEGATIVES[negative], "kind", "")
+    else:
+        name, kind = check_negative(negative).name, negative.kind
+    raise ValueError(
+        "activation steering's negative is the block's past activation, so it takes negative='past' only; "
+        f"negative {name!r} (kind {kind!r}) cannot apply: use velocity or epsilon guidance"
+    )
 
 
 def apply_activation_steering(
@@ -307,6 +334,7 @@ def apply_activation_steering(
         tap=tap_kind,
     )
     with patches.installing():
+        handle.claim(model)
         for layer in chosen:
             install_tap(
                 tap_kind,

@@ -1,0 +1,282 @@
+"""One composition of self-guidance and a chunk executor, shared by the harness, deployment and the server.
+
+A configuration has two typed parts, validated when built (bad input fails before any model runs)::
+
+    config = SGACConfig(
+        guidance=GuidanceConfig(w=1.0, negative="past", delta_t=1),   # None: unguided
+        executor=ExecutorConfig("ac", {"tau": 0.97}),                  # defaults from the executor class
+    )
+    run = config.compose(source, model=policy)   # guidance installed on ``policy``, executor on ``source``
+    run.reset()                                  # new episode: no plan, no past
+    action = run.step(obs)                       # (B, D): source.observe(obs), then the executor's step
+    run.remove()                                 # the model is exactly as before
+
+``source`` is a :class:`ChunkSource`: it sees every control step's observation (``observe``) and returns
+chunks when the executor asks. :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` (deployment, the server)
+and the harness's LeRobot policies use the same LeRobot source, so the past a guided chunk sees is the
+observation Δt control steps back in all three.
+
+:meth:`SGACConfig.from_flat` reads the flat keys of the harness's ``methods:`` parameters and of the
+``--sgac.*`` flags (``w``, ``kind``, ``negative``, ``delta_t``, ``mode``, ``layers``, then the executor's own
+parameters: ``tau``, ``metric``, ``h``, ``lam``...) so every front end shares one validation.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+from torch import Tensor
+
+from sgac_vla.adapters import ADAPTERS, apply_self_guidance
+from sgac_vla.executors import EXECUTORS, ChunkExecutor, executor_defaults, make_executor
+from sgac_vla.guidance import NEGATIVES, NegativeBranch, check_weight
+from sgac_vla.handle import GuidanceHandle
+
+__all__ = [
+    "GUIDANCE_KEYS",
+    "GUIDANCE_MODES",
+    "ChunkSource",
+    "Composition",
+    "ExecutorConfig",
+    "GuidanceConfig",
+    "SGACConfig",
+]
+
+GUIDANCE_MODES: tuple[str, ...] = ("batched", "cached")
+GUIDANCE_KEYS: tuple[str, ...] = ("w", "kind", "negative", "delta_t", "mode", "layers")
+"""The flat keys :meth:`SGACConfig.from_flat` gives to :class:`GuidanceConfig`; the rest go to the executor."""
+
+
+def _kinds() -> tuple[str, ...]:
+    return ("auto", *ADAPTERS)
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """How the model is self-guided (see :func:`sgac_vla.apply_self_guidance`).
+
+    Attributes:
+        w: guidance weight, finite and ≥ 0 (0: exactly the unguided model).
+        kind: the adapter: ``"auto"`` (by model type), ``"velocity"`` (π0 family), ``"epsilon"``
+            (DiffusionPolicy), ``"activation"`` (activation steering) or another registered adapter.
+        negative: the negative branch: a registered name (``"past"`` = SG, ``"noised"``, ``"timestep"``,
+            ``"weak"``) or a :class:`~sgac_vla.guidance.NegativeBranch`.
+        delta_t: SG lag Δt in control steps (``negative="past"`` only; ``None``: 1).
+        mode: ``"batched"`` or ``"cached"``; ``None``: the adapter's default (velocity and ε batched,
+            activation cached).
+        layers: blocks to steer (``kind="activation"`` only), e.g. ``(-1,)``.
+        options: other adapter options (``scale``, ``seed``, ``alpha``, ``keys``, ``weak_model``, ``positions``,
+            ``blocks``, ``tap``).
+
+    Raises:
+        ValueError: a bad value, naming the field.
+    """
+
+    w: float = 1.0
+    kind: str = "auto"
+    negative: str | NegativeBranch = "past"
+    delta_t: int | None = None
+    mode: str | None = None
+    layers: tuple[int, ...] | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "w", check_weight(self.w))
+        if self.kind not in _kinds():
+            raise ValueError(f"guidance kind must be one of {_kinds()}, got {self.kind!r}")
+        if isinstance(self.negative, str) and self.negative not in NEGATIVES:
+            raise ValueError(f"unknown negative branch {self.negative!r}; registered: {sorted(NEGATIVES)}")
+        if not isinstance(self.negative, (str, NegativeBranch)):
+            raise ValueError(f"negative must be a registered name or a NegativeBranch, got {self.negative!r}")
+        delta_t = self.delta_t
+        if delta_t is not None and (isinstance(delta_t, bool) or not isinstance(delta_t, int) or delta_t < 1):
+            raise ValueError(f"delta_t (the SG lag) must be an int >= 1, got {delta_t!r}")
+        if delta_t is not None and delta_t != 1 and self.negative != "past":
+            raise ValueError(f"delta_t={delta_t} applies to negative='past' only, got negative={self.negative!r}")
+        if self.mode not in (None, *GUIDANCE_MODES):
+            raise ValueError(f"guidance mode must be one of {GUIDANCE_MODES} or None, got {self.mode!r}")
+        if self.layers is not None:
+            if isinstance(self.layers, str) or not all(
+                isinstance(i, int) and not isinstance(i, bool) for i in self.layers
+            ):
+                raise ValueError(f"layers must be a sequence of block indices, got {self.layers!r}")
+            object.__setattr__(self, "layers", tuple(self.layers))
+        if self.kind == "activation" and not self.layers:
+            raise ValueError("guidance kind 'activation' needs layers (e.g. layers=(-1,))")
+        if self.kind != "activation" and self.layers:
+            raise ValueError(f"layers={list(self.layers)} applies to guidance kind 'activation' only")
+        object.__setattr__(self, "options", dict(self.options))
+
+    def adapter_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`~sgac_vla.apply_self_guidance` (besides the model)."""
+        kwargs: dict[str, Any] = {"w": self.w, **self.options}
+        if self.kind != "auto":
+            kwargs["method"] = self.kind
+        if self.layers:
+            kwargs["layers"] = list(self.layers)
+        if self.mode is not None:
+            kwargs["mode"] = self.mode
+        if self.negative != "past":
+            kwargs["negative"] = self.negative
+        if self.delta_t is not None and self.negative == "past":
+            kwargs["delta_t"] = self.delta_t
+        return kwargs
+
+    def apply(self, model: Any) -> GuidanceHandle:
+        """Guide ``model`` in place; the returned handle undoes it."""
+        return apply_self_guidance(model, **self.adapter_kwargs())
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Which executor runs the chunks, and its parameters.
+
+    Attributes:
+        name: ``"ol"``, ``"cl"``, ``"ema"``, ``"ac"`` or ``"bid"`` (:data:`sgac_vla.executors.EXECUTORS`).
+        params: its parameters; the rest keep the class's defaults (:func:`~sgac_vla.executors.executor_defaults`).
+
+    Raises:
+        ValueError: unknown name, a parameter the executor does not take, a missing required one (``ol``'s
+            ``h``) or a bad value (checked by building the executor once on a stand-in policy).
+    """
+
+    name: str = "ac"
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.name not in EXECUTORS:
+            raise ValueError(f"executor must be one of {sorted(EXECUTORS)}, got {self.name!r}")
+        object.__setattr__(self, "params", dict(self.params))
+        self.build(_no_policy)  # every range check of the executor, before any episode runs
+
+    def resolved(self) -> dict[str, Any]:
+        """All parameters: the class's defaults overridden by :attr:`params`."""
+        defaults = {k: v for k, v in executor_defaults(self.name).items() if v is not inspect.Parameter.empty}
+        return {**defaults, **self.params}
+
+    def build(self, chunk_policy: Any, **runtime: Any) -> ChunkExecutor:
+        """The executor on ``chunk_policy``; ``runtime``: ``horizon=``, BID's ``weak=`` sampling policy."""
+        return make_executor(self.name, chunk_policy, **self.params, **runtime)
+
+
+def _no_policy(obs: Any) -> Tensor:
+    raise RuntimeError("ExecutorConfig validation never queries its stand-in policy")
+
+
+@runtime_checkable
+class ChunkSource(Protocol):
+    """What a composition queries: chunks for the observation of the current control step.
+
+    ``observe(obs)`` is called once per control step before any query (history-conditioned policies and
+    self-guidance see every frame, also when the executor does not query); ``reset()`` starts an episode;
+    ``__call__(obs)`` returns ``(B, H, D)`` and ``sample(obs, n)`` ``(B, n, H, D)`` (BID).
+    """
+
+    def observe(self, obs: Any) -> None: ...
+
+    def reset(self) -> None: ...
+
+    def __call__(self, obs: Any) -> Tensor: ...
+
+    def sample(self, obs: Any, n: int) -> Tensor: ...
+
+
+@dataclass(frozen=True)
+class SGACConfig:
+    """Self-guidance (or none) plus an executor: everything a front end needs to run a policy with SG + AC.
+
+    Attributes:
+        guidance: how the model is guided, ``None`` for an unguided run.
+        executor: which executor runs the chunks (AC with τ = 0.97 by default).
+    """
+
+    guidance: GuidanceConfig | None = field(default_factory=GuidanceConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+
+    @classmethod
+    def from_flat(cls, *, executor: str, guided: bool = True, **flat: Any) -> SGACConfig:
+        """From flat keys: :data:`GUIDANCE_KEYS` (plus ``options``) build the guidance when ``guided``; every
+        other key is an executor parameter (``None`` values are dropped: "keep the default").
+
+        Raises:
+            ValueError: a guidance key for an unguided run, or any value :class:`GuidanceConfig` /
+                :class:`ExecutorConfig` refuses.
+        """
+        given = {k: v for k, v in flat.items() if v is not None}
+        guidance_part = {k: given.pop(k) for k in (*GUIDANCE_KEYS, "options") if k in given}
+        if guidance_part and not guided:
+            raise ValueError(f"an unguided run takes no guidance settings, got {sorted(guidance_part)}")
+        guidance = GuidanceConfig(**guidance_part) if guided else None
+        return cls(guidance=guidance, executor=ExecutorConfig(executor, given))
+
+    def compose(self, source: ChunkSource, *, model: Any = None, weak: Any = None) -> Composition:
+        """Install the guidance on ``model`` (when guided) and build the executor on ``source``.
+
+        Args:
+            source: the chunk source (its ``sample`` is used for BID).
+            model: what :class:`GuidanceConfig` guides (required when guided).
+            weak: BID's weak sampling policy, ``obs -> (B, M, H, D)``.
+
+        Raises:
+            ValueError: guided without a ``model``.
+        """
+        if self.guidance is not None and model is None:
+            raise ValueError("a guided configuration needs the model to guide (model=None)")
+        if self.executor.name == "bid":
+            num_samples = int(self.executor.resolved()["num_samples"])
+            runtime = {"weak": weak} if weak is not None else {}
+            executor = self.executor.build(lambda obs: source.sample(obs, num_samples), **runtime)
+        else:
+            executor = self.executor.build(source)
+        handle = None if self.guidance is None else self.guidance.apply(model)
+        return Composition(config=self, source=source, executor=executor, guidance=handle)
+
+    def describe(self) -> dict[str, Any]:
+        """The settings, JSON-friendly (for logs and reports)."""
+        guidance = None
+        if self.guidance is not None:
+            g = self.guidance
+            negative = g.negative if isinstance(g.negative, str) else g.negative.name
+            guidance = {"w": g.w, "kind": g.kind, "negative": negative, "delta_t": g.delta_t, "mode": g.mode}
+            if g.layers:
+                guidance["layers"] = list(g.layers)
+        params = {k: (None if isinstance(v, float) and math.isinf(v) else v) for k, v in self.executor.params.items()}
+        return {"guidance": guidance, "executor": {"name": self.executor.name, **params}}
+
+
+@dataclass
+class Composition:
+    """A composed run: the guidance handle (or ``None``) and the executor over one chunk source.
+
+    Attributes:
+        config: what was composed.
+        source: the chunk source.
+        executor: the executor (its ``trace`` and ``num_queries`` describe the episode).
+        guidance: the live guidance handle, ``None`` when unguided or after :meth:`remove`.
+    """
+
+    config: SGACConfig
+    source: ChunkSource
+    executor: ChunkExecutor
+    guidance: GuidanceHandle | None
+
+    def step(self, obs: Any) -> Tensor:
+        """One control step: the source sees ``obs``, then the executor returns the action ``(B, D)``."""
+        self.source.observe(obs)
+        return self.executor.step(obs)
+
+    def reset(self) -> None:
+        """New episode: no plan, no past."""
+        self.executor.reset()
+        if self.guidance is not None:
+            self.guidance.reset()
+
+    def remove(self) -> None:
+        """Undo the guidance (the model is exactly as before); idempotent."""
+        if self.guidance is not None:
+            self.guidance.remove()
+            self.guidance = None

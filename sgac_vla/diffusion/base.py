@@ -1,0 +1,179 @@
+"""What velocity (π0 family) and ε (DiffusionPolicy) guidance share: the supported LeRobot classes, and one
+handle base class that records observations, picks each call's path and installs the entry points.
+
+**Supported classes** (:data:`LEROBOT_POLICIES`, the one table adapters, handles and ``SGACPolicy`` read):
+a policy is recognised by ``isinstance`` against LeRobot's own class, looked up only in LeRobot modules that
+are already imported. A LeRobot policy object cannot exist without its module having been imported, so this
+never imports LeRobot (``import sgac_vla`` stays cheap) and never mistakes a look-alike class for LeRobot's.
+
+**Observation contract** (:class:`LeRobotGuidanceHandle`): the policy's public entry points
+(``select_action``, ``predict_action_chunk``) record the observation of every outside call; a composed
+executor instead calls :meth:`~LeRobotGuidanceHandle.observe` once per control step and queries inside
+:meth:`~LeRobotGuidanceHandle.querying`, so steps at which the executor does not query still advance the past.
+The first call after apply / reset has no past and runs unguided. Non-finite observations are refused before
+they are recorded: a NaN would otherwise become the *next* call's past and poison its guided prediction.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from torch import Tensor
+
+from sgac_vla.diffusion.recording import CallRecorder
+from sgac_vla.guidance import NegativeBranch, check_negative
+from sgac_vla.handle import GuidanceHandle, GuidanceTrace
+from sgac_vla.history import ObservationHistory
+from sgac_vla.patching import PatchSet
+
+__all__ = ["LeRobotClass", "LEROBOT_POLICIES", "lerobot_class", "LeRobotGuidanceHandle"]
+
+
+@dataclass(frozen=True)
+class LeRobotClass:
+    """A LeRobot policy class guidance supports.
+
+    Attributes:
+        module: the LeRobot module defining it.
+        name: the class name.
+        adapter: the ``apply_self_guidance`` method that guides it (``"velocity"`` or ``"epsilon"``).
+    """
+
+    module: str
+    name: str
+    adapter: str
+
+    def resolve(self) -> type | None:
+        """The class, if its module is imported (else no instance of it can exist)."""
+        module = sys.modules.get(self.module)
+        return None if module is None else getattr(module, self.name, None)
+
+
+LEROBOT_POLICIES: tuple[LeRobotClass, ...] = (
+    LeRobotClass("lerobot.policies.pi05.modeling_pi05", "PI05Policy", "velocity"),
+    LeRobotClass("lerobot.policies.pi0.modeling_pi0", "PI0Policy", "velocity"),
+    LeRobotClass("lerobot.policies.smolvla.modeling_smolvla", "SmolVLAPolicy", "velocity"),
+    LeRobotClass("lerobot.policies.diffusion.modeling_diffusion", "DiffusionPolicy", "epsilon"),
+)
+
+
+def lerobot_class(policy: Any, adapter: str | None = None) -> LeRobotClass | None:
+    """The entry of :data:`LEROBOT_POLICIES` that ``policy`` is an instance of (of ``adapter``'s, if given)."""
+    for entry in LEROBOT_POLICIES:
+        if adapter is not None and entry.adapter != adapter:
+            continue
+        cls = entry.resolve()
+        if cls is not None and isinstance(policy, cls):
+            return entry
+    return None
+
+
+def supported_names(adapter: str | None = None) -> str:
+    """``"PI05Policy, PI0Policy, ..."`` for error messages."""
+    return ", ".join(e.name for e in LEROBOT_POLICIES if adapter is None or e.adapter == adapter)
+
+
+def _check_finite(batch: Mapping[str, Any]) -> None:
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.is_floating_point() and not bool(value.isfinite().all()):
+            raise ValueError(
+                f"observation {key!r} has NaN or inf values; refusing it before it is recorded as the past of "
+                "the next call"
+            )
+
+
+class LeRobotGuidanceHandle(GuidanceHandle):
+    """Base of the velocity and ε handles (see the module docstring).
+
+    Args:
+        policy: the guided LeRobot policy.
+        patches: where the adapter records its changes.
+        w: guidance weight.
+        negative: the negative branch (any of the three kinds).
+        history: the observation history (``n_obs_steps`` of the policy, ``delta_t`` = the branch's lag).
+
+    Attributes:
+        negative: the negative branch.
+        recorder: the observations recorded since the last reset.
+    """
+
+    supported_kinds: tuple[str, ...] = ("observation", "timestep", "model")
+
+    def __init__(
+        self, policy: Any, patches: PatchSet, w: float, *, negative: NegativeBranch, history: ObservationHistory
+    ) -> None:
+        super().__init__(policy, patches, w)
+        self.negative = check_negative(negative)
+        if self.negative.kind not in self.supported_kinds:
+            raise ValueError(
+                f"{self.method} guidance applies negatives of kind {self.supported_kinds}; negative "
+                f"{self.negative.name!r} has kind {self.negative.kind!r}"
+            )
+        self.recorder = CallRecorder(history)
+
+    # ------------------------------------------------------------------ episode state
+    @property
+    def history(self) -> ObservationHistory:
+        """The recorded observations of the current episode (frames ``(B, ...)``)."""
+        return self.recorder.history
+
+    def _reset(self) -> None:
+        self.recorder.reset()
+        self.negative.reset()
+
+    def observe(self, batch: Mapping[str, Any]) -> None:
+        """Record the observation of one control step (a composed executor calls this every step).
+
+        Raises:
+            ValueError: non-finite values, or keys / shapes that differ from the recorded past.
+        """
+        _check_finite(batch)
+        self.recorder.record(batch)
+
+    @contextmanager
+    def querying(self) -> Iterator[None]:
+        """Calls inside belong to the observation recorded last by :meth:`observe` (not recorded again)."""
+        with self.recorder.inside():
+            yield
+
+    # ------------------------------------------------------------------ one call
+    def _past_path(self, call: int) -> str:
+        """The path of an SG call that has a past (velocity may reuse a cached prefix)."""
+        return "batched"
+
+    def open_call(self, rows: int) -> GuidanceTrace:
+        """Decide how the current call runs and record it: ``path`` is ``"unguided"``, ``"batched"`` /
+        ``"cached"`` (SG) or the negative's name; dispatch on the branch's ``kind`` for the rest."""
+        call = self.recorder.calls
+        reason = None
+        if self.w == 0:
+            path, reason = "unguided", "w=0"
+        elif self.negative.uses_past and not (self.recorder.inside_call and self.recorder.has_past()):
+            path, reason = "unguided", "no past yet"
+        elif self.negative.uses_past:
+            path = self._past_path(call)
+        else:
+            path = self.negative.name
+        return self.record(
+            GuidanceTrace(call=call, rows=rows, w=self.w, path=path, guided=path != "unguided", reason=reason)
+        )
+
+    # ------------------------------------------------------------------ installation
+    def install_recording(self, entries: Mapping[str, Callable[..., Any]]) -> None:
+        """Replace the policy's public entry points by recording versions of ``entries`` (name → function)
+        and chain ``reset`` so that ``policy.reset()`` also starts a new guidance episode."""
+        policy = self.model
+        for name, entry in entries.items():
+            self.patches.setattr(policy, name, self.recorder.wrap(entry, check=_check_finite))
+        original_reset = policy.reset
+
+        def reset() -> None:
+            original_reset()
+            if self.active:
+                self.reset()
+
+        self.patches.setattr(policy, "reset", reset)
