@@ -1,21 +1,22 @@
 # sgac-vla: `make demo` (the main job) and `make test` (the test suite) each create .venv (Python 3.12) if missing.
 VENV := .venv
-STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+PLUGIN := plugins/lerobot_env_sgac_libero
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml $(PLUGIN)/pyproject.toml | cksum | cut -d' ' -f1)
 
 .PHONY: demo test lint venv
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml $(PLUGIN)/pyproject.toml
 	@test -x $(VENV)/bin/python || $$(scripts/python312.sh) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q --upgrade pip
-	$(VENV)/bin/python -m pip install -e '.[all,dev]'
+	$(VENV)/bin/python -m pip install -e '.[all,dev]' -e ./$(PLUGIN)   # the plugin: LeRobot's --env.type=libero_moving
 	@rm -f $(VENV)/.installed-* && touch $@
 
 demo: $(STAMP)
 	OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1 MUJOCO_GL=egl $(VENV)/bin/sgac-eval
 
 test: $(STAMP)
-	$(VENV)/bin/ruff check sgac_vla eval_libero tests benchmarks
+	$(VENV)/bin/ruff check sgac_vla eval_libero tests benchmarks plugins
 	scripts/run_tests.sh
 
 lint: $(STAMP)
