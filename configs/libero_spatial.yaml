@@ -37,3 +37,4 @@ run:                   # defaults of the command-line flags when this config is 
   seeds: [7]
   workers: 1
   out: runs/sgac-eval
+  max_attempts: 3      # attempts in all of an episode that ends in an error (a resume retries it until then)

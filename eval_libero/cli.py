@@ -35,7 +35,8 @@ from eval_libero.methods import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_
 from eval_libero.moving_target import Bounds
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.ray_backend import RayOptions, run_episodes_ray
-from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
+from eval_libero.records import SetupMismatchError, check_resume, run_setup
+from eval_libero.runner import EnvSettings, Workspace, plan_episodes, run_episodes, settings_dict
 from eval_libero.summary import (
     markdown_table,
     plot_ac_trace,
@@ -45,7 +46,7 @@ from eval_libero.summary import (
     task_table,
 )
 
-__all__ = ["build_parser", "main", "parse_sweep", "prepare_run"]
+__all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
 
 _RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds")
 
@@ -196,27 +197,69 @@ def _apply_sweeps(methods: list[MethodSpec], sweeps: Sequence[str], config: dict
     return out
 
 
+def _unique(values: Sequence[Any], flag: str) -> list[Any]:
+    """``values`` without repeats (first occurrence kept); a notice names the flag when some were dropped."""
+    out = list(dict.fromkeys(values))
+    if len(out) < len(values):
+        print(f"sgac-eval: {flag} lists a value more than once; each episode runs once", file=sys.stderr)
+    return out
+
+
+def check_method_horizon(spec: MethodSpec, horizon: int) -> None:
+    """Raise ``ValueError`` when ``spec``'s executor parameters do not fit chunks of length ``horizon``."""
+    from eval_libero import methods as _methods
+
+    executor = _methods._executor(spec, lambda obs: None)
+    executor._validate_horizon(horizon)
+
+
+def _check_horizon(methods: Sequence[MethodSpec], horizon: int | None, policy: str, where: str) -> None:
+    """Executor parameters against the policy's chunk length H (when it is known before the first call)."""
+    if horizon is None:
+        return
+    for spec in methods:
+        try:
+            check_method_horizon(spec, horizon)
+        except ValueError as exc:
+            raise ValueError(
+                f"{where}: methods.{spec.name}: {exc} (policy {policy!r} returns chunks of H={horizon})"
+            ) from None
+
+
 def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the run (no episode runs here). Raises ``ValueError`` naming a bad value.
 
-    Returns a dict with ``source``, ``methods`` (:class:`MethodSpec` list), ``levels``, ``tasks``, ``episodes``,
-    ``seeds``, ``workers``, ``ray`` (:class:`~eval_libero.ray_backend.RayOptions` for ``--backend ray``, else
-    ``None``), ``out``, ``settings`` and ``config``.
+    Loads the policy once (a checkpoint that cannot load is refused here, not in every episode) and checks the
+    output folder against the run's setup. Returns a dict with ``source``, ``shared`` (the loaded model, see
+    :meth:`~eval_libero.policies.PolicySource.load_shared`), ``horizon``, ``methods`` (:class:`MethodSpec` list),
+    ``levels``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``ray`` (:class:`~eval_libero.ray_backend.RayOptions`
+    for ``--backend ray``, else ``None``), ``out``, ``settings``, ``setup``, ``max_attempts``, ``config`` and
+    ``sweeps``.
     """
     config = load_config(args.config)
+    where = f"--config {args.config}" if args.config else "the built-in config"
     run = config["run"]
     flags = {name: getattr(args, name) for name in _RUN_FLAGS}
     quick = args.config is None and all(v is None for v in flags.values())
     defaults = QUICK_RUN if quick else {**run, "levels": config["moving_target"]["levels"]}
+    out = Path(args.out or defaults["out"])
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r}: exists and is not a folder")
     pol = config["policy"]
     source: PolicySource = resolve_policy(
         args.policy,
-        horizon=int(pol["horizon"]),
+        horizon=pol["horizon"],
         device=args.device or pol["device"],
         options=pol["options"],
         num_inference_steps=pol["ddim_steps"],
         full_chunk=pol["full_chunk"],
     )
+    try:
+        shared = source.load_shared()
+    except Exception as exc:  # noqa: BLE001 - any load failure is the checkpoint's: name it, run nothing
+        detail = " ".join(f"{type(exc).__name__}: {exc}".split())
+        raise ValueError(f"--policy {args.policy!r}: cannot load the policy: {detail}") from None
+    horizon = source.chunk_horizon(shared)
     names = _split(flags["methods"]) or list(defaults["methods"])
     if flags["methods"] is None:
         if source.guidable and quick:
@@ -229,19 +272,26 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     for name in names:
         if name not in METHOD_NAMES:
             raise ValueError(f"--methods: unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
-    methods: list[MethodSpec] = [method_spec(n, config["methods"].get(n)) for n in dict.fromkeys(names)]
+    methods: list[MethodSpec] = []
+    for name in _unique(names, "--methods"):
+        try:
+            methods.append(method_spec(name, config["methods"].get(name)))
+        except ValueError as exc:
+            raise ValueError(f"{where}: methods.{name}: {exc}") from None
     sweeps = list(getattr(args, "sweep", None) or [])
     methods = _apply_sweeps(methods, sweeps, config)
     check_methods(methods, source)
+    _check_horizon(methods, horizon, args.policy, where)
     levels = _floats(_split(flags["P"]), "--P") if flags["P"] else [float(v) for v in defaults["levels"]]
     for level in levels:
         if not level >= 0 or level == float("inf"):
             raise ValueError(f"--P: perturbation level must be a finite plate speed >= 0 cm/s, got {level!r}")
     task_args = _split(flags["tasks"])
-    if task_args == ["all"]:
+    default_tasks = defaults["tasks"]
+    if task_args == ["all"] or (not task_args and default_tasks == "all"):
         tasks = list(range(NUM_TASKS))
     else:
-        tasks = _ints(task_args, "--tasks") if task_args else [int(t) for t in defaults["tasks"]]
+        tasks = _ints(task_args, "--tasks") if task_args else [int(t) for t in default_tasks]
     for task in tasks:
         if not 0 <= task < NUM_TASKS:
             raise ValueError(f"--tasks: task index must lie in [0, {NUM_TASKS}), got {task}")
@@ -249,25 +299,34 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     if episodes < 1 or episodes > 50:
         raise ValueError(f"--episodes: must lie in [1, 50] (LIBERO has 50 init states per task), got {episodes}")
     seeds = _ints(_split(flags["seeds"]), "--seeds") if flags["seeds"] else [int(s) for s in defaults["seeds"]]
+    for seed in seeds:
+        if seed < 0:
+            raise ValueError(f"--seeds: base seeds must be integers >= 0, got {seed}")
+    levels, tasks, seeds = _unique(levels, "--P"), _unique(tasks, "--tasks"), _unique(seeds, "--seeds")
     workers = args.workers if args.workers is not None else int(defaults.get("workers", run["workers"]))
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
     ray_options = _ray_options(args, workers)
     env_cfg, mt = config["env"], config["moving_target"]
     settings = EnvSettings(
-        max_steps=int(env_cfg["max_steps"]),
-        num_wait_steps=int(env_cfg["num_wait_steps"]),
-        image_size=int(env_cfg["image_size"]),
+        max_steps=env_cfg["max_steps"],
+        num_wait_steps=env_cfg["num_wait_steps"],
+        image_size=env_cfg["image_size"],
         start=args.start or mt["start"],
         bounds=Bounds(**mt["bounds"]),
     )
-    if settings.start not in ("first_step", "grasp"):
-        raise ValueError(f"moving_target.start must be 'first_step' or 'grasp', got {settings.start!r}")
-    out = Path(args.out or defaults["out"])
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
+    planned = plan_episodes(methods, levels, tasks, episodes, seeds)
+    setup = run_setup(source, settings, planned)
+    try:
+        check_resume(out, setup)
+    except SetupMismatchError as exc:
+        raise ValueError(f"--out {str(out)!r}: {exc}") from None
     return {
         "source": source,
+        "shared": shared,
+        "horizon": horizon,
         "methods": methods,
         "levels": levels,
         "tasks": tasks,
@@ -277,6 +336,8 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         "ray": ray_options,
         "out": out,
         "settings": settings,
+        "setup": setup,
+        "max_attempts": run["max_attempts"],
         "config": config,
         "sweeps": [parse_sweep(text)[:2] for text in sweeps],
     }
@@ -297,8 +358,36 @@ def _write_outputs(out: Path, records: list[dict[str, Any]], sweeps: Sequence[tu
     return table
 
 
+def error_report(records: Sequence[dict[str, Any]]) -> tuple[list[str], bool]:
+    """Closing lines about errors — per method label, how many episodes ended in an error and the first error's
+    text — and whether every episode of some method errored (the run then exits 1)."""
+    by_method: dict[str, list[dict[str, Any]]] = {}
+    for record in records:
+        by_method.setdefault(_label(record), []).append(record)
+    lines, all_failed = [], False
+    for label, group in by_method.items():
+        errored = [r for r in group if r.get("error") is not None]
+        if not errored:
+            continue
+        all_failed |= len(errored) == len(group)
+        text = str(errored[0]["error"]).strip()
+        first = text.splitlines()[0] if text else "?"
+        count = f"{len(errored)} of {len(group)} episode(s)"
+        lines.append(f"sgac-eval: {label}: {count} ended with an error; first: {first}")
+    return lines, all_failed
+
+
+def _label(record: dict[str, Any]) -> str:
+    params = ",".join(f"{k}={v}" for k, v in sorted(record["params"].items()))
+    return f"{record['method']}({params})" if params else str(record["method"])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``sgac-eval`` console script; returns the exit status."""
+    """Entry point of the ``sgac-eval`` console script; returns the exit status.
+
+    0: every method had at least one episode that ran to an outcome; 1: every episode of some method ended in an
+    error (the closing lines give each method's first error); 2: a bad argument or setting (nothing ran).
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
@@ -319,7 +408,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
     }
     (out / "run_config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n", encoding="utf-8")
+    common = {"setup": plan["setup"], "max_attempts": plan["max_attempts"]}
     if plan["ray"] is not None:
+        plan.pop("shared")  # the actors load their own
         records = run_episodes_ray(
             episodes,
             plan["source"],
@@ -327,6 +418,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             settings=plan["settings"],
             options=plan["ray"],
             progress=not args.no_progress,
+            **common,
         )
     else:
         records = run_episodes(
@@ -336,14 +428,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             settings=plan["settings"],
             workers=plan["workers"],
             progress=not args.no_progress,
+            workspace=Workspace(plan["source"], plan["settings"], shared=plan.pop("shared")),
+            **common,
         )
     table = _write_outputs(out, records, plan["sweeps"])
     print(table)
-    errors = sum(r.get("error") is not None for r in records)
-    if errors:
-        print(f"{errors} episode(s) ended with an error; see 'error' in {out / 'results.jsonl'}", file=sys.stderr)
+    lines, all_failed = error_report(records)
+    for line in lines:
+        print(line, file=sys.stderr)
+    if lines:
+        print(f"sgac-eval: errors are in 'error' of {out / 'results.jsonl'}; a rerun with the same --out retries "
+              f"them (at most {plan['max_attempts']} attempts per episode)", file=sys.stderr)
     print(f"results: {out / 'results.jsonl'}; table: {out / 'summary.md'}; plots: {out}/*.png")
-    return 0
+    return 1 if all_failed else 0
 
 
 if __name__ == "__main__":

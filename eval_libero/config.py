@@ -10,20 +10,27 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
 ``env``            ``max_steps`` (220), ``num_wait_steps`` (10), ``image_size`` (128)
 ``moving_target``  ``levels`` (P in cm/s), ``start`` (``first_step`` | ``grasp``), ``bounds`` (x/y min/max, m)
 ``run``            ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
-                   corresponding command-line flags
+                   corresponding command-line flags; ``max_attempts`` (attempts in all of an episode that keeps
+                   ending in an error: resumes retry it until then)
+
+:func:`load_config` checks every value (types and ranges, :data:`CHECKS`) and raises ``ValueError`` naming the
+file, the dotted key and the value. To add a key: put its default in :data:`DEFAULT_CONFIG` (and the YAML) and
+its check in :data:`CHECKS`.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from eval_libero.env import NUM_INIT_STATES, NUM_TASKS
 from eval_libero.methods import DEFAULT_METHOD_PARAMS, METHOD_NAMES
 
-__all__ = ["DEFAULT_CONFIG", "QUICK_RUN", "load_config", "merge_config"]
+__all__ = ["CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "load_config", "merge_config"]
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "policy": {"horizon": 16, "ddim_steps": None, "full_chunk": True, "device": None, "options": {}},
@@ -41,6 +48,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "seeds": [7],
         "workers": 1,
         "out": "runs/sgac-eval",
+        "max_attempts": 3,
     },
 }
 """Built-in defaults; ``configs/libero_spatial.yaml`` spells out the same values."""
@@ -78,8 +86,93 @@ def merge_config(base: Mapping[str, Any], override: Mapping[str, Any], where: st
     return out
 
 
+# ---------------------------------------------------------------------------------------------- value checks
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _int_at_least(minimum: int) -> Callable[[Any], str | None]:
+    return lambda v: None if _is_int(v) and v >= minimum else f"must be an int >= {minimum}"
+
+
+def _optional(check: Callable[[Any], str | None]) -> Callable[[Any], str | None]:
+    return lambda v: None if v is None else (None if check(v) is None else f"{check(v)} or null")
+
+
+def _one_of(*choices: Any) -> Callable[[Any], str | None]:
+    return lambda v: None if v in choices else f"must be one of {', '.join(map(repr, choices))}"
+
+
+def _list_of(item: Callable[[Any], bool], what: str) -> Callable[[Any], str | None]:
+    def check(v: Any) -> str | None:
+        ok = isinstance(v, list) and len(v) > 0 and all(item(x) for x in v)
+        return None if ok else f"must be a non-empty list of {what}"
+
+    return check
+
+
+def _tasks(v: Any) -> str | None:
+    if v == "all":
+        return None
+    return _list_of(lambda t: _is_int(t) and 0 <= t < NUM_TASKS, f"task indices in [0, {NUM_TASKS})")(v)
+
+
+CHECKS: dict[str, Callable[[Any], str | None]] = {
+    "policy.horizon": _int_at_least(1),
+    "policy.ddim_steps": _optional(_int_at_least(1)),
+    "policy.full_chunk": lambda v: None if isinstance(v, bool) else "must be true or false",
+    "policy.device": lambda v: None if v is None or (isinstance(v, str) and v.strip()) else "must be a string or null",
+    "policy.options": lambda v: None if isinstance(v, Mapping) else "must be a mapping",
+    "env.max_steps": _int_at_least(1),
+    "env.num_wait_steps": _int_at_least(0),
+    "env.image_size": _int_at_least(8),
+    "moving_target.levels": _list_of(lambda p: _is_number(p) and p >= 0, "finite plate speeds >= 0 (cm/s)"),
+    "moving_target.start": _one_of("first_step", "grasp"),
+    "moving_target.bounds.x_min": lambda v: None if _is_number(v) else "must be a finite number (m)",
+    "moving_target.bounds.x_max": lambda v: None if _is_number(v) else "must be a finite number (m)",
+    "moving_target.bounds.y_min": lambda v: None if _is_number(v) else "must be a finite number (m)",
+    "moving_target.bounds.y_max": lambda v: None if _is_number(v) else "must be a finite number (m)",
+    "run.methods": _list_of(lambda m: m in METHOD_NAMES, f"method names ({', '.join(METHOD_NAMES)})"),
+    "run.tasks": _tasks,
+    "run.episodes": lambda v: None if _is_int(v) and 1 <= v <= NUM_INIT_STATES else "must be an int in [1, 50]",
+    "run.seeds": _list_of(lambda x: _is_int(x) and x >= 0, "ints >= 0"),
+    "run.workers": _int_at_least(1),
+    "run.out": lambda v: None if isinstance(v, str) and v.strip() else "must be a folder path",
+    "run.max_attempts": _int_at_least(1),
+}
+"""Per dotted config key, a check returning ``None`` (valid) or what the value must be."""
+
+
+def _get(config: Mapping[str, Any], dotted: str) -> Any:
+    value: Any = config
+    for part in dotted.split("."):
+        value = value[part]
+    return value
+
+
+def check_config(config: Mapping[str, Any], where: str = "config") -> None:
+    """Check every value of a merged config (:data:`CHECKS`); raises ``ValueError`` naming ``where``, the key
+    and the value. Method parameters are checked by :func:`eval_libero.methods.method_spec` when a run is built."""
+    for key, check in CHECKS.items():
+        value = _get(config, key)
+        problem = check(value)
+        if problem is not None:
+            raise ValueError(f"{where}: {key} {problem}, got {value!r}")
+    b = config["moving_target"]["bounds"]
+    if not (b["x_min"] < b["x_max"] and b["y_min"] < b["y_max"]):
+        raise ValueError(f"{where}: moving_target.bounds must have x_min < x_max and y_min < y_max, got {dict(b)}")
+
+
 def load_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
-    """The defaults, overridden by the YAML file at ``path`` (when given)."""
+    """The defaults, overridden by the YAML file at ``path`` (when given), every value checked.
+
+    Raises ``ValueError`` naming the file (and the key and value, or YAML's line and column) for a missing or
+    unreadable file, invalid YAML, an unknown key or a bad value.
+    """
     if path is None:
         return copy.deepcopy(DEFAULT_CONFIG)
     file = Path(path)
@@ -87,11 +180,24 @@ def load_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
         raise ValueError(f"--config {str(path)!r}: no such file")
     import yaml
 
-    data = yaml.safe_load(file.read_text(encoding="utf-8")) or {}
+    try:
+        data = yaml.safe_load(file.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"--config {str(path)!r}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except yaml.YAMLError as exc:
+        detail = " ".join(str(exc).split())
+        raise ValueError(f"--config {str(path)!r}: not valid YAML: {detail}") from None
     if not isinstance(data, Mapping):
         raise ValueError(f"--config {str(path)!r}: the top level must be a mapping")
     methods = data.get("methods") or {}
+    if not isinstance(methods, Mapping):
+        raise ValueError(f"--config {str(path)!r}: methods must be a mapping of method name to parameters")
     unknown = [m for m in methods if m not in METHOD_NAMES]
     if unknown:
         raise ValueError(f"--config {str(path)!r}: unknown methods {unknown}; choose from {', '.join(METHOD_NAMES)}")
-    return merge_config(DEFAULT_CONFIG, data, where=str(path))
+    for name, params in methods.items():
+        if params is not None and not isinstance(params, Mapping):
+            raise ValueError(f"--config {str(path)!r}: methods.{name} must be a mapping of parameters, got {params!r}")
+    config = merge_config(DEFAULT_CONFIG, data, where=str(path))
+    check_config(config, where=str(path))
+    return config

@@ -23,7 +23,7 @@ class ConstantPolicy:
 
     Args:
         action: the 7-d action (default: no motion, gripper open).
-        horizon: chunk length H.
+        horizon: chunk length H (also the ``horizon`` attribute, so the harness checks executors against it).
     """
 
     obs_mode = "lowdim"
@@ -34,6 +34,7 @@ class ConstantPolicy:
             raise ValueError(f"action must have {ACTION_DIM} values, got {len(values)}")
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"horizon must be an int >= 1, got {horizon!r}")
+        self.horizon = horizon
         self._chunk = torch.tensor(values, dtype=torch.float32).expand(1, horizon, ACTION_DIM).clone()
 
     def __call__(self, obs: Mapping[str, Any]) -> Tensor:

@@ -41,7 +41,10 @@ def wilson_interval(successes: int, trials: int, z: float = _Z95) -> tuple[float
     denom = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # at 0 (or all) successes the bound is exactly 0 (or 1); rounding must not move it inside the rate
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == trials else min(1.0, centre + half)
+    return low, high
 
 
 @dataclass(frozen=True)
@@ -221,8 +224,8 @@ def plot_success_vs_level(cells: Sequence[Cell], path: str | os.PathLike[str]) -
         dodge = (index - (len(methods) - 1) / 2) * 0.012 * span  # keep overlapping lines visible
         xs = [c.P + dodge for c in mine]
         ys = [c.rate for c in mine]
-        lows = [c.rate - c.interval[0] for c in mine]
-        highs = [c.interval[1] - c.rate for c in mine]
+        lows = [max(0.0, c.rate - c.interval[0]) for c in mine]
+        highs = [max(0.0, c.interval[1] - c.rate) for c in mine]
         ax.errorbar(xs, ys, yerr=[lows, highs], marker="o", capsize=3, label=method)
     ax.set_xlabel("P: plate speed (cm/s)")
     ax.set_title("LIBERO-Spatial moving target")
@@ -284,8 +287,8 @@ def plot_sweeps(
             xs = [float(v) for v, _, _ in points]
             rates = [s / n for _, s, n in points]
             bounds = [wilson_interval(s, n) for _, s, n in points]
-            yerr = [[r - lo for r, (lo, _) in zip(rates, bounds, strict=True)],
-                    [hi - r for r, (_, hi) in zip(rates, bounds, strict=True)]]
+            yerr = [[max(0.0, r - lo) for r, (lo, _) in zip(rates, bounds, strict=True)],
+                    [max(0.0, hi - r) for r, (_, hi) in zip(rates, bounds, strict=True)]]
             ax.errorbar(xs, rates, yerr=yerr, marker="o", capsize=3, label=f"P={level:g} cm/s")
         ax.set_xlabel(f"{method}: {param}")
         _success_axes(ax)

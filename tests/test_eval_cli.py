@@ -45,17 +45,20 @@ def test_short_scripted_run_writes_results_table_and_plots(tmp_path: Path, capsy
     assert "| cl |" in capsys.readouterr().out
 
 
-def test_plugin_policy_runs_and_a_policy_crash_is_a_recorded_failure(tmp_path: Path) -> None:
+def test_plugin_policy_crashing_on_every_episode_is_recorded_reported_and_exits_1(tmp_path: Path, capsys) -> None:
     out = tmp_path / "plugin"
     config = tmp_path / "crash.yaml"
     config.write_text("env: {max_steps: 5}\npolicy: {options: {action: [0, 0, 0, 0, 0, 0]}}\n")
     argv = ["--policy", "py:eval_libero.constant_policy:make_policy", "--methods", "cl", "--P", "0"]
     status = main([*argv, "--tasks", "0", "1", "--episodes", "1", "--config", str(config), "--out", str(out),
                    "--no-progress"])
-    assert status == 0
+    assert status == 1  # every episode of a method errored: the run does not look fine
     records = read_results(out / RESULTS_FILE)
     assert len(records) == 2  # both episodes recorded; the run went on after the first crash
     assert all(not r["success"] and "action must have 7 values" in r["error"] for r in records)
+    err = capsys.readouterr().err
+    assert "cl: 2 of 2 episode(s) ended with an error; first: ValueError: action must have 7 values" in err
+    assert "(n=0, 2 err)" in (out / "summary.md").read_text()
 
 
 @pytest.mark.slow

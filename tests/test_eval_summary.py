@@ -105,3 +105,22 @@ def test_episode_identity_and_seeds_do_not_depend_on_order() -> None:
         plan_episodes(methods, [-1.0], [0], 1, [7])
     with pytest.raises(ValueError, match="nan"):
         plan_episodes(methods, [math.nan], [0], 1, [7])
+
+
+def test_wilson_bounds_at_zero_and_all_successes_are_exact_and_plot(tmp_path) -> None:
+    from eval_libero.summary import plot_success_vs_level
+
+    assert wilson_interval(0, 3)[0] == 0.0 and wilson_interval(3, 3)[1] == 1.0  # rounding once gave 5.6e-17
+    cells = summarize([_record("cl", 0, False) for _ in range(3)] + [_record("cl", 2, True) for _ in range(3)])
+    assert plot_success_vs_level(cells, tmp_path / "p.png").stat().st_size > 1000
+
+
+def test_errors_are_counted_apart_from_failures_and_each_episode_once() -> None:
+    ok, failed = _record("cl", 0, True), _record("cl", 0, False)
+    crashed = {**_record("cl", 0, False), "error": "RuntimeError: boom"}
+    retried = {**crashed, "error": None, "success": True}  # the same episode, run again after its error
+    (cell,) = summarize([ok, failed, crashed, retried])
+    assert (cell.successes, cell.trials, cell.errors) == (2, 3, 0)
+    (cell,) = summarize([ok, failed, crashed])
+    assert (cell.successes, cell.trials, cell.errors) == (1, 2, 1)
+    assert "(n=2, 1 err)" in markdown_table([cell])
