@@ -14,9 +14,15 @@ method      what runs (parameters from the config's ``methods:`` section)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``) with ``executor``
 ==========  =================================================================================================
 
-Guided methods call :func:`sgac_vla.apply_self_guidance` on the policy's model. A policy without a model (the
-scripted expert) cannot be guided: :func:`check_methods` rejects those methods before any episode runs, rather
-than report unguided numbers under a guided name.
+Each method is one :class:`sgac_vla.SGACConfig` (:attr:`MethodSpec.config`): the flat parameters above are
+read by :meth:`~sgac_vla.SGACConfig.from_flat`, the same reader ``sgac-rollout`` and the policy server use, and
+:func:`build_method` composes it over the environment's policy (:meth:`~sgac_vla.SGACConfig.compose`), so an
+episode runs through the same :class:`~sgac_vla.Composition` as a deployment. Executor names are the executor
+registry's keys (:data:`sgac_vla.executors.EXECUTORS`); defaults other than the harness's own (OL's
+``h = H/2 = 8``, SG's ``w = 1`` and Δt = 1) are read off the executor classes.
+
+A policy without a model (the scripted expert) cannot be guided: :func:`check_methods` rejects guided methods
+before any episode runs, rather than report unguided numbers under a guided name.
 """
 
 from __future__ import annotations
@@ -27,9 +33,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from torch import Tensor
+
 from eval_libero.policies import EpisodePolicy, PolicySource
-from sgac_vla import GuidanceHandle, apply_self_guidance, make_executor
-from sgac_vla.executors import ChunkExecutor
+from sgac_vla import Composition, GuidanceHandle, SGACConfig
+from sgac_vla.executors import ChunkExecutor, executor_defaults
 from sgac_vla.guidance import check_weight
 
 __all__ = [
@@ -45,22 +53,29 @@ __all__ = [
 
 METHOD_NAMES: tuple[str, ...] = ("ol", "cl", "ema", "bid", "sg", "ac", "sg+ac", "ag")
 GUIDED_METHODS = frozenset({"sg", "sg+ac", "ag"})
+_SG_EXECUTORS: tuple[str, ...] = ("ac", "cl", "ema", "ol")
+"""Executors a guided method may name (BID samples N chunks per step: it is its own method)."""
+
+
+def _defaults(executor: str, *keys: str) -> dict[str, Any]:
+    defaults = executor_defaults(executor)
+    return {key: defaults[key] for key in keys}
+
+
+_GUIDANCE_DEFAULTS: dict[str, Any] = {"w": 1.0, "delta_t": 1, "negative": "past"}
 
 DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "ol": {"h": 8},
     "cl": {},
-    "ema": {"lam": 0.5},
-    "bid": {"h": 8, "num_samples": 15, "num_modes": 3, "beta": 0.99, "weak_checkpoint": None},
-    "ac": {"tau": 0.97, "metric": "cos"},
-    "sg": {"w": 1.0, "delta_t": 1, "negative": "past", "executor": "cl"},
-    "sg+ac": {"w": 1.0, "delta_t": 1, "negative": "past", "tau": 0.97, "metric": "cos"},
+    "ema": _defaults("ema", "lam"),
+    "bid": {**_defaults("bid", "h", "num_samples", "num_modes", "beta"), "weak_checkpoint": None},
+    "ac": _defaults("ac", "tau", "metric"),
+    "sg": {**_GUIDANCE_DEFAULTS, "executor": "cl"},
+    "sg+ac": {**_GUIDANCE_DEFAULTS, **_defaults("ac", "tau", "metric")},
     "ag": {"w": 1.0, "weak_checkpoint": None, "executor": "cl"},
 }
 """The paper's settings (H = 16): OL executes H/2, EMA λ = 0.5, BID N = 15 / 3 modes, AC cosine τ = 0.97 (closed-
 loop setting; 0.99 in the open-loop setting), SG Δt = 1."""
-
-_EXECUTOR_PARAMS = {"ol": ("h",), "cl": (), "ema": ("lam",), "ac": ("tau", "metric")}
-_GUIDANCE_KEYS = ("w", "delta_t", "negative")
 
 
 @dataclass(frozen=True)
@@ -74,6 +89,37 @@ class MethodSpec:
     def label(self) -> str:
         """Canonical identity string: the name and its parameters as sorted JSON."""
         return f"{self.name}{json.dumps(dict(self.params), sort_keys=True)}"
+
+    @property
+    def executor_name(self) -> str:
+        """The executor that runs the method's chunks."""
+        if self.name in ("sg", "ag"):
+            return str(self.params["executor"])
+        return "ac" if self.name == "sg+ac" else self.name
+
+    def config(self, weak_model: Any = None) -> SGACConfig:
+        """The method as one composition (``weak_model``: AutoGuidance's loaded weak policy, for ``ag``).
+
+        Raises:
+            ValueError: a parameter value the guidance or the executor refuses (naming it).
+        """
+        p = dict(self.params)
+        executor = self.executor_name
+        known = executor_defaults(executor)
+        flat: dict[str, Any] = {k: p[k] for k in known if k in p}
+        if self.name == "ag":
+            flat.update(w=p["w"], negative="weak")
+            if weak_model is not None:
+                flat["options"] = {"weak_model": weak_model}
+        elif self.name in GUIDED_METHODS:
+            flat.update(w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
+        return SGACConfig.from_flat(executor=executor, guided=self.name in GUIDED_METHODS, **flat)
+
+
+def _executor(spec: MethodSpec, chunk_policy: Any) -> ChunkExecutor:
+    """The executor of ``spec`` on ``chunk_policy`` (kept for ``eval_libero.cli`` until it calls
+    ``spec.config().executor.check_horizon(H)``)."""
+    return spec.config().executor.build(chunk_policy)
 
 
 def method_spec(name: str, overrides: Mapping[str, Any] | None = None) -> MethodSpec:
@@ -94,32 +140,19 @@ def _validate(spec: MethodSpec) -> None:
     p = dict(spec.params)
     if "w" in p:
         check_weight(p["w"])
-    if spec.name in ("sg", "ag") and p["executor"] not in _EXECUTOR_PARAMS:
+    if spec.name in ("sg", "ag") and p["executor"] not in _SG_EXECUTORS:
         raise ValueError(
-            f"method {spec.name!r}: executor must be one of {sorted(_EXECUTOR_PARAMS)}, got {p['executor']!r}"
+            f"method {spec.name!r}: executor must be one of {sorted(_SG_EXECUTORS)}, got {p['executor']!r}"
         )
     weak = p.get("weak_checkpoint")
     if spec.name == "ag" and weak is None:
         raise ValueError("method 'ag' needs methods.ag.weak_checkpoint: a weaker LeRobot checkpoint directory")
     if weak is not None and not (Path(str(weak)) / "config.json").is_file():
         raise ValueError(f"methods.{spec.name}.weak_checkpoint {weak!r} is not a LeRobot checkpoint directory")
-    # building the executor on a dummy policy checks every executor parameter's range
-    _executor(spec, lambda obs: None)
-
-
-def _executor(spec: MethodSpec, chunk_policy: Any, weak: Any = None) -> ChunkExecutor:
-    p = dict(spec.params)
-    name = spec.name
-    if name in ("sg", "ag"):
-        name = p["executor"]
-    elif name == "sg+ac":
-        name = "ac"
-    if name == "bid":
-        keys: Sequence[str] = ("h", "num_samples", "num_modes", "beta")
-    else:
-        keys = _EXECUTOR_PARAMS[name]
-    extra = {"weak": weak} if weak is not None else {}
-    return make_executor(name, chunk_policy, **{k: p[k] for k in keys if k in p}, **extra)
+    try:
+        spec.config()  # every guidance and executor parameter's range, before any episode runs
+    except ValueError as err:
+        raise ValueError(f"methods.{spec.name}: {err}") from err
 
 
 def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
@@ -134,23 +167,32 @@ def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
 
 @dataclass
 class MethodRun:
-    """A method bound to one environment's policy: the executor, and the guidance handle when guided."""
+    """A method bound to one environment's policy: its :class:`~sgac_vla.Composition`."""
 
     spec: MethodSpec
-    executor: ChunkExecutor
-    handle: GuidanceHandle | None
+    run: Composition
+
+    @property
+    def executor(self) -> ChunkExecutor:
+        """The executor (its trace and query count describe the episode)."""
+        return self.run.executor
+
+    @property
+    def handle(self) -> GuidanceHandle | None:
+        """The guidance handle while the method is guided and installed, else ``None``."""
+        return self.run.guidance
+
+    def step(self, obs: Mapping[str, Any]) -> Tensor:
+        """One control step: the policy observes ``obs``, the executor returns the action ``(1, 7)``."""
+        return self.run.step(obs)
 
     def reset(self) -> None:
         """New episode: forget the executor's plans and the guidance's past."""
-        self.executor.reset()
-        if self.handle is not None:
-            self.handle.reset()
+        self.run.reset()
 
     def close(self) -> None:
         """Undo the guidance patches (the model is plain again)."""
-        if self.handle is not None:
-            self.handle.remove()
-            self.handle = None
+        self.run.remove()
 
 
 def _weak_model(path: str) -> Any:
@@ -161,25 +203,14 @@ def _weak_model(path: str) -> Any:
 
 
 def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
-    """Executor (and guidance on ``policy.model``) for ``spec``."""
-    handle = None
-    if spec.name in GUIDED_METHODS:
-        if policy.model is None:
-            raise ValueError(f"method {spec.name!r} needs a model to guide; this policy has none")
-        p = dict(spec.params)
-        if spec.name == "ag":
-            weak = _weak_model(p["weak_checkpoint"])
-            handle = apply_self_guidance(policy.model, w=p["w"], negative="weak", weak_model=weak)
-        else:
-            handle = apply_self_guidance(policy.model, w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
-    if spec.name == "bid":
+    """The composition of ``spec`` over ``policy`` (guidance installed on ``policy.model`` when guided)."""
+    if spec.name in GUIDED_METHODS and policy.model is None:
+        raise ValueError(f"method {spec.name!r} needs a model to guide; this policy has none")
+    weak_model = _weak_model(str(spec.params["weak_checkpoint"])) if spec.name == "ag" else None
+    weak = None
+    if spec.name == "bid" and spec.params.get("weak_checkpoint") is not None:
+        bid_weak = _weak_model(str(spec.params["weak_checkpoint"]))
         num_samples = int(spec.params["num_samples"])
-        weak_path = spec.params.get("weak_checkpoint")
-        weak = None
-        if weak_path is not None:
-            weak_model = _weak_model(str(weak_path))
-            weak = lambda obs: policy.sample_with(weak_model, obs, num_samples)  # noqa: E731
-        executor = _executor(spec, lambda obs: policy.sample(obs, num_samples), weak=weak)
-    else:
-        executor = _executor(spec, policy)
-    return MethodRun(spec=spec, executor=executor, handle=handle)
+        weak = lambda obs: policy.sample_with(bid_weak, obs, num_samples)  # noqa: E731
+    config = spec.config(weak_model=weak_model)
+    return MethodRun(spec=spec, run=config.compose(policy, model=policy.model, weak=weak))

@@ -209,53 +209,49 @@ def _to_tensor_frame(obs: Mapping[str, Any]) -> dict[str, Any]:
 
 
 class _LeRobotPolicy(EpisodePolicy):
+    """A LeRobot checkpoint on env observations, through the chunk source :class:`SGACPolicy` uses.
+
+    ``observe`` preprocesses the env observation into a LeRobot batch (the policy's input features, plus the
+    task) and hands it to :class:`~sgac_vla.diffusion.source.LeRobotChunks`, which records it for a live
+    guidance and queues it into a DiffusionPolicy's own observation window; chunks are postprocessed to env
+    units (float32), so executors compare and blend actions in the env's action space.
+    """
+
     def __init__(self, policy: Any, preprocess: Callable[..., Any], postprocess: Callable[..., Any]) -> None:
-        from sgac_vla.history import ObservationHistory
+        from sgac_vla.diffusion.source import LeRobotChunks
 
         self.model = policy
         self._pre = preprocess
-        self._post = postprocess
-        self._n_obs = int(getattr(policy.config, "n_obs_steps", 1))
-        self._history = ObservationHistory(n_obs_steps=self._n_obs)
         self._features = set(policy.config.input_features)
-        self._task: str | None = None
+        self._source = LeRobotChunks(policy, postprocess=lambda chunk: postprocess(chunk).to(torch.float32))
+        self._batch: dict[str, Any] | None = None
 
     def reset(self) -> None:
-        self._history.reset()
-        self.model.reset()
+        self._batch = None
+        self._source.reset()
 
     def observe(self, obs: Mapping[str, Any]) -> None:
         batch = self._pre(_to_tensor_frame(obs))
-        self._task = obs.get("task")
-        self._history.push({k: v for k, v in batch.items() if k in self._features and isinstance(v, Tensor)})
+        inputs: dict[str, Any] = {k: v for k, v in batch.items() if k in self._features and isinstance(v, Tensor)}
+        if obs.get("task") is not None:
+            inputs["task"] = [obs["task"]]
+        self._source.observe(inputs)
+        self._batch = inputs
 
-    def _inputs(self, copies: int) -> dict[str, Any]:
-        window = self._history.window() if self._n_obs > 1 else self._history.frame()
-        inputs: dict[str, Any] = {}
-        for key, value in window.items():
-            inputs[key] = value.repeat_interleave(copies, dim=0) if copies > 1 else value
-        if self._task is not None:
-            inputs["task"] = [self._task] * copies
-        return inputs
+    def _current(self) -> dict[str, Any]:
+        if self._batch is None:
+            raise RuntimeError("observe() the control step's observation before asking for a chunk")
+        return self._batch
 
-    @torch.no_grad()
     def __call__(self, obs: Mapping[str, Any]) -> Tensor:
-        return self._chunks(1)
+        return self._source(self._current())
 
-    @torch.no_grad()
     def sample(self, obs: Mapping[str, Any], n: int) -> Tensor:
-        return self._chunks(n).unsqueeze(0)
+        return self._source.sample(self._current(), n)
 
-    @torch.no_grad()
     def sample_with(self, model: Any, obs: Mapping[str, Any], n: int) -> Tensor:
         # the weak checkpoint comes from the same training run: same features and normalisation statistics
-        return self._chunks(n, model).unsqueeze(0)
-
-    def _chunks(self, copies: int, model: Any = None) -> Tensor:
-        model = self.model if model is None else model
-        chunk = model.predict_action_chunk(self._inputs(copies))  # (copies, H, D), normalised
-        actions = self._post(chunk)
-        return actions.to(torch.float32)
+        return self._source.sample_with(model, self._current(), n)
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -37,6 +38,7 @@ from sgac_vla.guidance import NEGATIVES, NegativeBranch, check_weight
 from sgac_vla.handle import GuidanceHandle
 
 __all__ = [
+    "SettingError",
     "GUIDANCE_KEYS",
     "GUIDANCE_MODES",
     "ChunkSource",
@@ -53,6 +55,26 @@ GUIDANCE_KEYS: tuple[str, ...] = ("w", "kind", "negative", "delta_t", "mode", "l
 
 def _kinds() -> tuple[str, ...]:
     return ("auto", *ADAPTERS)
+
+
+_SETTING = re.compile(r"<(\w+)>")
+
+
+class SettingError(ValueError):
+    """A bad setting. The message names settings as ``<field>``; :meth:`render` spells them the way a front
+    end's user wrote them (``--sgac.w``, ``methods.sg.w``), ``str()`` as the bare field names.
+
+    Attributes:
+        template: the message with ``<field>`` placeholders.
+    """
+
+    def __init__(self, template: str) -> None:
+        self.template = template
+        super().__init__(self.render({}))
+
+    def render(self, names: Mapping[str, str]) -> str:
+        """The message with each ``<field>`` replaced by ``names.get(field, field)``."""
+        return _SETTING.sub(lambda m: names.get(m.group(1), m.group(1)), self.template)
 
 
 @dataclass(frozen=True)
@@ -85,30 +107,33 @@ class GuidanceConfig:
     options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "w", check_weight(self.w))
+        w = self.w
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+            raise SettingError(f"<w> (guidance weight) must be a finite number >= 0, got {w!r}")
+        object.__setattr__(self, "w", check_weight(w))
         if self.kind not in _kinds():
-            raise ValueError(f"guidance kind must be one of {_kinds()}, got {self.kind!r}")
+            raise SettingError(f"<kind> must be one of {_kinds()}, got {self.kind!r}")
         if isinstance(self.negative, str) and self.negative not in NEGATIVES:
-            raise ValueError(f"unknown negative branch {self.negative!r}; registered: {sorted(NEGATIVES)}")
+            raise SettingError(f"<negative> must be one of {sorted(NEGATIVES)}, got {self.negative!r}")
         if not isinstance(self.negative, (str, NegativeBranch)):
-            raise ValueError(f"negative must be a registered name or a NegativeBranch, got {self.negative!r}")
+            raise SettingError(f"<negative> must be a registered name or a NegativeBranch, got {self.negative!r}")
         delta_t = self.delta_t
         if delta_t is not None and (isinstance(delta_t, bool) or not isinstance(delta_t, int) or delta_t < 1):
-            raise ValueError(f"delta_t (the SG lag) must be an int >= 1, got {delta_t!r}")
+            raise SettingError(f"<delta_t> must be an integer ≥ 1, got {delta_t!r}")
         if delta_t is not None and delta_t != 1 and self.negative != "past":
-            raise ValueError(f"delta_t={delta_t} applies to negative='past' only, got negative={self.negative!r}")
+            raise SettingError(f"<delta_t>={delta_t} applies to <negative>=past only, got {self.negative!r}")
         if self.mode not in (None, *GUIDANCE_MODES):
-            raise ValueError(f"guidance mode must be one of {GUIDANCE_MODES} or None, got {self.mode!r}")
+            raise SettingError(f"<mode> must be 'batched' or 'cached', got {self.mode!r}")
         if self.layers is not None:
-            if isinstance(self.layers, str) or not all(
+            if isinstance(self.layers, (str, bytes)) or not all(
                 isinstance(i, int) and not isinstance(i, bool) for i in self.layers
             ):
-                raise ValueError(f"layers must be a sequence of block indices, got {self.layers!r}")
+                raise SettingError(f"<layers> must be a list of block indices, got {self.layers!r}")
             object.__setattr__(self, "layers", tuple(self.layers))
         if self.kind == "activation" and not self.layers:
-            raise ValueError("guidance kind 'activation' needs layers (e.g. layers=(-1,))")
+            raise SettingError("<kind>=activation needs <layers> (e.g. [-1])")
         if self.kind != "activation" and self.layers:
-            raise ValueError(f"layers={list(self.layers)} applies to guidance kind 'activation' only")
+            raise SettingError(f"<layers>={list(self.layers)} applies to <kind>=activation only")
         object.__setattr__(self, "options", dict(self.options))
 
     def adapter_kwargs(self) -> dict[str, Any]:
@@ -149,14 +174,26 @@ class ExecutorConfig:
 
     def __post_init__(self) -> None:
         if self.name not in EXECUTORS:
-            raise ValueError(f"executor must be one of {sorted(EXECUTORS)}, got {self.name!r}")
+            raise SettingError(f"<executor> must be one of {sorted(EXECUTORS)}, got {self.name!r}")
         object.__setattr__(self, "params", dict(self.params))
+        known = executor_defaults(self.name)
+        unknown = sorted(set(self.params) - set(known))
+        if unknown:
+            raise SettingError(f"<executor>={self.name} takes {sorted(known)}, not {unknown}")
+        for key, default in known.items():
+            if default is inspect.Parameter.empty and key not in self.params:
+                raise SettingError(f"<executor>={self.name} needs <{key}>")
         self.build(_no_policy)  # every range check of the executor, before any episode runs
 
     def resolved(self) -> dict[str, Any]:
         """All parameters: the class's defaults overridden by :attr:`params`."""
         defaults = {k: v for k, v in executor_defaults(self.name).items() if v is not inspect.Parameter.empty}
         return {**defaults, **self.params}
+
+    def check_horizon(self, horizon: int) -> None:
+        """Raise ``ValueError`` when the parameters do not fit chunks of length H = ``horizon`` (e.g. OL's
+        ``h > H``), before any chunk exists."""
+        self.build(_no_policy, horizon=horizon)
 
     def build(self, chunk_policy: Any, **runtime: Any) -> ChunkExecutor:
         """The executor on ``chunk_policy``; ``runtime``: ``horizon=``, BID's ``weak=`` sampling policy."""

@@ -43,10 +43,13 @@ from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, Tim
 from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.async_inference.robot_client import RobotClient
 
+from sgac_vla.composition import SGACConfig
+from sgac_vla.deploy.flags import GuidanceFlags
 from sgac_vla.deploy.guidance_trace import chunk_was_guided
 from sgac_vla.deploy.safety import ActionBounds, ActionClamp
 from sgac_vla.deploy.timing import ControlTimer
 from sgac_vla.diffusion.sgac_policy import SGACPolicy
+from sgac_vla.executors import DEFAULT_TAU, ACRule, Metric
 
 __all__ = [
     "SGACServerOptions",
@@ -65,37 +68,10 @@ PolicyLoader = Callable[[RemotePolicyConfig], tuple[Any, Any, Any]]
 
 
 @dataclass
-class SGACServerOptions:
-    """The server's ``--sgac.*`` flags: guidance weight, lag and method (as in ``sgac-rollout``)."""
-
-    w: float = 1.0
-    method: str = "auto"
-    layers: list[int] | None = None
-    mode: str | None = None
-    delta_t: int = 1
-
-    def __post_init__(self) -> None:
-        methods = ("auto", "velocity", "epsilon", "activation")
-        if self.method not in methods:
-            raise ValueError(f"--sgac.method must be one of {methods}, got {self.method!r}")
-        if self.method == "activation" and not self.layers:
-            raise ValueError("--sgac.method=activation needs --sgac.layers (e.g. --sgac.layers=[-1])")
-        if self.method != "activation" and self.layers:
-            raise ValueError(f"--sgac.layers={self.layers} applies to --sgac.method=activation only")
-        if self.mode not in (None, "batched", "cached"):
-            raise ValueError(f"--sgac.mode must be 'batched' or 'cached', got {self.mode!r}")
-        if isinstance(self.delta_t, bool) or not isinstance(self.delta_t, int) or self.delta_t < 1:
-            raise ValueError(f"--sgac.delta_t must be an integer ≥ 1, got {self.delta_t!r}")
-
-    def guidance_options(self) -> dict[str, Any]:
-        options: dict[str, Any] = {"delta_t": self.delta_t}
-        if self.method != "auto":
-            options["method"] = self.method
-        if self.layers:
-            options["layers"] = list(self.layers)
-        if self.mode is not None:
-            options["mode"] = self.mode
-        return options
+class SGACServerOptions(GuidanceFlags):
+    """The server's ``--sgac.*`` flags: the guidance flags ``sgac-rollout`` takes (w, method, layers, mode,
+    negative, delta_t), validated when parsed, so a bad value stops the server before it starts. There is no
+    executor flag: AC runs on the client (:class:`ACMerge`)."""
 
 
 @dataclass
@@ -143,7 +119,11 @@ class SGACPolicyServer(PolicyServer):
         else:
             reply = self._load_with(self.policy_loader, request)
         if self.policy is not None and not isinstance(self.policy, SGACPolicy):
-            self.policy = SGACPolicy(self.policy, w=self.sgac.w, **self.sgac.guidance_options())
+            try:
+                self.policy = SGACPolicy(self.policy, SGACConfig(guidance=self.sgac.guidance_config()))
+            except Exception:
+                self.policy = None  # never serve the unguided policy under SG's name
+                raise
             logger.info("policy server: guided %s", self.policy.describe())
         return reply
 
@@ -212,24 +192,26 @@ class SGACPolicyServer(PolicyServer):
 class ACMerge:
     """Adaptive-chunking merge of a timed action queue with an incoming chunk (client side).
 
+    The decision is the executor's own rule (:class:`~sgac_vla.executors.ACRule`, as in
+    :class:`~sgac_vla.executors.AdaptiveChunking`), applied at the first timestep both the queue and the new
+    chunk cover: keep the queued plan where the rule keeps it, else replace the overlap.
+
     Args:
-        tau: keep the queued plan while the cosine similarity at the first shared timestep is ≥ ``tau``.
+        tau: AC's threshold (cosine similarity ≥ ``tau`` keeps; ``math.inf`` always replaces).
+        metric: ``"cos"``, ``"l1"`` or ``"l2"`` (see :class:`~sgac_vla.executors.ACRule`).
 
     Attributes:
+        rule: the rule.
         trace: one dict per merge: ``timestep`` (first shared one, ``None`` if none), ``similarity`` (NaN if
             none) and ``replaced``.
     """
 
-    tau: float = 0.97
+    tau: float = DEFAULT_TAU
+    metric: Metric = "cos"
     trace: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if (
-            isinstance(self.tau, bool)
-            or not isinstance(self.tau, (int, float))
-            or not -1.0 <= self.tau <= 1.0
-        ):
-            raise ValueError(f"tau (cosine similarity threshold) must lie in [-1, 1], got {self.tau!r}")
+        self.rule = ACRule(tau=self.tau, metric=self.metric)
 
     def merge(self, queued: list[TimedAction], incoming: list[TimedAction], latest: int) -> list[TimedAction]:
         """The new queue: actions after timestep ``latest``, ordered by timestep."""
@@ -239,14 +221,9 @@ class ACMerge:
         if shared:
             first = shared[0]
             new_first = next(a for a in fresh if a.get_timestep() == first)
-            sim = float(
-                torch.nn.functional.cosine_similarity(
-                    current[first].get_action().double().flatten(),
-                    new_first.get_action().double().flatten(),
-                    dim=0,
-                )
-            )
-            replaced = sim < self.tau
+            queued_action = current[first].get_action().double().reshape(1, -1)
+            similarity = self.rule.similarity(queued_action, new_first.get_action().double().reshape(1, -1))
+            sim, replaced = float(similarity[0]), not bool(self.rule.keep(similarity)[0])
         else:
             first, sim, replaced = None, math.nan, True
         merged = dict(current)
@@ -273,7 +250,7 @@ class SGACRobotClient(RobotClient):
     """
 
     def __init__(
-        self, config: RobotClientConfig, *, tau: float = 0.97, bounds: ActionBounds | None = None
+        self, config: RobotClientConfig, *, tau: float = DEFAULT_TAU, bounds: ActionBounds | None = None
     ) -> None:
         super().__init__(config)
         self.ac = ACMerge(tau=tau)

@@ -4,8 +4,11 @@ Every LeRobot flag works unchanged (``--robot.*``, ``--policy.path``, ``--infere
 ``--strategy.*``, ``--fps``, ``--duration``...); the ``--sgac.*`` flags (:class:`SGACDeployConfig`) add::
 
     --sgac.w=1.0  --sgac.method=auto|velocity|epsilon|activation  --sgac.layers=[-1]  --sgac.mode=cached
-    --sgac.executor=ac  --sgac.tau=0.97  --sgac.metric=cos  --sgac.h=...  --sgac.delta_t=1
+    --sgac.negative=past  --sgac.delta_t=1  --sgac.executor=ac  --sgac.tau=0.97  --sgac.metric=cos  --sgac.h=...
     --sgac.clamp=minmax|quantile|mean_std|none  --sgac.clamp_margin=0.0  --sgac.report_path=report.json
+
+The guidance and executor flags are read into one :class:`~sgac_vla.composition.SGACConfig`
+(:meth:`SGACDeployConfig.sgac_config`), the configuration the harness and the policy server use too.
 
 How it runs: LeRobot builds the rollout context as usual (policy from ``--policy.path``, its processors, the
 robot, the inference engine). :func:`install_sgac` then
@@ -56,37 +59,31 @@ from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.process import ProcessSignalHandler
 from lerobot.utils.utils import init_logging
 
+from sgac_vla.composition import ExecutorConfig, SettingError, SGACConfig
+from sgac_vla.deploy.flags import GuidanceFlags, flag_error
 from sgac_vla.deploy.guidance_trace import guidance_summary
 from sgac_vla.deploy.safety import BOUNDS_SOURCES, ActionBounds, ActionClamp, action_stats_from_postprocessor
 from sgac_vla.deploy.steps import ActionClampStep, ControlTickStep, with_steps
 from sgac_vla.deploy.timing import ControlTimer, TimingReport, time_policy_calls
 from sgac_vla.diffusion.sgac_policy import SGACPolicy
-from sgac_vla.executors import EXECUTORS
+from sgac_vla.executors import DEFAULT_TAU, EXECUTORS, executor_defaults
 from sgac_vla.patching import PatchSet
 
 __all__ = ["SGACDeployConfig", "SGACRolloutConfig", "Deployment", "install_sgac", "run_rollout", "main"]
 
 logger = logging.getLogger(__name__)
 
-METHODS: tuple[str, ...] = ("auto", "velocity", "epsilon", "activation")
 CLAMP_CHOICES: tuple[str, ...] = (*BOUNDS_SOURCES, "none")
 
 
+_EXECUTOR_FLAGS: tuple[str, ...] = ("tau", "metric", "h", "lam")
+
+
 @dataclass
-class SGACDeployConfig:
-    """The ``--sgac.*`` flags.
+class SGACDeployConfig(GuidanceFlags):
+    """The ``--sgac.*`` flags: the guidance flags of :class:`~sgac_vla.deploy.flags.GuidanceFlags`, plus:
 
     Attributes:
-        w: guidance weight (≥ 0; 0 runs the plain policy under the executor).
-        method: ``"auto"`` (velocity for π0/π0.5/SmolVLA, ε for DiffusionPolicy), ``"velocity"``,
-            ``"epsilon"`` or ``"activation"`` (activation steering on the policy's transformer blocks; needs
-            ``layers``).
-        layers: blocks to steer for ``method="activation"`` (negative indices count from the top).
-        mode: the adapter's evaluation mode: ``"batched"`` (one 2B pass) or ``"cached"`` (velocity SG reuses
-            the prefix KV cache of s_{t−Δt}; activation steering reuses the past block outputs). Default:
-            ``"cached"`` for velocity and activation (cheapest per control step), ``"batched"`` for ε.
-        negative: the negative branch (``"past"`` = SG).
-        delta_t: SG lag Δt in control steps.
         executor: ``"ac"`` (default), ``"cl"``, ``"ol"``, ``"ema"`` (sync engine); ``"rtc"`` or ``"ac"``
             with RTC.
         tau: AC threshold (cosine similarity, 0.97).
@@ -100,31 +97,18 @@ class SGACDeployConfig:
         report_path: write the timing / clamp / guidance report there as JSON at the end.
     """
 
-    w: float = 1.0
-    method: str = "auto"
-    layers: list[int] | None = None
-    mode: str | None = None
-    negative: str = "past"
-    delta_t: int = 1
     executor: str = "ac"
-    tau: float = 0.97
-    metric: str = "cos"
+    tau: float = DEFAULT_TAU
+    metric: str = executor_defaults("ac")["metric"]
     h: int | None = None
-    lam: float = 0.5
+    lam: float = executor_defaults("ema")["lam"]
     clamp: str = "minmax"
     clamp_margin: float = 0.0
     clamp_num_std: float = 3.0
     report_path: str | None = None
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise ValueError(f"--sgac.method must be one of {METHODS}, got {self.method!r}")
-        if self.method == "activation" and not self.layers:
-            raise ValueError("--sgac.method=activation needs --sgac.layers (e.g. --sgac.layers=[-1])")
-        if self.method != "activation" and self.layers:
-            raise ValueError(f"--sgac.layers={self.layers} applies to --sgac.method=activation only")
-        if self.mode not in (None, "batched", "cached"):
-            raise ValueError(f"--sgac.mode must be 'batched' or 'cached', got {self.mode!r}")
+        super().__post_init__()
         if self.clamp not in CLAMP_CHOICES:
             raise ValueError(f"--sgac.clamp must be one of {CLAMP_CHOICES}, got {self.clamp!r}")
         if self.executor not in (*EXECUTORS, "rtc"):
@@ -133,34 +117,18 @@ class SGACDeployConfig:
             )
         if self.executor == "bid":
             raise ValueError("--sgac.executor=bid samples N chunks per step and is not offered on hardware")
-        if self.executor == "ol" and self.h is None:
-            raise ValueError("--sgac.executor=ol needs --sgac.h (actions executed per chunk)")
+        self.sgac_config()
 
-    def guidance_options(self) -> dict[str, Any]:
-        """Keyword arguments for :func:`sgac_vla.apply_self_guidance` (through ``SGACPolicy``)."""
-        if self.method == "activation":
-            return {
-                "method": "activation",
-                "layers": list(self.layers or []),
-                "mode": self.mode or "cached",
-                "delta_t": self.delta_t,
-            }
-        options: dict[str, Any] = {"negative": self.negative, "delta_t": self.delta_t}
-        if self.method != "auto":
-            options["method"] = self.method
-        if self.mode is not None:
-            options["mode"] = self.mode
-        return options
-
-    def executor_params(self) -> tuple[str, dict[str, Any]]:
-        """Executor name and parameters for ``SGACPolicy`` (``"rtc"`` maps to AC, which RTC never steps)."""
-        if self.executor in ("ac", "rtc"):
-            return "ac", {"tau": self.tau, "metric": self.metric}
-        if self.executor == "ol":
-            return "ol", {"h": self.h}
-        if self.executor == "ema":
-            return "ema", {"lam": self.lam}
-        return self.executor, {}
+    def sgac_config(self) -> SGACConfig:
+        """Guidance + executor as one :class:`~sgac_vla.composition.SGACConfig` (``"rtc"`` maps to AC,
+        which RTC never steps: its own queue executes the chunks)."""
+        name = "ac" if self.executor == "rtc" else self.executor
+        takes = executor_defaults(name)
+        params = {k: getattr(self, k) for k in _EXECUTOR_FLAGS if k in takes and getattr(self, k) is not None}
+        try:
+            return SGACConfig(guidance=self.guidance_config(), executor=ExecutorConfig(name, params))
+        except SettingError as err:
+            raise flag_error(err) from None
 
 
 @dataclass
@@ -247,10 +215,7 @@ def install_sgac(ctx: RolloutContext, options: SGACDeployConfig) -> Deployment:
     clamp = _clamp_for(ctx, options)
     timer = ControlTimer(cfg.fps)
     inner = ctx.policy.policy
-    name, params = options.executor_params()
-    policy = SGACPolicy(
-        inner, w=options.w, executor=name, executor_params=params, **options.guidance_options()
-    )
+    policy = SGACPolicy(inner, options.sgac_config())
     patches = PatchSet("sgac-rollout")
     patches.on_restore("guidance", policy.remove)  # a failed install leaves the loaded policy unguided
     with patches.installing():
