@@ -38,3 +38,4 @@ run:                   # defaults of the command-line flags when this config is 
   workers: 1
   out: runs/sgac-eval
   max_attempts: 3      # attempts in all of an episode that ends in an error (a resume retries it until then)
+  first_init: 0        # first init state: init states first_init ... first_init + episodes - 1

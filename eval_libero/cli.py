@@ -48,7 +48,7 @@ from eval_libero.summary import (
 
 __all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
 
-_RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds")
+_RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds", "first_init")
 
 
 def _split(values: Sequence[str] | None) -> list[str] | None:
@@ -75,6 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--P", nargs="+", help="perturbation levels: plate speeds in cm/s, each >= 0")
     parser.add_argument("--tasks", nargs="+", help=f"task indices in [0, {NUM_TASKS}) or 'all'")
     parser.add_argument("--episodes", type=int, help="init states per task (episode index = init state index)")
+    parser.add_argument(
+        "--first-init", type=int, help="first init state (default 0): the run covers first-init … first-init+episodes−1"
+    )
     parser.add_argument("--seeds", nargs="+", help="base seeds; each gives its own episode of every init state")
     parser.add_argument("--workers", type=int, help="worker processes (results do not depend on it)")
     parser.add_argument("--out", help="output folder (rerun with the same folder to resume)")
@@ -298,6 +301,12 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     episodes = flags["episodes"] if flags["episodes"] is not None else int(defaults["episodes"])
     if episodes < 1 or episodes > 50:
         raise ValueError(f"--episodes: must lie in [1, 50] (LIBERO has 50 init states per task), got {episodes}")
+    first_init = flags["first_init"] if flags["first_init"] is not None else run["first_init"]
+    if first_init < 0 or first_init + episodes > 50:
+        raise ValueError(
+            f"--first-init {first_init} with --episodes {episodes}: init states must lie in [0, 50) "
+            "(LIBERO has 50 per task)"
+        )
     seeds = _ints(_split(flags["seeds"]), "--seeds") if flags["seeds"] else [int(s) for s in defaults["seeds"]]
     for seed in seeds:
         if seed < 0:
@@ -317,7 +326,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     )
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
-    planned = plan_episodes(methods, levels, tasks, episodes, seeds)
+    planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init)
     setup = run_setup(source, settings, planned)
     try:
         check_resume(out, setup)
@@ -331,6 +340,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         "levels": levels,
         "tasks": tasks,
         "episodes": episodes,
+        "first_init": first_init,
         "seeds": seeds,
         "workers": workers,
         "ray": ray_options,
@@ -392,7 +402,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         plan = prepare_run(args)
-        episodes = plan_episodes(plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"])
+        episodes = plan_episodes(
+            plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"], plan["first_init"]
+        )
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))
     out: Path = plan["out"]
@@ -403,6 +415,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "P_cm_s": plan["levels"],
         "tasks": plan["tasks"],
         "episodes": plan["episodes"],
+        "first_init": plan["first_init"],
         "seeds": plan["seeds"],
         "settings": settings_dict(plan["settings"]),
         "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.env import MAX_STEPS, NUM_WAIT_STEPS, check_task
+from eval_libero.env import MAX_STEPS, NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
 from eval_libero.methods import MethodSpec
 from eval_libero.moving_target import Bounds, StartRule
 
@@ -124,6 +124,7 @@ def plan_episodes(
     tasks: Sequence[int],
     episodes: int,
     seeds: Sequence[int],
+    first_init: int = 0,
 ) -> list[Episode]:
     """All episodes of a run, each once, ordered task-major (workers then reuse their environments).
 
@@ -131,11 +132,17 @@ def plan_episodes(
         methods: method specs (two specs with the same label are one method).
         levels: P values in cm/s (finite, >= 0; repeats are dropped).
         tasks: task indices in [0, 10) (repeats are dropped).
-        episodes: init states per task, ``0 … episodes − 1`` (int >= 1).
+        episodes: init states per task, ``first_init … first_init + episodes − 1`` (int >= 1).
         seeds: base seeds (ints >= 0; repeats are dropped).
+        first_init: the first init state (int >= 0), e.g. 10 for a held-out range.
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes (init states per task) must be an int >= 1, got {episodes!r}")
+    _check_int(first_init, "first_init (the first init state)", 0)
+    if first_init + episodes > NUM_INIT_STATES:
+        raise ValueError(
+            f"init states {first_init}…{first_init + episodes - 1} exceed LIBERO's {NUM_INIT_STATES} per task"
+        )
     for level in levels:
         if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level) or level < 0:
             raise ValueError(f"perturbation level P must be a finite number >= 0 (cm/s), got {level!r}")
@@ -144,7 +151,7 @@ def plan_episodes(
     specs = list({spec.label: spec for spec in methods}.values())  # one spec per label, in first-seen order
     out: dict[str, Episode] = {}
     for task in dict.fromkeys(check_task(t) for t in tasks):
-        for init in range(episodes):
+        for init in range(first_init, first_init + episodes):
             for base in dict.fromkeys(int(s) for s in seeds):
                 seed = episode_seed(base, task, init)
                 for level in dict.fromkeys(float(v) for v in levels):

@@ -193,8 +193,10 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
         run.reset()
         while True:
             policy.observe(obs)
-            if frames is not None and "observation.images.agentview" in obs:
-                frames.append(obs["observation.images.agentview"])
+            if frames is not None:
+                frame = env.video_frame()  # upright agentview, whatever the observation convention
+                if frame is not None:
+                    frames.append(frame)
             action = run.executor.step(obs)
             result = env.step(action[0].detach().cpu().numpy())
             obs = result.obs

@@ -334,3 +334,12 @@ def test_twenty_sigkills_then_resume_give_one_record_per_episode_and_the_unbroke
     assert {r["key"]: (r["success"], r["steps"], r["error"]) for r in read_results(killed / RESULTS_FILE)} == outcome
     assert any(success for success, _, _ in outcome.values())  # successes to compare, not only failures
     assert json.loads((killed / SETUP_FILE).read_text()) == run_setup(ScriptedSource(), EnvSettings(max_steps=130))
+
+
+def test_first_init_shifts_the_init_states_and_is_checked(tmp_path: Path, capsys) -> None:
+    plan = plan_episodes([method_spec("cl")], [0.0], [0], episodes=2, seeds=[7], first_init=10)
+    assert [e.init for e in plan] == [10, 11]
+    with pytest.raises(ValueError, match="exceed LIBERO's 50"):
+        plan_episodes([method_spec("cl")], [0.0], [0], episodes=2, seeds=[7], first_init=49)
+    err = _refused(capsys, tmp_path, "--policy", "scripted", "--methods", "cl", "--episodes", "5", "--first-init", "48")
+    assert "--first-init 48 with --episodes 5" in err
