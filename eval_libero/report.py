@@ -1,0 +1,469 @@
+"""docs/RESULTS.md, generated from the committed records of every study under docs/results/.
+
+A *study* is a folder ``docs/results/<name>/`` with
+
+* ``study.json`` — what was planned: ``title``, ``purpose``, ``kind`` (``"table"``: arms × P; ``"sweep"``: groups of
+  arms that vary one parameter), ``arms`` (``label``, ``method``, ``params`` — a record belongs to the arm whose
+  method equals and whose listed params all equal the record's; a record matching two arms is an error),
+  ``P``, ``tasks``, ``inits``, ``seeds``, ``references`` (arm labels every arm is paired against, e.g. OL and CL;
+  they may live in the study named by ``reference_study``), ``commands`` (a list of ``sgac-eval`` argument lists,
+  one per run, that produce the records; ``run`` below uses them), and for sweeps ``groups`` (``title``,
+  ``param``, ``arms``);
+* ``results.jsonl`` — the records, trimmed to the fields a page needs (:data:`KEPT_FIELDS`).
+
+``python -m eval_libero.report`` rewrites docs/RESULTS.md (and the plots next to each study's records) from those
+files alone; no number in the page is typed by hand. ``--check`` exits 1 when the committed page differs from what
+the data gives (a test runs it). ``run STUDY`` runs (or resumes) the study's ``sgac-eval`` commands into
+``runs/studies/STUDY/<k>`` and exports their records into the study folder; ``export STUDY --from DIR ...`` only
+exports.
+
+Every comparison is paired (same task, init state, seed and P): :mod:`eval_libero.stats`. A cell is *complete* when
+every planned episode has an outcome; the page says which cells are not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from eval_libero.stats import PairedComparison, paired_comparison
+from eval_libero.summary import wilson_interval
+
+__all__ = ["KEPT_FIELDS", "Study", "export_records", "load_study", "main", "render_page"]
+
+RESULTS_DIR = Path("docs/results")
+PAGE = Path("docs/RESULTS.md")
+KEPT_FIELDS = (
+    "key", "method", "params", "P", "task", "init", "seed", "success", "error", "steps", "model_calls", "replans",
+    "attempt", "setup",
+)
+"""Record fields kept in committed files (traces, tracebacks and videos stay under runs/)."""
+
+PAPER_TABLE1 = {  # So et al., Table 1 (Push-T, mean ± s.d. over 3 seeds × 100 episodes), quoted for comparison
+    "Vanilla": (0.496, 0.322, 0.231, 0.204),
+    "EMA": (0.456, 0.306, 0.229, 0.204),
+    "BID": (0.652, 0.454, 0.236, 0.200),
+    "SG + AC (ours)": (0.819, 0.718, 0.413, 0.261),
+}
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One evaluated variant: a harness method with (some of) its parameters fixed."""
+
+    label: str
+    method: str
+    params: Mapping[str, Any]
+
+    def matches(self, record: Mapping[str, Any]) -> bool:
+        params = record.get("params") or {}
+        return record.get("method") == self.method and all(params.get(k) == v for k, v in self.params.items())
+
+
+@dataclass
+class Study:
+    """A study folder: its plan (``study.json``) and its records (``results.jsonl``), one per episode key."""
+
+    name: str
+    folder: Path
+    spec: dict[str, Any]
+    arms: list[Arm]
+    records: list[dict[str, Any]]
+
+    @property
+    def planned_per_cell(self) -> int:
+        return len(self.spec["tasks"]) * len(self.spec["inits"]) * len(self.spec["seeds"])
+
+    def outcomes(self, label: str, level: float) -> dict[tuple[Any, ...], bool]:
+        """Episode id (task, init, seed, P) → success for an arm at P, over episodes that reached an outcome."""
+        arm = self.arm(label)
+        return {
+            episode_id(r): bool(r["success"])
+            for r in self.records
+            if arm.matches(r) and float(r["P"]) == float(level) and r.get("error") is None
+        }
+
+    def errors(self, label: str, level: float) -> int:
+        arm = self.arm(label)
+        return sum(1 for r in self.records if arm.matches(r) and float(r["P"]) == level and r.get("error") is not None)
+
+    def arm(self, label: str) -> Arm:
+        for arm in self.arms:
+            if arm.label == label:
+                return arm
+        raise KeyError(f"study {self.name!r} has no arm {label!r}")
+
+
+def episode_id(record: Mapping[str, Any]) -> tuple[Any, ...]:
+    """What pairs two methods' records: the same task, init state, episode seed and P."""
+    return (int(record["task"]), int(record["init"]), int(record["seed"]), float(record["P"]))
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    records: dict[Any, dict[str, Any]] = {}
+    if not path.is_file():
+        return []
+    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}:{number}: not a JSON record ({exc})") from exc
+        records[json.dumps(record["key"])] = record
+    return list(records.values())
+
+
+def load_study(folder: Path) -> Study:
+    """Read ``folder/study.json`` and ``folder/results.jsonl``; a malformed plan raises ``ValueError`` naming it."""
+    spec_path = folder / "study.json"
+    try:
+        spec = json.loads(spec_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{spec_path}: cannot read the study plan ({exc})") from exc
+    for key in ("title", "kind", "arms", "P", "tasks", "inits", "seeds", "commands"):
+        if key not in spec:
+            raise ValueError(f"{spec_path}: missing key {key!r}")
+    if spec["kind"] not in ("table", "sweep"):
+        raise ValueError(f"{spec_path}: kind must be 'table' or 'sweep', got {spec['kind']!r}")
+    arms = [Arm(a["label"], a["method"], dict(a.get("params", {}))) for a in spec["arms"]]
+    records = _read_jsonl(folder / "results.jsonl")
+    for r in records:
+        hits = [a.label for a in arms if a.matches(r)]
+        if len(hits) > 1:
+            raise ValueError(f"{folder / 'results.jsonl'}: record {r['key']} matches arms {hits}; list more params")
+    return Study(folder.name, folder, spec, arms, records)
+
+
+def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
+    """Copy the runs' records into ``study_dir/results.jsonl`` trimmed to :data:`KEPT_FIELDS` (the current one per
+    key, in key order, so the file diffs cleanly as it grows); returns the number written."""
+    latest: dict[str, dict[str, Any]] = {}
+    for run_dir in run_dirs:
+        source = Path(run_dir) / "results.jsonl"
+        if not source.is_file():
+            raise ValueError(f"--from: no results.jsonl in {str(run_dir)!r}")
+        for line in source.read_bytes().decode("utf-8", errors="replace").splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a torn last line of a run still in progress
+            if isinstance(record, dict) and "key" in record:
+                latest[json.dumps(record["key"])] = {k: record[k] for k in KEPT_FIELDS if k in record}
+    lines = [json.dumps(latest[k], sort_keys=True) for k in sorted(latest)]
+    (study_dir / "results.jsonl").write_text("".join(line + "\n" for line in lines), encoding="utf-8")
+    return len(lines)
+
+
+# ---------------------------------------------------------------------------------------------------- rendering
+def _pct(x: float) -> str:
+    return "–" if math.isnan(x) else f"{100 * x:.0f} %"
+
+
+def _cell(successes: int, n: int) -> str:
+    if n == 0:
+        return "–"
+    lo, hi = wilson_interval(successes, n)
+    return f"{100 * successes / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] ({successes}/{n})"
+
+
+def _diff(c: PairedComparison) -> str:
+    if c.n == 0:
+        return "–"
+    lo, hi = c.interval
+    return f"{100 * c.delta:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}] p={c.p_value:.2g} (n={c.n})"
+
+
+def _verdict(c: PairedComparison) -> str:
+    lo, hi = c.interval
+    if c.n == 0:
+        return "not measured"
+    if lo > 0:
+        return "better"
+    if hi < 0:
+        return "worse"
+    return "no detectable difference"
+
+
+def _reference(studies: Mapping[str, Study], study: Study, label: str) -> Study:
+    if any(a.label == label for a in study.arms):
+        return study
+    other = study.spec.get("reference_study")
+    if other in studies and any(a.label == label for a in studies[other].arms):
+        return studies[other]
+    raise ValueError(f"{study.folder / 'study.json'}: reference {label!r} is no arm of it or of its reference_study")
+
+
+def _completeness(study: Study) -> list[str]:
+    planned = study.planned_per_cell
+    partial, empty, complete = [], 0, 0
+    total = done = 0
+    for arm in study.arms:
+        for level in study.spec["P"]:
+            n = len(study.outcomes(arm.label, float(level)))
+            total += planned
+            done += min(n, planned)
+            if n >= planned:
+                complete += 1
+            elif n == 0:
+                empty += 1
+            else:
+                partial.append(f"{arm.label} @ P={level:g}: {n}/{planned}")
+    cells = len(study.arms) * len(study.spec["P"])
+    state = "complete" if complete == cells else "**incomplete**"
+    lines = [
+        f"- `{study.name}`: {done} of {total} planned episodes have an outcome ({state}); "
+        f"{complete} of {cells} cells complete, {len(partial)} partly run, {empty} not started."
+    ]
+    if partial:
+        lines.append(f"  Partly run: {'; '.join(partial)}.")
+    return lines
+
+
+def _plan_line(study: Study) -> str:
+    s = study.spec
+    inits = s["inits"]
+    span = f"{min(inits)}–{max(inits)}" if inits == list(range(min(inits), max(inits) + 1)) else str(inits)
+    return (
+        f"Plan: tasks {s['tasks'] if len(s['tasks']) < 10 else 'all 10'}, init states {span}, seeds {s['seeds']}, "
+        f"P ∈ {{{', '.join(f'{p:g}' for p in s['P'])}}} cm/s; {study.planned_per_cell} episodes per cell. "
+        f"Reproduce: `python -m eval_libero.report run {study.name}`, which runs "
+        + "; ".join(f"`sgac-eval {' '.join(args)}`" for args in s["commands"])
+        + "."
+    )
+
+
+def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
+    levels = [float(p) for p in study.spec["P"]]
+    out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
+    out += ["Success rate, 95 % Wilson interval, successes/episodes:", ""]
+    out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
+    out.append("|---|" + "---|" * len(levels))
+    for arm in study.arms:
+        cells = []
+        for p in levels:
+            o = study.outcomes(arm.label, p)
+            err = study.errors(arm.label, p)
+            cells.append(_cell(sum(o.values()), len(o)) + (f", {err} err" if err else ""))
+        out.append(f"| {arm.label} | " + " | ".join(cells) + " |")
+    for ref in study.spec.get("references", []):
+        ref_study = _reference(studies, study, ref)
+        out += ["", f"Paired difference to **{ref}** on the same episodes, percentage points, 95 % Newcombe interval, "
+                "exact McNemar p:", ""]
+        out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
+        out.append("|---|" + "---|" * len(levels))
+        for arm in study.arms:
+            if arm.label == ref:
+                continue
+            row = [_diff(paired_comparison(study.outcomes(arm.label, p), ref_study.outcomes(ref, p))) for p in levels]
+            out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    out.append("")
+    return out
+
+
+def _sweep_section(studies: Mapping[str, Study], study: Study, plots: list[str]) -> list[str]:
+    out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
+    refs = study.spec.get("references", [])
+    for group in study.spec.get("groups", []):
+        out += [f"### {group['title']}", ""]
+        out.append("| arm | P | success | " + " | ".join(f"Δ to {r}" for r in refs) + " |")
+        out.append("|---|---|---|" + "---|" * len(refs))
+        for label in group["arms"]:
+            for p in (float(v) for v in study.spec["P"]):
+                o = study.outcomes(label, p)
+                diffs = [
+                    _diff(paired_comparison(o, _reference(studies, study, r).outcomes(r, p))) for r in refs
+                ]
+                out.append(f"| {label} | {p:g} | {_cell(sum(o.values()), len(o))} | " + " | ".join(diffs) + " |")
+        out.append("")
+    if plots:
+        out += [f"![{study.name}]({p})" for p in plots] + [""]
+    return out
+
+
+def _paper_section(studies: Mapping[str, Study]) -> list[str]:
+    main = next((s for s in studies.values() if s.spec["kind"] == "table" and s.spec.get("main")), None)
+    out = ["## Against the paper's Table 1", ""]
+    out.append(
+        "The paper's Table 1 (Push-T, a moving T-block, mean ± s.d. over 3 × 100 episodes), quoted: "
+        + "; ".join(f"{k} {', '.join(f'{v:.3f}' for v in vals)} at P = 0, 1, 2, 3" for k, vals in PAPER_TABLE1.items())
+        + ". Its claims, checked on this harness's paired episodes (\"better\"/\"worse\": the 95 % interval of the "
+        "paired difference excludes 0):"
+    )
+    out.append("")
+    if main is None:
+        return out + ["No main study has records yet.", ""]
+    claims = [("sg+ac", "ol", "SG + AC beats vanilla"), ("bid", "ol", "BID beats vanilla"),
+              ("ema", "ol", "EMA is not better than vanilla"), ("sg+ac", "bid", "SG + AC beats BID")]
+    labels = {a.label for a in main.arms}
+    out.append("| claim | " + " | ".join(f"P={float(p):g}" for p in main.spec["P"]) + " |")
+    out.append("|---|" + "---|" * len(main.spec["P"]))
+    for a, r, text in claims:
+        if a not in labels or r not in labels:
+            continue
+        row = []
+        for p in (float(v) for v in main.spec["P"]):
+            c = paired_comparison(main.outcomes(a, p), main.outcomes(r, p))
+            row.append(f"{_verdict(c)} ({_pct(c.delta) if c.n else '–'})")
+        out.append(f"| {text} ({a} vs {r}) | " + " | ".join(row) + " |")
+    return out + [""]
+
+
+def _plot_table(study: Study, page_dir: Path) -> list[str]:
+    from eval_libero.summary import _pyplot, _save, _success_axes
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
+    levels = [float(p) for p in study.spec["P"]]
+    for arm in study.arms:
+        xs, ys, lo, hi = [], [], [], []
+        for p in levels:
+            o = study.outcomes(arm.label, p)
+            if not o:
+                continue
+            k, n = sum(o.values()), len(o)
+            a, b = wilson_interval(k, n)
+            xs.append(p), ys.append(k / n), lo.append(k / n - a), hi.append(b - k / n)
+        if xs:
+            ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=arm.label)
+    ax.set_xlabel("P (plate speed, cm/s)")
+    _success_axes(ax)
+    return [os.path.relpath(_save(plt, fig, study.folder / "success_vs_P.png"), page_dir)]
+
+
+def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
+    from eval_libero.summary import _pyplot, _save, _success_axes
+
+    groups = study.spec.get("groups", [])
+    if not groups:
+        return []
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.6), dpi=110, squeeze=False)
+    for ax, group in zip(axes[0], groups, strict=True):
+        for p in (float(v) for v in study.spec["P"]):
+            xs, ys, lo, hi = [], [], [], []
+            for label in group["arms"]:
+                o = study.outcomes(label, p)
+                if not o:
+                    continue
+                k, n = sum(o.values()), len(o)
+                a, b = wilson_interval(k, n)
+                xs.append(str(study.arm(label).params.get(group["param"], label)))
+                ys.append(k / n), lo.append(k / n - a), hi.append(b - k / n)
+            if xs:
+                ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=f"P={p:g}")
+        ax.set_xlabel(group["title"])
+        _success_axes(ax)
+    return [os.path.relpath(_save(plt, fig, study.folder / "sweeps.png"), page_dir)]
+
+
+def load_studies(results_dir: Path = RESULTS_DIR) -> dict[str, Study]:
+    """Every study folder under ``results_dir`` (those with a ``study.json``), ordered by ``order`` then name."""
+    folders = sorted(p.parent for p in results_dir.glob("*/study.json"))
+    studies = [load_study(f) for f in folders]
+    studies.sort(key=lambda s: (s.spec.get("order", 100), s.name))
+    return {s.name: s for s in studies}
+
+
+def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plots: bool = True) -> str:
+    """The whole of docs/RESULTS.md for ``studies``; plots are (re)written when ``plots`` and linked relative to
+    ``page_dir`` (the page's folder). The text does not depend on ``plots``."""
+    out = [
+        "# Results",
+        "",
+        "<!-- Generated by `python -m eval_libero.report` from docs/results/*/results.jsonl; do not edit by hand. -->",
+        "",
+        "Every number below is computed from the committed records under `docs/results/` by "
+        "`python -m eval_libero.report`; `tests/test_eval_report.py` fails when this page and the records disagree. "
+        "Init states 0–9 are the development set (tuning, sweeps, debugging); the studies here report init states "
+        "10–19, on which no setting was chosen. Methods run on the same (task, init state, seed, P) episodes and are "
+        "compared pair by pair (`eval_libero/stats.py`: Newcombe's interval of the paired difference, exact McNemar "
+        "test), next to each method's own Wilson interval. Records that ended in an error are counted apart, never "
+        "as failures.",
+        "",
+        "## Completeness",
+        "",
+    ]
+    if not studies:
+        out += ["No study has committed records yet.", ""]
+    for study in studies.values():
+        out += _completeness(study)
+    out.append("")
+    for study in studies.values():
+        if study.spec["kind"] == "table":
+            out += _table_section(studies, study)
+            if study.records:
+                if plots:
+                    _plot_table(study, page_dir)
+                out += [f"![{study.name}]({os.path.relpath(study.folder / 'success_vs_P.png', page_dir)})", ""]
+        else:
+            if plots and study.records:
+                _plot_sweep(study, page_dir)
+            links = [os.path.relpath(study.folder / "sweeps.png", page_dir)] if study.records else []
+            out += _sweep_section(studies, study, links)
+    out += _paper_section(studies)
+    return "\n".join(out).rstrip() + "\n"
+
+
+def _run_study(name: str, workers: int | None, results_dir: Path) -> int:
+    study = load_study(results_dir / name)
+    code, outs = 0, []
+    for k, command in enumerate(study.spec["commands"]):
+        out = Path("runs/studies") / name / str(k)
+        args = [sys.executable, "-m", "eval_libero.cli", *command, "--out", str(out)]
+        if workers is not None:
+            args += ["--workers", str(workers)]
+        code = code or subprocess.call(args)
+        outs += [out] if (out / "results.jsonl").is_file() else []
+        if outs:  # export after every command, so the committed file grows as the study runs
+            print(f"exported {export_records(outs, study.folder)} records into {study.folder / 'results.jsonl'}")
+    return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m eval_libero.report [--check] | run STUDY [--workers N] | export STUDY --from DIR``."""
+    parser = argparse.ArgumentParser(prog="python -m eval_libero.report", description=__doc__.splitlines()[0])
+    parser.add_argument("--results", default=str(RESULTS_DIR), help="folder of study folders")
+    parser.add_argument("--page", default=str(PAGE), help="page to write")
+    parser.add_argument("--check", action="store_true", help="exit 1 when the page differs from what the data gives")
+    sub = parser.add_subparsers(dest="command")
+    run = sub.add_parser("run", help="run or resume a study's sgac-eval command, then export its records")
+    run.add_argument("study")
+    run.add_argument("--workers", type=int)
+    exp = sub.add_parser("export", help="export a run's records into a study folder")
+    exp.add_argument("study")
+    exp.add_argument("--from", dest="sources", nargs="+", required=True, help="the sgac-eval --out folder(s)")
+    args = parser.parse_args(argv)
+    results_dir = Path(args.results)
+    try:
+        if args.command == "run":
+            return _run_study(args.study, args.workers, results_dir)
+        if args.command == "export":
+            study = load_study(results_dir / args.study)
+            print(f"exported {export_records([Path(p) for p in args.sources], study.folder)} records")
+            return 0
+        page = render_page(load_studies(results_dir), Path(args.page).parent, plots=not args.check)
+    except ValueError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    target = Path(args.page)
+    if args.check:
+        current = target.read_text(encoding="utf-8") if target.is_file() else ""
+        if current != page:
+            print(f"{target} is out of date with {results_dir}: run `python -m eval_libero.report`", file=sys.stderr)
+            return 1
+        return 0
+    target.write_text(page, encoding="utf-8")
+    print(f"wrote {target}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,104 @@
+"""Paired comparisons of two methods run on the same episodes.
+
+Every method of a study runs on the same (task, init state, seed, P) episodes, so two methods are compared on the
+episodes both completed, pair by pair, never through two overlapping per-method intervals. For a pair of methods
+A and R over n paired episodes the outcome table is
+
+=============  ===============  ===============
+               R succeeded      R failed
+=============  ===============  ===============
+A succeeded    ``both``         ``a_only``
+A failed       ``r_only``       ``neither``
+=============  ===============  ===============
+
+and the quantities reported are
+
+* the paired difference of success rates ``Δ = (a_only − r_only) / n`` (in [−1, 1]);
+* its 95 % interval by Newcombe's hybrid score method for paired proportions (Newcombe 1998, *Statistics in
+  Medicine* 17:2635, method 10): the Wilson intervals of the two marginal rates combined with the φ correlation of
+  the pairs. It needs no random numbers, so a regenerated page is identical, and it stays inside [−1, 1];
+* the exact two-sided McNemar p-value: under "no difference" each discordant pair is A's or R's with probability
+  1/2, so ``p = min(1, 2 · P[Bin(a_only + r_only, 1/2) ≤ min(a_only, r_only)])``.
+
+Invariants: swapping A and R negates Δ and mirrors the interval; with no discordant pair Δ = 0 and p = 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from eval_libero.summary import wilson_interval
+
+__all__ = ["PairedComparison", "mcnemar_exact_p", "newcombe_paired_interval", "paired_comparison"]
+
+
+def mcnemar_exact_p(a_only: int, r_only: int) -> float:
+    """Exact two-sided McNemar p-value from the two discordant counts (ints >= 0)."""
+    for name, value in (("a_only", a_only), ("r_only", r_only)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+    m = a_only + r_only
+    if m == 0:
+        return 1.0
+    k = min(a_only, r_only)
+    tail = sum(math.comb(m, i) for i in range(k + 1)) / 2.0**m
+    return min(1.0, 2.0 * tail)
+
+
+def newcombe_paired_interval(both: int, a_only: int, r_only: int, neither: int) -> tuple[float, float]:
+    """95 % interval of ``(a_only − r_only) / n`` by Newcombe's method 10 (see the module docstring)."""
+    counts = (both, a_only, r_only, neither)
+    if any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in counts):
+        raise ValueError(f"paired counts must be ints >= 0, got {counts!r}")
+    n = sum(counts)
+    if n == 0:
+        return -1.0, 1.0
+    p1, p2 = (both + a_only) / n, (both + r_only) / n
+    l1, u1 = wilson_interval(both + a_only, n)
+    l2, u2 = wilson_interval(both + r_only, n)
+    margins = (both + a_only) * (r_only + neither) * (both + r_only) * (a_only + neither)
+    phi = 0.0 if margins == 0 else (both * neither - a_only * r_only) / math.sqrt(margins)
+    delta = p1 - p2
+    low = delta - math.sqrt(max(0.0, (p1 - l1) ** 2 - 2 * phi * (p1 - l1) * (u2 - p2) + (u2 - p2) ** 2))
+    high = delta + math.sqrt(max(0.0, (u1 - p1) ** 2 - 2 * phi * (u1 - p1) * (p2 - l2) + (p2 - l2) ** 2))
+    return max(-1.0, low), min(1.0, high)
+
+
+@dataclass(frozen=True)
+class PairedComparison:
+    """Method A against reference R on their common episodes (see the module docstring for the fields)."""
+
+    both: int
+    a_only: int
+    r_only: int
+    neither: int
+
+    @property
+    def n(self) -> int:
+        """Paired episodes."""
+        return self.both + self.a_only + self.r_only + self.neither
+
+    @property
+    def delta(self) -> float:
+        """A's success rate minus R's on the paired episodes (NaN when there are none)."""
+        return (self.a_only - self.r_only) / self.n if self.n else math.nan
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        """95 % Newcombe interval of :attr:`delta`."""
+        return newcombe_paired_interval(self.both, self.a_only, self.r_only, self.neither)
+
+    @property
+    def p_value(self) -> float:
+        """Exact two-sided McNemar p-value."""
+        return mcnemar_exact_p(self.a_only, self.r_only)
+
+
+def paired_comparison(a: dict[object, bool], r: dict[object, bool]) -> PairedComparison:
+    """Compare outcomes ``a`` and ``r`` (episode id → success) on the ids both contain."""
+    common = a.keys() & r.keys()
+    both = sum(1 for k in common if a[k] and r[k])
+    a_only = sum(1 for k in common if a[k] and not r[k])
+    r_only = sum(1 for k in common if r[k] and not a[k])
+    return PairedComparison(both=both, a_only=a_only, r_only=r_only, neither=len(common) - both - a_only - r_only)

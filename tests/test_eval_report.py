@@ -1,0 +1,138 @@
+"""The generated results page: paired statistics, study folders, and the committed page against its data."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+from pathlib import Path
+
+import pytest
+
+from eval_libero import report
+from eval_libero.stats import mcnemar_exact_p, newcombe_paired_interval, paired_comparison
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_mcnemar_exact_p_matches_the_binomial_tail() -> None:
+    assert mcnemar_exact_p(0, 0) == 1.0
+    assert mcnemar_exact_p(5, 5) == 1.0
+    assert mcnemar_exact_p(6, 0) == pytest.approx(2 * 0.5**6)  # 0.03125
+    assert mcnemar_exact_p(0, 6) == mcnemar_exact_p(6, 0)
+    assert mcnemar_exact_p(9, 2) == pytest.approx(2 * sum(math.comb(11, i) for i in range(3)) / 2**11)
+    with pytest.raises(ValueError, match="a_only must be an int >= 0"):
+        mcnemar_exact_p(-1, 2)
+
+
+def test_newcombe_interval_contains_the_difference_is_antisymmetric_and_shrinks_with_n() -> None:
+    lo, hi = newcombe_paired_interval(12, 9, 2, 21)
+    assert lo < (9 - 2) / 44 < hi and lo >= -1 and hi <= 1
+    mlo, mhi = newcombe_paired_interval(12, 2, 9, 21)
+    assert (mlo, mhi) == pytest.approx((-hi, -lo))
+    wide = newcombe_paired_interval(5, 3, 1, 1)
+    narrow = newcombe_paired_interval(50, 30, 10, 10)
+    assert narrow[1] - narrow[0] < wide[1] - wide[0]
+    assert newcombe_paired_interval(10, 0, 0, 0) == pytest.approx((0.0, 0.0), abs=0.35)  # no discordant pair
+    assert newcombe_paired_interval(0, 0, 0, 0) == (-1.0, 1.0)
+
+
+def test_newcombe_interval_covers_about_95_percent_of_simulated_paired_studies() -> None:
+    rng = random.Random(0)
+    p_a, p_r, n, covered, trials = 0.6, 0.45, 100, 0, 400
+    for _ in range(trials):
+        counts = [0, 0, 0, 0]
+        for _ in range(n):
+            a, r = rng.random() < p_a, rng.random() < p_r
+            counts[(not a) * 2 + (not r)] += 1  # both, a_only, r_only, neither
+        lo, hi = newcombe_paired_interval(*counts)
+        covered += lo <= p_a - p_r <= hi
+    assert 0.91 <= covered / trials <= 0.99
+
+
+def test_paired_comparison_uses_only_the_episodes_both_completed() -> None:
+    a = {1: True, 2: True, 3: False, 4: True}
+    r = {1: True, 2: False, 3: True, 5: False}
+    c = paired_comparison(a, r)
+    assert (c.both, c.a_only, c.r_only, c.neither, c.n) == (1, 1, 1, 0, 3)
+    assert c.delta == 0.0 and c.p_value == 1.0
+
+
+def _record(method: str, P: float, task: int, init: int, success: bool, error: str | None = None, **params: object):
+    return {
+        "key": [method, sorted(params.items()), P, task, init, 0],
+        "method": method, "params": params, "P": P, "task": task, "init": init, "seed": 1000 + init,
+        "success": success, "error": error, "steps": 10, "model_calls": 2, "replans": 1, "trace": {"x": [1]},
+    }
+
+
+def _study(folder: Path, records: list[dict], **spec: object) -> Path:
+    folder.mkdir(parents=True)
+    base = {
+        "title": "Main table", "kind": "table", "main": True, "purpose": "What it shows.",
+        "arms": [{"label": m, "method": m} for m in ("ol", "cl", "sg+ac")],
+        "P": [0, 1], "tasks": [0], "inits": [10, 11, 12, 13], "seeds": [0], "references": ["ol", "cl"],
+        "commands": [["--methods", "ol", "cl", "sg+ac"]],
+    }
+    (folder / "study.json").write_text(json.dumps({**base, **spec}))
+    (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    return folder
+
+
+def test_page_reports_paired_differences_errors_and_incomplete_cells(tmp_path: Path) -> None:
+    records = [_record("ol", p, 0, i, i % 2 == 0) for p in (0, 1) for i in range(10, 14)]
+    records += [_record("cl", p, 0, i, True) for p in (0, 1) for i in range(10, 14)]
+    records += [_record("sg+ac", 0, 0, i, True) for i in range(10, 13)]
+    records += [_record("sg+ac", 0, 0, 13, False, error="RuntimeError: boom")]
+    _study(tmp_path / "results" / "main", records)
+    page = report.render_page(report.load_studies(tmp_path / "results"), tmp_path, plots=False)
+    assert "| ol | 50 % [15, 85] (2/4) | 50 % [15, 85] (2/4) |" in page
+    assert "| cl | 100 % [51, 100] (4/4) | 100 % [51, 100] (4/4) |" in page
+    assert "(3/3), 1 err" in page  # the error is counted apart, not as a failure
+    assert "| cl | +50 [" in page and "(n=4)" in page  # cl vs ol, paired on the 4 episodes of each P
+    assert "24 planned" in page and "sg+ac @ P=0: 3/4" in page and "1 not started" in page
+    assert "**incomplete**" in page
+    assert "BID beats vanilla" not in page  # no bid arm: the claim is not checked
+
+
+def test_a_record_matching_two_arms_and_a_bad_plan_are_refused(tmp_path: Path) -> None:
+    arms = [{"label": "sg", "method": "sg", "params": {"w": 1.0}}, {"label": "sg dt", "method": "sg",
+                                                                    "params": {"delta_t": 1}}]
+    _study(tmp_path / "r" / "s", [_record("sg", 1, 0, 10, True, w=1.0, delta_t=1)], arms=arms)
+    with pytest.raises(ValueError, match="matches arms"):
+        report.load_studies(tmp_path / "r")
+    bad = tmp_path / "b" / "s"
+    bad.mkdir(parents=True)
+    (bad / "study.json").write_text(json.dumps({"title": "x"}))
+    with pytest.raises(ValueError, match="missing key 'kind'"):
+        report.load_study(bad)
+
+
+def test_export_trims_records_keeps_the_current_one_per_key_and_skips_a_torn_line(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    first, second = _record("ol", 0, 0, 10, False), _record("ol", 0, 0, 10, True)
+    (run / "results.jsonl").write_text(json.dumps(first) + "\n" + json.dumps(second) + "\n" + '{"key": [')
+    study = _study(tmp_path / "results" / "main", [])
+    assert report.export_records([run], study) == 1
+    (kept,) = [json.loads(line) for line in (study / "results.jsonl").read_text().splitlines()]
+    assert kept["success"] is True and "trace" not in kept and set(kept) <= set(report.KEPT_FIELDS)
+
+
+def test_check_fails_when_the_page_is_stale_and_passes_after_regeneration(tmp_path: Path) -> None:
+    _study(tmp_path / "results" / "main", [_record("ol", 0, 0, 10, True)])
+    page = tmp_path / "RESULTS.md"
+    args = ["--results", str(tmp_path / "results"), "--page", str(page)]
+    assert report.main([*args, "--check"]) == 1
+    assert report.main(args) == 0
+    assert (tmp_path / "results" / "main" / "success_vs_P.png").is_file()
+    assert report.main([*args, "--check"]) == 0
+
+
+def test_committed_results_page_is_generated_from_the_committed_records() -> None:
+    studies = report.load_studies(REPO / "docs" / "results")
+    expected = report.render_page(studies, REPO / "docs", plots=False)
+    current = (REPO / "docs" / "RESULTS.md").read_text(encoding="utf-8")
+    assert current == expected, (
+        "docs/RESULTS.md is out of date with docs/results/: run `python -m eval_libero.report`"
+    )
