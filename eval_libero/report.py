@@ -4,7 +4,8 @@ A *study* is a folder ``docs/results/<name>/`` with
 
 * ``study.json`` — what was planned: ``title``, ``purpose``, ``kind`` (``"table"``: arms × P; ``"sweep"``: groups of
   arms that vary one parameter), ``arms`` (``label``, ``method``, ``params`` — a record belongs to the arm whose
-  method equals and whose listed params all equal the record's; a record matching two arms is an error),
+  method equals and whose listed params all equal the record's, and optionally ``where``: dotted record paths and
+  their values, e.g. ``{"realtime.latency_ms": 100}``; a record matching two arms is an error),
   ``P``, ``tasks``, ``inits``, ``seeds``, ``references`` (arm labels every arm is paired against, e.g. OL and CL;
   they may live in the study named by ``reference_study``), ``commands`` (a list of ``sgac-eval`` argument lists,
   one per run, that produce the records; ``run`` below uses them), and for sweeps ``groups`` (``title``,
@@ -30,7 +31,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +44,7 @@ RESULTS_DIR = Path("docs/results")
 PAGE = Path("docs/RESULTS.md")
 KEPT_FIELDS = (
     "key", "method", "params", "P", "task", "init", "seed", "success", "error", "steps", "model_calls", "replans",
-    "attempt", "setup",
+    "attempt", "setup", "realtime",
 )
 """Record fields kept in committed files (traces, tracebacks and videos stay under runs/)."""
 
@@ -62,10 +63,22 @@ class Arm:
     label: str
     method: str
     params: Mapping[str, Any]
+    where: Mapping[str, Any] = field(default_factory=dict)
 
     def matches(self, record: Mapping[str, Any]) -> bool:
+        """Same method, the listed params equal, and each ``where`` entry (a dotted path into the record, e.g.
+        ``"realtime.latency_ms"``) equal."""
         params = record.get("params") or {}
-        return record.get("method") == self.method and all(params.get(k) == v for k, v in self.params.items())
+        if record.get("method") != self.method or any(params.get(k) != v for k, v in self.params.items()):
+            return False
+        return all(_lookup(record, path) == value for path, value in self.where.items())
+
+
+def _lookup(record: Mapping[str, Any], path: str) -> Any:
+    value: Any = record
+    for part in path.split("."):
+        value = value.get(part) if isinstance(value, Mapping) else None
+    return value
 
 
 @dataclass
@@ -134,7 +147,7 @@ def load_study(folder: Path) -> Study:
             raise ValueError(f"{spec_path}: missing key {key!r}")
     if spec["kind"] not in ("table", "sweep"):
         raise ValueError(f"{spec_path}: kind must be 'table' or 'sweep', got {spec['kind']!r}")
-    arms = [Arm(a["label"], a["method"], dict(a.get("params", {}))) for a in spec["arms"]]
+    arms = [Arm(a["label"], a["method"], dict(a.get("params", {})), dict(a.get("where", {}))) for a in spec["arms"]]
     records = _read_jsonl(folder / "results.jsonl")
     for r in records:
         hits = [a.label for a in arms if a.matches(r)]
