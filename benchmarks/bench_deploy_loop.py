@@ -3,7 +3,7 @@
 Four variants of the same deployment -- LeRobot 0.6.1's **sync** and **RTC** inference engines, each
 **unguided** (``--sgac.w=0``) and **guided** (velocity SG, ``--sgac.w=1``, cached mode) -- drive LeRobot's
 real ``SOFollower`` whose Feetech bus and camera are the in-process fakes of the test suite
-(``tests/fake_so_hardware.py``), with the tiny π0 of ``tests/tiny_so101_policies.py`` (chunk 10, 4 Euler
+(:mod:`sgac_vla.testing.so_hardware`), with the tiny π0 of :mod:`sgac_vla.testing.so101_policies` (chunk 10, 4 Euler
 steps, 32×32 camera). Each variant runs through :func:`sgac_vla.deploy.rollout.run_rollout` at ``--fps``
 until the bus has received ``--steps`` goal writes; the variants are run one after another in the same
 process with the same policy object (a rollout is one long loop, so they cannot be interleaved per call).
@@ -23,24 +23,20 @@ import argparse
 import json
 import math
 import platform
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
-import pytest
 import torch
 
-TESTS = Path(__file__).resolve().parents[1] / "tests"
-sys.path.insert(0, str(TESTS))
-
-from fake_so_hardware import patch_robot_factories, run_rollout_until_writes  # noqa: E402
-from tiny_so101_policies import (  # noqa: E402
+from sgac_vla.patching import PatchSet
+from sgac_vla.testing.so101_policies import (
     build_tiny_so101_pi0,
     offline_paligemma_tokenizer,
     save_checkpoint,
     serve_in_memory_policy,
 )
+from sgac_vla.testing.so_hardware import patch_robot_factories, run_rollout_until_writes
 
 VARIANTS: tuple[tuple[str, float], ...] = (("sync", 0.0), ("sync", 1.0), ("rtc", 0.0), ("rtc", 1.0))
 
@@ -95,18 +91,22 @@ def main() -> None:
     torch.set_num_threads(args.threads)
 
     rows: list[dict[str, Any]] = []
-    with pytest.MonkeyPatch.context() as mp, tempfile.TemporaryDirectory() as tmp:
-        offline_paligemma_tokenizer(mp)
+    patches = PatchSet("bench_deploy_loop")  # undone in the finally below
+    with patches.installing(), tempfile.TemporaryDirectory() as tmp:
+        offline_paligemma_tokenizer(patches)
         policy = build_tiny_so101_pi0().to(args.device)
         policy.config.device = args.device
         checkpoint = save_checkpoint(policy, Path(tmp) / "pi0")
-        serve_in_memory_policy(mp, policy)
+        serve_in_memory_policy(patches, policy)
         for engine, w in VARIANTS:
-            with pytest.MonkeyPatch.context() as robot_mp:
-                robots = patch_robot_factories(robot_mp)
+            robot_patches = PatchSet("fake SO-101")
+            try:
+                robots = patch_robot_factories(robot_patches)
                 report = run_rollout_until_writes(
                     _config(checkpoint, engine, w, args.fps, args.device), robots, args.steps, poll_s=0.005
                 )
+            finally:
+                robot_patches.restore()
             timing = report["timing"]
             rows.append(
                 {
@@ -119,6 +119,7 @@ def main() -> None:
                 }
             )
 
+    patches.restore()
     for row in rows:
         base = next(r for r in rows if r["engine"] == row["engine"] and r["w"] == 0.0)
         row["latency_p50_ratio"] = _ratio(row["latency_p50_ms"], base["latency_p50_ms"])

@@ -41,7 +41,8 @@ from torch import Tensor
 
 from sgac_vla.diffusion.batching import repeat_rows
 from sgac_vla.diffusion.sgac_policy import SGACPolicy
-from sgac_vla.diffusion.tiny_policies import (
+from sgac_vla.executors import BidirectionalDecoding, ClosedLoop
+from sgac_vla.testing.lerobot_policies import (
     BENCHMARK_PI0_SIZES,
     count_parameters,
     make_batch,
@@ -49,7 +50,6 @@ from sgac_vla.diffusion.tiny_policies import (
     make_tiny_pi0,
     make_tiny_smolvla,
 )
-from sgac_vla.executors import BidirectionalDecoding, ClosedLoop
 
 BID_SAMPLES = 15
 W = 1.0

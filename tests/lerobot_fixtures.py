@@ -39,7 +39,7 @@ def _smolvla_dir() -> str:
 @functools.cache
 def tiny_policy(kind: str, **overrides: Any) -> Any:
     """The tiny LeRobot policy ``kind`` (built once per distinct ``overrides``, then shared)."""
-    from sgac_vla.diffusion import tiny_policies as tp
+    from sgac_vla.testing import lerobot_policies as tp
 
     torch.set_num_threads(1)
     if kind == "pi0":

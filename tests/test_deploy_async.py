@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from fake_so_hardware import patch_robot_factories
-from tiny_so101_policies import ACTION_NAMES, build_tiny_so101_pi0, offline_paligemma_tokenizer, so101_stats
+
+from sgac_vla.testing.so101_policies import ACTION_NAMES, build_tiny_so101_pi0, offline_paligemma_tokenizer, so101_stats
+from sgac_vla.testing.so_hardware import patch_robot_factories
 
 pytestmark = pytest.mark.slow
 

@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 import torch
-from fake_so_hardware import patch_robot_factories, run_rollout_until_writes
-from tiny_so101_policies import (
+
+from sgac_vla.testing.so101_policies import (
     ACTION_NAMES,
     build_tiny_so101_diffusion,
     build_tiny_so101_pi0,
@@ -20,6 +20,7 @@ from tiny_so101_policies import (
     serve_in_memory_policy,
     so101_stats,
 )
+from sgac_vla.testing.so_hardware import patch_robot_factories, run_rollout_until_writes
 
 pytestmark = pytest.mark.slow
 

@@ -12,8 +12,8 @@ from lerobot_fixtures import KINDS, tiny_policy
 
 from sgac_vla.diffusion.batching import snapshot, stack_rows, tile_rows
 from sgac_vla.diffusion.recording import CallRecorder
-from sgac_vla.diffusion.tiny_policies import count_parameters, make_batch
 from sgac_vla.history import ObservationHistory
+from sgac_vla.testing.lerobot_policies import count_parameters, make_batch
 
 LEROBOT_CLASSES = {
     "pi0": "PI0Policy",
@@ -40,7 +40,7 @@ def test_builders_make_real_lerobot_policies_at_toy_size(kind: str) -> None:
 def test_diffusion_builder_picks_the_scheduler() -> None:
     assert type(tiny_policy("dp_ddim").diffusion.noise_scheduler).__name__ == "DDIMScheduler"
     assert type(tiny_policy("dp_ddpm").diffusion.noise_scheduler).__name__ == "DDPMScheduler"
-    from sgac_vla.diffusion.tiny_policies import make_tiny_diffusion
+    from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
 
     with pytest.raises(ValueError, match="'DDIM' or 'DDPM'"):
         make_tiny_diffusion("PNDM")  # type: ignore[arg-type]

@@ -12,7 +12,7 @@ from lerobot_fixtures import DP_KINDS, tiny_policy
 from torch import Tensor
 
 from sgac_vla import apply_self_guidance
-from sgac_vla.diffusion.tiny_policies import make_batch, make_tiny_diffusion
+from sgac_vla.testing.lerobot_policies import make_batch, make_tiny_diffusion
 
 W = 2.0
 PATCHED_NAMES = ("select_action", "predict_action_chunk", "reset", "_sgac_guidance_handle")

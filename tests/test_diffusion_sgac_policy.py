@@ -14,8 +14,8 @@ from lerobot_fixtures import tiny_policy
 from torch import Tensor
 
 from sgac_vla.diffusion.sgac_policy import SGACPolicy
-from sgac_vla.diffusion.tiny_policies import TOKEN_MASK_KEY, TOKENS_KEY, make_batch
 from sgac_vla.executors import AdaptiveChunking, BidirectionalDecoding
+from sgac_vla.testing.lerobot_policies import TOKEN_MASK_KEY, TOKENS_KEY, make_batch
 
 
 @pytest.fixture

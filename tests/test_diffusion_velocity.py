@@ -12,8 +12,8 @@ from lerobot_fixtures import FLOW_KINDS, tiny_policy
 from torch import Tensor
 
 from sgac_vla import apply_self_guidance
-from sgac_vla.diffusion.tiny_policies import make_batch, make_tiny_pi0
 from sgac_vla.guidance import NoisedObservation
+from sgac_vla.testing.lerobot_policies import make_batch, make_tiny_pi0
 
 W = 1.5
 PATCHED_NAMES = (

@@ -17,7 +17,7 @@ def checkpoint(tmp_path_factory) -> Path:
     """A randomly initialised low-dim DiffusionPolicy saved with its processors, like a trained one."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    from sgac_vla.diffusion.tiny_policies import make_tiny_diffusion
+    from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
 
     policy = make_tiny_diffusion(
         state_dim=STATE_DIM, env_state_dim=ENV_STATE_DIM, action_dim=ACTION_DIM, horizon=16, n_action_steps=8,

@@ -11,8 +11,8 @@ import torch
 from torch import Tensor
 
 from sgac_vla import ADAPTERS, apply_self_guidance
-from sgac_vla.diffusion import tiny_policies as tiny
 from sgac_vla.hooks import current_half, find_blocks, stack_current_past
+from sgac_vla.testing import lerobot_policies as tiny
 
 pytestmark = pytest.mark.slow
 

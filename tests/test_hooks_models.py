@@ -13,12 +13,11 @@ from sgac_vla.hooks import current_half, find_blocks, stack_current_past
 from sgac_vla.hooks.reference_vla import (
     L1RegressionActionHead,
     MLPProjector,
-    OpenVLAForActionPrediction,
     ReferenceVLA,
     ReferenceVLAConfig,
-    openvla_standin_config,
     reference_inputs,
 )
+from sgac_vla.testing.oft_standin import OFTStandIn, openvla_standin_config
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", FutureWarning)  # peft 0.22 warns about transformers < 5.6
@@ -133,7 +132,7 @@ def test_lora_wrapped_vla_like_oft_finetuning() -> None:
 def test_openvla_standin_layout_and_call() -> None:
     config = openvla_standin_config()
     torch.manual_seed(0)
-    vla = OpenVLAForActionPrediction(config).eval()
+    vla = OFTStandIn(config).eval()
     proprio_projector, action_head = MLPProjector(config.proprio_dim, 32), L1RegressionActionHead(32, 7, 8)
     assert find_blocks(vla).path == "language_model.model.layers"
 

@@ -4,7 +4,7 @@
 :func:`apply_velocity_guidance`     π0 / π0.5 / SmolVLA (flow matching): guided velocity at every Euler step
 :func:`apply_epsilon_guidance`      DiffusionPolicy (DDPM / DDIM): guided ε at every denoising step
 :class:`SGACPolicy`                 a LeRobot-compatible policy: SG + a chunk executor (AC, τ = 0.97)
-``tiny_policies``                   real LeRobot policies at toy size, built offline (tests, benchmarks)
+``LeRobotChunks``                   the chunk source SGACPolicy and the harness share (:mod:`.source`)
 ==================================  =========================================================================
 
 Importing this package is cheap: LeRobot (5–9 s, ~1 GB) is imported only when one of the names above is used.
@@ -21,6 +21,7 @@ __all__ = [
     "VelocityGuidanceHandle",
     "EpsilonGuidanceHandle",
     "SGACPolicy",
+    "LeRobotChunks",
 ]
 
 _WHERE = {
@@ -29,6 +30,7 @@ _WHERE = {
     "apply_epsilon_guidance": "sgac_vla.diffusion.epsilon",
     "EpsilonGuidanceHandle": "sgac_vla.diffusion.epsilon",
     "SGACPolicy": "sgac_vla.diffusion.sgac_policy",
+    "LeRobotChunks": "sgac_vla.diffusion.source",
 }
 
 

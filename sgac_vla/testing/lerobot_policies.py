@@ -1,4 +1,4 @@
-"""Real LeRobot policies at toy size, built offline: π0, π0.5, SmolVLA and DiffusionPolicy.
+"""Test fixtures: real LeRobot policies at toy size, built offline: π0, π0.5, SmolVLA and DiffusionPolicy.
 
 Every builder returns LeRobot's own policy class (``PI0Policy``, ``PI05Policy``, ``SmolVLAPolicy``,
 ``DiffusionPolicy``) with random weights, in eval mode, small enough for unit tests on one CPU thread and for
@@ -28,6 +28,8 @@ from typing import Any, Literal
 
 import torch
 from torch import Tensor
+
+from sgac_vla.diffusion.base import lerobot_class
 
 __all__ = [
     "BENCHMARK_PI0_SIZES",
@@ -560,8 +562,7 @@ def make_batch(
             batch[key] = torch.rand(shape, generator=gen)
         else:
             batch[key] = torch.randn(shape, generator=gen)
-    names = {cls.__name__ for cls in type(policy).__mro__}
-    if names & {"PI0Policy", "PI05Policy", "SmolVLAPolicy"}:
+    if lerobot_class(policy, "velocity") is not None:
         vocab = _language_vocab(policy)
         tokens = torch.randint(4, vocab, (batch_size, num_tokens), generator=gen)
         mask = torch.ones(batch_size, num_tokens, dtype=torch.bool)

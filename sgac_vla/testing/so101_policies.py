@@ -3,7 +3,7 @@
 A checkpoint directory holds what ``lerobot-rollout --policy.path=DIR`` loads: ``config.json``, the
 weights and the pre/post-processor pipelines with the dataset statistics. Nothing is downloaded:
 
-* **π0** comes from :func:`sgac_vla.diffusion.tiny_policies.make_tiny_pi0`. Its processor's PaliGemma
+* **π0** comes from :func:`sgac_vla.testing.lerobot_policies.make_tiny_pi0`. Its processor's PaliGemma
   tokenizer is a hub download, so :func:`offline_paligemma_tokenizer` makes
   ``AutoTokenizer.from_pretrained`` return a word-level tokenizer whose ids fit the tiny vocabulary.
   Reloading a saved tiny π0 with ``from_pretrained`` would build the full-size model (its config names
@@ -20,8 +20,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import pytest
 import torch
+
+from sgac_vla.testing.patcher import Patcher
 
 __all__ = [
     "SO101_JOINTS",
@@ -72,7 +73,7 @@ def _features() -> tuple[dict[str, Any], dict[str, Any]]:
 
 def build_tiny_so101_pi0(**overrides: Any) -> Any:
     """A tiny ``PI0Policy`` for the SO-101 (chunk 10, 5 actions per chunk, 4 Euler steps)."""
-    from sgac_vla.diffusion.tiny_policies import make_tiny_pi0
+    from sgac_vla.testing.lerobot_policies import make_tiny_pi0
 
     return make_tiny_pi0(image_size=IMAGE_SIZE, state_dim=6, action_dim=6, **overrides)
 
@@ -136,7 +137,7 @@ def _word_tokenizer(vocab_size: int) -> Any:
     )
 
 
-def offline_paligemma_tokenizer(monkeypatch: pytest.MonkeyPatch, vocab_size: int = 64) -> None:
+def offline_paligemma_tokenizer(patcher: Patcher, vocab_size: int = 64) -> None:
     """Make LeRobot's ``TokenizerProcessorStep`` load a local word-level tokenizer (ids < ``vocab_size``)."""
     import lerobot.processor.tokenizer_processor as tokenizer_processor
 
@@ -147,11 +148,11 @@ def offline_paligemma_tokenizer(monkeypatch: pytest.MonkeyPatch, vocab_size: int
         def from_pretrained(name: str, *args: Any, **kwargs: Any) -> Any:
             return tokenizer
 
-    monkeypatch.setattr(tokenizer_processor, "AutoTokenizer", OfflineAutoTokenizer)
+    patcher.setattr(tokenizer_processor, "AutoTokenizer", OfflineAutoTokenizer)
 
 
-def serve_in_memory_policy(monkeypatch: pytest.MonkeyPatch, policy: Any) -> None:
+def serve_in_memory_policy(patcher: Patcher, policy: Any) -> None:
     """Make ``lerobot.rollout``'s checkpoint loader return ``policy`` (config and processors still load)."""
     import lerobot.rollout.context as rollout_context
 
-    monkeypatch.setattr(rollout_context, "_load_pretrained_policy", lambda config: policy)
+    patcher.setattr(rollout_context, "_load_pretrained_policy", lambda config: policy)

@@ -24,7 +24,8 @@ from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
-import pytest
+
+from sgac_vla.testing.patcher import Patcher
 
 __all__ = ["FakeFeetechBus", "FakeCamera", "fake_so_follower", "patch_robot_factories"]
 
@@ -142,7 +143,7 @@ def fake_so_follower(config: Any, *, follow: float = 1.0, initial: Mapping[str, 
 
 
 def patch_robot_factories(
-    monkeypatch: pytest.MonkeyPatch, *, async_client: bool = False, **kwargs: Any
+    patcher: Patcher, *, async_client: bool = False, **kwargs: Any
 ) -> list[Any]:
     """Make LeRobot's rollout context (and, with ``async_client``, its async robot client) build fake robots.
 
@@ -159,11 +160,11 @@ def patch_robot_factories(
 
     import lerobot.rollout.context as rollout_context
 
-    monkeypatch.setattr(rollout_context, "make_robot_from_config", make)
+    patcher.setattr(rollout_context, "make_robot_from_config", make)
     if async_client:
         import lerobot.async_inference.robot_client as robot_client
 
-        monkeypatch.setattr(robot_client, "make_robot_from_config", make)
+        patcher.setattr(robot_client, "make_robot_from_config", make)
     return built
 
 
