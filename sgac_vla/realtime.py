@@ -1,0 +1,421 @@
+"""Real-time execution: the world keeps moving while the policy computes a chunk.
+
+Control runs at a fixed period Δ (50 ms: 20 Hz). Every policy call has a latency L (:class:`Latency`) and spans
+k = ⌈L / Δ⌉ control steps. :class:`RealtimeExecutor` runs any chunk executor (OL, CL, EMA, AC, BID; guided or
+not: guidance lives in the chunk policy) under that latency, independently per row of a batch:
+
+1. A call started at control step t sees the observation of step t.
+2. While it runs (steps t … t+k−1) the row executes what its plan still holds, one action per step; when the plan
+   is empty it runs the *idle* action ``idle(last_action)`` (default: the last executed action again).
+3. The chunk arrives at step t+k. Its first k actions were planned for steps t … t+k−1, which have passed: they
+   are stale and dropped (as LeRobot's async inference aligns chunks). The rest, C' = C[k:] (H − k actions,
+   C'[0] planned for step t+k), is merged into the row's plan by the executor's own rule, and the step's action
+   comes from the merged plan.
+4. One call is in flight per row at a time. A row starts a call when its executor would query now (every step for
+   CL / EMA / AC, and for OL / BID with ``h = 1``; when its ``h`` actions are spent for OL / BID) and none is in
+   flight, so every-step executors start the next call at the step the previous one arrives (the policy never
+   idles), while OL runs its ``h`` actions and then waits k steps for the next chunk.
+
+Merge rules, on the aligned chunk C' and the row's plan Q (Q[0] is the action planned for the current step):
+
+=========  ========================================================================================================
+``ol/cl``  Q ← C'[:h] (OL executes up to ``h`` fresh actions per chunk, fewer when k + h > H; CL: h = 1)
+``ema``    Q ← C' with its first min(|Q|, |C'|) actions blended: λ·Q + (1 − λ)·C' (C' alone when Q is empty)
+``ac``     ACRule on (Q[0], C'[0]): keep → Q extended by C'[|Q|:]; otherwise (or Q empty) Q ← C'
+``bid``    the candidates C'ₙ are scored by :meth:`~sgac_vla.executors.BidirectionalDecoding.select` against the
+           previous selection advanced by the time elapsed since it arrived (its prior); Q ← selection[:h]
+=========  ========================================================================================================
+
+With k = 0 each rule is exactly the executor's own step (``tests/test_realtime.py`` checks it bit for bit against
+:meth:`~sgac_vla.executors.ChunkExecutor.step`), and a fixed latency of 0 ms simply delegates to the executor.
+
+Invariants: an action of a chunk is never executed at a step other than the one it was planned for (stale ones
+are dropped, and a plan only advances with time); each row's schedule depends on its own calls alone, so rows
+reset at different times (batched evaluation) do not interact; a row's in-flight call is dropped when the row is
+reset (its chunk belongs to the old episode).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from sgac_vla.executors import (
+    AdaptiveChunking,
+    BidirectionalDecoding,
+    ChunkExecutor,
+    OpenLoop,
+    StepTrace,
+    TemporalEnsemble,
+)
+
+__all__ = [
+    "CONTROL_PERIOD_MS",
+    "LATENCY_MODELS",
+    "CallRecord",
+    "Latency",
+    "RealtimeExecutor",
+    "delay_steps",
+]
+
+CONTROL_PERIOD_MS: float = 50.0
+"""One control step at 20 Hz, milliseconds."""
+
+LatencyModel = Literal["fixed", "measured"]
+LATENCY_MODELS: tuple[str, ...] = ("fixed", "measured")
+
+IdleRule = Callable[[Tensor | None], Tensor]
+
+
+def delay_steps(latency_ms: float, period_ms: float = CONTROL_PERIOD_MS) -> int:
+    """k = ⌈L / Δ⌉: control steps a call of ``latency_ms`` spans (0 for L = 0; 100 ms → 2 at 20 Hz).
+
+    A ratio within 1e-9 of an integer counts as that integer, so 100 / 50 is 2 whatever the rounding.
+    """
+    if not (isinstance(latency_ms, (int, float)) and math.isfinite(latency_ms) and latency_ms >= 0):
+        raise ValueError(f"latency must be a finite number of milliseconds >= 0, got {latency_ms!r}")
+    ratio = float(latency_ms) / float(period_ms)
+    nearest = round(ratio)
+    return int(nearest) if abs(ratio - nearest) < 1e-9 else math.ceil(ratio)
+
+
+@dataclass(frozen=True)
+class Latency:
+    """How long each policy call takes, in simulated time.
+
+    Attributes:
+        ms: the fixed latency L of every call, milliseconds (``model="fixed"``; finite, >= 0).
+        model: ``"fixed"`` (deterministic: L = ``ms`` for every call, so results reproduce) or ``"measured"``
+            (L = the call's measured wall time, synchronised on CUDA; ``ms`` is then unused).
+        period_ms: the control period Δ (50 ms at 20 Hz).
+    """
+
+    ms: float = 0.0
+    model: LatencyModel = "fixed"
+    period_ms: float = CONTROL_PERIOD_MS
+
+    def __post_init__(self) -> None:
+        if self.model not in LATENCY_MODELS:
+            raise ValueError(f"latency model must be 'fixed' or 'measured', got {self.model!r}")
+        ms = self.ms
+        if isinstance(ms, bool) or not isinstance(ms, (int, float)) or not math.isfinite(ms) or ms < 0:
+            raise ValueError(f"latency ms must be a finite number >= 0, got {ms!r}")
+        period = self.period_ms
+        if isinstance(period, bool) or not isinstance(period, (int, float)) or not math.isfinite(period) or period <= 0:
+            raise ValueError(f"period_ms must be a finite number > 0, got {period!r}")
+        object.__setattr__(self, "ms", float(ms))
+        object.__setattr__(self, "period_ms", float(period))
+
+    @property
+    def is_zero(self) -> bool:
+        """Every call takes no time (fixed 0 ms): execution is exactly the executor's own."""
+        return self.model == "fixed" and self.ms == 0.0
+
+    def call_ms(self, measured_ms: float) -> float:
+        """L of a call whose wall time was ``measured_ms``."""
+        return self.ms if self.model == "fixed" else float(measured_ms)
+
+    def steps(self, latency_ms: float) -> int:
+        """k for a call of ``latency_ms`` (see :func:`delay_steps`)."""
+        return delay_steps(latency_ms, self.period_ms)
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-friendly settings."""
+        if self.model == "measured":
+            return {"model": "measured", "period_ms": self.period_ms}
+        steps = self.steps(self.ms)
+        return {"model": "fixed", "latency_ms": self.ms, "delay_steps": steps, "period_ms": self.period_ms}
+
+
+@dataclass(frozen=True)
+class CallRecord:
+    """One policy call under latency.
+
+    Attributes:
+        step: the control step it started at (it saw that step's observation).
+        rows: the rows it served.
+        latency_ms: its latency L (fixed, or measured).
+        delay_steps: k = ⌈L / Δ⌉: it arrived at ``step + delay_steps``.
+        measured_ms: its wall time here.
+    """
+
+    step: int
+    rows: tuple[int, ...]
+    latency_ms: float
+    delay_steps: int
+    measured_ms: float
+
+
+@dataclass
+class _Pending:
+    chunk: Tensor  # (H, D), or (N, H, D) for BID
+    weak: Tensor | None  # (M, H, D) for BID's weak samples
+    arrive: int  # global step the chunk arrives at
+    k: int  # stale actions to drop
+
+
+@dataclass
+class _Row:
+    plan: Tensor | None = None  # (T, D): plan[0] is the action for the current step
+    selection: Tensor | None = None  # BID: the last selection, advanced with time (its prior)
+    last: Tensor | None = None  # (D,) the last executed action
+    pending: _Pending | None = None
+    fresh: bool = True  # no chunk merged since the row's reset
+    idle_steps: int = 0
+
+
+@dataclass
+class _Merge:
+    replanned: bool
+    similarity: float = math.nan
+
+
+class RealtimeExecutor:
+    """Runs ``executor`` under a per-call latency (see the module docstring for the semantics).
+
+    A drop-in for the executor in a control loop: ``step(obs) -> (B, D)`` once per control step,
+    ``reset(rows=None)``, and the same bookkeeping (:attr:`trace` of :class:`~sgac_vla.executors.StepTrace`,
+    :attr:`num_queries`), plus :attr:`calls` (one :class:`CallRecord` per policy call) and :attr:`idle_steps`.
+
+    Args:
+        executor: the executor whose chunk policy (and BID's weak policy) is called and whose rule merges chunks
+            (:class:`~sgac_vla.executors.OpenLoop` / ``ClosedLoop``, ``TemporalEnsemble``, ``AdaptiveChunking``,
+            ``BidirectionalDecoding``).
+        latency: the latency model (fixed 0 ms: every call delegates to ``executor.step``, bit-identical).
+        idle: the action a row runs when its plan is empty while a call is in flight: ``idle(last)`` with
+            ``last`` the row's last executed action ``(D,)``, or ``None`` before its first one; returns ``(D,)``.
+            Default: repeat the last action (zeros before the first). For delta (velocity-like) actions,
+            "stand still" is ``idle`` returning zero motion.
+        force_general: run the latency code path even for a fixed 0 ms (tests compare it with the executor).
+
+    Raises:
+        TypeError: an executor type without a latency rule.
+    """
+
+    def __init__(
+        self,
+        executor: ChunkExecutor,
+        latency: Latency,
+        idle: IdleRule | None = None,
+        force_general: bool = False,
+    ) -> None:
+        if not isinstance(executor, (OpenLoop, TemporalEnsemble, AdaptiveChunking, BidirectionalDecoding)):
+            raise TypeError(f"RealtimeExecutor has no latency rule for {type(executor).__name__}")
+        if not isinstance(latency, Latency):
+            raise TypeError(f"latency must be a Latency, got {type(latency).__name__}")
+        if idle is not None and not callable(idle):
+            raise TypeError(f"idle must be callable (last action -> action), got {type(idle).__name__}")
+        self.executor = executor
+        self.latency = latency
+        self.idle = idle
+        self.name = executor.name
+        self._delegate = latency.is_zero and not force_general
+        self.calls: list[CallRecord] = []
+        self._trace: list[StepTrace] = []
+        self._rows: list[_Row] | None = None
+        self._like: Tensor | None = None  # an action of the first chunk (device, dtype, D) for the default idle
+        self._step = 0
+
+    # ------------------------------------------------------------------ bookkeeping
+    @property
+    def trace(self) -> list[StepTrace]:
+        """Per control step: which rows merged a fresh chunk (``queried``), replaced their plan (``replanned``)
+        and AC's similarity (NaN where not measured)."""
+        return self.executor.trace if self._delegate else self._trace
+
+    @property
+    def num_queries(self) -> int:
+        """Policy calls since the last full reset (the executor's count)."""
+        return self.executor.num_queries
+
+    @property
+    def horizon(self) -> int | None:
+        """The chunk length H (known after the first call, or given to the executor)."""
+        return self.executor.horizon
+
+    @property
+    def idle_steps(self) -> list[int]:
+        """Per row, the control steps it ran the idle action since its reset."""
+        return [row.idle_steps for row in self._rows or []]
+
+    def plan(self, row: int = 0) -> Tensor | None:
+        """The actions row ``row`` has planned from the current step on, ``(T, D)`` (``None``: none yet)."""
+        if self._delegate:
+            queue = self.executor.queue
+            return None if queue is None else queue[row]
+        return None if self._rows is None else self._rows[row].plan
+
+    def describe(self) -> dict[str, Any]:
+        """The executor's description plus the latency model."""
+        return {**self.executor.describe(), "realtime": self.latency.describe()}
+
+    def reset(self, rows: Sequence[int] | Tensor | None = None) -> None:
+        """Forget the plans and in-flight calls of all rows (new episodes), or of ``rows`` only (indices or a
+        ``(B,)`` bool mask)."""
+        if self._delegate or rows is None or self._rows is None:
+            self.executor.reset(rows)
+        if rows is None or self._rows is None:
+            self.calls.clear()
+            self._trace.clear()
+            self._rows = None
+            self._like = None
+            self._step = 0
+            return
+        index = torch.as_tensor(rows)
+        if index.dtype == torch.bool:
+            if index.shape != (len(self._rows),):
+                raise ValueError(f"row mask has shape {tuple(index.shape)}, expected ({len(self._rows)},)")
+            index = index.nonzero().flatten()
+        elif index.is_floating_point() or index.is_complex():
+            raise ValueError(f"rows must be integer row indices or a bool mask, got {rows!r}")
+        for r in index.long().flatten().tolist():
+            if not 0 <= r < len(self._rows):
+                raise ValueError(f"row {r} out of range for batch size {len(self._rows)}")
+            self._rows[r] = _Row()
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, obs: Any) -> Tensor:
+        """Advance one control step: the action to execute now, ``(B, D)``."""
+        if self._delegate:
+            return self.executor.step(obs)
+        merges: dict[int, _Merge] = {}
+        rows = self._rows
+        if rows is not None:  # 1. the chunks arriving now
+            for r, row in enumerate(rows):
+                if row.pending is not None and row.pending.arrive == self._step:
+                    merges[r] = self._merge(row, row.pending)
+                    row.pending = None
+        need = None if rows is None else [row.pending is None and self._wants(row) for row in rows]
+        if need is None or any(need):  # 2. new calls, for the rows that want a chunk and have none in flight
+            chunk, weak, measured_ms = self._call(obs)
+            if rows is None:
+                rows = self._rows = [_Row() for _ in range(chunk.shape[0])]
+                need = [True] * len(rows)
+                self._like = chunk.reshape(-1, chunk.shape[-1])[0]
+            latency_ms = self.latency.call_ms(measured_ms)
+            k = self.latency.steps(latency_ms)
+            self._check_delay(k, chunk.shape[-2], latency_ms)
+            starters = tuple(r for r in range(len(rows)) if need[r])
+            self.calls.append(CallRecord(self._step, starters, latency_ms, k, measured_ms))
+            for r in starters:
+                pending = _Pending(chunk[r], None if weak is None else weak[r], self._step + k, k)
+                if k == 0:
+                    merges[r] = self._merge(rows[r], pending)
+                else:
+                    rows[r].pending = pending
+        actions = [self._pop(row) for row in rows]  # 3. this step's actions
+        batch = range(len(rows))
+        self._trace.append(
+            StepTrace(
+                step=self._step,
+                queried=torch.tensor([r in merges for r in batch], dtype=torch.bool),
+                replanned=torch.tensor([r in merges and merges[r].replanned for r in batch], dtype=torch.bool),
+                similarity=torch.tensor([merges[r].similarity if r in merges else math.nan for r in batch]),
+            )
+        )
+        self._step += 1
+        return torch.stack(actions, dim=0)
+
+    def _wants(self, row: _Row) -> bool:
+        """Whether the row's executor would query at this step."""
+        ex = self.executor
+        if isinstance(ex, (OpenLoop, BidirectionalDecoding)) and ex.h > 1:  # OL and BID: when h actions are spent
+            return row.fresh or row.plan is None or row.plan.shape[0] == 0
+        return True  # CL (one action per chunk), EMA and AC query every step
+
+    def _check_delay(self, k: int, horizon: int, latency_ms: float) -> None:
+        if k >= horizon:
+            raise ValueError(
+                f"{self.name}: a call of {latency_ms:g} ms spans k={k} control steps of "
+                f"{self.latency.period_ms:g} ms, so all H={horizon} actions of its chunk would be stale (k must be < H)"
+            )
+
+    def _call(self, obs: Any) -> tuple[Tensor, Tensor | None, float]:
+        """One policy call (and BID's weak samples) for every row; returns (chunks, weak, wall time in ms)."""
+        ex = self.executor
+        start = time.perf_counter()
+        chunk = ex._query(obs)  # the executor's validation (rank, H, D, batch) and its query count
+        weak = None
+        if isinstance(ex, BidirectionalDecoding):
+            if chunk.shape[1] != ex.num_samples:
+                raise ValueError(
+                    f"bid: the policy returned {chunk.shape[1]} samples per row, expected {ex.num_samples}"
+                )
+            if ex.weak is not None:
+                weak = ex.weak(obs)
+                if not isinstance(weak, Tensor) or weak.dim() != 4:
+                    raise ValueError("bid (weak policy): expected a Tensor of shape (B, M, H, D)")
+                if weak.shape[0] != chunk.shape[0] or weak.shape[2:] != chunk.shape[2:]:
+                    raise ValueError(
+                        f"bid: weak samples {tuple(weak.shape)} do not match strong samples {tuple(chunk.shape)}"
+                    )
+        if chunk.is_cuda:
+            torch.cuda.synchronize(chunk.device)
+        return chunk, weak, (time.perf_counter() - start) * 1000.0
+
+    def _merge(self, row: _Row, pending: _Pending) -> _Merge:
+        """Merge an arrived chunk into the row's plan by the executor's rule (its stale actions dropped)."""
+        ex, k = self.executor, pending.k
+        plan = None if row.fresh else row.plan
+        row.fresh = False
+        if isinstance(ex, BidirectionalDecoding):
+            candidates = pending.chunk[:, k:]  # (N, H - k, D)
+            weak = None if pending.weak is None else pending.weak[None, :, k:]
+            prior = row.selection
+            if prior is not None:
+                prior = prior[: candidates.shape[1]]
+            use_prior = prior is not None and prior.shape[0] > 0
+            idx = ex.select(candidates[None], prior[None] if use_prior else None, weak)  # type: ignore[index]
+            chosen = candidates[int(idx[0])]
+            row.selection = chosen
+            row.plan = chosen[: ex.h]
+            return _Merge(replanned=True)
+        new = pending.chunk[k:]  # (H - k, D)
+        if isinstance(ex, OpenLoop):
+            row.plan = new[: ex.h]
+            return _Merge(replanned=True)
+        if isinstance(ex, TemporalEnsemble):
+            if plan is None or plan.shape[0] == 0:
+                row.plan = new.clone()
+                return _Merge(replanned=True)
+            overlap = min(plan.shape[0], new.shape[0])
+            merged = new.clone()
+            merged[:overlap] = ex.lam * plan[:overlap] + (1 - ex.lam) * new[:overlap]
+            row.plan = merged
+            return _Merge(replanned=False)
+        assert isinstance(ex, AdaptiveChunking)
+        if plan is None or plan.shape[0] == 0:
+            row.plan = new
+            return _Merge(replanned=True)
+        sim = ex.rule.similarity(plan[:1], new[:1]).float().cpu()
+        if bool(ex.rule.keep(sim)[0]):
+            row.plan = torch.cat([plan, new[plan.shape[0] :]], dim=0)
+            return _Merge(replanned=False, similarity=float(sim[0]))
+        row.plan = new
+        return _Merge(replanned=True, similarity=float(sim[0]))
+
+    def _pop(self, row: _Row) -> Tensor:
+        """The row's action for this step: its plan's head, or the idle action; time advances by one step."""
+        if isinstance(self.executor, BidirectionalDecoding) and row.selection is not None:
+            row.selection = row.selection[1:]
+        if row.plan is not None and row.plan.shape[0] > 0:
+            action = row.plan[0]
+            row.plan = row.plan[1:]
+            row.last = action
+            return action
+        row.idle_steps += 1
+        if self.idle is not None:
+            action = self.idle(row.last)
+        elif row.last is not None:
+            action = row.last  # repeat the last action
+        else:
+            assert self._like is not None
+            action = torch.zeros_like(self._like)
+        row.last = action
+        return action
