@@ -33,6 +33,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
+from sgac_vla.history import rows_mask
+
 __all__ = [
     "ChunkPolicy",
     "StepTrace",
@@ -122,25 +124,6 @@ def _check_chunk(chunk: Any, rank: int, what: str) -> Tensor:
     return chunk
 
 
-def _rows_mask(rows: Sequence[int] | Tensor | None, batch: int) -> Tensor:
-    mask = torch.zeros(batch, dtype=torch.bool)
-    if rows is None:
-        mask[:] = True
-        return mask
-    idx = torch.as_tensor(rows)
-    if idx.dtype == torch.bool:
-        if idx.shape != (batch,):
-            raise ValueError(f"row mask has shape {tuple(idx.shape)}, expected ({batch},)")
-        return idx.clone().cpu()
-    if idx.is_floating_point() or idx.is_complex():
-        raise ValueError(f"rows must be integer row indices or a ({batch},) bool mask, got {rows!r}")
-    idx = idx.long().flatten()
-    if idx.numel() and (idx.min() < 0 or idx.max() >= batch):
-        raise ValueError(f"rows {idx.tolist()} out of range for batch size {batch}")
-    mask[idx] = True
-    return mask
-
-
 class ChunkExecutor(ABC):
     """Base class: an action queue per row, fed by a chunk policy.
 
@@ -178,7 +161,7 @@ class ChunkExecutor(ABC):
             self.action_dim = None
             self._reset_state(None)
             return
-        mask = _rows_mask(rows, self._fresh.shape[0])
+        mask = rows_mask(rows, self._fresh.shape[0])
         self._fresh |= mask
         self._reset_state(mask)
 

@@ -30,7 +30,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["ObservationHistory"]
+__all__ = ["ObservationHistory", "rows_mask"]
 
 _BARE = "__tensor__"
 
@@ -51,6 +51,30 @@ def _batch_size(frame: Mapping[str, Any]) -> int:
     if len(distinct) != 1:
         raise ValueError(f"observation tensors disagree on the batch size: {sizes}")
     return distinct.pop()
+
+
+def rows_mask(rows: Sequence[int] | Tensor | None, batch: int) -> Tensor:
+    """``rows`` (integer indices or a ``(batch,)`` bool mask; ``None``: all) as a ``(batch,)`` bool mask (CPU).
+
+    Raises:
+        ValueError: fractional (or complex) values, a mask of another shape, or indices out of range.
+    """
+    mask = torch.zeros(batch, dtype=torch.bool)
+    if rows is None:
+        mask[:] = True
+        return mask
+    idx = torch.as_tensor(rows)
+    if idx.dtype == torch.bool:
+        if idx.shape != (batch,):
+            raise ValueError(f"row mask has shape {tuple(idx.shape)}, expected ({batch},)")
+        return idx.clone().cpu()
+    if idx.is_floating_point() or idx.is_complex():
+        raise ValueError(f"rows must be integer row indices or a ({batch},) bool mask, got {rows!r}")
+    idx = idx.long().flatten()
+    if idx.numel() and (idx.min() < 0 or idx.max() >= batch):
+        raise ValueError(f"rows {idx.tolist()} out of range for batch size {batch}")
+    mask[idx] = True
+    return mask
 
 
 class ObservationHistory:
@@ -117,29 +141,12 @@ class ObservationHistory:
             self._count = None
             self._signature = None
             return
-        idx = torch.as_tensor(rows)
-        if idx.dtype == torch.bool:
-            if idx.shape != self._count.shape:
-                raise ValueError(f"row mask has shape {tuple(idx.shape)}, expected {tuple(self._count.shape)}")
-            idx = idx.nonzero().flatten()
-        if idx.numel() and (idx.min() < 0 or idx.max() >= self._count.shape[0]):
-            raise ValueError(f"rows {idx.tolist()} out of range for batch size {self._count.shape[0]}")
         # The row's newest frame becomes its first: the next push starts the row at count 1.
-        self._count[idx.long()] = 0
+        self._count[rows_mask(rows, self._count.shape[0])] = 0
 
     # ------------------------------------------------------------------ queries
     def __len__(self) -> int:
         return len(self._frames)
-
-    @property
-    def batch_size(self) -> int | None:
-        return None if self._count is None else int(self._count.shape[0])
-
-    def available(self) -> Tensor:
-        """Frames recorded per row since its reset, shape ``(B,)`` (capped at ``capacity``)."""
-        if self._count is None:
-            return torch.zeros(0, dtype=torch.long)
-        return self._count.clone()
 
     def has_past(self, lag: int | None = None) -> bool:
         """True when every row has a genuine frame ``lag`` (default Δt) steps back (no warm-up clamping)."""

@@ -152,6 +152,7 @@ def test_server_cli_flags_parse_into_the_server_config(monkeypatch: pytest.Monke
         ({"layers": [-1]}, "applies to --sgac.method=activation only"),
         ({"mode": "fast"}, "'batched' or 'cached', got 'fast'"),
         ({"delta_t": 0}, "delta_t must be an integer ≥ 1, got 0"),
+        ({"w": -1}, r"--sgac.w \(guidance weight\) must be a finite number >= 0, got -1"),
     ],
 )
 def test_bad_server_sgac_flags_are_rejected_by_name(options: dict[str, object], message: str) -> None:
@@ -159,3 +160,37 @@ def test_bad_server_sgac_flags_are_rejected_by_name(options: dict[str, object], 
 
     with pytest.raises(ValueError, match=message):
         SGACServerOptions(**options)  # type: ignore[arg-type]
+
+
+def test_server_with_a_negative_w_refuses_to_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    import sgac_vla.deploy.async_server as async_server
+
+    started: list[object] = []
+    monkeypatch.setattr(async_server, "SGACPolicyServer", lambda cfg: started.append(cfg))
+    monkeypatch.setattr(sys, "argv", ["sgac-policy-server", "--port=9124", "--sgac.w=-1"])
+    from draccus.utils import ParsingError
+
+    with pytest.raises(ParsingError) as refused:  # draccus wraps the flag's own error
+        async_server.serve()
+    assert "--sgac.w (guidance weight) must be a finite number >= 0, got -1" in str(refused.value.__cause__)
+    assert started == []
+
+
+def test_a_policy_the_server_cannot_guide_is_not_left_installed() -> None:
+    import pickle
+    from types import SimpleNamespace
+
+    from lerobot.async_inference.helpers import RemotePolicyConfig
+
+    from sgac_vla.deploy.async_server import SGACPolicyServer, SGACPolicyServerConfig
+
+    server = SGACPolicyServer(
+        SGACPolicyServerConfig(host="127.0.0.1", port=9125, fps=30),
+        policy_loader=lambda specs: (torch.nn.Linear(2, 2), None, None),  # not a LeRobot policy
+    )
+    specs = RemotePolicyConfig("pi0", "unused", {}, actions_per_chunk=4)
+    with pytest.raises(TypeError, match="SGACPolicy supports LeRobot"):
+        server.SendPolicyInstructions(SimpleNamespace(data=pickle.dumps(specs)), context=None)
+    assert server.policy is None  # never an unguided policy served under SG's name

@@ -270,3 +270,58 @@ def test_guiding_an_already_guided_policy_is_rejected(dp: Any) -> None:
     with apply_self_guidance(dp, w=W), pytest.raises(ValueError, match="already guided"):
         apply_self_guidance(dp, w=0.5, negative="timestep")
     assert_unpatched(dp)
+
+
+# ------------------------------------------------------------------------------------ registered negatives
+def test_registered_negatives_of_each_kind_run_through_epsilon_guidance(dp: Any) -> None:
+    from sgac_vla import ObservationNegative, TimestepNegative, register_negative
+    from sgac_vla.diffusion.batching import snapshot
+    from sgac_vla.guidance import NEGATIVES
+
+    class HalvedState(ObservationNegative):
+        name = "halved_state"
+
+        def condition(self, current: Mapping[str, Any], past: Mapping[str, Any] | None) -> Mapping[str, Any]:
+            return {k: v * 0.5 if k == "observation.state" else v for k, v in snapshot(current).items()}
+
+    class FixedStep(TimestepNegative):
+        name = "fixed_step"
+
+        def shift(self, t: Tensor, t_max: float) -> Tensor:
+            return torch.full_like(t, int(t_max))
+
+    register_negative("halved_state", HalvedState)
+    register_negative("fixed_step", FixedStep)
+    try:
+        batch = window(episode(dp, length=2), 1)
+        with apply_self_guidance(dp, w=W, negative="halved_state") as handle:
+            torch.manual_seed(9)
+            guided = dp.predict_action_chunk(batch)
+            assert handle.trace[-1].path == "halved_state"
+        expected = reference_sample(dp, batch, condition_eps(dp, HalvedState().condition(batch, None)), W, seed=9)
+        torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
+
+        last = dp.diffusion.noise_scheduler.config.num_train_timesteps - 1
+        with apply_self_guidance(dp, w=W, negative="fixed_step") as handle:
+            torch.manual_seed(9)
+            guided = dp.predict_action_chunk(batch)
+            assert handle.trace[-1].path == "fixed_step"
+        plain = condition_eps(dp, batch)
+        expected = reference_sample(dp, batch, lambda x, t: plain(x, torch.full_like(t, last)), W, seed=9)
+        torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
+    finally:
+        NEGATIVES.pop("halved_state")
+        NEGATIVES.pop("fixed_step")
+
+
+def test_a_registered_negative_that_is_not_a_branch_kind_is_refused(dp: Any) -> None:
+    from sgac_vla import register_negative
+    from sgac_vla.guidance import NEGATIVES
+
+    register_negative("not_a_branch", lambda **params: object())
+    try:
+        with pytest.raises(TypeError, match="ObservationNegative, TimestepNegative or ModelNegative, got object"):
+            apply_self_guidance(dp, w=W, negative="not_a_branch")
+        assert_unpatched(dp)
+    finally:
+        NEGATIVES.pop("not_a_branch")

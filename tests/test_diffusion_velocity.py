@@ -12,6 +12,7 @@ from lerobot_fixtures import FLOW_KINDS, tiny_policy
 from torch import Tensor
 
 from sgac_vla import apply_self_guidance
+from sgac_vla.diffusion.batching import snapshot
 from sgac_vla.guidance import NoisedObservation
 from sgac_vla.testing.lerobot_policies import make_batch, make_tiny_pi0
 
@@ -441,3 +442,29 @@ def test_guiding_an_already_guided_policy_is_rejected(pi0: Any) -> None:
         assert handle.recorder.calls == 1
     with apply_self_guidance(pi0, w=W):  # after remove() the policy can be guided again
         pass
+
+
+# ------------------------------------------------------------------------------------ registered negatives
+def test_a_registered_observation_negative_runs_through_velocity_guidance(pi0: Any) -> None:
+    from sgac_vla import ObservationNegative, register_negative
+    from sgac_vla.guidance import NEGATIVES
+
+    class ZeroedState(ObservationNegative):
+        name = "zeroed_state"
+
+        def condition(self, current: Mapping[str, Any], past: Mapping[str, Any] | None) -> Mapping[str, Any]:
+            return {k: v.zero_() if k == "observation.state" else v for k, v in snapshot(current).items()}
+
+    register_negative("zeroed_state", ZeroedState)
+    try:
+        policy, batch = pi0, make_batch(pi0, 2, seed=5)
+        with apply_self_guidance(policy, w=W, negative="zeroed_state") as handle:
+            guided = seeded_chunk(policy, batch, seed=70)
+            assert handle.trace[-1].path == "zeroed_state" and handle.trace[-1].guided
+        zeroed = ZeroedState().condition(batch, None)
+        expected = reference_chunk(
+            policy, batch, past_velocity(policy, zeroed), W, prior_noise(policy, 2, seed=70)
+        )
+        torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
+    finally:
+        NEGATIVES.pop("zeroed_state")

@@ -116,7 +116,8 @@ class ActivationSteeringHandle(GuidanceHandle):
         self._call = -1
         self._entry: GuidanceTrace | None = None
         self._seen: set[int] = set()  # chosen blocks the current call has passed
-        self._stored: dict[int, deque[_StoredOutput]] = {i: deque(maxlen=delta_t) for i in layers}
+        # one more than Δt: a call that raised mid-stack is dropped without losing the past the next call needs
+        self._stored: dict[int, deque[_StoredOutput]] = {i: deque(maxlen=delta_t + 1) for i in layers}
 
     # -------------------------------------------------------------- introspection
     @property
