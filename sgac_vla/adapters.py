@@ -74,12 +74,9 @@ def register_adapter(
     return adapter
 
 
-def _is_flow(model: Any, options: dict[str, Any]) -> bool:
-    return lerobot_class(model, "velocity") is not None
-
-
-def _is_eps(model: Any, options: dict[str, Any]) -> bool:
-    return lerobot_class(model, "epsilon") is not None
+def _is_lerobot(adapter: str) -> Callable[[Any, dict[str, Any]], bool]:
+    """Matcher: ``model`` is an instance of a LeRobot class guided by ``adapter`` (see ``LEROBOT_POLICIES``)."""
+    return lambda model, options: lerobot_class(model, adapter) is not None
 
 
 def _has_blocks(model: Any, options: dict[str, Any]) -> bool:
@@ -94,20 +91,13 @@ def _has_blocks(model: Any, options: dict[str, Any]) -> bool:
     return True
 
 
-register_adapter(
-    "velocity",
-    kinds=(f"LeRobot {supported_names('velocity')}",),
-    matches=_is_flow,
-    target="sgac_vla.diffusion.velocity:apply_velocity_guidance",
-    priority=20,
-)
-register_adapter(
-    "epsilon",
-    kinds=(f"LeRobot {supported_names('epsilon')}",),
-    matches=_is_eps,
-    target="sgac_vla.diffusion.epsilon:apply_epsilon_guidance",
-    priority=20,
-)
+for _name, _target in (
+    ("velocity", "sgac_vla.diffusion.velocity:apply_velocity_guidance"),
+    ("epsilon", "sgac_vla.diffusion.epsilon:apply_epsilon_guidance"),
+):
+    register_adapter(
+        _name, kinds=(f"LeRobot {supported_names(_name)}",), matches=_is_lerobot(_name), target=_target, priority=20
+    )
 register_adapter(
     "activation",
     kinds=("transformer models with a decoder block stack (HF Llama/Gemma/Qwen2, OpenVLA-OFT, PEFT) or blocks=",),

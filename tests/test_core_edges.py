@@ -90,3 +90,24 @@ def test_a_forward_that_raises_mid_stack_keeps_the_per_layer_past_in_step(vla: R
         assert "raised before block(s) [2]" in str(handle.trace[1].reason)
         assert handle.trace[-1].guided and handle.trace[-1].layers == [0, 2]
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
+
+
+def test_a_registered_negative_gets_a_clear_error_from_activation_steering(vla: ReferenceVLA) -> None:
+    from sgac_vla import ObservationNegative, register_negative
+    from sgac_vla.guidance import NEGATIVES
+
+    class Blank(ObservationNegative):
+        name = "blank"
+
+        def condition(self, current, past):  # type: ignore[no-untyped-def]
+            return {k: v * 0 for k, v in current.items()}
+
+    register_negative("blank", Blank)
+    try:
+        with pytest.raises(ValueError, match=r"negative 'blank' \(kind 'observation'\) cannot apply"):
+            apply_self_guidance(vla, w=1.0, layers=[1], negative="blank")
+        with pytest.raises(ValueError, match=r"negative 'blank' \(kind 'observation'\) cannot apply"):
+            apply_self_guidance(vla, w=1.0, layers=[1], negative=Blank())
+        apply_self_guidance(vla, w=1.0, layers=[1]).remove()  # nothing was left installed
+    finally:
+        NEGATIVES.pop("blank")

@@ -17,20 +17,28 @@ they are recorded: a NaN would otherwise become the *next* call's past and poiso
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict
 
 from torch import Tensor
 
+from sgac_vla.diffusion.branches import check_weak_model, reject_layers, resolve_branch
 from sgac_vla.diffusion.recording import CallRecorder
 from sgac_vla.guidance import NegativeBranch, check_negative
 from sgac_vla.handle import GuidanceHandle, GuidanceTrace
 from sgac_vla.history import ObservationHistory
 from sgac_vla.patching import PatchSet
 
-__all__ = ["LeRobotClass", "LEROBOT_POLICIES", "lerobot_class", "LeRobotGuidanceHandle"]
+__all__ = [
+    "LeRobotClass",
+    "LEROBOT_POLICIES",
+    "lerobot_class",
+    "LeRobotGuidanceOptions",
+    "read_options",
+    "LeRobotGuidanceHandle",
+]
 
 
 @dataclass(frozen=True)
@@ -75,6 +83,59 @@ def lerobot_class(policy: Any, adapter: str | None = None) -> LeRobotClass | Non
 def supported_names(adapter: str | None = None) -> str:
     """``"PI05Policy, PI0Policy, ..."`` for error messages."""
     return ", ".join(e.name for e in LEROBOT_POLICIES if adapter is None or e.adapter == adapter)
+
+
+class LeRobotGuidanceOptions(TypedDict, total=False):
+    """The options velocity and ε guidance take (``apply_self_guidance(policy, w, **options)``).
+
+    Attributes:
+        negative: ``"past"`` (SG), ``"noised"``, ``"timestep"``, ``"weak"``, another registered name, or a
+            :class:`~sgac_vla.guidance.NegativeBranch`.
+        delta_t: SG lag Δt in calls (default 1).
+        mode: ``"batched"`` (default: one 2B pass) or, velocity SG only, ``"cached"`` (reuse the prefix KV cache
+            of s_{t−Δt} computed Δt calls ago).
+        scale: noise scale (``"noised"``, default 0.1) or timestep shift scale (``"timestep"``, default 2).
+        seed: seed of the private noise generator (``"noised"``).
+        alpha: exponent of the timestep shift (``"timestep"``, default 1).
+        keys: observation keys to noise (``"noised"``; default: float entries except images and language).
+        weak_model: the weaker policy of the same type and I/O (``"weak"``).
+    """
+
+    negative: str | NegativeBranch
+    delta_t: int | None
+    mode: str
+    scale: float | None
+    seed: int | None
+    alpha: float | None
+    keys: Sequence[str] | None
+    weak_model: Any
+
+
+def read_options(
+    model: Any, layers: Any, options: Mapping[str, Any], *, weak_fields: Sequence[str]
+) -> tuple[NegativeBranch, str]:
+    """The negative branch and mode of one ``apply_*_guidance`` call, checked against ``model``.
+
+    Raises:
+        TypeError: an option neither adapter takes.
+        ValueError: ``layers`` given, a bad branch or parameter, or a weak model whose ``weak_fields`` differ.
+    """
+    known = LeRobotGuidanceOptions.__annotations__
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        raise TypeError(f"unexpected keyword argument(s) {unknown}; the options are {sorted(known)}")
+    reject_layers(layers)
+    branch = resolve_branch(
+        options.get("negative", "past"),
+        delta_t=options.get("delta_t"),
+        scale=options.get("scale"),
+        seed=options.get("seed"),
+        alpha=options.get("alpha"),
+        keys=options.get("keys"),
+        weak_model=options.get("weak_model"),
+    )
+    check_weak_model(model, branch, weak_fields)
+    return branch, options.get("mode", "batched")
 
 
 def _check_finite(batch: Mapping[str, Any]) -> None:

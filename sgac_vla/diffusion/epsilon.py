@@ -23,16 +23,15 @@ bit-identical.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
+from collections.abc import Callable, Mapping
+from typing import Any, Unpack
 
 import torch
 from torch import Tensor
 
-from sgac_vla.diffusion.base import LeRobotGuidanceHandle, lerobot_class
+from sgac_vla.diffusion.base import LeRobotGuidanceHandle, LeRobotGuidanceOptions, lerobot_class, read_options
 from sgac_vla.diffusion.batching import batch_size, repeat_rows, stack_cameras, stack_rows, tile_rows
-from sgac_vla.diffusion.branches import check_weak_model, reject_layers, resolve_branch
-from sgac_vla.guidance import ModelNegative, NegativeBranch, ObservationNegative, TimestepNegative, guide
+from sgac_vla.guidance import ModelNegative, ObservationNegative, TimestepNegative, guide
 from sgac_vla.history import ObservationHistory
 from sgac_vla.patching import PatchSet
 
@@ -181,18 +180,7 @@ def _scalar(timestep: Tensor | int) -> bool:
 
 
 def apply_epsilon_guidance(
-    model: Any,
-    w: float = 1.0,
-    layers: Any = None,
-    *,
-    negative: str | NegativeBranch = "past",
-    delta_t: int | None = None,
-    mode: str = "batched",
-    scale: float | None = None,
-    seed: int | None = None,
-    alpha: float | None = None,
-    keys: Sequence[str] | None = None,
-    weak_model: Any = None,
+    model: Any, w: float = 1.0, layers: Any = None, **options: Unpack[LeRobotGuidanceOptions]
 ) -> EpsilonGuidanceHandle:
     """Make a LeRobot ``DiffusionPolicy`` ε-guided, in place.
 
@@ -201,32 +189,23 @@ def apply_epsilon_guidance(
             is guided either way).
         w: guidance weight, finite and ≥ 0.
         layers: must be ``None`` (layer selection belongs to ``method="activation"``).
-        negative: ``"past"`` (SG, the window one step older), ``"noised"``, ``"timestep"``, ``"weak"`` or a
-            :class:`~sgac_vla.guidance.NegativeBranch`.
-        delta_t: SG lag Δt in calls (default 1).
-        mode: only ``"batched"`` (the UNet has no prefix cache to reuse).
-        scale: noise scale (``"noised"``, default 0.1) or timestep shift scale (``"timestep"``, default 2).
-        seed: seed of the private noise generator (``"noised"``).
-        alpha: exponent of the timestep shift (``"timestep"``).
-        keys: observation keys to noise (``"noised"``).
-        weak_model: the weaker ``DiffusionPolicy`` with the same inputs and horizon (``"weak"``).
+        **options: see :class:`~sgac_vla.diffusion.base.LeRobotGuidanceOptions`; ``mode`` only
+            ``"batched"`` (the UNet has no prefix cache to reuse); for ``"weak"`` a DiffusionPolicy with the
+            same inputs and horizon.
 
     Returns:
         An :class:`EpsilonGuidanceHandle`; ``remove()`` restores the policy exactly.
 
     Raises:
         ValueError: ``layers`` given, ``mode`` other than ``"batched"``, bad negative branch or weak model.
-        TypeError: ``model`` is not a ``DiffusionPolicy``.
+        TypeError: ``model`` is not a ``DiffusionPolicy``, or an unknown option.
     """
-    reject_layers(layers)
     if lerobot_class(model, "epsilon") is None:
         raise TypeError(f"epsilon guidance supports LeRobot DiffusionPolicy, got {type(model).__name__}")
+    weak_fields = ("horizon", "n_obs_steps", "n_action_steps", "input_features")
+    branch, mode = read_options(model, layers, options, weak_fields=weak_fields)
     if mode != "batched":
         raise ValueError(f"DiffusionPolicy guidance has only mode='batched' (no prefix cache), got {mode!r}")
-    branch = resolve_branch(
-        negative, delta_t=delta_t, scale=scale, seed=seed, alpha=alpha, keys=keys, weak_model=weak_model
-    )
-    check_weak_model(model, branch, ("horizon", "n_obs_steps", "n_action_steps", "input_features"))
     history = ObservationHistory(n_obs_steps=model.config.n_obs_steps, delta_t=branch.lag)
     patches = PatchSet(f"epsilon guidance on {type(model).__name__}")
     handle = EpsilonGuidanceHandle(model, patches, w, negative=branch, history=history)

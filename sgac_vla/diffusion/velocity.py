@@ -28,16 +28,21 @@ plain policy.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, Unpack
 
 import torch
 from torch import Tensor
 
-from sgac_vla.diffusion.base import LeRobotGuidanceHandle, lerobot_class, supported_names
+from sgac_vla.diffusion.base import (
+    LeRobotGuidanceHandle,
+    LeRobotGuidanceOptions,
+    lerobot_class,
+    read_options,
+    supported_names,
+)
 from sgac_vla.diffusion.batching import batch_size, repeat_rows, signature, stack_rows, tile_rows
-from sgac_vla.diffusion.branches import check_weak_model, reject_layers, resolve_branch
 from sgac_vla.diffusion.kv_cache import cache_rows, cache_signature, concat_caches, repeat_cache
 from sgac_vla.guidance import (
     ModelNegative,
@@ -426,18 +431,7 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
 
 
 def apply_velocity_guidance(
-    model: Any,
-    w: float = 1.0,
-    layers: Any = None,
-    *,
-    negative: str | NegativeBranch = "past",
-    delta_t: int | None = None,
-    mode: Mode = "batched",
-    scale: float | None = None,
-    seed: int | None = None,
-    alpha: float | None = None,
-    keys: Sequence[str] | None = None,
-    weak_model: Any = None,
+    model: Any, w: float = 1.0, layers: Any = None, **options: Unpack[LeRobotGuidanceOptions]
 ) -> VelocityGuidanceHandle:
     """Make a LeRobot π0 / π0.5 / SmolVLA policy velocity-guided, in place.
 
@@ -445,39 +439,29 @@ def apply_velocity_guidance(
         model: a ``PI0Policy``, ``PI05Policy`` or ``SmolVLAPolicy``.
         w: guidance weight, finite and ≥ 0.
         layers: must be ``None``: layer selection belongs to activation steering (``method="activation"``).
-        negative: ``"past"`` (SG), ``"noised"``, ``"timestep"``, ``"weak"`` or a
-            :class:`~sgac_vla.guidance.NegativeBranch` instance.
-        delta_t: SG lag Δt in calls (default 1).
-        mode: ``"batched"`` (one 2B pass including the VLM prefix) or ``"cached"`` (SG only: reuse the prefix
-            KV cache of s_{t−Δt} computed Δt calls ago).
-        scale: noise scale (``"noised"``, default 0.1) or timestep shift scale (``"timestep"``, default 2).
-        seed: seed of the private noise generator (``"noised"``).
-        alpha: exponent of the timestep shift (``"timestep"``, default 1).
-        keys: observation keys to noise (``"noised"``; default: float entries except images and language).
-        weak_model: the weaker policy of the same type (``"weak"``).
+        **options: see :class:`~sgac_vla.diffusion.base.LeRobotGuidanceOptions` (``negative``, ``delta_t``,
+            ``mode="batched"|"cached"``, ``scale``, ``seed``, ``alpha``, ``keys``, ``weak_model``).
 
     Returns:
         A :class:`VelocityGuidanceHandle`; ``remove()`` restores the policy exactly.
 
     Raises:
         ValueError: ``layers`` given, bad ``mode``, ``delta_t``, negative branch or weak model.
-        TypeError: ``model`` is not a supported policy.
+        TypeError: ``model`` is not a supported policy, or an unknown option.
     """
-    reject_layers(layers)
     family = flow_family(model)
+    branch, mode = read_options(model, layers, options, weak_fields=("chunk_size", "max_action_dim"))
     if mode not in ("batched", "cached"):
         raise ValueError(f"mode must be 'batched' or 'cached', got {mode!r}")
-    branch = resolve_branch(
-        negative, delta_t=delta_t, scale=scale, seed=seed, alpha=alpha, keys=keys, weak_model=weak_model
-    )
     if mode == "cached" and not branch.uses_past:
         raise ValueError(
             f"mode='cached' reuses the past prefix and needs negative='past', got {branch.name!r}"
         )
-    check_weak_model(model, branch, ("chunk_size", "max_action_dim"))
     history = ObservationHistory(n_obs_steps=1, delta_t=branch.lag)
     patches = PatchSet(f"velocity guidance on {type(model).__name__}")
-    handle = VelocityGuidanceHandle(model, patches, w, family=family, negative=branch, mode=mode, history=history)
+    handle = VelocityGuidanceHandle(
+        model, patches, w, family=family, negative=branch, mode=mode, history=history  # type: ignore[arg-type]
+    )
     with patches.installing():
         handle.claim(model)
         _install_entry_points(model, family, handle)
