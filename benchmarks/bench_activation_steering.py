@@ -119,7 +119,7 @@ def main() -> None:
                     torch.cuda.synchronize(device)
                 times[name].append(time.perf_counter() - start)
                 if name == "cached, w>0" and handle is not None:
-                    assert handle.trace[-1]["steered"], handle.trace
+                    assert handle.trace[-1].guided, handle.trace
             finally:
                 if handle is not None:
                     handle.remove()

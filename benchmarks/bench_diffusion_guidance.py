@@ -111,7 +111,7 @@ def _windows(observations: list[dict[str, Tensor]]) -> list[dict[str, Tensor]]:
 
 def _paths(policy_or_wrapper: Any) -> list[str]:
     handle = getattr(policy_or_wrapper, "guidance", None)
-    return sorted({e["path"] for e in handle.trace[2:]}) if handle is not None else []
+    return sorted({e.path for e in handle.trace[2:]}) if handle is not None else []
 
 
 def measure_model(
