@@ -26,6 +26,14 @@ Merge rules, on the aligned chunk C' and the row's plan Q (Q[0] is the action pl
            previous selection advanced by the time elapsed since it arrived (its prior); Q ← selection[:h]
 =========  ========================================================================================================
 
+``rtc=True`` (real-time chunking, Black et al. 2025, as LeRobot ships it for π0 / π0.5 / SmolVLA) runs an
+:class:`~sgac_vla.executors.OpenLoop` ``(h)`` executor differently: the row starts its next call once it has run
+``h`` actions of its current chunk and keeps running that chunk while the call is in flight (no idle steps while
+it lasts); the call gets ``inference_delay=k`` (the fixed k, or the largest measured so far) and
+``prev_chunk_left_over`` = the row's remaining plan ``(1, T, D)`` (``None`` before its first chunk) as keyword
+arguments, so the policy inpaints the new chunk's first k actions onto what runs meanwhile; on arrival
+Q ← C' (all H − k actions). One row per executor (the batched harness gives each environment its own).
+
 With k = 0 each rule is exactly the executor's own step (``tests/test_realtime.py`` checks it bit for bit against
 :meth:`~sgac_vla.executors.ChunkExecutor.step`), and a fixed latency of 0 ms simply delegates to the executor.
 
@@ -168,6 +176,7 @@ class _Row:
     pending: _Pending | None = None
     fresh: bool = True  # no chunk merged since the row's reset
     idle_steps: int = 0
+    executed: int = 0  # actions run from the current chunk (RTC's schedule)
 
 
 @dataclass
@@ -193,6 +202,8 @@ class RealtimeExecutor:
             Default: repeat the last action (zeros before the first). For delta (velocity-like) actions,
             "stand still" is ``idle`` returning zero motion.
         force_general: run the latency code path even for a fixed 0 ms (tests compare it with the executor).
+        rtc: real-time chunking on an ``OpenLoop(h)`` executor (see the module docstring); its chunk policy must
+            take the keyword arguments ``inference_delay`` and ``prev_chunk_left_over``.
 
     Raises:
         TypeError: an executor type without a latency rule.
@@ -204,6 +215,7 @@ class RealtimeExecutor:
         latency: Latency,
         idle: IdleRule | None = None,
         force_general: bool = False,
+        rtc: bool = False,
     ) -> None:
         if not isinstance(executor, (OpenLoop, TemporalEnsemble, AdaptiveChunking, BidirectionalDecoding)):
             raise TypeError(f"RealtimeExecutor has no latency rule for {type(executor).__name__}")
@@ -211,11 +223,14 @@ class RealtimeExecutor:
             raise TypeError(f"latency must be a Latency, got {type(latency).__name__}")
         if idle is not None and not callable(idle):
             raise TypeError(f"idle must be callable (last action -> action), got {type(idle).__name__}")
+        if rtc and (type(executor) is not OpenLoop):
+            raise TypeError(f"rtc=True runs an OpenLoop(h) executor's chunks, got {type(executor).__name__}")
         self.executor = executor
         self.latency = latency
         self.idle = idle
-        self.name = executor.name
-        self._delegate = latency.is_zero and not force_general
+        self.rtc = rtc
+        self.name = "rtc" if rtc else executor.name
+        self._delegate = latency.is_zero and not force_general and not rtc
         self.calls: list[CallRecord] = []
         self._trace: list[StepTrace] = []
         self._rows: list[_Row] | None = None
@@ -253,7 +268,8 @@ class RealtimeExecutor:
 
     def describe(self) -> dict[str, Any]:
         """The executor's description plus the latency model."""
-        return {**self.executor.describe(), "realtime": self.latency.describe()}
+        out = {**self.executor.describe(), "realtime": self.latency.describe()}
+        return {**out, "executor": "rtc"} if self.rtc else out
 
     def reset(self, rows: Sequence[int] | Tensor | None = None) -> None:
         """Forget the plans and in-flight calls of all rows (new episodes), or of ``rows`` only (indices or a
@@ -293,9 +309,10 @@ class RealtimeExecutor:
                     row.pending = None
         need = None if rows is None else [row.pending is None and self._wants(row) for row in rows]
         if need is None or any(need):  # 2. new calls, for the rows that want a chunk and have none in flight
-            chunk, weak, measured_ms = self._call(obs)
+            chunk, weak, measured_ms = self._call(obs, self._rtc_request(rows))
             if rows is None:
                 rows = self._rows = [_Row() for _ in range(chunk.shape[0])]
+                self._rtc_request(rows)  # RTC: one row
                 need = [True] * len(rows)
                 self._like = chunk.reshape(-1, chunk.shape[-1])[0]
             latency_ms = self.latency.call_ms(measured_ms)
@@ -325,6 +342,9 @@ class RealtimeExecutor:
     def _wants(self, row: _Row) -> bool:
         """Whether the row's executor would query at this step."""
         ex = self.executor
+        if self.rtc:  # after h actions of the current chunk (or when it is used up)
+            assert isinstance(ex, OpenLoop)
+            return row.fresh or row.plan is None or row.plan.shape[0] == 0 or row.executed >= ex.h
         if isinstance(ex, (OpenLoop, BidirectionalDecoding)) and ex.h > 1:  # OL and BID: when h actions are spent
             return row.fresh or row.plan is None or row.plan.shape[0] == 0
         return True  # CL (one action per chunk), EMA and AC query every step
@@ -336,11 +356,33 @@ class RealtimeExecutor:
                 f"{self.latency.period_ms:g} ms, so all H={horizon} actions of its chunk would be stale (k must be < H)"
             )
 
-    def _call(self, obs: Any) -> tuple[Tensor, Tensor | None, float]:
+    def _rtc_request(self, rows: list[_Row] | None) -> dict[str, Any] | None:
+        """RTC's keyword arguments for the next call: the expected delay and the row's remaining plan."""
+        if not self.rtc:
+            return None
+        if rows is not None and len(rows) != 1:
+            raise ValueError(f"rtc runs one row per executor, got a batch of {len(rows)}")
+        if self.latency.model == "fixed":
+            k = self.latency.steps(self.latency.ms)
+        else:
+            k = max((c.delay_steps for c in self.calls), default=0)
+        row = None if rows is None else rows[0]
+        left = None if row is None or row.fresh or row.plan is None or row.plan.shape[0] == 0 else row.plan
+        return {"inference_delay": k, "prev_chunk_left_over": None if left is None else left[None]}
+
+    def _call(self, obs: Any, request: dict[str, Any] | None = None) -> tuple[Tensor, Tensor | None, float]:
         """One policy call (and BID's weak samples) for every row; returns (chunks, weak, wall time in ms)."""
         ex = self.executor
         start = time.perf_counter()
-        chunk = ex._query(obs)  # the executor's validation (rank, H, D, batch) and its query count
+        if request is None:
+            chunk = ex._query(obs)  # the executor's validation (rank, H, D, batch) and its query count
+        else:
+            policy = ex.policy
+            ex.policy = lambda o: policy(o, **request)  # the same validation and count, with RTC's arguments
+            try:
+                chunk = ex._query(obs)
+            finally:
+                ex.policy = policy
         weak = None
         if isinstance(ex, BidirectionalDecoding):
             if chunk.shape[1] != ex.num_samples:
@@ -377,6 +419,9 @@ class RealtimeExecutor:
             row.plan = chosen[: ex.h]
             return _Merge(replanned=True)
         new = pending.chunk[k:]  # (H - k, D)
+        if self.rtc:
+            row.plan, row.executed = new, 0
+            return _Merge(replanned=True)
         if isinstance(ex, OpenLoop):
             row.plan = new[: ex.h]
             return _Merge(replanned=True)
@@ -408,6 +453,7 @@ class RealtimeExecutor:
             action = row.plan[0]
             row.plan = row.plan[1:]
             row.last = action
+            row.executed += 1
             return action
         row.idle_steps += 1
         if self.idle is not None:

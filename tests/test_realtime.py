@@ -234,3 +234,69 @@ def test_measured_latency_uses_each_calls_wall_time() -> None:
     rt.step(0)
     call = rt.calls[0]
     assert call.latency_ms == call.measured_ms >= 60.0 and call.delay_steps >= 2
+
+
+class RecordingClock(Clock):
+    """:class:`Clock` that also takes RTC's keyword arguments and logs them."""
+
+    def __init__(self, b: int = 1) -> None:
+        super().__init__(b)
+        self.requests: list[tuple[int, torch.Tensor | None]] = []
+
+    def __call__(self, obs: int, inference_delay: int = 0, prev_chunk_left_over=None) -> torch.Tensor:
+        self.requests.append((inference_delay, prev_chunk_left_over))
+        return super().__call__(obs)
+
+
+def test_rtc_keeps_running_the_chunk_while_the_next_call_inpaints_onto_it() -> None:
+    policy = RecordingClock()
+    actions, rt = _run(OpenLoop(policy, h=3), 100, 12, rtc=True)
+    # call at 0 → arrives at 2; after 3 actions (2, 3, 4) the next call starts at 5 while 5, 6 still run; no idling
+    assert policy.calls == [0, 5, 10]
+    assert actions == [0, 0, *range(2, 12)]
+    assert rt.idle_steps == [2] and rt.describe()["executor"] == "rtc"
+    delays = [d for d, _ in policy.requests]
+    assert delays == [2, 2, 2]
+    assert policy.requests[0][1] is None
+    left = policy.requests[1][1]
+    assert left is not None and left.shape == (1, H - 2 - 3, D) and left[0, :, 0].tolist() == [5.0, 6.0, 7.0]
+
+
+def test_rtc_needs_an_open_loop_executor_and_one_row() -> None:
+    with pytest.raises(TypeError, match="OpenLoop"):
+        RealtimeExecutor(ClosedLoop(RecordingClock()), Latency(100), rtc=True)
+    rt = RealtimeExecutor(OpenLoop(RecordingClock(b=2), h=2), Latency(100), rtc=True)
+    with pytest.raises(ValueError, match="one row per executor, got a batch of 2"):
+        rt.step(0)
+
+
+@pytest.mark.slow
+def test_rtc_with_lerobot_pi0_inpaints_the_delayed_prefix_onto_the_running_plan() -> None:
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+    from sgac_vla.testing.lerobot_policies import make_batch, make_tiny_pi0
+
+    pi0 = make_tiny_pi0(rtc_config=RTCConfig(execution_horizon=6))
+    pi0.init_rtc_processor()
+    batch = make_batch(pi0, 1)
+    returned = []
+
+    def chunks(obs, inference_delay=0, prev_chunk_left_over=None):
+        kwargs = {} if prev_chunk_left_over is None else {
+            "inference_delay": inference_delay, "prev_chunk_left_over": prev_chunk_left_over,
+        }
+        chunk = pi0.predict_action_chunk(batch, **kwargs)
+        returned.append((chunk, prev_chunk_left_over))
+        return chunk
+
+    torch.manual_seed(0)
+    rt = RealtimeExecutor(OpenLoop(chunks, h=4), Latency(100), rtc=True)  # chunk 10, k = 2
+    for t in range(20):
+        rt.step(t)
+    assert len(rt.calls) >= 3
+    for chunk, left in returned[1:]:
+        # the first k = 2 actions of a new chunk are frozen onto what the robot executes meanwhile
+        assert (chunk[0, :2] - left[0, :2]).abs().max() < 0.1
+    torch.manual_seed(0)
+    free = pi0.predict_action_chunk(batch)
+    assert (free[0, :2] - returned[1][1][0, :2]).abs().max() > 0.3  # without RTC the chunk ignores the plan
