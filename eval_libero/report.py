@@ -369,7 +369,8 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
                     continue
                 k, n = sum(o.values()), len(o)
                 a, b = wilson_interval(k, n)
-                xs.append(str(study.arm(label).params.get(group["param"], label)))
+                arm = study.arm(label)
+                xs.append(str(arm.params.get(group["param"], arm.where.get(group["param"], label))))
                 ys.append(k / n), lo.append(k / n - a), hi.append(b - k / n)
             if xs:
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=f"P={p:g}")
