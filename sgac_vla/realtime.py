@@ -204,6 +204,11 @@ class RealtimeExecutor:
         force_general: run the latency code path even for a fixed 0 ms (tests compare it with the executor).
         rtc: real-time chunking on an ``OpenLoop(h)`` executor (see the module docstring); its chunk policy must
             take the keyword arguments ``inference_delay`` and ``prev_chunk_left_over``.
+        measure: for ``model="measured"``, returns the wall time (ms) of the call just made, when the chunk was
+            computed elsewhere (a batched call); default: the time the chunk policy took here.
+
+    Re-entrant: when the chunk policy raises (e.g. a batched runner's "chunk not computed yet" signal), nothing
+    but the arrivals of this step has happened, and calling :meth:`step` again for the same step resumes it.
 
     Raises:
         TypeError: an executor type without a latency rule.
@@ -216,6 +221,7 @@ class RealtimeExecutor:
         idle: IdleRule | None = None,
         force_general: bool = False,
         rtc: bool = False,
+        measure: Callable[[], float] | None = None,
     ) -> None:
         if not isinstance(executor, (OpenLoop, TemporalEnsemble, AdaptiveChunking, BidirectionalDecoding)):
             raise TypeError(f"RealtimeExecutor has no latency rule for {type(executor).__name__}")
@@ -229,6 +235,7 @@ class RealtimeExecutor:
         self.latency = latency
         self.idle = idle
         self.rtc = rtc
+        self.measure = measure
         self.name = "rtc" if rtc else executor.name
         self._delegate = latency.is_zero and not force_general and not rtc
         self.calls: list[CallRecord] = []
@@ -236,6 +243,7 @@ class RealtimeExecutor:
         self._rows: list[_Row] | None = None
         self._like: Tensor | None = None  # an action of the first chunk (device, dtype, D) for the default idle
         self._step = 0
+        self._arrived: tuple[int, dict[int, _Merge]] = (-1, {})  # (step, merges) of the arrivals handled
 
     # ------------------------------------------------------------------ bookkeeping
     @property
@@ -282,6 +290,7 @@ class RealtimeExecutor:
             self._rows = None
             self._like = None
             self._step = 0
+            self._arrived = (-1, {})
             return
         index = torch.as_tensor(rows)
         if index.dtype == torch.bool:
@@ -300,7 +309,9 @@ class RealtimeExecutor:
         """Advance one control step: the action to execute now, ``(B, D)``."""
         if self._delegate:
             return self.executor.step(obs)
-        merges: dict[int, _Merge] = {}
+        if self._arrived[0] != self._step:
+            self._arrived = (self._step, {})
+        merges = self._arrived[1]  # kept if the call below raises and the step is repeated
         rows = self._rows
         if rows is not None:  # 1. the chunks arriving now
             for r, row in enumerate(rows):
@@ -399,7 +410,8 @@ class RealtimeExecutor:
                     )
         if chunk.is_cuda:
             torch.cuda.synchronize(chunk.device)
-        return chunk, weak, (time.perf_counter() - start) * 1000.0
+        elapsed_ms = (time.perf_counter() - start) * 1000.0
+        return chunk, weak, elapsed_ms if self.measure is None else float(self.measure())
 
     def _merge(self, row: _Row, pending: _Pending) -> _Merge:
         """Merge an arrived chunk into the row's plan by the executor's rule (its stale actions dropped)."""

@@ -300,3 +300,33 @@ def test_rtc_with_lerobot_pi0_inpaints_the_delayed_prefix_onto_the_running_plan(
     torch.manual_seed(0)
     free = pi0.predict_action_chunk(batch)
     assert (free[0, :2] - returned[1][1][0, :2]).abs().max() > 0.3  # without RTC the chunk ignores the plan
+
+
+class NotYet(Exception):
+    pass
+
+
+def test_a_step_repeated_after_the_policy_raised_resumes_it() -> None:
+    """A batched runner's probe: the chunk policy raises until the batched call has computed the chunk."""
+    plain_policy, probed_policy = Clock(), Clock()
+    ready = {"chunk": False}
+
+    def probed(obs):
+        if not ready["chunk"]:
+            ready["chunk"] = True
+            raise NotYet
+        ready["chunk"] = False
+        return probed_policy(obs)
+
+    plain = RealtimeExecutor(AdaptiveChunking(plain_policy, tau=0.99), Latency(100))
+    probed_rt = RealtimeExecutor(AdaptiveChunking(probed, tau=0.99), Latency(100), measure=lambda: 12.5)
+    for t in range(9):
+        expected = plain.step(t)
+        try:
+            got = probed_rt.step(t)
+        except NotYet:
+            got = probed_rt.step(t)
+        assert torch.equal(expected, got)
+    _same_trace(plain.trace, probed_rt.trace)
+    assert [c.step for c in probed_rt.calls] == [c.step for c in plain.calls] == [0, 2, 4, 6, 8]
+    assert all(c.measured_ms == 12.5 for c in probed_rt.calls)
