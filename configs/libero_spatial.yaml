@@ -9,21 +9,27 @@ policy:
   full_chunk: true     # a diffusion checkpoint returns its whole predicted future (15 of H = 16), not n_action_steps
   device: null         # torch device for checkpoint policies; null = CUDA when available, else CPU
   options: {}          # keyword arguments for a py:module:factory plugin policy
+  convention: null     # observation layout: lowdim | lerobot | oft; null = detected from the checkpoint's features
+                       # (LeRobot LIBERO keys observation.images.image/.image2 or an 8-d state -> lerobot)
+  rename_map: {}       # environment key -> policy key, as lerobot-eval --rename_map
 
 methods:               # parameters of each method (see eval_libero/methods.py)
-  ol: {h: 8}                                       # open loop: execute H/2 actions per chunk
+  ol: {h: null}                                    # open loop: execute h actions per chunk (null: the checkpoint's
+                                                   # n_action_steps, 8 = H/2 for the built-in policy; else 8)
   cl: {}                                           # closed loop: replan every step
   ema: {lam: 0.5}                                  # temporal ensembling, weight of the old plan
   bid: {h: 8, num_samples: 15, num_modes: 3, beta: 0.99, weak_checkpoint: null}   # null: strong samples only
   ac: {tau: 0.97, metric: cos}                     # tau 0.97 closed-loop setting; 0.99 in the open-loop one
-  sg: {w: 1.0, delta_t: 1, negative: past, executor: cl}
-  sg+ac: {w: 1.0, delta_t: 1, negative: past, tau: 0.97, metric: cos}
+  sg: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, executor: cl}
+  sg+ac: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, tau: 0.97, metric: cos}
+  # kind: auto (velocity guidance for pi0/pi05/SmolVLA, epsilon for DiffusionPolicy) | activation (steer the
+  # transformer blocks in layers, e.g. [-2, -1], OpenVLA-OFT style) | velocity | epsilon
   ag: {w: 1.0, weak_checkpoint: null, executor: cl}   # AutoGuidance needs a weaker checkpoint directory
 
-env:                   # OpenVLA-OFT's LIBERO conventions
-  max_steps: 220       # control steps per episode (20 Hz), after the wait steps
+env:                   # null = the observation convention's parity default (lowdim / lerobot / oft)
+  max_steps: null      # control steps per episode (20 Hz), after the wait steps: 220 / 280 (LeRobot) / 220 (OFT)
   num_wait_steps: 10   # no-op steps after loading an init state (objects settle)
-  image_size: 128      # camera observations (policies with image inputs), pixels
+  image_size: null     # camera height = width, pixels: 128 / 360 (LeRobot) / 256 (OFT)
 
 moving_target:
   levels: [0.0, 1.0, 2.0, 3.0, 5.0]   # P: plate speed in cm/s (0.5 mm per control step per cm/s)

@@ -256,6 +256,8 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         options=pol["options"],
         num_inference_steps=pol["ddim_steps"],
         full_chunk=pol["full_chunk"],
+        convention=pol["convention"],
+        rename_map=pol["rename_map"],
     )
     try:
         shared = source.load_shared()
@@ -278,7 +280,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     methods: list[MethodSpec] = []
     for name in _unique(names, "--methods"):
         try:
-            methods.append(method_spec(name, config["methods"].get(name)))
+            methods.append(method_spec(name, config["methods"].get(name), n_action_steps=source.n_action_steps()))
         except ValueError as exc:
             raise ValueError(f"{where}: methods.{name}: {exc}") from None
     sweeps = list(getattr(args, "sweep", None) or [])
@@ -323,6 +325,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         image_size=env_cfg["image_size"],
         start=args.start or mt["start"],
         bounds=Bounds(**mt["bounds"]),
+        convention=source.convention,
     )
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))

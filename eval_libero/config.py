@@ -5,9 +5,13 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
 ``policy``         ``horizon`` (H = 16, the scripted expert's chunk length), ``ddim_steps`` (denoising steps of
                    a LeRobot diffusion checkpoint; ``null`` keeps the checkpoint's), ``full_chunk`` (a diffusion
                    checkpoint returns its whole predicted future, not only ``n_action_steps``), ``device``, ``options``
-                   (keyword arguments for a ``py:module:factory`` plugin)
+                   (keyword arguments for a ``py:module:factory`` plugin), ``convention`` (the observation
+                   layout, ``lowdim`` | ``lerobot`` | ``oft``; ``null``: detected from the checkpoint's input
+                   features, see :mod:`eval_libero.conventions`), ``rename_map`` (environment key → policy key, as
+                   ``lerobot-eval --rename_map``)
 ``methods``        per method name, its parameters (see :data:`eval_libero.methods.DEFAULT_METHOD_PARAMS`)
-``env``            ``max_steps`` (220), ``num_wait_steps`` (10), ``image_size`` (128)
+``env``            ``max_steps``, ``num_wait_steps`` (10), ``image_size``; ``null`` max steps / image size take
+                   the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px)
 ``moving_target``  ``levels`` (P in cm/s), ``start`` (``first_step`` | ``grasp``), ``bounds`` (x/y min/max, m)
 ``run``            ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
                    corresponding command-line flags; ``max_attempts`` (attempts in all of an episode that keeps
@@ -28,15 +32,24 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from eval_libero.conventions import CONVENTIONS
 from eval_libero.env import NUM_INIT_STATES, NUM_TASKS
 from eval_libero.methods import DEFAULT_METHOD_PARAMS, METHOD_NAMES
 
 __all__ = ["CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "load_config", "merge_config"]
 
 DEFAULT_CONFIG: dict[str, Any] = {
-    "policy": {"horizon": 16, "ddim_steps": None, "full_chunk": True, "device": None, "options": {}},
+    "policy": {
+        "horizon": 16,
+        "ddim_steps": None,
+        "full_chunk": True,
+        "device": None,
+        "options": {},
+        "convention": None,
+        "rename_map": {},
+    },
     "methods": copy.deepcopy(DEFAULT_METHOD_PARAMS),
-    "env": {"max_steps": 220, "num_wait_steps": 10, "image_size": 128},
+    "env": {"max_steps": None, "num_wait_steps": 10, "image_size": None},
     "moving_target": {
         "levels": [0.0, 1.0, 2.0, 3.0, 5.0],
         "start": "first_step",
@@ -70,16 +83,19 @@ worker processes: 126 episodes with the built-in policy, sized to finish in well
 CPU (measured time in ``docs/RESULTS.md``)."""
 
 
+_OPEN_MAPPINGS = ("options", "rename_map")
+
+
 def merge_config(base: Mapping[str, Any], override: Mapping[str, Any], where: str = "config") -> dict[str, Any]:
     """``base`` updated by ``override`` (nested dicts merged); keys ``base`` lacks raise ``ValueError``.
 
-    Open-ended mappings (``policy.options``) take any keys.
+    Open-ended mappings (``policy.options``, ``policy.rename_map``) take any keys.
     """
     out = copy.deepcopy(dict(base))
     for key, value in override.items():
         if key not in out:
             raise ValueError(f"{where}: unknown key {key!r}; expected one of {sorted(out)}")
-        if isinstance(out[key], dict) and key != "options":
+        if isinstance(out[key], dict) and key not in _OPEN_MAPPINGS:
             if not isinstance(value, Mapping):
                 raise ValueError(f"{where}.{key} must be a mapping, got {value!r}")
             out[key] = merge_config(out[key], value, f"{where}.{key}")
@@ -123,15 +139,22 @@ def _tasks(v: Any) -> str | None:
     return _list_of(lambda t: _is_int(t) and 0 <= t < NUM_TASKS, f"task indices in [0, {NUM_TASKS})")(v)
 
 
+def _rename_map(v: Any) -> str | None:
+    ok = isinstance(v, Mapping) and all(isinstance(k, str) and isinstance(x, str) for k, x in v.items())
+    return None if ok else "must be a mapping of environment key to policy key (strings)"
+
+
 CHECKS: dict[str, Callable[[Any], str | None]] = {
     "policy.horizon": _int_at_least(1),
     "policy.ddim_steps": _optional(_int_at_least(1)),
     "policy.full_chunk": lambda v: None if isinstance(v, bool) else "must be true or false",
     "policy.device": lambda v: None if v is None or (isinstance(v, str) and v.strip()) else "must be a string or null",
     "policy.options": lambda v: None if isinstance(v, Mapping) else "must be a mapping",
-    "env.max_steps": _int_at_least(1),
+    "policy.convention": _optional(_one_of(*CONVENTIONS)),
+    "policy.rename_map": _rename_map,
+    "env.max_steps": _optional(_int_at_least(1)),
     "env.num_wait_steps": _int_at_least(0),
-    "env.image_size": _int_at_least(8),
+    "env.image_size": _optional(_int_at_least(8)),
     "moving_target.levels": _list_of(lambda p: _is_number(p) and p >= 0, "finite plate speeds >= 0 (cm/s)"),
     "moving_target.start": _one_of("first_step", "grasp"),
     "moving_target.bounds.x_min": lambda v: None if _is_number(v) else "must be a finite number (m)",

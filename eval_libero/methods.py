@@ -3,14 +3,16 @@
 ==========  =================================================================================================
 method      what runs (parameters from the config's ``methods:`` section)
 ==========  =================================================================================================
-``ol``      :class:`~sgac_vla.executors.OpenLoop` ``(h)``: query every ``h`` steps (``h = H/2 = 8``)
+``ol``      :class:`~sgac_vla.executors.OpenLoop` ``(h)``: query every ``h`` steps (``null``: the checkpoint's
+            ``n_action_steps``, 8 = H/2 for the built-in policy; 8 when the policy does not say)
 ``cl``      :func:`~sgac_vla.executors.ClosedLoop`: query every step, execute the first action
 ``ema``     :class:`~sgac_vla.executors.TemporalEnsemble` ``(lam)``
 ``bid``     :class:`~sgac_vla.executors.BidirectionalDecoding` ``(h, num_samples, num_modes, beta)``, with
             ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: strong only
 ``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric)``
-``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``) with the ``executor`` named (``cl``)
-``sg+ac``   self-guidance with adaptive chunking (``w``, ``tau``, ``metric``)
+``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``) with the ``executor``
+            named (``cl``)
+``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``tau``, ``metric``)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``) with ``executor``
 ==========  =================================================================================================
 
@@ -20,6 +22,12 @@ read by :meth:`~sgac_vla.SGACConfig.from_flat`, the same reader ``sgac-rollout``
 episode runs through the same :class:`~sgac_vla.Composition` as a deployment. Executor names are the executor
 registry's keys (:data:`sgac_vla.executors.EXECUTORS`); defaults other than the harness's own (OL's
 ``h = H/2 = 8``, SG's ``w = 1`` and Δt = 1) are read off the executor classes.
+
+``kind`` picks the self-guidance of ``sg`` / ``sg+ac``: ``auto`` (the adapter for the model: velocity guidance for
+π0 / π0.5 / SmolVLA, ε guidance for a DiffusionPolicy) or ``activation`` (OpenVLA-OFT-style steering of the
+transformer blocks ``layers``, e.g. ``[-2, -1]``, on the same checkpoint); ``velocity`` / ``epsilon`` force an
+adapter. ``kind`` and ``layers`` stay out of a method's identity (:attr:`MethodSpec.label`) at their defaults
+(``auto``, ``null``), so results recorded before they existed keep their keys.
 
 A policy without a model (the scripted expert) cannot be guided: :func:`check_methods` rejects guided methods
 before any episode runs, rather than report unguided numbers under a guided name.
@@ -46,6 +54,7 @@ __all__ = [
     "METHOD_NAMES",
     "MethodRun",
     "MethodSpec",
+    "OL_DEFAULT_H",
     "build_method",
     "check_methods",
     "method_spec",
@@ -63,19 +72,23 @@ def _defaults(executor: str, *keys: str) -> dict[str, Any]:
 
 
 _GUIDANCE_DEFAULTS: dict[str, Any] = {"w": 1.0, "delta_t": 1, "negative": "past"}
+_KIND_DEFAULTS: dict[str, Any] = {"kind": "auto", "layers": None}
+"""Which self-guidance ``sg`` / ``sg+ac`` run; at these values they are left out of :attr:`MethodSpec.label`."""
+OL_DEFAULT_H = 8
+"""OL's ``h`` when the config leaves it ``null`` and the policy has no ``n_action_steps`` (H/2 for H = 16)."""
 
 DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
-    "ol": {"h": 8},
+    "ol": {"h": None},
     "cl": {},
     "ema": _defaults("ema", "lam"),
     "bid": {**_defaults("bid", "h", "num_samples", "num_modes", "beta"), "weak_checkpoint": None},
     "ac": _defaults("ac", "tau", "metric"),
-    "sg": {**_GUIDANCE_DEFAULTS, "executor": "cl"},
-    "sg+ac": {**_GUIDANCE_DEFAULTS, **_defaults("ac", "tau", "metric")},
+    "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, "executor": "cl"},
+    "sg+ac": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_defaults("ac", "tau", "metric")},
     "ag": {"w": 1.0, "weak_checkpoint": None, "executor": "cl"},
 }
-"""The paper's settings (H = 16): OL executes H/2, EMA λ = 0.5, BID N = 15 / 3 modes, AC cosine τ = 0.97 (closed-
-loop setting; 0.99 in the open-loop setting), SG Δt = 1."""
+"""The paper's settings (H = 16): OL executes the checkpoint's n_action_steps (H/2), EMA λ = 0.5, BID N = 15 /
+3 modes, AC cosine τ = 0.97 (closed-loop setting; 0.99 in the open-loop setting), SG Δt = 1."""
 
 
 @dataclass(frozen=True)
@@ -87,8 +100,10 @@ class MethodSpec:
 
     @property
     def label(self) -> str:
-        """Canonical identity string: the name and its parameters as sorted JSON."""
-        return f"{self.name}{json.dumps(dict(self.params), sort_keys=True)}"
+        """Canonical identity string: the name and its parameters as sorted JSON (``kind`` / ``layers`` only when
+        they differ from ``auto`` / ``null``)."""
+        params = {k: v for k, v in self.params.items() if not (k in _KIND_DEFAULTS and v == _KIND_DEFAULTS[k])}
+        return f"{self.name}{json.dumps(params, sort_keys=True)}"
 
     @property
     def executor_name(self) -> str:
@@ -113,6 +128,7 @@ class MethodSpec:
                 flat["options"] = {"weak_model": weak_model}
         elif self.name in GUIDED_METHODS:
             flat.update(w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
+            flat.update(kind=p.get("kind", "auto"), layers=p.get("layers"))
         return SGACConfig.from_flat(executor=executor, guided=self.name in GUIDED_METHODS, **flat)
 
 
@@ -122,8 +138,14 @@ def _executor(spec: MethodSpec, chunk_policy: Any) -> ChunkExecutor:
     return spec.config().executor.build(chunk_policy)
 
 
-def method_spec(name: str, overrides: Mapping[str, Any] | None = None) -> MethodSpec:
-    """Validate a method name and its parameters; unknown names, keys or bad values raise ``ValueError``."""
+def method_spec(
+    name: str, overrides: Mapping[str, Any] | None = None, n_action_steps: int | None = None
+) -> MethodSpec:
+    """Validate a method name and its parameters; unknown names, keys or bad values raise ``ValueError``.
+
+    ``n_action_steps``: the policy's own (:meth:`~eval_libero.policies.PolicySource.n_action_steps`), which OL's
+    ``h: null`` resolves to (:data:`OL_DEFAULT_H` when ``None``).
+    """
     if name not in METHOD_NAMES:
         raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
     params = dict(DEFAULT_METHOD_PARAMS[name])
@@ -131,6 +153,10 @@ def method_spec(name: str, overrides: Mapping[str, Any] | None = None) -> Method
         if key not in params:
             raise ValueError(f"method {name!r} has no parameter {key!r}; its parameters: {sorted(params)}")
         params[key] = value
+    if name == "ol" and params["h"] is None:
+        params["h"] = OL_DEFAULT_H if n_action_steps is None else int(n_action_steps)
+    if isinstance(params.get("layers"), (list, tuple)):
+        params["layers"] = list(params["layers"])
     spec = MethodSpec(name=name, params=params)
     _validate(spec)
     return spec

@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.env import MAX_STEPS, NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
+from eval_libero.conventions import CONVENTION_DEFAULTS, Convention, check_convention
+from eval_libero.env import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
 from eval_libero.methods import MethodSpec
 from eval_libero.moving_target import Bounds, StartRule
 
@@ -51,23 +52,32 @@ class EnvSettings:
     """Environment and perturbation settings shared by all episodes of a run (validated on construction).
 
     Attributes:
-        max_steps: control steps per episode after the wait steps (>= 1; 220 in OFT's libero_spatial setting).
+        max_steps: control steps per episode after the wait steps (>= 1); ``None`` on construction: the
+            convention's (220 lowdim and oft, as OFT's libero_spatial setting; 280 lerobot, as LeRobot's).
         num_wait_steps: no-op steps after loading an init state (>= 0).
-        image_size: camera height = width, pixels (>= 8; camera policies and videos).
+        image_size: camera height = width, pixels (>= 8; camera policies and videos); ``None`` on construction:
+            the convention's (128 lowdim, 360 lerobot, 256 oft).
+        convention: the observation layout policies get (:mod:`eval_libero.conventions`).
         start: when the plate starts moving, ``"first_step"`` or ``"grasp"``.
         bounds: the rectangle the plate centre stays in (world frame, m).
         video_dir: write an MP4 of the agentview camera per episode here (renders cameras even for low-dim
             policies). Not part of the run's setup: it does not change an episode's outcome.
     """
 
-    max_steps: int = MAX_STEPS
+    max_steps: int = None  # type: ignore[assignment]  # resolved in __post_init__
     num_wait_steps: int = NUM_WAIT_STEPS
-    image_size: int = 128
+    image_size: int = None  # type: ignore[assignment]  # resolved in __post_init__
     start: StartRule = "first_step"
     bounds: Bounds = field(default_factory=Bounds)
     video_dir: str | None = None
+    convention: Convention = "lowdim"
 
     def __post_init__(self) -> None:
+        defaults = CONVENTION_DEFAULTS[check_convention(self.convention, "convention")]
+        if self.max_steps is None:
+            object.__setattr__(self, "max_steps", defaults.max_steps)
+        if self.image_size is None:
+            object.__setattr__(self, "image_size", defaults.render_size)
         _check_int(self.max_steps, "max_steps", 1)
         _check_int(self.num_wait_steps, "num_wait_steps", 0)
         _check_int(self.image_size, "image_size", 8)
@@ -79,8 +89,13 @@ class EnvSettings:
             raise ValueError(f"video_dir must be a path string or None, got {self.video_dir!r}")
 
     def outcome_fields(self) -> dict[str, Any]:
-        """The settings that change an episode's outcome, as plain data (all but ``video_dir``)."""
-        return {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "video_dir"}
+        """The settings that change an episode's outcome, as plain data (all but ``video_dir``; ``convention``
+        only when it is not ``lowdim``, the layout of every run recorded before conventions existed, so their
+        setups still match)."""
+        out = {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "video_dir"}
+        if out["convention"] == "lowdim":
+            del out["convention"]
+        return out
 
 
 def _plain(value: Any) -> Any:

@@ -38,10 +38,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from eval_libero.conventions import Convention, check_convention, check_features, detect_convention
 from eval_libero.env import ACTION_DIM, LiberoSpatialEnv, ObsMode
 
 __all__ = [
     "DEFAULT_POLICY_DIR",
+    "CheckpointConfigError",
     "EpisodePolicy",
     "LeRobotSource",
     "PluginSource",
@@ -97,10 +99,16 @@ class PolicySource(ABC):
     """
 
     obs_mode: ObsMode = "lowdim"
+    convention: Convention = "lowdim"
+    """The observation layout the policy reads (:mod:`eval_libero.conventions`)."""
 
     @abstractmethod
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
         """The policy for episodes in ``env`` (loads whatever it needs)."""
+
+    def n_action_steps(self) -> int | None:
+        """The actions the policy was trained to execute per chunk (OL's default ``h``), ``None`` if unknown."""
+        return None
 
     def load_shared(self) -> Any:
         """What a worker loads once and shares between its environments (the model); ``None`` by default.
@@ -196,6 +204,10 @@ class ScriptedSource(PolicySource):
 
 
 # ---------------------------------------------------------------------------------------------- LeRobot
+class CheckpointConfigError(ValueError):
+    """A checkpoint's ``config.json`` cannot be read (the message says why)."""
+
+
 def _to_tensor_frame(obs: Mapping[str, Any]) -> dict[str, Any]:
     frame: dict[str, Any] = {}
     for key, value in obs.items():
@@ -211,18 +223,29 @@ def _to_tensor_frame(obs: Mapping[str, Any]) -> dict[str, Any]:
 class _LeRobotPolicy(EpisodePolicy):
     """A LeRobot checkpoint on env observations, through the chunk source :class:`SGACPolicy` uses.
 
-    ``observe`` preprocesses the env observation into a LeRobot batch (the policy's input features, plus the
-    task) and hands it to :class:`~sgac_vla.diffusion.source.LeRobotChunks`, which records it for a live
-    guidance and queues it into a DiffusionPolicy's own observation window; chunks are postprocessed to env
-    units (float32), so executors compare and blend actions in the env's action space.
+    ``observe`` preprocesses the env observation into a LeRobot batch and hands it to
+    :class:`~sgac_vla.diffusion.source.LeRobotChunks`, which records it for a live guidance (so the SG past
+    window carries it too) and queues it into a DiffusionPolicy's own observation window; chunks are
+    postprocessed to env units (float32), so executors compare and blend actions in the env's action space.
+
+    The batch keeps **every tensor the checkpoint's preprocessor produces** (images, state, and the language
+    tokens / attention mask its tokenizer step writes, which π0 / π0.5 / SmolVLA read instead of the task text)
+    plus the task strings. Under the ``lerobot`` convention the env observation already is what LeRobot's eval
+    loop hands a preprocessor (batched tensors and ``task``); under ``lowdim`` it is converted to tensors first.
     """
 
-    def __init__(self, policy: Any, preprocess: Callable[..., Any], postprocess: Callable[..., Any]) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        preprocess: Callable[..., Any],
+        postprocess: Callable[..., Any],
+        convention: Convention = "lowdim",
+    ) -> None:
         from sgac_vla.diffusion.source import LeRobotChunks
 
         self.model = policy
         self._pre = preprocess
-        self._features = set(policy.config.input_features)
+        self._convention = convention
         self._source = LeRobotChunks(policy, postprocess=lambda chunk: postprocess(chunk).to(torch.float32))
         self._batch: dict[str, Any] | None = None
 
@@ -231,10 +254,14 @@ class _LeRobotPolicy(EpisodePolicy):
         self._source.reset()
 
     def observe(self, obs: Mapping[str, Any]) -> None:
-        batch = self._pre(_to_tensor_frame(obs))
-        inputs: dict[str, Any] = {k: v for k, v in batch.items() if k in self._features and isinstance(v, Tensor)}
-        if obs.get("task") is not None:
-            inputs["task"] = [obs["task"]]
+        frame = dict(obs) if self._convention == "lerobot" else _to_tensor_frame(obs)
+        batch = self._pre(frame)
+        inputs: dict[str, Any] = {k: v for k, v in batch.items() if isinstance(v, Tensor) and k != "action"}
+        task = batch.get("task", obs.get("task"))
+        if isinstance(task, str):
+            task = [task]
+        if isinstance(task, list) and all(isinstance(t, str) for t in task):
+            inputs["task"] = list(task)
         self._source.observe(inputs)
         self._batch = inputs
 
@@ -262,6 +289,11 @@ class LeRobotSource(PolicySource):
     mode: any ``observation.images.*`` feature selects ``camera``. ``num_inference_steps`` overrides the
     checkpoint's denoising steps (the config's ``policy.ddim_steps``).
 
+    The observation ``convention`` is detected from the checkpoint's input features (after ``rename_map``:
+    environment key → policy key, applied by the checkpoint's own rename step as ``lerobot-eval --rename_map``
+    does) unless given; a checkpoint whose features the convention does not provide is refused here, before any
+    episode (:func:`~eval_libero.conventions.check_features`).
+
     ``full_chunk`` (default): a DiffusionPolicy returns its whole predicted future, ``horizon − n_obs_steps + 1``
     actions (15 for H = 16, two observations), instead of the ``n_action_steps`` it was trained to execute. The
     executors then decide how much of it runs, as in the paper: OL executes ``h = 8``, AC appends the chunk's
@@ -273,6 +305,8 @@ class LeRobotSource(PolicySource):
     device: str | None = None
     num_inference_steps: int | None = None
     full_chunk: bool = True
+    convention: Convention | None = None  # type: ignore[assignment]
+    rename_map: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         steps = self.num_inference_steps
@@ -283,14 +317,39 @@ class LeRobotSource(PolicySource):
             raise ValueError(f"policy checkpoint directory {self.path!r} does not exist")
         if not (folder / "config.json").is_file():
             raise ValueError(f"{self.path!r} is not a LeRobot checkpoint: no config.json in it")
+        renames = self.rename_map
+        if not isinstance(renames, Mapping) or not all(isinstance(k, str) and isinstance(v, str)
+                                                       for k, v in renames.items()):
+            raise ValueError(f"policy.rename_map must map environment keys to policy keys (strings), got {renames!r}")
+        object.__setattr__(self, "rename_map", dict(renames))
+        features = self._config().get("input_features") or {}
+        if self.convention is None:
+            object.__setattr__(self, "convention", detect_convention(features, self.rename_map))
+        else:
+            check_convention(self.convention)
+        check_features(features, self.convention, self.rename_map, where=f"checkpoint {self.path!r}")  # type: ignore[arg-type]
+
+    def _config(self) -> dict[str, Any]:
+        import json
+
+        try:
+            config = json.loads((Path(self.path) / "config.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise CheckpointConfigError(f"config.json of {self.path!r} is not readable JSON: {exc}") from None
+        if not isinstance(config, dict):
+            raise CheckpointConfigError(f"config.json of {self.path!r} is not a JSON object")
+        return config
 
     @property
     def obs_mode(self) -> ObsMode:  # type: ignore[override]
-        import json
-
-        config = json.loads((Path(self.path) / "config.json").read_text())
-        features = config.get("input_features", {})
+        if self.convention != "lowdim":
+            return "camera"
+        features = self._config().get("input_features") or {}
         return "camera" if any(k.startswith("observation.images.") for k in features) else "lowdim"
+
+    def n_action_steps(self) -> int | None:
+        steps = self._config().get("n_action_steps")
+        return steps if isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1 else None
 
     @property
     def guidable(self) -> bool:
@@ -310,18 +369,20 @@ class LeRobotSource(PolicySource):
             config.n_action_steps = config.horizon - config.n_obs_steps + 1
         policy = get_policy_class(config.type).from_pretrained(self.path, config=config, local_files_only=True)
         policy.to(device).eval()
-        overrides = {"device_processor": {"device": device}}
+        overrides: dict[str, Any] = {"device_processor": {"device": device}}
+        if self.rename_map:
+            overrides["rename_observations_processor"] = {"rename_map": dict(self.rename_map)}
         pre, post = make_pre_post_processors(config, pretrained_path=self.path, preprocessor_overrides=overrides)
         return policy, pre, post
 
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
-        return _LeRobotPolicy(*self.load())
+        return _LeRobotPolicy(*self.load(), convention=self.convention)  # type: ignore[arg-type]
 
     def load_shared(self) -> tuple[Any, Callable[..., Any], Callable[..., Any]]:
         return self.load()
 
     def bind_shared(self, env: LiberoSpatialEnv, shared: Any) -> EpisodePolicy:
-        return _LeRobotPolicy(*shared)
+        return _LeRobotPolicy(*shared, convention=self.convention)  # type: ignore[arg-type]
 
     def chunk_horizon(self, shared: Any) -> int | None:
         config = shared[0].config
@@ -342,6 +403,8 @@ class LeRobotSource(PolicySource):
             "ddim_steps": self.num_inference_steps,
             "full_chunk": self.full_chunk,
             "device": torch.device(device).type,
+            "convention": self.convention,
+            "rename_map": dict(self.rename_map),
         }
 
 
@@ -372,19 +435,28 @@ class _PluginPolicy(EpisodePolicy):
 
 @dataclass(frozen=True)
 class PluginSource(PolicySource):
-    """``py:module:factory``: ``module.factory(**options)`` returns the chunk policy (called once per env)."""
+    """``py:module:factory``: ``module.factory(**options)`` returns the chunk policy (loaded once per worker).
+
+    The factory may declare ``obs_mode`` (``"lowdim"`` / ``"camera"``) and ``convention`` (``"lowdim"``,
+    ``"lerobot"`` or ``"oft"``: OpenVLA-OFT's ``full_image`` / ``wrist_image`` / ``state`` inputs); the config's
+    ``policy.convention`` overrides it. ``lerobot`` and ``oft`` render both cameras.
+    """
 
     module: str
     factory: str
     options: Mapping[str, Any] = field(default_factory=dict)
     obs_mode: ObsMode = "lowdim"
+    convention: Convention | None = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         fn = self._factory()
+        name = f"plugin {self.module}:{self.factory}"
+        convention = self.convention if self.convention is not None else getattr(fn, "convention", "lowdim")
+        object.__setattr__(self, "convention", check_convention(convention, f"{name}: convention"))
         mode = getattr(fn, "obs_mode", self.obs_mode)
         if mode not in ("lowdim", "camera"):
-            raise ValueError(f"plugin {self.module}:{self.factory} declares obs_mode {mode!r}")
-        object.__setattr__(self, "obs_mode", mode)
+            raise ValueError(f"{name} declares obs_mode {mode!r}")
+        object.__setattr__(self, "obs_mode", "camera" if convention != "lowdim" else mode)
 
     def _factory(self) -> Callable[..., Any]:
         try:
@@ -456,6 +528,8 @@ def resolve_policy(
     quiet: bool = False,
     num_inference_steps: int | None = None,
     full_chunk: bool = True,
+    convention: Convention | None = None,
+    rename_map: Mapping[str, str] | None = None,
 ) -> PolicySource:
     """Turn a ``--policy`` value into a :class:`PolicySource`; raises ``ValueError`` naming a bad value.
 
@@ -467,23 +541,39 @@ def resolve_policy(
         quiet: suppress the fallback notice of the default policy.
         num_inference_steps: denoising steps for checkpoint policies (``None``: the checkpoint's own).
         full_chunk: a diffusion checkpoint returns its whole predicted future (see :class:`LeRobotSource`).
+        convention: the observation convention (``policy.convention``; ``None``: the checkpoint's or plugin's).
+        rename_map: environment key → policy key for a checkpoint (``policy.rename_map``).
     """
     if not isinstance(full_chunk, bool):
         raise ValueError(f"policy.full_chunk must be true or false, got {full_chunk!r}")
+    if convention is not None:
+        check_convention(convention)
+    checkpoint = {"convention": convention, "rename_map": dict(rename_map or {})}
     if spec is None or spec == "default":
-        return default_policy_source(horizon, device, quiet, num_inference_steps, full_chunk)
+        if convention is None and not rename_map:
+            return default_policy_source(horizon, device, quiet, num_inference_steps, full_chunk)
+        return LeRobotSource(str(DEFAULT_POLICY_DIR), device, num_inference_steps, full_chunk, **checkpoint)
+    if (spec == "scripted" or spec.startswith("py:")) and rename_map:
+        raise ValueError(f"policy.rename_map applies to LeRobot checkpoints, not --policy {spec!r}")
     if spec == "scripted":
+        if convention not in (None, "lowdim"):
+            raise ValueError(f"policy.convention: the scripted expert reads the lowdim observation, got {convention!r}")
         return ScriptedSource(horizon=horizon)
     if spec.startswith("py:"):
         parts = spec.split(":")
         if len(parts) != 3 or not all(parts[1:]):
             raise ValueError(f"--policy {spec!r}: expected 'py:module:factory'")
-        return PluginSource(parts[1], parts[2], dict(options or {}))
+        return PluginSource(parts[1], parts[2], dict(options or {}), convention=convention)
     path = Path(spec)
     if not path.exists():
         raise ValueError(
             f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'scripted', a LeRobot "
             "checkpoint directory or 'py:module:factory')"
         )
-    return LeRobotSource(str(path), device=device, num_inference_steps=num_inference_steps, full_chunk=full_chunk)
+    try:
+        return LeRobotSource(
+            str(path), device=device, num_inference_steps=num_inference_steps, full_chunk=full_chunk, **checkpoint
+        )
+    except CheckpointConfigError as exc:
+        raise ValueError(f"--policy {spec!r}: cannot load the policy: {exc}") from None
 

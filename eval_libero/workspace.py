@@ -129,7 +129,9 @@ class Workspace:
             self._close_task()
             s = self.settings
             mode = "camera" if s.video_dir is not None else self.source.obs_mode
-            env = LiberoSpatialEnv(episode.task, mode, s.image_size, s.max_steps, s.num_wait_steps)
+            env = LiberoSpatialEnv(
+                episode.task, mode, s.image_size, s.max_steps, s.num_wait_steps, convention=s.convention
+            )
             self._env, self._task = env, episode.task
             self._policy = TimedPolicy(self.source.bind_shared(env, self._shared))
         assert self._env is not None and self._policy is not None

@@ -209,8 +209,8 @@ def test_4_a_plugin_that_cannot_be_built_fails_before_any_episode(tmp_path: Path
 @pytest.mark.parametrize(
     ("yaml_text", "message"),
     [
-        ("env: {max_steps: -5}\n", "env.max_steps must be an int >= 1, got -5"),
-        ("env: {max_steps: abc}\n", "env.max_steps must be an int >= 1, got 'abc'"),
+        ("env: {max_steps: -5}\n", "env.max_steps must be an int >= 1 or null, got -5"),
+        ("env: {max_steps: abc}\n", "env.max_steps must be an int >= 1 or null, got 'abc'"),
         ("env: {num_wait_steps: 1.5}\n", "env.num_wait_steps must be an int >= 0, got 1.5"),
         ("moving_target: {start: later}\n", "moving_target.start must be one of 'first_step', 'grasp', got 'later'"),
         ("moving_target: {bounds: {x_min: 1.0}}\n", "moving_target.bounds must have x_min < x_max"),

@@ -1,4 +1,4 @@
-"""The ``lerobot_env_sgac_libero`` plugin: LeRobot discovers it, and ``lerobot-eval`` runs a policy on a moving plate."""
+"""The ``lerobot_env_sgac_libero`` plugin: LeRobot discovers it; ``lerobot-eval`` runs a policy on a moving plate."""
 
 from __future__ import annotations
 
@@ -37,11 +37,11 @@ def test_the_plugin_env_moves_the_plate_as_the_harness_does() -> None:
     """Same init state, seed and P: the plate follows the harness's own trajectory, step for step."""
     from lerobot.envs.factory import make_env
     from lerobot.utils.import_utils import register_third_party_plugins
+    from lerobot_env_sgac_libero import MovingLiberoEnvConfig
+    from lerobot_env_sgac_libero.env import MovingTargetLiberoEnv
 
     from eval_libero.env import LiberoSpatialEnv
     from eval_libero.moving_target import MovingTarget, heading_from_seed
-    from lerobot_env_sgac_libero import MovingLiberoEnvConfig
-    from lerobot_env_sgac_libero.env import MovingTargetLiberoEnv
 
     register_third_party_plugins()
     config = MovingLiberoEnvConfig(P=5.0, task_ids=[0], observation_height=32, observation_width=32)

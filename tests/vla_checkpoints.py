@@ -81,7 +81,7 @@ def _write_paligemma_tokenizer(folder: Path) -> None:
 
 
 def _write_smolvlm(folder: Path) -> None:
-    from sgac_vla.diffusion.tiny_policies import write_tiny_smolvlm
+    from sgac_vla.testing.lerobot_policies import write_tiny_smolvlm
 
     write_tiny_smolvlm(folder, image_size=IMAGE_SIZE)
 
@@ -133,7 +133,7 @@ def loading(kind: str) -> Iterator[None]:
     if kind == "smolvla":
         yield
         return
-    from sgac_vla.diffusion.tiny_policies import TinyGemmaSizes, _tiny_gemma
+    from sgac_vla.testing.lerobot_policies import TinyGemmaSizes, _tiny_gemma
 
     with _tiny_gemma(_modeling(kind), TinyGemmaSizes()):
         yield
