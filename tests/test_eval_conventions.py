@@ -163,3 +163,67 @@ def test_conventions_that_render_need_camera_mode() -> None:
         LiberoSpatialEnv(0, "lowdim", convention="lerobot")
     with pytest.raises(ValueError, match="convention must be one of lowdim, lerobot, oft"):
         LiberoSpatialEnv(0, "camera", convention="openvla")  # type: ignore[arg-type]
+
+
+def test_a_renamed_checkpoint_reads_lerobots_keys_through_its_rename_step(tmp_path) -> None:
+    """policy.rename_map (env key -> policy key) reaches the checkpoint's own rename step, as lerobot-eval's does."""
+    from vla_checkpoints import build_libero_checkpoint, offline_hub_cache, write_hub_cache
+
+    from eval_libero.policies import LeRobotSource
+
+    cache = write_hub_cache(tmp_path / "hub")
+    keys = ("observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb")
+    checkpoint = build_libero_checkpoint("smolvla", tmp_path / "ckpt", cache, image_keys=keys)
+    rename = {"observation.images.image": keys[0], "observation.images.image2": keys[1]}
+    with pytest.raises(ValueError, match="base_0_rgb.*policy.rename_map"):
+        LeRobotSource(str(checkpoint), device="cpu")
+    source = LeRobotSource(str(checkpoint), device="cpu", rename_map=rename)
+    assert source.convention == "lerobot" and source.obs_mode == "camera" and source.n_action_steps() == 5
+    assert source.identity()["rename_map"] == rename
+    obs = {
+        "observation.images.image": torch.rand(1, 3, 40, 40),
+        "observation.images.image2": torch.rand(1, 3, 40, 40),
+        "observation.state": torch.zeros(1, 8),
+        "task": ["pick up the black bowl"],
+    }
+    with offline_hub_cache(cache):
+        policy = source.bind_shared(None, source.load_shared())  # type: ignore[arg-type]
+    policy.reset()
+    policy.observe(obs)
+    batch = policy._batch
+    assert set(keys) <= set(batch) and "observation.images.image" not in batch
+    assert batch["observation.language.tokens"].dtype == torch.int64  # the tokenizer step's output is kept
+    assert "observation.language.attention_mask" in batch
+    assert tuple(policy(obs).shape) == (1, 10, 7)
+
+
+def test_activation_kind_is_a_method_parameter_and_default_labels_do_not_change() -> None:
+    from eval_libero.methods import method_spec
+
+    plain = method_spec("sg")
+    assert plain.params["kind"] == "auto" and plain.params["layers"] is None
+    assert "kind" not in plain.label and "layers" not in plain.label  # results recorded before keep their keys
+    steer = method_spec("sg+ac", {"kind": "activation", "layers": [-2, -1]})
+    assert '"kind": "activation"' in steer.label and steer.config().guidance.layers == (-2, -1)
+    assert steer.config().guidance.kind == "activation"
+    with pytest.raises(ValueError, match="activation"):
+        method_spec("sg", {"kind": "activation"})  # steering needs its layers
+    assert method_spec("ol").params["h"] == 8 and method_spec("ol", n_action_steps=5).params["h"] == 5
+    assert method_spec("ol", {"h": 3}, n_action_steps=5).params["h"] == 3
+
+
+def test_config_keys_of_the_conventions_are_checked(tmp_path) -> None:
+    from eval_libero.config import load_config
+
+    good = tmp_path / "good.yaml"
+    good.write_text("policy: {convention: lerobot, rename_map: {observation.images.image: observation.images.cam}}\n")
+    config = load_config(good)
+    assert config["policy"]["rename_map"] == {"observation.images.image": "observation.images.cam"}
+    assert config["env"]["max_steps"] is None and config["env"]["image_size"] is None  # the convention's defaults
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("policy: {convention: openvla}\n")
+    with pytest.raises(ValueError, match="bad.yaml: policy.convention must be one of"):
+        load_config(bad)
+    bad.write_text("policy: {rename_map: {observation.images.image: 3}}\n")
+    with pytest.raises(ValueError, match="policy.rename_map must be a mapping of environment key to policy key"):
+        load_config(bad)

@@ -150,14 +150,17 @@ def _stats() -> dict[str, dict[str, torch.Tensor]]:
     return out
 
 
-def _config(kind: str) -> Any:
+LIBERO_IMAGE_KEYS = ("observation.images.image", "observation.images.image2")
+
+
+def _config(kind: str, image_keys: tuple[str, str] = LIBERO_IMAGE_KEYS) -> Any:
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     image = PolicyFeature(type=FeatureType.VISUAL, shape=(3, IMAGE_SIZE, IMAGE_SIZE))
     common = {
         "input_features": {
-            "observation.images.image": image,
-            "observation.images.image2": image,
+            image_keys[0]: image,
+            image_keys[1]: image,
             "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIM,)),
         },
         "output_features": {"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
@@ -181,18 +184,24 @@ def _config(kind: str) -> Any:
     return Config(**common, num_inference_steps=3, image_resolution=(IMAGE_SIZE, IMAGE_SIZE), dtype="float32")
 
 
-def build_libero_checkpoint(kind: str, folder: str | os.PathLike[str], cache: str | os.PathLike[str]) -> Path:
+def build_libero_checkpoint(
+    kind: str,
+    folder: str | os.PathLike[str],
+    cache: str | os.PathLike[str],
+    image_keys: tuple[str, str] = LIBERO_IMAGE_KEYS,
+) -> Path:
     """Save a tiny ``kind`` policy (``pi0`` | ``pi05`` | ``smolvla``) with its processors into ``folder``.
 
     ``cache`` must hold :func:`write_hub_cache`'s stand-ins (the processors load their tokenizer by hub name).
-    Returns ``folder``.
+    ``image_keys``: the policy's agentview / wrist camera keys (LeRobot's LIBERO ones by default). Returns
+    ``folder``.
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     out = Path(folder)
-    config = _config(kind)
+    config = _config(kind, image_keys)
     with offline_hub_cache(cache), loading(kind):
         torch.manual_seed(0)
         policy = get_policy_class(config.type)(config).eval()
