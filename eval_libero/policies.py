@@ -253,7 +253,9 @@ class _LeRobotPolicy(EpisodePolicy):
         self._batch = None
         self._source.reset()
 
-    def observe(self, obs: Mapping[str, Any]) -> None:
+    def preprocess(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        """The LeRobot batch of one env observation: every preprocessor tensor ``(1, ...)`` and ``task``
+        (a list of one string). The batched runner stacks these rows itself."""
         frame = dict(obs) if self._convention == "lerobot" else _to_tensor_frame(obs)
         batch = self._pre(frame)
         inputs: dict[str, Any] = {k: v for k, v in batch.items() if isinstance(v, Tensor) and k != "action"}
@@ -262,6 +264,10 @@ class _LeRobotPolicy(EpisodePolicy):
             task = [task]
         if isinstance(task, list) and all(isinstance(t, str) for t in task):
             inputs["task"] = list(task)
+        return inputs
+
+    def observe(self, obs: Mapping[str, Any]) -> None:
+        inputs = self.preprocess(obs)
         self._source.observe(inputs)
         self._batch = inputs
 
