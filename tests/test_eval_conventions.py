@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -227,3 +229,45 @@ def test_config_keys_of_the_conventions_are_checked(tmp_path) -> None:
     bad.write_text("policy: {rename_map: {observation.images.image: 3}}\n")
     with pytest.raises(ValueError, match="policy.rename_map must be a mapping of environment key to policy key"):
         load_config(bad)
+
+
+SEEN_BY_THE_OFT_PROBE: list[dict] = []
+
+
+class _OFTProbe:
+    """A plugin policy that records what it is handed and holds still (gripper open)."""
+
+    horizon = 8
+
+    def __call__(self, obs: dict) -> np.ndarray:
+        SEEN_BY_THE_OFT_PROBE.append({k: (np.shape(v), getattr(v, "dtype", type(v))) for k, v in obs.items()})
+        chunk = np.zeros((1, self.horizon, 7), dtype=np.float32)
+        chunk[..., -1] = -1.0
+        return chunk
+
+
+def make_oft_probe() -> _OFTProbe:
+    return _OFTProbe()
+
+
+make_oft_probe.convention = "oft"  # type: ignore[attr-defined]
+
+
+@pytest.mark.slow
+def test_a_plugin_declaring_oft_gets_ofts_inputs_through_sgac_eval(tmp_path) -> None:
+    from eval_libero.cli import main
+    from eval_libero.runner import RESULTS_FILE, read_results
+
+    SEEN_BY_THE_OFT_PROBE.clear()
+    config = tmp_path / "oft.yaml"
+    config.write_text("env: {max_steps: 2, num_wait_steps: 1}\n")  # image size: the oft default
+    out = tmp_path / "run"
+    argv = ["--policy", "py:test_eval_conventions:make_oft_probe", "--methods", "ol", "--P", "2", "--tasks", "0"]
+    assert main([*argv, "--episodes", "1", "--config", str(config), "--out", str(out), "--no-progress"]) == 0
+    (record,) = read_results(out / RESULTS_FILE)
+    assert record["error"] is None and record["steps"] == 2 and record["params"]["h"] == 8
+    seen = SEEN_BY_THE_OFT_PROBE[0]
+    assert set(seen) == {"full_image", "wrist_image", "state", "task", "task_index"}
+    assert seen["full_image"] == ((256, 256, 3), np.dtype(np.uint8)) and seen["state"][0] == (8,)
+    setup = json.loads((out / "run_config.json").read_text())["settings"]
+    assert setup["convention"] == "oft" and setup["image_size"] == 256
