@@ -30,6 +30,12 @@ env:                   # null = the observation convention's parity default (low
   max_steps: null      # control steps per episode (20 Hz), after the wait steps: 220 / 280 (LeRobot) / 220 (OFT)
   num_wait_steps: 10   # no-op steps after loading an init state (objects settle)
   image_size: null     # camera height = width, pixels: 128 / 360 (LeRobot) / 256 (OFT)
+  realtime:            # --realtime: the world keeps moving while the policy computes (docs/eval_libero.md)
+    enabled: false
+    latency_ms: 0.0    # L of every call (fixed model); k = ceil(L / 50 ms) control steps pass per call
+    model: fixed       # or: measured (L = each call's wall time on this machine)
+    method_latency_ms: {}   # per method a fixed L replacing latency_ms, e.g. {bid: 300}
+    idle: still        # empty queue: still (zero motion, gripper kept) or repeat (the last action)
 
 moving_target:
   levels: [0.0, 1.0, 2.0, 3.0, 5.0]   # P: plate speed in cm/s (0.5 mm per control step per cm/s)

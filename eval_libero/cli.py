@@ -8,6 +8,7 @@ episodes, methods and plate speeds) and prints the success table. Examples::
     sgac-eval --policy path/to/lerobot_checkpoint --config configs/libero_spatial.yaml --workers 2
     sgac-eval --policy py:my_oft_plugin:make_policy --methods ol ac --P 0 3
     sgac-eval --methods sg --sweep sg.w=0,0.5,1,1.5,2,3 --P 0 2 --tasks all --episodes 5 --out runs/w_sweep
+    sgac-eval --methods ol cl ac --P 1 --realtime --latency-ms 100 --out runs/rt100   # the world keeps moving
 
 All arguments are checked before any episode starts; a bad value exits with status 2 and a message naming it.
 Rerunning with the same ``--out`` resumes: finished episodes (in ``results.jsonl``) are not run again.
@@ -17,6 +18,10 @@ Outputs in ``--out``: ``results.jsonl``, ``summary.md``, ``summary_by_task.md``,
 
 ``--sweep METHOD.PARAM=V1,V2,...`` (repeatable) evaluates that method once per value of one parameter (the
 other parameters keep their config values); ``sweeps.png`` draws success against the value, one line per P.
+
+``--realtime`` (config ``env.realtime``) keeps the simulator stepping while the policy computes: every call takes
+``--latency-ms`` of simulated time (or its measured wall time with ``--latency-model measured``); see
+:mod:`eval_libero.realtime`.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -35,6 +40,7 @@ from eval_libero.methods import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_
 from eval_libero.moving_target import Bounds
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.ray_backend import RayOptions, run_episodes_ray
+from eval_libero.realtime import RealtimeSettings, check_realtime
 from eval_libero.records import SetupMismatchError, check_resume, run_setup
 from eval_libero.runner import EnvSettings, Workspace, plan_episodes, run_episodes, settings_dict
 from eval_libero.summary import (
@@ -45,6 +51,7 @@ from eval_libero.summary import (
     summarize,
     task_table,
 )
+from sgac_vla.realtime import Latency
 
 __all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
 
@@ -88,6 +95,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--video", action="store_true", help="write an MP4 of each episode (agentview camera) to OUT/videos"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--realtime", action="store_true", help="the world keeps moving while the policy computes (env.realtime)"
+    )
+    parser.add_argument(
+        "--latency-ms", type=float, help="simulated latency L of every policy call, ms (implies --realtime)"
+    )
+    parser.add_argument(
+        "--latency-model",
+        choices=("fixed", "measured"),
+        help="fixed: L from --latency-ms / the config; measured: each call's wall time (implies --realtime)",
+    )
     parser.add_argument(
         "--sweep",
         action="append",
@@ -229,6 +247,32 @@ def _check_horizon(methods: Sequence[MethodSpec], horizon: int | None, policy: s
             ) from None
 
 
+def _realtime_settings(args: argparse.Namespace, section: Mapping[str, Any], where: str) -> RealtimeSettings | None:
+    """The run's real-time settings from ``env.realtime`` and the flags (``None``: the world pauses)."""
+    latency_ms = getattr(args, "latency_ms", None)
+    model = getattr(args, "latency_model", None)
+    on = bool(getattr(args, "realtime", False)) or latency_ms is not None or model is not None
+    if not (on or section["enabled"]):
+        return None
+    if latency_ms is not None:
+        if (model or section["model"]) == "measured":
+            raise ValueError("--latency-ms sets a fixed latency; the measured model (--latency-model measured or "
+                             "env.realtime.model) takes each call's wall time instead")
+        try:
+            Latency(latency_ms)
+        except ValueError as exc:
+            raise ValueError(f"--latency-ms: {exc}") from None
+    try:
+        return RealtimeSettings(
+            latency_ms=section["latency_ms"] if latency_ms is None else latency_ms,
+            model=model or section["model"],
+            method_latency_ms=section["method_latency_ms"],
+            idle=section["idle"],
+        )
+    except ValueError as exc:
+        raise ValueError(f"{where}: env.realtime: {exc}") from None
+
+
 def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the run (no episode runs here). Raises ``ValueError`` naming a bad value.
 
@@ -329,7 +373,14 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     )
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
-    planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init)
+    realtime = _realtime_settings(args, env_cfg["realtime"], where)
+    if realtime is not None:
+        settings = replace(settings, realtime=realtime)
+        try:
+            check_realtime(realtime, [m.name for m in methods], horizon)
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
+    planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime)
     setup = run_setup(source, settings, planned)
     try:
         check_resume(out, setup)
@@ -406,7 +457,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         plan = prepare_run(args)
         episodes = plan_episodes(
-            plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"], plan["first_init"]
+            plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"], plan["first_init"],
+            realtime=plan["settings"].realtime,
         )
     except (ValueError, TypeError) as exc:
         parser.error(str(exc))

@@ -11,7 +11,10 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
                    ``lerobot-eval --rename_map``)
 ``methods``        per method name, its parameters (see :data:`eval_libero.methods.DEFAULT_METHOD_PARAMS`)
 ``env``            ``max_steps``, ``num_wait_steps`` (10), ``image_size``; ``null`` max steps / image size take
-                   the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px)
+                   the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px);
+                   ``realtime``: ``enabled`` (false), ``latency_ms`` (0), ``model`` (``fixed`` | ``measured``),
+                   ``method_latency_ms`` (method → ms), ``idle`` (``still`` | ``repeat``), see
+                   :mod:`eval_libero.realtime`
 ``moving_target``  ``levels`` (P in cm/s), ``start`` (``first_step`` | ``grasp``), ``bounds`` (x/y min/max, m)
 ``run``            ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
                    corresponding command-line flags; ``max_attempts`` (attempts in all of an episode that keeps
@@ -49,7 +52,12 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "rename_map": {},
     },
     "methods": copy.deepcopy(DEFAULT_METHOD_PARAMS),
-    "env": {"max_steps": None, "num_wait_steps": 10, "image_size": None},
+    "env": {
+        "max_steps": None,
+        "num_wait_steps": 10,
+        "image_size": None,
+        "realtime": {"enabled": False, "latency_ms": 0.0, "model": "fixed", "method_latency_ms": {}, "idle": "still"},
+    },
     "moving_target": {
         "levels": [0.0, 1.0, 2.0, 3.0, 5.0],
         "start": "first_step",
@@ -83,13 +91,14 @@ worker processes: 126 episodes with the built-in policy, sized to finish in well
 CPU (measured time in ``docs/RESULTS.md``)."""
 
 
-_OPEN_MAPPINGS = ("options", "rename_map")
+_OPEN_MAPPINGS = ("options", "rename_map", "method_latency_ms")
 
 
 def merge_config(base: Mapping[str, Any], override: Mapping[str, Any], where: str = "config") -> dict[str, Any]:
     """``base`` updated by ``override`` (nested dicts merged); keys ``base`` lacks raise ``ValueError``.
 
-    Open-ended mappings (``policy.options``, ``policy.rename_map``) take any keys.
+    Open-ended mappings (``policy.options``, ``policy.rename_map``, ``env.realtime.method_latency_ms``) take any
+    keys.
     """
     out = copy.deepcopy(dict(base))
     for key, value in override.items():
@@ -139,6 +148,11 @@ def _tasks(v: Any) -> str | None:
     return _list_of(lambda t: _is_int(t) and 0 <= t < NUM_TASKS, f"task indices in [0, {NUM_TASKS})")(v)
 
 
+def _method_latencies(v: Any) -> str | None:
+    ok = isinstance(v, Mapping) and all(k in METHOD_NAMES and _is_number(x) and x >= 0 for k, x in v.items())
+    return None if ok else f"must be a mapping of method name ({', '.join(METHOD_NAMES)}) to a latency in ms >= 0"
+
+
 def _rename_map(v: Any) -> str | None:
     ok = isinstance(v, Mapping) and all(isinstance(k, str) and isinstance(x, str) for k, x in v.items())
     return None if ok else "must be a mapping of environment key to policy key (strings)"
@@ -155,6 +169,11 @@ CHECKS: dict[str, Callable[[Any], str | None]] = {
     "env.max_steps": _optional(_int_at_least(1)),
     "env.num_wait_steps": _int_at_least(0),
     "env.image_size": _optional(_int_at_least(8)),
+    "env.realtime.enabled": lambda v: None if isinstance(v, bool) else "must be true or false",
+    "env.realtime.latency_ms": lambda v: None if _is_number(v) and v >= 0 else "must be a number of ms >= 0",
+    "env.realtime.model": _one_of("fixed", "measured"),
+    "env.realtime.method_latency_ms": _method_latencies,
+    "env.realtime.idle": _one_of("still", "repeat"),
     "moving_target.levels": _list_of(lambda p: _is_number(p) and p >= 0, "finite plate speeds >= 0 (cm/s)"),
     "moving_target.start": _one_of("first_step", "grasp"),
     "moving_target.bounds.x_min": lambda v: None if _is_number(v) else "must be a finite number (m)",

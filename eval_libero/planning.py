@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -29,6 +29,7 @@ from eval_libero.conventions import CONVENTION_DEFAULTS, Convention, check_conve
 from eval_libero.env import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
 from eval_libero.methods import MethodSpec
 from eval_libero.moving_target import Bounds, StartRule
+from eval_libero.realtime import RealtimeSettings
 
 __all__ = [
     "EnvSettings",
@@ -62,6 +63,8 @@ class EnvSettings:
         bounds: the rectangle the plate centre stays in (world frame, m).
         video_dir: write an MP4 of the agentview camera per episode here (renders cameras even for low-dim
             policies). Not part of the run's setup: it does not change an episode's outcome.
+        realtime: the real-time mode's settings (:mod:`eval_libero.realtime`), ``None``: the world pauses while
+            the policy computes (today's harness).
     """
 
     max_steps: int = None  # type: ignore[assignment]  # resolved in __post_init__
@@ -71,6 +74,7 @@ class EnvSettings:
     bounds: Bounds = field(default_factory=Bounds)
     video_dir: str | None = None
     convention: Convention = "lowdim"
+    realtime: RealtimeSettings | None = None
 
     def __post_init__(self) -> None:
         defaults = CONVENTION_DEFAULTS[check_convention(self.convention, "convention")]
@@ -87,41 +91,60 @@ class EnvSettings:
             raise ValueError(f"bounds must be a Bounds, got {self.bounds!r}")
         if self.video_dir is not None and not isinstance(self.video_dir, str):
             raise ValueError(f"video_dir must be a path string or None, got {self.video_dir!r}")
+        if self.realtime is not None and not isinstance(self.realtime, RealtimeSettings):
+            raise ValueError(f"realtime must be RealtimeSettings or None, got {self.realtime!r}")
 
     def outcome_fields(self) -> dict[str, Any]:
         """The settings that change an episode's outcome, as plain data (all but ``video_dir``; ``convention``
-        only when it is not ``lowdim``, the layout of every run recorded before conventions existed, so their
-        setups still match)."""
+        only when it is not ``lowdim`` and ``realtime`` only when it is on — the settings of every run recorded
+        before they existed — so their setups still match)."""
         out = {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "video_dir"}
         if out["convention"] == "lowdim":
             del out["convention"]
+        if out["realtime"] is None:
+            del out["realtime"]
         return out
 
 
 def _plain(value: Any) -> Any:
     if isinstance(value, Bounds):
         return {k: float(v) for k, v in asdict(value).items()}
+    if isinstance(value, RealtimeSettings):
+        return value.outcome_fields()
     return value
 
 
 @dataclass(frozen=True)
 class Episode:
-    """One episode to run: its identity fields."""
+    """One episode to run: its identity fields (``realtime``: its method's real-time tag,
+    :meth:`~eval_libero.realtime.RealtimeSettings.tag`, or ``None`` when the world pauses for the policy)."""
 
     method: MethodSpec
     P: float
     task: int
     init: int
     seed: int
+    realtime: Mapping[str, Any] | None = None
 
     @property
     def key(self) -> str:
-        return episode_key(self.method.label, self.P, self.task, self.init, self.seed)
+        return episode_key(self.method.label, self.P, self.task, self.init, self.seed, self.realtime)
 
 
-def episode_key(method_label: str, P: float, task: int, init: int, seed: int) -> str:  # noqa: N803 - P is the paper's name
-    """The identity string of an episode (stable across runs and processes)."""
-    return json.dumps([method_label, float(P), int(task), int(init), int(seed)])
+def episode_key(  # noqa: PLR0913
+    method_label: str,
+    P: float,  # noqa: N803 - P is the paper's name
+    task: int,
+    init: int,
+    seed: int,
+    realtime: Mapping[str, Any] | None = None,
+) -> str:
+    """The identity string of an episode (stable across runs and processes); a real-time episode's ends with
+    ``{"realtime": tag}``, so runs at different latencies never share a key."""
+    parts: list[Any] = [method_label, float(P), int(task), int(init), int(seed)]
+    if realtime is not None:
+        parts.append({"realtime": dict(realtime)})
+    return json.dumps(parts, sort_keys=True)
 
 
 def episode_seed(base_seed: int, task: int, init: int) -> int:
@@ -140,6 +163,7 @@ def plan_episodes(
     episodes: int,
     seeds: Sequence[int],
     first_init: int = 0,
+    realtime: RealtimeSettings | None = None,
 ) -> list[Episode]:
     """All episodes of a run, each once, ordered task-major (workers then reuse their environments).
 
@@ -150,6 +174,7 @@ def plan_episodes(
         episodes: init states per task, ``first_init … first_init + episodes − 1`` (int >= 1).
         seeds: base seeds (ints >= 0; repeats are dropped).
         first_init: the first init state (int >= 0), e.g. 10 for a held-out range.
+        realtime: the run's real-time settings (each episode then carries its method's tag in its key).
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes (init states per task) must be an int >= 1, got {episodes!r}")
@@ -171,7 +196,8 @@ def plan_episodes(
                 seed = episode_seed(base, task, init)
                 for level in dict.fromkeys(float(v) for v in levels):
                     for spec in specs:
-                        episode = Episode(method=spec, P=level, task=task, init=init, seed=seed)
+                        tag = None if realtime is None else realtime.tag(spec.name)
+                        episode = Episode(method=spec, P=level, task=task, init=init, seed=seed, realtime=tag)
                         out.setdefault(episode.key, episode)
     return list(out.values())
 

@@ -13,6 +13,10 @@ record for an episode that never ran (the Ray backend's lost workers).
 
 Determinism: the environment is rebuilt from the init state (LIBERO's hard reset creates a fresh MuJoCo model),
 the plate's heading and torch's RNG are seeded from the episode seed, so a record depends only on the episode.
+
+Real time (``settings.realtime``): the method's executor runs inside
+:class:`~sgac_vla.realtime.RealtimeExecutor`, so the simulator keeps stepping while a call is in flight; the
+record gains the ``realtime`` fields (:mod:`eval_libero.realtime`).
 """
 
 from __future__ import annotations
@@ -32,7 +36,10 @@ from eval_libero.methods import MethodRun, build_method
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, PolicySource
+from eval_libero.realtime import realtime_executor, realtime_fields
 from eval_libero.video import video_name, write_video
+from sgac_vla.executors import ChunkExecutor
+from sgac_vla.realtime import RealtimeExecutor
 
 __all__ = ["TRACED_METHODS", "TimedPolicy", "Workspace", "error_record", "latency_percentiles", "run_episode"]
 
@@ -112,6 +119,18 @@ class Workspace:
         self._policy: TimedPolicy | None = None
         self._runs: dict[str, MethodRun] = {}
 
+    @property
+    def loaded(self) -> bool:
+        """Whether the model is loaded (given, or loaded by a :meth:`get`)."""
+        return self._shared is not _UNLOADED
+
+    @property
+    def shared(self) -> Any:
+        """What ``source.load_shared()`` returned (raises ``RuntimeError`` before it is loaded)."""
+        if self._shared is _UNLOADED:
+            raise RuntimeError("the workspace has not loaded its model yet")
+        return self._shared
+
     def _close_task(self) -> None:
         for run in self._runs.values():
             run.close()
@@ -153,7 +172,7 @@ class Workspace:
 
 
 def _base_record(episode: Episode) -> dict[str, Any]:
-    return {
+    record: dict[str, Any] = {
         "key": episode.key,
         "method": episode.method.name,
         "params": dict(episode.method.params),
@@ -167,6 +186,9 @@ def _base_record(episode: Episode) -> dict[str, Any]:
         "replans": 0,
         "error": None,
     }
+    if episode.realtime is not None:  # a real-time episode's tag (completed by realtime_fields when it ran)
+        record["realtime"] = dict(episode.realtime)
+    return record
 
 
 def error_record(episode: Episode, error: str) -> dict[str, Any]:
@@ -183,8 +205,10 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
     record = _base_record(episode)
     policy: TimedPolicy | None = None
     run: MethodRun | None = None
+    executor: ChunkExecutor | RealtimeExecutor | None = None
     try:
         env, policy, run = workspace.get(episode)
+        executor = run.executor
         torch.manual_seed(episode.seed)
         s = workspace.settings
         target = None
@@ -193,13 +217,15 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
         obs = env.reset(episode.init, seed=episode.seed % (2**31), target=target)
         policy.reset()
         run.reset()
+        if s.realtime is not None:  # the world keeps moving while the policy computes (eval_libero.realtime)
+            executor = realtime_executor(run.executor, s.realtime, episode.method.name)
         while True:
             policy.observe(obs)
             if frames is not None:
                 frame = env.video_frame()  # upright agentview, whatever the observation convention
                 if frame is not None:
                     frames.append(frame)
-            action = run.executor.step(obs)
+            action = executor.step(obs)
             result = env.step(action[0].detach().cpu().numpy())
             obs = result.obs
             if result.done:
@@ -209,10 +235,10 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
         record["error"] = f"{type(exc).__name__}: {exc}"
         record["traceback"] = traceback.format_exc(limit=5)
     finally:
-        if run is not None:
-            trace = run.executor.trace
+        if executor is not None:
+            trace = executor.trace
             record["steps"] = len(trace)
-            record["model_calls"] = run.executor.num_queries
+            record["model_calls"] = executor.num_queries
             record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
             if episode.method.name in TRACED_METHODS:
                 sims = [float(t.similarity[0]) for t in trace]
@@ -220,6 +246,8 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
                     "replanned": [bool(t.replanned[0]) for t in trace],
                     "similarity": [None if math.isnan(v) else v for v in sims],
                 }
+            if isinstance(executor, RealtimeExecutor) and workspace.settings.realtime is not None:
+                record.update(realtime_fields(executor, workspace.settings.realtime, episode.method.name))
         if frames:
             try:
                 video = write_video(frames, Path(str(workspace.settings.video_dir)) / video_name(episode))

@@ -1,0 +1,128 @@
+"""``sgac-eval --realtime``: the simulator keeps stepping while the policy computes (eval_libero.realtime)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from eval_libero.cli import main
+from eval_libero.methods import method_spec
+from eval_libero.moving_target import CONTROL_PERIOD_S
+from eval_libero.planning import EnvSettings, plan_episodes
+from eval_libero.policies import ScriptedSource
+from eval_libero.realtime import RealtimeSettings, check_realtime, idle_rule
+from eval_libero.records import RESULTS_FILE, read_results
+from eval_libero.workspace import Workspace, run_episode
+
+STEPS = 24
+_OUTCOME = ("key", "success", "steps", "model_calls", "replans", "error", "trace")
+_METHODS = ("ol", "cl", "ema", "ac", "bid")
+
+
+def _episodes(methods, realtime=None, P=2.0):  # noqa: N803 - P is the paper's name
+    specs = [method_spec(m) for m in methods]
+    return plan_episodes(specs, [P], [0], episodes=1, seeds=[7], realtime=realtime)
+
+
+def _run(settings: EnvSettings, episodes) -> tuple[list[dict], Workspace]:
+    workspace = Workspace(ScriptedSource(), settings)
+    return [run_episode(e, workspace) for e in episodes], workspace
+
+
+def test_zero_latency_gives_todays_records() -> None:
+    paused, _ = _run(EnvSettings(max_steps=STEPS), _episodes(_METHODS))
+    rt = RealtimeSettings(latency_ms=0.0)
+    live, _ = _run(EnvSettings(max_steps=STEPS, realtime=rt), _episodes(_METHODS, rt))
+    for a, b in zip(paused, live, strict=True):
+        assert a["error"] is None and b["error"] is None, (a.get("traceback"), b.get("traceback"))
+        same = {k: a.get(k) for k in _OUTCOME if k != "key"}
+        assert same == {k: b.get(k) for k in _OUTCOME if k != "key"}, a["method"]
+        assert b["realtime"]["latency_ms"] == 0.0 and b["call_latency_ms"] == [0.0] * b["model_calls"]
+        assert json.loads(b["key"])[:5] == json.loads(a["key"])  # the key adds the realtime tag
+        assert json.loads(b["key"])[5] == {"realtime": {"model": "fixed", "latency_ms": 0.0, "idle": "still"}}
+
+
+def test_100_ms_advances_two_control_steps_per_call_and_the_plate_keeps_time() -> None:
+    rt = RealtimeSettings(latency_ms=100.0)
+    (record,), workspace = _run(EnvSettings(max_steps=STEPS, realtime=rt), _episodes(["cl"], rt, P=2.0))
+    assert record["error"] is None, record.get("traceback")
+    assert record["steps"] == STEPS
+    # CL starts a call at every arrival: calls at steps 0, 2, 4, ...: 2 control steps of simulation per call
+    assert record["model_calls"] == STEPS // 2 and record["realtime"]["calls"] == STEPS // 2
+    assert record["call_latency_ms"] == [100.0] * (STEPS // 2) and record["realtime"]["delay_steps"] == 2
+    assert record["realtime"]["idle_steps"] == 2 + (STEPS - 2) // 2  # before the first chunk, then every 2nd step
+    env = workspace._env
+    assert env is not None and env.target is not None and env.steps == STEPS
+    # the plate moved P cm/s for the whole simulated time: STEPS control steps of 50 ms, inference included
+    elapsed_s = STEPS * CONTROL_PERIOD_S
+    moved = float(np.linalg.norm(env.target.displacement))
+    assert moved == pytest.approx(2.0 / 100 * elapsed_s, abs=1e-9)
+
+
+def test_the_still_idle_keeps_the_gripper_and_stops_motion() -> None:
+    still, repeat = idle_rule("still"), idle_rule("repeat")
+    last = torch.tensor([0.3, -0.2, 0.1, 0.0, 0.05, 0.0, 1.0])
+    assert still(last).tolist() == [0, 0, 0, 0, 0, 0, 1.0]
+    assert torch.equal(repeat(last), last)
+    assert still(None).tolist() == repeat(None).tolist() == [0, 0, 0, 0, 0, 0, -1.0]  # LIBERO's no-op
+
+
+def test_settings_are_checked_and_a_fully_stale_chunk_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown method 'xx'"):
+        RealtimeSettings(method_latency_ms={"xx": 5})
+    with pytest.raises(ValueError, match="method_latency_ms.bid must be a number of ms >= 0"):
+        RealtimeSettings(method_latency_ms={"bid": -1})
+    with pytest.raises(ValueError, match="idle must be 'still' or 'repeat'"):
+        RealtimeSettings(idle="hold")  # type: ignore[arg-type]
+    settings = RealtimeSettings(latency_ms=100, method_latency_ms={"bid": 800})
+    assert settings.latency_ms_for("bid") == 800 and settings.latency_ms_for("cl") == 100
+    check_realtime(settings, ["cl"], horizon=16)
+    with pytest.raises(ValueError, match=r"method_latency_ms.bid = 800 ms spans k = 16 .* H = 16"):
+        check_realtime(settings, ["cl", "bid"], horizon=16)
+
+
+def _cli(tmp_path: Path, *flags: str, out: str = "run") -> int:
+    config = tmp_path / "short.yaml"
+    config.write_text("env: {max_steps: 12}\n", encoding="utf-8")
+    argv = ["--policy", "scripted", "--methods", "cl", "ol", "--P", "1", "--tasks", "0", "--episodes", "1"]
+    return main([*argv, *flags, "--config", str(config), "--out", str(tmp_path / out), "--no-progress"])
+
+
+def test_cli_realtime_records_the_latency_and_resume_checks_it(tmp_path: Path, capsys) -> None:
+    assert _cli(tmp_path, "--realtime", "--latency-ms", "100") == 0
+    records = {r["method"]: r for r in read_results(tmp_path / "run" / RESULTS_FILE)}
+    assert records["cl"]["realtime"]["latency_ms"] == 100.0 and records["cl"]["model_calls"] == 6
+    assert records["ol"]["model_calls"] == 2  # 8 actions from step 2, then a call at 10 that arrives after the end
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        _cli(tmp_path, "--realtime", "--latency-ms", "300")
+    assert exit_info.value.code == 2
+    assert "env.realtime.latency_ms: 100.0 -> 300.0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--realtime", "--latency-ms", "-5"], "--latency-ms: latency ms must be a finite number >= 0, got -5.0"),
+        (["--realtime", "--latency-ms", "800"], "env.realtime.latency_ms = 800 ms spans k = 16"),
+        (["--latency-model", "gpu"], "invalid choice: 'gpu'"),
+    ],
+)
+def test_cli_refuses_bad_realtime_settings_before_any_episode(tmp_path: Path, capsys, flags, message) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        _cli(tmp_path, *flags)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run" / RESULTS_FILE).exists()
+
+
+def test_config_realtime_keys_are_checked_naming_the_file(tmp_path: Path, capsys) -> None:
+    config = tmp_path / "bad.yaml"
+    config.write_text("env: {realtime: {model: gpu}}\n", encoding="utf-8")
+    with pytest.raises(SystemExit):
+        main(["--policy", "scripted", "--config", str(config), "--out", str(tmp_path / "o"), "--no-progress"])
+    assert "env.realtime.model must be one of 'fixed', 'measured', got 'gpu'" in capsys.readouterr().err
