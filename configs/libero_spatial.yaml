@@ -51,3 +51,4 @@ run:                   # defaults of the command-line flags when this config is 
   out: runs/sgac-eval
   max_attempts: 3      # attempts in all of an episode that ends in an error (a resume retries it until then)
   first_init: 0        # first init state: init states first_init ... first_init + episodes - 1
+  envs_per_worker: 1   # environments per worker in lockstep, one batched policy call per step

@@ -42,7 +42,7 @@ from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.ray_backend import RayOptions, run_episodes_ray
 from eval_libero.realtime import RealtimeSettings, check_realtime
 from eval_libero.records import SetupMismatchError, check_resume, run_setup
-from eval_libero.runner import EnvSettings, Workspace, plan_episodes, run_episodes, settings_dict
+from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
 from eval_libero.summary import (
     markdown_table,
     plot_ac_trace,
@@ -87,6 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seeds", nargs="+", help="base seeds; each gives its own episode of every init state")
     parser.add_argument("--workers", type=int, help="worker processes (results do not depend on it)")
+    parser.add_argument(
+        "--envs-per-worker",
+        type=int,
+        help="environments each worker steps in lockstep, one batched policy call per step (run.envs_per_worker)",
+    )
     parser.add_argument("--out", help="output folder (rerun with the same folder to resume)")
     parser.add_argument("--config", help="YAML config, e.g. configs/libero_spatial.yaml")
     parser.add_argument("--start", choices=("first_step", "grasp"), help="when the plate starts moving")
@@ -228,10 +233,20 @@ def _unique(values: Sequence[Any], flag: str) -> list[Any]:
 
 def check_method_horizon(spec: MethodSpec, horizon: int) -> None:
     """Raise ``ValueError`` when ``spec``'s executor parameters do not fit chunks of length ``horizon``."""
-    from eval_libero import methods as _methods
+    spec.config().executor.check_horizon(horizon)
 
-    executor = _methods._executor(spec, lambda obs: None)
-    executor._validate_horizon(horizon)
+
+def _check_batchable(source: PolicySource, shared: Any, methods: Sequence[MethodSpec], policy: str) -> None:
+    """Guided methods share one model among a worker's rows only for LeRobot DiffusionPolicy checkpoints."""
+    from eval_libero.policies import LeRobotSource
+
+    guided = [m.name for m in methods if m.name in GUIDED_METHODS]
+    diffusion = isinstance(source, LeRobotSource) and shared[0].config.type == "diffusion"
+    if guided and not diffusion:
+        raise ValueError(
+            f"--envs-per-worker > 1 with guided methods {guided} needs a LeRobot DiffusionPolicy checkpoint; "
+            f"policy {policy!r} is not one (use --envs-per-worker 1)"
+        )
 
 
 def _check_horizon(methods: Sequence[MethodSpec], horizon: int | None, policy: str, where: str) -> None:
@@ -361,6 +376,11 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     workers = args.workers if args.workers is not None else int(defaults.get("workers", run["workers"]))
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
+    envs = args.envs_per_worker if args.envs_per_worker is not None else run["envs_per_worker"]
+    if envs < 1:
+        raise ValueError(f"--envs-per-worker: must be >= 1, got {envs}")
+    if envs > 1:
+        _check_batchable(source, shared, methods, args.policy)
     ray_options = _ray_options(args, workers)
     env_cfg, mt = config["env"], config["moving_target"]
     settings = EnvSettings(
@@ -375,6 +395,8 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         settings = replace(settings, video_dir=str(out / "videos"))
     realtime = _realtime_settings(args, env_cfg["realtime"], where)
     if realtime is not None:
+        if envs > 1:
+            raise ValueError(f"--envs-per-worker {envs}: the real-time mode runs one environment per worker")
         settings = replace(settings, realtime=realtime)
         try:
             check_realtime(realtime, [m.name for m in methods], horizon)
@@ -397,6 +419,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         "first_init": first_init,
         "seeds": seeds,
         "workers": workers,
+        "envs_per_worker": envs,
         "ray": ray_options,
         "out": out,
         "settings": settings,
@@ -472,6 +495,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "episodes": plan["episodes"],
         "first_init": plan["first_init"],
         "seeds": plan["seeds"],
+        "envs_per_worker": plan["envs_per_worker"],
         "settings": settings_dict(plan["settings"]),
         "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
     }
@@ -486,6 +510,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             settings=plan["settings"],
             options=plan["ray"],
             progress=not args.no_progress,
+            envs_per_worker=plan["envs_per_worker"],
             **common,
         )
     else:
@@ -496,7 +521,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             settings=plan["settings"],
             workers=plan["workers"],
             progress=not args.no_progress,
-            workspace=Workspace(plan["source"], plan["settings"], shared=plan.pop("shared")),
+            shared=plan.pop("shared"),
+            envs_per_worker=plan["envs_per_worker"],
             **common,
         )
     table = _write_outputs(out, records, plan["sweeps"])

@@ -19,7 +19,8 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
 ``run``            ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
                    corresponding command-line flags; ``max_attempts`` (attempts in all of an episode that keeps
                    ending in an error: resumes retry it until then), ``first_init`` (the first init state: a run
-                   covers init states ``first_init … first_init + episodes − 1``)
+                   covers init states ``first_init … first_init + episodes − 1``), ``envs_per_worker`` (environments
+                   each worker steps in lockstep with one batched policy call per step; 1: one environment)
 
 :func:`load_config` checks every value (types and ranges, :data:`CHECKS`) and raises ``ValueError`` naming the
 file, the dotted key and the value. To add a key: put its default in :data:`DEFAULT_CONFIG` (and the YAML) and
@@ -72,6 +73,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "out": "runs/sgac-eval",
         "max_attempts": 3,
         "first_init": 0,
+        "envs_per_worker": 1,
     },
 }
 """Built-in defaults; ``configs/libero_spatial.yaml`` spells out the same values."""
@@ -187,6 +189,7 @@ CHECKS: dict[str, Callable[[Any], str | None]] = {
     "run.workers": _int_at_least(1),
     "run.out": lambda v: None if isinstance(v, str) and v.strip() else "must be a folder path",
     "run.max_attempts": _int_at_least(1),
+    "run.envs_per_worker": _int_at_least(1),
     "run.first_init": lambda v: None if _is_int(v) and 0 <= v < NUM_INIT_STATES else "must be an int in [0, 50)",
 }
 """Per dotted config key, a check returning ``None`` (valid) or what the value must be."""

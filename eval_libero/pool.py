@@ -1,13 +1,17 @@
 """The local backend's workers: this process, or a pool of ``spawn``-ed processes.
 
-Each worker keeps one :class:`~eval_libero.workspace.Workspace` for its whole life (the model loaded once). The
-pool hands out one episode at a time, in task order, so each record reaches the parent (the only writer of
-``results.jsonl``) the moment its episode ends and the workers seldom rebuild an environment.
+Each worker keeps one :class:`~eval_libero.workspace.Workspace` (or, with several environments per worker, one
+:class:`~eval_libero.batched.BatchedRunner`) for its whole life: the model is loaded once. Episodes are handed
+out one at a time — in task order, or for batched workers in :func:`~eval_libero.batched.batch_order`, a worker
+taking the next one whenever a slot is free — and each record reaches the parent (the only writer of
+``results.jsonl``) the moment its episode ends. A batched worker whose parent died stops at its next record.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import queue
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
 
@@ -17,7 +21,7 @@ from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource
 from eval_libero.workspace import Workspace, run_episode
 
-__all__ = ["run_parallel", "run_serial"]
+__all__ = ["run_parallel", "run_parallel_batched", "run_serial"]
 
 _WORKER: Workspace | None = None
 
@@ -54,3 +58,63 @@ def run_parallel(
     ordered = sorted(episodes, key=lambda e: e.task)
     with ctx.Pool(workers, initializer=_worker_init, initargs=(source, settings)) as pool:
         yield from pool.imap_unordered(_worker_run, ordered, chunksize=1)
+
+
+def _batched_worker(source: PolicySource, settings: EnvSettings, n: int, tasks: Any, results: Any) -> None:
+    from eval_libero.batched import BatchedRunner
+
+    torch.set_num_threads(1)
+    parent = os.getppid()
+    results.cancel_join_thread()  # a dead parent must not keep this process waiting to flush
+    runner = BatchedRunner(source, settings, n)
+    try:
+        for record in runner.run(iter(tasks.get, None)):
+            if os.getppid() != parent:
+                return
+            results.put(("record", record))
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
+        results.put(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        runner.close()
+        results.put(("done", None))
+
+
+def run_parallel_batched(
+    episodes: Sequence[Episode], source: PolicySource, settings: EnvSettings, workers: int, n: int
+) -> Iterator[dict[str, Any]]:
+    """Run ``episodes`` on ``workers`` spawned processes of ``n`` environments each; yields records as they end."""
+    from eval_libero.batched import batch_order
+
+    ctx = mp.get_context("spawn")
+    tasks, results = ctx.Queue(), ctx.Queue()
+    for episode in batch_order(episodes):
+        tasks.put(episode)
+    for _ in range(workers):
+        tasks.put(None)
+    procs = [
+        ctx.Process(target=_batched_worker, args=(source, settings, n, tasks, results), daemon=True)
+        for _ in range(workers)
+    ]
+    for proc in procs:
+        proc.start()
+    try:
+        running = workers
+        while running:
+            try:
+                kind, value = results.get(timeout=5.0)
+            except queue.Empty:
+                dead = [p.exitcode for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
+                if dead:
+                    raise RuntimeError(f"a batched worker process died (exit code {dead[0]})") from None
+                continue
+            if kind == "record":
+                yield value
+            elif kind == "error":
+                raise RuntimeError(f"a batched worker failed: {value}")
+            else:
+                running -= 1
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(timeout=10)

@@ -256,12 +256,15 @@ def schedule_on_ray[ItemT, StateT, ResultT](
     options: RayOptions,
     lost_result: Callable[[ItemT, str], ResultT],
     stats: RaySweepStats | None = None,
+    concurrency: int = 1,
 ) -> Iterator[tuple[ItemT, ResultT]]:
     """Run ``items`` on a pool of Ray actors; yields ``(item, result)`` in completion order, once per item.
 
-    Each actor calls ``make_state()`` once and then ``run_item(state, item)`` for the items given to it, one
-    at a time. ``make_state`` and ``run_item`` must be picklable (module-level functions,
-    ``functools.partial``). The actors are killed when the generator finishes or is closed.
+    Each actor calls ``make_state()`` once and then ``run_item(state, item)`` for the items given to it, up to
+    ``concurrency`` at a time (on that many threads of the actor: ``run_item`` must then be thread-safe, as a
+    :class:`~eval_libero.batched.SharedBatchedRunner` is). ``make_state`` and ``run_item`` must be picklable
+    (module-level functions, ``functools.partial``). The actors are killed when the generator finishes or is
+    closed. When an actor dies, every item it was running goes back to the queue (one death counted).
 
     Args:
         items: the work, dispatched in order (a retried item goes back to the head of the queue).
@@ -290,31 +293,35 @@ def schedule_on_ray[ItemT, StateT, ResultT](
                 f"CPU / {options.num_gpus_per_worker:g} GPU; using {size} instead of {options.num_workers}",
                 file=sys.stderr,
             )
+        if isinstance(concurrency, bool) or not isinstance(concurrency, int) or concurrency < 1:
+            raise ValueError(f"concurrency (items per actor) must be an int >= 1, got {concurrency!r}")
+        extra = {"max_concurrency": concurrency} if concurrency > 1 else {}
         actor_class = ray.remote(_ActorBody).options(
             num_cpus=options.num_cpus_per_worker,
             num_gpus=options.num_gpus_per_worker,
             max_restarts=0,
             max_task_retries=0,
+            **extra,
         )
         queue: deque[_Attempt[ItemT]] = deque(_Attempt(item) for item in items)
-        starting: dict[Any, Any] = {}  # ref of the actor's pid() → actor being built
-        running: dict[Any, tuple[Any, _Attempt[ItemT]]] = {}  # ref of the item's result → (actor, attempt)
-        idle: list[Any] = []
+        starting: dict[Any, int] = {}  # ref of the actor's pid() → index of the actor being built
+        running: dict[Any, tuple[int, _Attempt[ItemT]]] = {}  # ref of the item's result → (actor, attempt)
+        idle: list[int] = []  # one entry per free item place of a live actor
         actors: list[Any] = []
+        dead: set[int] = set()
         failed_starts: list[str] = []
 
         def start_actor() -> None:
-            actor = actor_class.remote(make_state, run_item, options.num_gpus_per_worker == 0)
-            actors.append(actor)
-            starting[actor.pid.remote()] = actor
+            actors.append(actor_class.remote(make_state, run_item, options.num_gpus_per_worker == 0))
+            starting[actors[-1].pid.remote()] = len(actors) - 1
 
         for _ in range(size):
             start_actor()
         try:
             while queue or running:
                 while queue and idle:
-                    actor, attempt = idle.pop(), queue.popleft()
-                    running[actor.run.remote(attempt.item)] = (actor, attempt)
+                    index, attempt = idle.pop(), queue.popleft()
+                    running[actors[index].run.remote(attempt.item)] = (index, attempt)
                 if not running and not starting:
                     raise RuntimeError(
                         f"no Ray worker left with {len(queue)} item(s) to run: {len(failed_starts)} "
@@ -322,7 +329,7 @@ def schedule_on_ray[ItemT, StateT, ResultT](
                     )
                 (ref,), _ = ray.wait([*starting, *running], num_returns=1)
                 if ref in starting:
-                    actor = starting.pop(ref)
+                    index = starting.pop(ref)
                     try:
                         stats.worker_pids.append(int(ray.get(ref)))
                     except lost_errors as exc:
@@ -330,14 +337,18 @@ def schedule_on_ray[ItemT, StateT, ResultT](
                         if len(failed_starts) <= options.max_retries:
                             start_actor()
                         continue
-                    idle.append(actor)
+                    idle.extend([index] * concurrency)
                     continue
-                actor, attempt = running.pop(ref)
+                index, attempt = running.pop(ref)
                 try:
                     result = ray.get(ref)
                 except lost_errors as exc:
-                    ray.kill(actor, no_restart=True)  # unreachable is not always dead: it must never answer
-                    stats.worker_deaths += 1
+                    first = index not in dead
+                    if first:
+                        dead.add(index)
+                        ray.kill(actors[index], no_restart=True)  # unreachable is not always dead: never answer
+                        stats.worker_deaths += 1
+                        idle[:] = [i for i in idle if i != index]
                     attempt.failures += 1
                     if attempt.failures <= options.max_retries:
                         stats.retries += 1
@@ -349,11 +360,11 @@ def schedule_on_ray[ItemT, StateT, ResultT](
                             f"last: {_first_line(exc)}"
                         )
                         yield attempt.item, lost_result(attempt.item, message)
-                    if queue:
-                        start_actor()  # keep the pool's size while work remains
+                    if first and (queue or any(i == index for i, _ in running.values())):
+                        start_actor()  # keep the pool's size while work remains (its other items return)
                     continue
                 stats.completed += 1
-                idle.append(actor)
+                idle.append(index)
                 yield attempt.item, result
         finally:
             for actor in actors:
@@ -364,6 +375,11 @@ def schedule_on_ray[ItemT, StateT, ResultT](
 def _run_in_workspace(workspace: Workspace, episode: Episode) -> dict[str, Any]:
     """Actor side: the runner's episode function on the actor's workspace."""
     return run_episode(episode, workspace)
+
+
+def _run_in_batched(runner: Any, episode: Episode) -> dict[str, Any]:
+    """Actor side, with several environments per actor: the episode joins the actor's lockstep runner."""
+    return runner.run_episode(episode)
 
 
 def lost_record(episode: Episode, message: str) -> dict[str, Any]:
@@ -384,6 +400,7 @@ def run_episodes_ray(
     *,
     max_attempts: int = MAX_ATTEMPTS,
     setup: Mapping[str, Any] | None = None,
+    envs_per_worker: int = 1,
 ) -> list[dict[str, Any]]:
     """:func:`eval_libero.runner.run_episodes` with the episodes run on Ray actors.
 
@@ -403,6 +420,8 @@ def run_episodes_ray(
         max_attempts: attempts in all (over resumes) of an episode that keeps ending in an error.
         setup: the run's setup (default: :func:`eval_libero.records.run_setup`); see
             :func:`eval_libero.records.check_resume`.
+        envs_per_worker: environments each actor steps in lockstep (a
+            :class:`~eval_libero.batched.SharedBatchedRunner`, ``envs_per_worker`` episodes in flight per actor).
     """
     settings = settings or EnvSettings()
     setup = setup if setup is not None else run_setup(source, settings, episodes)
@@ -410,13 +429,22 @@ def run_episodes_ray(
     stats = stats if stats is not None else RaySweepStats()
 
     def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
+        if envs_per_worker > 1:
+            from eval_libero.batched import SharedBatchedRunner, batch_order
+
+            make_state: Any = functools.partial(SharedBatchedRunner, source, settings, envs_per_worker)
+            run_item: Any = _run_in_batched
+            todo = batch_order(todo)
+        else:
+            make_state, run_item = functools.partial(Workspace, source, settings), _run_in_workspace
         stream = schedule_on_ray(
             todo,
-            functools.partial(Workspace, source, settings),
-            _run_in_workspace,
+            make_state,
+            run_item,
             options,
             lost_result=lost_record,
             stats=stats,
+            concurrency=envs_per_worker,
         )
         with closing(stream):  # stops the actors (and a private Ray) even if writing fails
             for _, record in stream:

@@ -9,6 +9,7 @@
 :mod:`eval_libero.video`      episode videos
 :mod:`eval_libero.records`    ``results.jsonl``: robust reading, the fsynced writer, the run setup, resume and
                               error retries (:func:`record_episodes`, shared by every backend)
+:mod:`eval_libero.batched`    N environments per worker in lockstep, one batched policy call per step
 :mod:`eval_libero.pool`       this process or a pool of spawned worker processes
 :mod:`eval_libero.progress`   the progress bar
 ==========================  =====================================================================================
@@ -24,9 +25,10 @@ import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
+from eval_libero.batched import run_batched
 from eval_libero.planning import EnvSettings, Episode, episode_key, episode_seed, plan_episodes, settings_dict
 from eval_libero.policies import PolicySource
-from eval_libero.pool import run_parallel, run_serial
+from eval_libero.pool import run_parallel, run_parallel_batched, run_serial
 from eval_libero.records import (
     MAX_ATTEMPTS,
     RESULTS_FILE,
@@ -82,6 +84,8 @@ def run_episodes(
     *,
     max_attempts: int = MAX_ATTEMPTS,
     setup: Mapping[str, Any] | None = None,
+    shared: Any = None,
+    envs_per_worker: int = 1,
     workspace: Workspace | None = None,
 ) -> list[dict[str, Any]]:
     """Run the planned episodes not yet done in ``out_dir/results.jsonl``; returns their current records.
@@ -97,18 +101,33 @@ def run_episodes(
         max_attempts: attempts in all of an episode that keeps ending in an error.
         setup: the run's setup (default: :func:`run_setup` of ``source``, ``settings`` and ``episodes``);
             a folder holding records of another setup raises :class:`SetupMismatchError`.
-        workspace: for ``workers == 1``, the workspace to run in (e.g. with the model already loaded).
+        shared: ``source.load_shared()`` when the caller loaded it already (used when this process runs the
+            episodes, ``workers == 1``; worker processes load their own).
+        envs_per_worker: environments each worker steps in lockstep, with one batched policy call per step
+            (:mod:`eval_libero.batched`); ``1``: one environment, the plain episode loop.
+        workspace: a workspace whose loaded model is used as ``shared`` (older callers; it is closed).
     """
+    if workspace is not None:
+        if shared is None and workspace.loaded:
+            shared = workspace.shared
+        workspace.close()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    if isinstance(envs_per_worker, bool) or not isinstance(envs_per_worker, int) or envs_per_worker < 1:
+        raise ValueError(f"envs_per_worker must be an int >= 1, got {envs_per_worker!r}")
     settings = settings or EnvSettings()
     setup = setup if setup is not None else run_setup(source, settings, episodes)
 
     def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
-        if workers == 1 or len(todo) <= 1:
+        n = envs_per_worker
+        local = workers == 1 or len(todo) <= (1 if n == 1 else n)
+        if n > 1:
+            if local:
+                return run_batched(todo, source, settings, n, **({} if shared is None else {"shared": shared}))
+            return run_parallel_batched(todo, source, settings, min(workers, -(-len(todo) // n)), n)
+        if local:
+            workspace = Workspace(source, settings) if shared is None else Workspace(source, settings, shared)
             return run_serial(todo, source, settings, workspace)
-        if workspace is not None:
-            workspace.close()  # the workers load their own
         return run_parallel(todo, source, settings, min(workers, len(todo)))
 
     return record_episodes(

@@ -48,8 +48,8 @@ def test_short_scripted_run_writes_results_table_and_plots(tmp_path: Path, capsy
 def test_plugin_policy_crashing_on_every_episode_is_recorded_reported_and_exits_1(tmp_path: Path, capsys) -> None:
     out = tmp_path / "plugin"
     config = tmp_path / "crash.yaml"
-    config.write_text("env: {max_steps: 5}\npolicy: {options: {action: [0, 0, 0, 0, 0, 0]}}\n")
-    argv = ["--policy", "py:eval_libero.constant_policy:make_policy", "--methods", "cl", "--P", "0"]
+    config.write_text("env: {max_steps: 5}\npolicy: {options: {message: 'action must have 7 values'}}\n")
+    argv = ["--policy", "py:eval_plugins:crashing", "--methods", "cl", "--P", "0"]  # tests/eval_plugins.py
     status = main([*argv, "--tasks", "0", "1", "--episodes", "1", "--config", str(config), "--out", str(out),
                    "--no-progress"])
     assert status == 1  # every episode of a method errored: the run does not look fine
@@ -57,7 +57,7 @@ def test_plugin_policy_crashing_on_every_episode_is_recorded_reported_and_exits_
     assert len(records) == 2  # both episodes recorded; the run went on after the first crash
     assert all(not r["success"] and "action must have 7 values" in r["error"] for r in records)
     err = capsys.readouterr().err
-    assert "cl: 2 of 2 episode(s) ended with an error; first: ValueError: action must have 7 values" in err
+    assert "cl: 2 of 2 episode(s) ended with an error; first: RuntimeError: action must have 7 values" in err
     assert "(n=0, 2 err)" in (out / "summary.md").read_text()
 
 
@@ -134,12 +134,12 @@ def test_parse_sweep_reads_numbers_and_names() -> None:
     assert parse_sweep("ac.metric=cos,l2") == ("ac", "metric", ["cos", "l2"])
 
 
-def test_the_main_job_plan_is_the_quick_run_with_guided_methods_for_the_built_in_policy() -> None:
+def test_the_main_job_plan_is_the_quick_run_with_guided_methods_for_the_built_in_policy(tmp_path: Path) -> None:
     from eval_libero.cli import build_parser, prepare_run
     from eval_libero.config import QUICK_RUN
     from eval_libero.runner import plan_episodes
 
-    plan = prepare_run(build_parser().parse_args([]))
+    plan = prepare_run(build_parser().parse_args(["--out", str(tmp_path / "quick")]))  # --out: not a run flag
     assert plan["source"].guidable, "the built-in policy is a LeRobot checkpoint with a model"
     assert [m.name for m in plan["methods"]] == [*QUICK_RUN["methods"], "sg", "sg+ac"]
     assert (plan["levels"], plan["tasks"], plan["episodes"]) == (QUICK_RUN["levels"], QUICK_RUN["tasks"], 3)

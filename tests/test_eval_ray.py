@@ -45,7 +45,7 @@ from eval_libero.runner import (
 )
 
 _WAIT_FOR_KILL_S = 60.0
-_VOLATILE_FIELDS = ("wall_s", "latency_p50_ms", "latency_p95_ms")
+_VOLATILE_FIELDS = ("wall_s", "latency_p50_ms", "latency_p95_ms", "setup", "attempt")
 """Record fields measured in wall time: they differ between any two runs."""
 
 
@@ -371,3 +371,34 @@ def test_a_lost_episode_is_recorded_as_a_failure_with_the_runner_fields() -> Non
     assert (record["key"], record["task"], record["P"], record["seed"]) == (episode.key, 3, 2.0, episode.seed)
     assert (record["success"], record["steps"], record["model_calls"], record["replans"]) == (False, 0, 0, 0)
     assert {"params", "init", "wall_s", "latency_p50_ms", "latency_p95_ms"} <= set(record)
+
+
+def test_scheduler_with_two_items_per_actor_survives_a_killed_worker(local_ray: Any, tmp_path: Path) -> None:
+    """Actors run two items at a time (threads); killing one loses both of its items, which run again."""
+    stats = RaySweepStats()
+    killer = _Killer(tmp_path, stats)
+    killer.start()
+    items = [(x, str(tmp_path)) for x in range(6)]
+    options = RayOptions(num_workers=2, max_retries=2)
+    out = list(
+        schedule_on_ray(items, _new_state, _square_or_block, options, lost_result=_lost, stats=stats, concurrency=2)
+    )
+    killer.join(timeout=5)
+    assert killer.problem is None and killer.killed in stats.worker_pids
+    assert sorted(item for item, _ in out) == items  # every item exactly once
+    assert {item[0]: square for item, (square, _) in out} == {x: x * x for x in range(6)}
+    assert stats.worker_deaths == 1 and stats.lost == 0 and stats.completed == 6 and stats.retries >= 1
+
+
+@pytest.mark.slow
+def test_ray_actors_holding_two_envs_give_the_local_records(local_ray: Any, tmp_path: Path) -> None:
+    settings = EnvSettings(max_steps=20)
+    episodes = plan_episodes([method_spec("cl"), method_spec("ol")], [0.0, 2.0], [0], episodes=1, seeds=[7])
+    local = run_episodes(episodes, ScriptedSource(), tmp_path / "local", settings=settings, progress=False)
+    options = RayOptions(num_workers=2)
+    distributed = run_episodes_ray(
+        episodes, ScriptedSource(), tmp_path / "ray", settings=settings, options=options, progress=False,
+        envs_per_worker=2,
+    )
+    assert _keys_in_file(tmp_path / "ray") == Counter(e.key for e in episodes)
+    assert [_comparable(r) for r in distributed] == [_comparable(r) for r in local]

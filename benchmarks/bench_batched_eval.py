@@ -1,0 +1,94 @@
+"""Batched evaluation: episodes per hour of one worker at N environments in lockstep, side by side.
+
+For each method (default ``cl``, ``sg+ac``, ``bid``) and each N (default 1, 4, 8) one
+:class:`eval_libero.batched.BatchedRunner` of N slots in this process runs the *same* episodes (tasks × init
+states × P, seed 7) with the built-in policy (the shipped LeRobot DiffusionPolicy), and the table reports wall
+time, episodes per hour, the speed-up against N = 1, the share of the wall time spent in policy calls, and the
+success rate with its 95 % Wilson interval (same episodes, so the rates of two N should lie within each other's
+intervals: records depend on N only through floating-point batching). N = 1 runs the same records as the
+unbatched runner. Target (issue 13): ≥ 1.8× episodes per hour for ``sg+ac`` at the best N.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_batched_eval.py --episodes 4 --max-steps 100
+
+Other processes on the machine change absolute rates; the ratios come from runs made back to back in one process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from eval_libero.batched import BatchedRunner, batch_order
+from eval_libero.methods import method_spec
+from eval_libero.planning import EnvSettings, plan_episodes
+from eval_libero.policies import default_policy_source
+from eval_libero.summary import wilson_interval
+
+
+def run(method: str, n: int, args: argparse.Namespace, source, shared) -> dict:  # noqa: ANN001
+    """One method at N slots over the benchmark's episodes; returns timings and outcomes."""
+    episodes = plan_episodes([method_spec(method)], args.P, args.tasks, args.episodes, [7], args.first_init)
+    runner = BatchedRunner(source, EnvSettings(max_steps=args.max_steps), n, shared=shared)
+    start = time.perf_counter()
+    try:
+        records = list(runner.run(batch_order(episodes)))
+    finally:
+        wall = time.perf_counter() - start
+        call_seconds, calls = runner.call_seconds, runner.calls
+        runner.close()
+    errors = [r["error"] for r in records if r["error"] is not None]
+    if errors:
+        raise RuntimeError(f"{method} N={n}: {len(errors)} episode(s) errored, first: {errors[0]}")
+    successes = sum(bool(r["success"]) for r in records)
+    low, high = wilson_interval(successes, len(records))
+    return {
+        "method": method, "N": n, "episodes": len(records), "wall_s": wall,
+        "episodes_per_hour": 3600 * len(records) / wall,
+        "policy_calls": calls, "policy_share": call_seconds / wall, "successes": successes,
+        "success_interval": [low, high], "steps": sum(r["steps"] for r in records),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--methods", nargs="+", default=["cl", "sg+ac", "bid"])
+    parser.add_argument("--ns", nargs="+", type=int, default=[1, 4, 8], help="environments per worker")
+    parser.add_argument("--tasks", nargs="+", type=int, default=[0])
+    parser.add_argument("--episodes", type=int, default=4, help="init states per task")
+    parser.add_argument("--first-init", type=int, default=0)
+    parser.add_argument("--P", nargs="+", type=float, default=[0.0, 2.0], help="plate speeds, cm/s")
+    parser.add_argument("--max-steps", type=int, default=100, help="control steps per episode")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", default="benchmarks/results/bench_batched_eval.json")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    source = default_policy_source(device=args.device)
+    shared = source.load_shared()
+    rows = []
+    for method in args.methods:
+        for n in args.ns:
+            rows.append(run(method, n, args, source, shared))
+            print(f"  done {method} N={n}: {rows[-1]['wall_s']:.1f} s", flush=True)
+    print(f"\n{'method':<7} {'N':>2} {'eps':>4} {'wall s':>8} {'ep/h':>8} {'x N=1':>6} {'policy %':>8}  success")
+    for row in rows:
+        base = next(r for r in rows if r["method"] == row["method"] and r["N"] == min(args.ns))
+        lo, hi = row["success_interval"]
+        print(
+            f"{row['method']:<7} {row['N']:>2} {row['episodes']:>4} {row['wall_s']:>8.1f} "
+            f"{row['episodes_per_hour']:>8.0f} {row['episodes_per_hour'] / base['episodes_per_hour']:>6.2f} "
+            f"{100 * row['policy_share']:>8.0f}  {row['successes']}/{row['episodes']} "
+            f"[{100 * lo:.0f}, {100 * hi:.0f}] %"
+        )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"args": vars(args), "rows": rows}, indent=2) + "\n", encoding="utf-8")
+    print(f"\n{out}")
+
+
+if __name__ == "__main__":
+    main()

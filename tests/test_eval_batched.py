@@ -1,0 +1,150 @@
+"""Batched evaluation (issue 13): N environments per worker in lockstep, one batched policy call per step.
+
+A tiny random DiffusionPolicy checkpoint in the harness's low-dim layout (real LeRobot classes, saved with its
+processors) keeps the episodes short and cheap.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from eval_libero.batched import BatchedRunner, batch_order, run_batched
+from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, LiberoSpatialEnv
+from eval_libero.methods import method_spec
+from eval_libero.policies import LeRobotSource, ScriptedSource
+from eval_libero.records import RESULTS_FILE, read_results
+from eval_libero.runner import EnvSettings, plan_episodes, run_episodes
+
+_VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup", "attempt")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
+
+    policy = make_tiny_diffusion(state_dim=STATE_DIM, env_state_dim=ENV_STATE_DIM, action_dim=ACTION_DIM,
+                                 horizon=16, n_action_steps=8, num_inference_steps=3)
+    stats = {
+        key: {"mean": torch.zeros(dim), "std": torch.ones(dim) * 0.5, "min": -torch.ones(dim), "max": torch.ones(dim)}
+        for key, dim in (("observation.state", STATE_DIM), ("observation.environment_state", ENV_STATE_DIM),
+                         ("action", ACTION_DIM))
+    }
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
+    folder = tmp_path_factory.mktemp("ckpt")
+    for part in (policy, pre, post):
+        part.save_pretrained(folder)
+    return folder
+
+
+def _comparable(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    return {r["key"]: {k: v for k, v in r.items() if k not in _VOLATILE} for r in records}
+
+
+def _specs(*names: str) -> list:
+    params = {"bid": {"num_samples": 4, "num_modes": 2}}
+    return [method_spec(n, params.get(n)) for n in names]
+
+
+@pytest.mark.slow
+def test_n1_records_equal_the_unbatched_runner(checkpoint: Path, tmp_path: Path) -> None:
+    source = LeRobotSource(str(checkpoint), device="cpu")
+    settings = EnvSettings(max_steps=6)
+    episodes = plan_episodes(_specs("cl", "ol", "ema", "ac", "bid", "sg", "sg+ac"), [0.0, 2.0], [0], 1, [7])
+    plain = run_episodes(episodes, source, tmp_path / "plain", settings=settings, progress=False)
+    batched = list(run_batched(episodes, source, settings, n=1))
+    assert all(r["error"] is None for r in plain + batched), [r.get("traceback") for r in plain + batched]
+    assert _comparable(batched) == _comparable(plain)
+
+
+def _end_task_1_early(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Episodes of task 1 succeed at their 3rd step: their rows free up early and are refilled."""
+    original = LiberoSpatialEnv.step
+
+    def step(self: LiberoSpatialEnv, action: Any) -> Any:
+        result = original(self, action)
+        if self.task == 1 and self.steps >= 3:
+            return type(result)(obs=result.obs, success=True, done=True)
+        return result
+
+    monkeypatch.setattr(LiberoSpatialEnv, "step", step)
+
+
+@pytest.mark.slow
+def test_n4_runs_each_episode_once_refills_rows_and_mixes_methods(
+    checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _end_task_1_early(monkeypatch)
+    source = LeRobotSource(str(checkpoint), device="cpu")
+    settings = EnvSettings(max_steps=8)
+    episodes = plan_episodes(_specs("ol", "cl", "ac", "sg+ac"), [0.0], [1, 0], 1, [7])  # 8 episodes
+    runner = BatchedRunner(source, settings, n=4)
+    try:
+        records = list(runner.run(batch_order(episodes)))
+        assert runner.loads == 1
+    finally:
+        runner.close()
+    by_key = {r["key"]: r for r in records}
+    assert sorted(by_key) == sorted(e.key for e in episodes) and len(records) == len(episodes)
+    assert all(r["error"] is None for r in records), [r.get("traceback") for r in records if r["error"]]
+    for r in records:
+        assert r["steps"] == (3 if r["task"] == 1 else 8)
+        expected_calls = {"ol": (1, 1), "cl": (3, 8), "ac": (3, 8), "sg+ac": (3, 8)}[r["method"]]
+        assert r["model_calls"] == expected_calls[0 if r["task"] == 1 else 1]  # each row by its own rules
+
+
+@pytest.mark.slow
+def test_a_record_depends_on_its_episode_and_n_only(checkpoint: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The same episodes in other company (another plan, so other rows beside them) give the same records."""
+    _end_task_1_early(monkeypatch)
+    source = LeRobotSource(str(checkpoint), device="cpu")
+    settings = EnvSettings(max_steps=8)
+    full = plan_episodes(_specs("cl", "ol", "sg"), [0.0, 2.0], [1, 0], 1, [7])
+    alone = [e for e in full if e.task == 0 and e.P == 2.0]
+    first = _comparable(list(run_batched(full, source, settings, n=4)))
+    second = _comparable(list(run_batched(alone, source, settings, n=4)))
+    assert second == {k: first[k] for k in second}
+
+
+def test_scripted_rows_step_in_lockstep_with_one_call_per_asking_row() -> None:
+    settings = EnvSettings(max_steps=5)
+    episodes = plan_episodes(_specs("cl", "ol"), [0.0], [0], 2, [7])
+    batched = _comparable(list(run_batched(episodes, ScriptedSource(), settings, n=3)))
+    assert len(batched) == 4
+    assert {r["method"]: r["model_calls"] for r in batched.values()} == {"cl": 5, "ol": 1}
+
+
+@pytest.mark.slow
+def test_cli_envs_per_worker_resumes_after_sigkill_without_duplicates(checkpoint: Path, tmp_path: Path) -> None:
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from collections import Counter
+
+    repo = Path(__file__).resolve().parents[1]
+    config = tmp_path / "c.yaml"
+    config.write_text("env: {max_steps: 30}\n")
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "eval_libero.cli", "--policy", str(checkpoint), "--methods", "cl", "ac",
+            "--P", "0", "2", "--tasks", "0", "--episodes", "3", "--envs-per-worker", "4", "--out", str(out),
+            "--config", str(config), "--no-progress", "--device", "cpu"]  # 12 episodes
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(repo)}
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "cwd": repo, "env": env}
+    proc = subprocess.Popen(argv, **quiet)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and len(read_results(out / RESULTS_FILE)) < 2:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert 2 <= len(read_results(out / RESULTS_FILE)) < 12
+    subprocess.run(argv, check=True, timeout=600, **quiet)
+    keys = Counter(json.loads(line)["key"] for line in (out / RESULTS_FILE).read_bytes().splitlines())
+    assert len(keys) == 12 and set(keys.values()) == {1}
