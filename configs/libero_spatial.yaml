@@ -25,6 +25,7 @@ methods:               # parameters of each method (see eval_libero/methods.py)
   # kind: auto (velocity guidance for pi0/pi05/SmolVLA, epsilon for DiffusionPolicy) | activation (steer the
   # transformer blocks in layers, e.g. [-2, -1], OpenVLA-OFT style) | velocity | epsilon
   ag: {w: 1.0, weak_checkpoint: null, executor: cl}   # AutoGuidance needs a weaker checkpoint directory
+  rtc: {h: null, execution_horizon: 10, max_guidance_weight: 10.0, schedule: linear}   # real-time chunking (pi0 family)
 
 env:                   # null = the observation convention's parity default (lowdim / lerobot / oft)
   max_steps: null      # control steps per episode (20 Hz), after the wait steps: 220 / 280 (LeRobot) / 220 (OFT)

@@ -14,6 +14,11 @@ method      what runs (parameters from the config's ``methods:`` section)
             named (``cl``)
 ``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``tau``, ``metric``)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``) with ``executor``
+``rtc``     real-time chunking (LeRobot's RTC, π0 / π0.5 / SmolVLA checkpoints): :class:`~sgac_vla.executors.OpenLoop`
+            ``(h)`` under :class:`~sgac_vla.realtime.RealtimeExecutor` ``(rtc=True)``: the next call starts after
+            ``h`` actions while the chunk keeps running, its first k actions inpainted onto them
+            (``execution_horizon``, ``max_guidance_weight``, ``schedule``: LeRobot's ``RTCConfig``); under
+            ``--realtime`` with the run's latency, else with k = 0
 ==========  =================================================================================================
 
 Each method is one :class:`sgac_vla.SGACConfig` (:attr:`MethodSpec.config`): the flat parameters above are
@@ -60,7 +65,7 @@ __all__ = [
     "method_spec",
 ]
 
-METHOD_NAMES: tuple[str, ...] = ("ol", "cl", "ema", "bid", "sg", "ac", "sg+ac", "ag")
+METHOD_NAMES: tuple[str, ...] = ("ol", "cl", "ema", "bid", "sg", "ac", "sg+ac", "ag", "rtc")
 GUIDED_METHODS = frozenset({"sg", "sg+ac", "ag"})
 _SG_EXECUTORS: tuple[str, ...] = ("ac", "cl", "ema", "ol")
 """Executors a guided method may name (BID samples N chunks per step: it is its own method)."""
@@ -86,9 +91,12 @@ DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, "executor": "cl"},
     "sg+ac": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_defaults("ac", "tau", "metric")},
     "ag": {"w": 1.0, "weak_checkpoint": None, "executor": "cl"},
+    "rtc": {"h": None, "execution_horizon": 10, "max_guidance_weight": 10.0, "schedule": "linear"},
 }
 """The paper's settings (H = 16): OL executes the checkpoint's n_action_steps (H/2), EMA λ = 0.5, BID N = 15 /
-3 modes, AC cosine τ = 0.97 (closed-loop setting; 0.99 in the open-loop setting), SG Δt = 1."""
+3 modes, AC cosine τ = 0.97 (closed-loop setting; 0.99 in the open-loop setting), SG Δt = 1; RTC: LeRobot's
+``RTCConfig`` defaults (execution horizon 10, guidance weight cap 10, linear prefix weights)."""
+RTC_SCHEDULES: tuple[str, ...] = ("zeros", "ones", "linear", "exp")
 
 
 @dataclass(frozen=True)
@@ -110,7 +118,18 @@ class MethodSpec:
         """The executor that runs the method's chunks."""
         if self.name in ("sg", "ag"):
             return str(self.params["executor"])
+        if self.name == "rtc":
+            return "ol"
         return "ac" if self.name == "sg+ac" else self.name
+
+    def rtc_options(self) -> dict[str, Any]:
+        """LeRobot ``RTCConfig`` keyword arguments of an ``rtc`` method (the schedule as its enum's value)."""
+        p = self.params
+        return {
+            "execution_horizon": int(p["execution_horizon"]),
+            "max_guidance_weight": float(p["max_guidance_weight"]),
+            "prefix_attention_schedule": str(p["schedule"]).upper(),
+        }
 
     def config(self, weak_model: Any = None) -> SGACConfig:
         """The method as one composition (``weak_model``: AutoGuidance's loaded weak policy, for ``ag``).
@@ -153,7 +172,7 @@ def method_spec(
         if key not in params:
             raise ValueError(f"method {name!r} has no parameter {key!r}; its parameters: {sorted(params)}")
         params[key] = value
-    if name == "ol" and params["h"] is None:
+    if name in ("ol", "rtc") and params["h"] is None:
         params["h"] = OL_DEFAULT_H if n_action_steps is None else int(n_action_steps)
     if isinstance(params.get("layers"), (list, tuple)):
         params["layers"] = list(params["layers"])
@@ -170,6 +189,14 @@ def _validate(spec: MethodSpec) -> None:
         raise ValueError(
             f"method {spec.name!r}: executor must be one of {sorted(_SG_EXECUTORS)}, got {p['executor']!r}"
         )
+    if spec.name == "rtc":
+        horizon, weight, schedule = p["execution_horizon"], p["max_guidance_weight"], p["schedule"]
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"methods.rtc.execution_horizon must be an int >= 1, got {horizon!r}")
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0 < weight < float("inf"):
+            raise ValueError(f"methods.rtc.max_guidance_weight must be a finite number > 0, got {weight!r}")
+        if schedule not in RTC_SCHEDULES:
+            raise ValueError(f"methods.rtc.schedule must be one of {', '.join(RTC_SCHEDULES)}, got {schedule!r}")
     weak = p.get("weak_checkpoint")
     if spec.name == "ag" and weak is None:
         raise ValueError("method 'ag' needs methods.ag.weak_checkpoint: a weaker LeRobot checkpoint directory")
@@ -182,12 +209,18 @@ def _validate(spec: MethodSpec) -> None:
 
 
 def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
-    """Refuse guided methods for a policy that has no model to guide (before any episode starts)."""
+    """Refuse guided methods for a policy that has no model to guide, and ``rtc`` for one without real-time
+    chunking (before any episode starts)."""
     guided = [s.name for s in specs if s.name in GUIDED_METHODS]
     if guided and not source.guidable:
         raise ValueError(
             f"methods {guided} need a generative model to guide, but policy {source.describe()['policy']!r} has "
             "none (the scripted expert is a controller); use a LeRobot checkpoint or a plugin with a model"
+        )
+    if any(s.name == "rtc" for s in specs) and not source.supports_rtc:
+        raise ValueError(
+            f"method 'rtc' (real-time chunking) needs a LeRobot pi0 / pi05 / smolvla checkpoint; policy "
+            f"{source.describe()['policy']!r} has no RTC"
         )
 
 
@@ -239,4 +272,27 @@ def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
         num_samples = int(spec.params["num_samples"])
         weak = lambda obs: policy.sample_with(bid_weak, obs, num_samples)  # noqa: E731
     config = spec.config(weak_model=weak_model)
+    if spec.name == "rtc":
+        return MethodRun(spec=spec, run=config.compose(_RTCChunks(policy, spec.rtc_options())))
     return MethodRun(spec=spec, run=config.compose(policy, model=policy.model, weak=weak))
+
+
+class _RTCChunks:
+    """The chunk source of an ``rtc`` method: each call is :meth:`EpisodePolicy.chunk_rtc` with RTC's arguments
+    (what :class:`~sgac_vla.realtime.RealtimeExecutor` passes with ``rtc=True``)."""
+
+    def __init__(self, policy: EpisodePolicy, options: Mapping[str, Any]) -> None:
+        self.policy = policy
+        self.options = dict(options)
+
+    def observe(self, obs: Any) -> None:
+        self.policy.observe(obs)
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def __call__(self, obs: Any, inference_delay: int = 0, prev_chunk_left_over: Tensor | None = None) -> Tensor:
+        return self.policy.chunk_rtc(obs, inference_delay, prev_chunk_left_over, self.options)
+
+    def sample(self, obs: Any, n: int) -> Tensor:
+        raise ValueError("method 'rtc' samples one chunk per call")

@@ -48,6 +48,7 @@ __all__ = [
     "LeRobotSource",
     "PluginSource",
     "PolicySource",
+    "RTC_POLICY_TYPES",
     "ScriptedSource",
     "default_policy_source",
     "files_sha256",
@@ -55,6 +56,9 @@ __all__ = [
 ]
 
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_policy"
+RTC_POLICY_TYPES = ("pi0", "pi05", "smolvla")
+"""LeRobot policy types with real-time chunking (``predict_action_chunk(batch, inference_delay=k,
+prev_chunk_left_over=...)``)."""
 _CHECKPOINT_FILES = ("*.json", "*.safetensors", "*.bin", "*.pt", "*.pth", "*.model")
 """The checkpoint files whose bytes identify a policy (config, weights, processors, tokenizers)."""
 _NOT_IDENTITY = frozenset({"train_log.json"})
@@ -88,6 +92,21 @@ class EpisodePolicy(ABC):
         raise ValueError(
             f"{type(self).__name__} cannot sample from a second model; BID's weak checkpoint needs a LeRobot "
             "checkpoint policy (--policy DIR or the built-in one)"
+        )
+
+    def chunk_rtc(
+        self,
+        obs: Mapping[str, Any],
+        inference_delay: int,
+        prev_chunk_left_over: Tensor | None,
+        options: Mapping[str, Any],
+    ) -> Tensor:
+        """One chunk ``(1, H, 7)`` by real-time chunking (RTC): its first ``inference_delay`` actions inpainted
+        onto ``prev_chunk_left_over`` ``(1, T, 7)`` (env units; ``None``: no guidance), with LeRobot's
+        ``RTCConfig(**options)``. Only LeRobot π0 / π0.5 / SmolVLA checkpoints implement it."""
+        raise ValueError(
+            f"{type(self).__name__} has no real-time chunking; method 'rtc' needs a LeRobot pi0 / pi05 / smolvla "
+            "checkpoint"
         )
 
 
@@ -139,6 +158,11 @@ class PolicySource(ABC):
     @property
     def guidable(self) -> bool:
         """Whether SG methods can run with this source (it has a model to guide)."""
+        return False
+
+    @property
+    def supports_rtc(self) -> bool:
+        """Whether method ``rtc`` (real-time chunking) can run with this source (LeRobot π0 / π0.5 / SmolVLA)."""
         return False
 
 
@@ -286,6 +310,50 @@ class _LeRobotPolicy(EpisodePolicy):
         # the weak checkpoint comes from the same training run: same features and normalisation statistics
         return self._source.sample_with(model, self._current(), n)
 
+    def chunk_rtc(
+        self,
+        obs: Mapping[str, Any],
+        inference_delay: int,
+        prev_chunk_left_over: Tensor | None,
+        options: Mapping[str, Any],
+    ) -> Tensor:
+        """RTC through LeRobot's own implementation: ``RTCConfig(**options)`` is set on the model for this call
+        only (``init_rtc_processor``; restored after), the leftover is normalised by the checkpoint's own
+        ``NormalizerProcessorStep`` (the model inpaints in its normalised action space) and passed to
+        ``predict_action_chunk`` with ``inference_delay``."""
+        from lerobot.policies.rtc.configuration_rtc import RTCConfig
+
+        if getattr(self.model.config, "type", None) not in RTC_POLICY_TYPES:
+            return super().chunk_rtc(obs, inference_delay, prev_chunk_left_over, options)
+        kwargs: dict[str, Any] = {"inference_delay": int(inference_delay)}
+        if prev_chunk_left_over is not None:
+            kwargs["prev_chunk_left_over"] = self._normalized_actions(prev_chunk_left_over)
+        from lerobot.configs import RTCAttentionSchedule
+
+        settings = dict(options)
+        if isinstance(settings.get("prefix_attention_schedule"), str):
+            settings["prefix_attention_schedule"] = RTCAttentionSchedule(settings["prefix_attention_schedule"])
+        config = self.model.config
+        saved = config.rtc_config
+        config.rtc_config = RTCConfig(**settings)
+        self.model.init_rtc_processor()
+        try:
+            return self._source(self._current(), **kwargs)
+        finally:
+            config.rtc_config = saved
+            self.model.init_rtc_processor()
+
+    def _normalized_actions(self, actions: Tensor) -> Tensor:
+        """Env-unit actions ``(1, T, 7)`` in the model's normalised action space (the preprocessor's statistics)."""
+        from lerobot.processor import NormalizerProcessorStep, TransitionKey, create_transition
+
+        steps = [s for s in getattr(self._pre, "steps", ()) if isinstance(s, NormalizerProcessorStep)]
+        if not steps:
+            return actions
+        device = next(self.model.parameters()).device
+        out = steps[0](create_transition(action=actions.to(device)))[TransitionKey.ACTION]
+        return out.to(torch.float32)
+
 
 @dataclass(frozen=True)
 class LeRobotSource(PolicySource):
@@ -360,6 +428,10 @@ class LeRobotSource(PolicySource):
     @property
     def guidable(self) -> bool:
         return True
+
+    @property
+    def supports_rtc(self) -> bool:
+        return self._config().get("type") in RTC_POLICY_TYPES
 
     def load(self) -> tuple[Any, Callable[..., Any], Callable[..., Any]]:
         """The policy (eval mode, on ``device`` or its config's device) and its pre/post-processors."""

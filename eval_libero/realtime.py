@@ -144,8 +144,11 @@ def realtime_executor(
     """``executor`` (the method's, batch of one environment) under ``settings``' latency for ``method``.
 
     ``measure``: the wall time (ms) of the call just made, when chunks are computed elsewhere (a batched call).
+    Method ``rtc`` runs with ``rtc=True`` (real-time chunking).
     """
-    return RealtimeExecutor(executor, settings.latency(method), idle=idle_rule(settings.idle), measure=measure)
+    return RealtimeExecutor(
+        executor, settings.latency(method), idle=idle_rule(settings.idle), measure=measure, rtc=method == "rtc"
+    )
 
 
 def realtime_fields(

@@ -36,7 +36,7 @@ from eval_libero.methods import MethodRun, build_method
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, PolicySource
-from eval_libero.realtime import realtime_executor, realtime_fields
+from eval_libero.realtime import RealtimeSettings, realtime_executor, realtime_fields
 from eval_libero.video import video_name, write_video
 from sgac_vla.executors import ChunkExecutor
 from sgac_vla.realtime import RealtimeExecutor
@@ -81,6 +81,18 @@ class TimedPolicy(EpisodePolicy):
     def sample(self, obs: Mapping[str, Any], n: int) -> torch.Tensor:
         start = time.perf_counter()
         out = self.inner.sample(obs, n)
+        self.latencies.append(time.perf_counter() - start)
+        return out
+
+    def chunk_rtc(
+        self,
+        obs: Mapping[str, Any],
+        inference_delay: int,
+        prev_chunk_left_over: torch.Tensor | None,
+        options: Mapping[str, Any],
+    ) -> torch.Tensor:
+        start = time.perf_counter()
+        out = self.inner.chunk_rtc(obs, inference_delay, prev_chunk_left_over, options)
         self.latencies.append(time.perf_counter() - start)
         return out
 
@@ -219,6 +231,8 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
         run.reset()
         if s.realtime is not None:  # the world keeps moving while the policy computes (eval_libero.realtime)
             executor = realtime_executor(run.executor, s.realtime, episode.method.name)
+        elif episode.method.name == "rtc":  # real-time chunking with no delay in the paused world
+            executor = realtime_executor(run.executor, RealtimeSettings(), "rtc")
         while True:
             policy.observe(obs)
             if frames is not None:

@@ -126,3 +126,58 @@ def test_config_realtime_keys_are_checked_naming_the_file(tmp_path: Path, capsys
     with pytest.raises(SystemExit):
         main(["--policy", "scripted", "--config", str(config), "--out", str(tmp_path / "o"), "--no-progress"])
     assert "env.realtime.model must be one of 'fixed', 'measured', got 'gpu'" in capsys.readouterr().err
+
+
+def test_rtc_needs_a_pi0_family_checkpoint(tmp_path: Path, capsys) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--policy", "scripted", "--methods", "rtc", "--P", "1", "--tasks", "0", "--episodes", "1",
+              "--out", str(tmp_path / "o"), "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "method 'rtc' (real-time chunking) needs a LeRobot pi0 / pi05 / smolvla checkpoint" in err
+
+
+@pytest.mark.slow
+def test_rtc_runs_a_lerobot_pi0_checkpoint_in_real_time(tmp_path: Path) -> None:
+    from vla_checkpoints import build_libero_checkpoint, loading, offline_hub_cache, write_hub_cache
+
+    cache = write_hub_cache(tmp_path / "hub")
+    checkpoint = build_libero_checkpoint("pi0", tmp_path / "pi0", cache)  # chunk 10, n_action_steps 5
+    config = tmp_path / "rt.yaml"
+    config.write_text("env: {max_steps: 12, num_wait_steps: 1, image_size: 32}\n", encoding="utf-8")
+    argv = ["--policy", str(checkpoint), "--methods", "rtc", "ol", "--P", "2", "--tasks", "0", "--episodes", "1",
+            "--realtime", "--latency-ms", "100", "--config", str(config), "--out", str(tmp_path / "run"),
+            "--no-progress"]
+    with offline_hub_cache(cache), loading("pi0"):
+        assert main(argv) == 0
+    records = {r["method"]: r for r in read_results(tmp_path / "run" / RESULTS_FILE)}
+    for record in records.values():
+        assert record["error"] is None, record.get("traceback")
+        assert record["steps"] == 12 and record["realtime"]["delay_steps"] == 2
+    assert records["rtc"]["params"]["h"] == 5 and records["rtc"]["params"]["execution_horizon"] == 10
+    # OL idles while each call is in flight (steps 0-1 and 7-8); RTC runs its chunk meanwhile (only 0-1 idle)
+    assert records["ol"]["realtime"]["idle_steps"] == 4
+    assert records["rtc"]["realtime"]["idle_steps"] == 2
+    assert records["rtc"]["model_calls"] == records["ol"]["model_calls"] == 2  # at 0 and 7 (RTC: leftover 7-9)
+    # the policy's RTC call inpaints: the new chunk's first k actions follow the leftover it was given (env units)
+    from eval_libero.env import LiberoSpatialEnv
+    from eval_libero.policies import LeRobotSource
+
+    with offline_hub_cache(cache), loading("pi0"):
+        source = LeRobotSource(str(checkpoint))
+        shared = source.load_shared()
+        with LiberoSpatialEnv(0, "camera", 32, 12, 1, convention=source.convention) as env:
+            policy = source.bind_shared(env, shared)
+            obs = env.reset(0)
+            policy.observe(obs)
+            torch.manual_seed(0)
+            left = policy(obs)[:, 3:]
+            options = method_spec("rtc").rtc_options()
+            torch.manual_seed(1)
+            free = policy(obs)
+            torch.manual_seed(1)
+            inpainted = policy.chunk_rtc(obs, 2, left, options)
+    assert shared[0].config.rtc_config is None  # RTC was on for that call only
+    gap_free = float((free[0, :2] - left[0, :2]).abs().max())
+    gap_rtc = float((inpainted[0, :2] - left[0, :2]).abs().max())
+    assert gap_rtc < 0.2 * gap_free, (gap_rtc, gap_free)

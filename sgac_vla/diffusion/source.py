@@ -68,9 +68,16 @@ class LeRobotChunks:
 
             self.policy._queues = populate_queues(self.policy._queues, self._diffusion_layout(batch))
 
-    def __call__(self, batch: Mapping[str, Any]) -> Tensor:
-        """One chunk per row, ``(B, H, D)``."""
-        return self._chunks(self.policy, batch, 1)
+    def __call__(self, batch: Mapping[str, Any], **kwargs: Any) -> Tensor:
+        """One chunk per row, ``(B, H, D)``; ``kwargs`` go to ``predict_action_chunk`` of π0 / π0.5 / SmolVLA (RTC's
+        ``inference_delay``, ``prev_chunk_left_over``, ``execution_horizon``).
+
+        Raises:
+            ValueError: keyword arguments for a DiffusionPolicy (its sampler takes none).
+        """
+        if kwargs and self.is_diffusion:
+            raise ValueError(f"a DiffusionPolicy's sampler takes no keyword arguments, got {sorted(kwargs)}")
+        return self._chunks(self.policy, batch, 1, **kwargs)
 
     def sample(self, batch: Mapping[str, Any], n: int) -> Tensor:
         """``n`` chunks per row from one batched call, ``(B, n, H, D)``."""
@@ -100,17 +107,17 @@ class LeRobotChunks:
         return {k: repeat_rows(v, copies) for k, v in batch.items()} if copies > 1 else batch
 
     @torch.no_grad()
-    def _chunks(self, model: Any, batch: Mapping[str, Any], copies: int) -> Tensor:
+    def _chunks(self, model: Any, batch: Mapping[str, Any], copies: int, **kwargs: Any) -> Tensor:
         inputs = self._inputs(batch, copies)
         handle = self._handle() if model is self.policy else None
         if handle is not None:
             with handle.querying():
-                chunk = self._sample(model, inputs)
+                chunk = self._sample(model, inputs, **kwargs)
         else:
-            chunk = self._sample(model, inputs)
+            chunk = self._sample(model, inputs, **kwargs)
         return chunk if self.postprocess is None else self.postprocess(chunk)
 
-    def _sample(self, model: Any, inputs: dict[str, Any]) -> Tensor:
+    def _sample(self, model: Any, inputs: dict[str, Any], **kwargs: Any) -> Tensor:
         if self.is_diffusion:
             return model.diffusion.generate_actions(inputs)
-        return model.predict_action_chunk(inputs)
+        return model.predict_action_chunk(inputs, **kwargs)
