@@ -49,8 +49,10 @@ from eval_libero.methods import GUIDED_METHODS, MethodSpec, _weak_model
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
+from eval_libero.realtime import realtime_executor, realtime_fields
 from eval_libero.video import video_name, write_video
 from eval_libero.workspace import TRACED_METHODS, _base_record, latency_percentiles
+from sgac_vla.realtime import RealtimeExecutor
 
 __all__ = ["BatchedRunner", "NeedChunk", "SharedBatchedRunner", "batch_order", "run_batched"]
 
@@ -383,6 +385,9 @@ class BatchedRunner:
             self._fail(slot, exc)
 
     def _executor(self, spec: MethodSpec, slot: _Slot) -> Any:
+        if spec.name == "rtc":
+            raise ValueError("method 'rtc' passes each row's own RTC arguments to its call: run it with "
+                             "--envs-per-worker 1")
         weak = None
         if spec.name == "bid" and spec.params.get("weak_checkpoint") is not None:
             weak_model = self._weak_model(str(spec.params["weak_checkpoint"]))
@@ -391,7 +396,14 @@ class BatchedRunner:
             assert rows is not None
             weak = lambda obs: self._timed(slot, lambda: rows.weak(slot, weak_model, copies), join=True)  # noqa: E731
         config = replace(spec.config(), guidance=None)  # the wave's guidance is installed once, on the model
-        return config.compose(slot.source, weak=weak).executor
+        executor = config.compose(slot.source, weak=weak).executor
+        if self.settings.realtime is None:
+            return executor
+        # real time: the row runs its queue (or idles) while its call is in flight, and asks only when none is;
+        # a measured latency is the batched call's wall time
+        return realtime_executor(
+            executor, self.settings.realtime, spec.name, measure=lambda: 1000.0 * slot.latencies[-1]
+        )
 
     def _timed(self, slot: _Slot, fn: Callable[[], Tensor], join: bool = False) -> Tensor:
         start = time.perf_counter()
@@ -427,6 +439,8 @@ class BatchedRunner:
                     "replanned": [bool(t.replanned[0]) for t in trace],
                     "similarity": [None if math.isnan(v) else v for v in sims],
                 }
+            if isinstance(slot.executor, RealtimeExecutor) and self.settings.realtime is not None:
+                record.update(realtime_fields(slot.executor, self.settings.realtime, episode.method.name))
         if slot.frames:
             try:
                 video = write_video(slot.frames, Path(str(self.settings.video_dir)) / video_name(episode))

@@ -181,3 +181,39 @@ def test_rtc_runs_a_lerobot_pi0_checkpoint_in_real_time(tmp_path: Path) -> None:
     gap_free = float((free[0, :2] - left[0, :2]).abs().max())
     gap_rtc = float((inpainted[0, :2] - left[0, :2]).abs().max())
     assert gap_rtc < 0.2 * gap_free, (gap_rtc, gap_free)
+
+
+def test_batched_rows_in_real_time_give_the_unbatched_records() -> None:
+    from eval_libero.batched import run_batched
+
+    rt = RealtimeSettings(latency_ms=100.0)
+    settings = EnvSettings(max_steps=STEPS, realtime=rt)
+    episodes = _episodes(["ol", "cl", "ac"], rt)
+    alone, _ = _run(settings, episodes)
+    batched = {r["key"]: r for r in run_batched(episodes, ScriptedSource(), settings, 3)}
+    for record in alone:
+        other = batched[record["key"]]
+        assert other["error"] is None, other.get("traceback")
+        for field in (*_OUTCOME, "realtime", "call_latency_ms"):
+            assert other.get(field) == record.get(field), (record["method"], field)
+
+
+@pytest.mark.slow
+def test_the_ray_backend_runs_real_time_episodes_like_the_local_one(tmp_path: Path) -> None:
+    from eval_libero.ray_backend import RayOptions, ray_session, run_episodes_ray
+    from eval_libero.runner import run_episodes
+
+    rt = RealtimeSettings(latency_ms=100.0)
+    settings = EnvSettings(max_steps=STEPS, realtime=rt)
+    episodes = _episodes(["cl", "ol"], rt)
+    local = run_episodes(episodes, ScriptedSource(), tmp_path / "local", settings=settings, progress=False)
+    options = RayOptions(num_workers=2, num_cpus_per_worker=1.0)
+    with ray_session(options):
+        distributed = run_episodes_ray(
+            episodes, ScriptedSource(), tmp_path / "ray", settings=settings, options=options, progress=False
+        )
+    assert [r["key"] for r in distributed] == [r["key"] for r in local]
+    for a, b in zip(local, distributed, strict=True):
+        assert b["error"] is None, b.get("traceback")
+        for field in (*_OUTCOME, "realtime", "call_latency_ms", "setup"):
+            assert a.get(field) == b.get(field), field
