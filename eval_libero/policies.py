@@ -481,8 +481,10 @@ class LeRobotSource(PolicySource):
             "ddim_steps": self.num_inference_steps,
             "full_chunk": self.full_chunk,
             "device": torch.device(device).type,
-            "convention": self.convention,
-            "rename_map": dict(self.rename_map),
+            # at their defaults these stay out, as in EnvSettings.outcome_fields: setups recorded before they
+            # existed still match
+            **({"convention": self.convention} if self.convention != "lowdim" else {}),
+            **({"rename_map": dict(self.rename_map)} if self.rename_map else {}),
         }
 
 
