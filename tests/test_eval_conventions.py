@@ -198,6 +198,20 @@ def test_a_renamed_checkpoint_reads_lerobots_keys_through_its_rename_step(tmp_pa
     assert "observation.language.attention_mask" in batch
     assert tuple(policy(obs).shape) == (1, 10, 7)
 
+    # self-guidance on the same policy: the recorded past (s_{t-1}) carries the tokens too
+    from eval_libero.methods import build_method, method_spec
+
+    run = build_method(method_spec("sg"), policy)
+    try:
+        run.reset()
+        policy.reset()
+        for _ in range(2):
+            assert tuple(run.step(obs).shape) == (1, 7)
+        past = run.handle.history.frame(1)
+        assert {"observation.language.tokens", "observation.language.attention_mask", keys[0]} <= set(past)
+    finally:
+        run.close()
+
 
 def test_activation_kind_is_a_method_parameter_and_default_labels_do_not_change() -> None:
     from eval_libero.methods import method_spec
