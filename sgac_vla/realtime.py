@@ -37,10 +37,11 @@ Q ← C' (all H − k actions). One row per executor (the batched harness gives 
 With k = 0 each rule is exactly the executor's own step (``tests/test_realtime.py`` checks it bit for bit against
 :meth:`~sgac_vla.executors.ChunkExecutor.step`), and a fixed latency of 0 ms simply delegates to the executor.
 
-Invariants: an action of a chunk is never executed at a step other than the one it was planned for (stale ones
-are dropped, and a plan only advances with time); each row's schedule depends on its own calls alone, so rows
-reset at different times (batched evaluation) do not interact; a row's in-flight call is dropped when the row is
-reset (its chunk belongs to the old episode).
+Invariants: apart from the idle action, an action of a chunk is never executed at a step other than the one it
+was planned for (stale ones are dropped, and a plan only advances with time); each row's schedule depends on its
+own calls alone (rows that start a call at the same step share one batched call and, measured, its latency), so
+rows reset at different times (batched evaluation) do not interact; a row's in-flight call is dropped when the row
+is reset (its chunk belongs to the old episode). A call with k ≥ H (every action stale) raises ``ValueError``.
 """
 
 from __future__ import annotations
@@ -86,7 +87,8 @@ def delay_steps(latency_ms: float, period_ms: float = CONTROL_PERIOD_MS) -> int:
 
     A ratio within 1e-9 of an integer counts as that integer, so 100 / 50 is 2 whatever the rounding.
     """
-    if not (isinstance(latency_ms, (int, float)) and math.isfinite(latency_ms) and latency_ms >= 0):
+    ok = isinstance(latency_ms, (int, float)) and not isinstance(latency_ms, bool)
+    if not (ok and math.isfinite(latency_ms) and latency_ms >= 0):
         raise ValueError(f"latency must be a finite number of milliseconds >= 0, got {latency_ms!r}")
     ratio = float(latency_ms) / float(period_ms)
     nearest = round(ratio)

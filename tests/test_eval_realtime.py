@@ -217,3 +217,51 @@ def test_the_ray_backend_runs_real_time_episodes_like_the_local_one(tmp_path: Pa
         assert b["error"] is None, b.get("traceback")
         for field in (*_OUTCOME, "realtime", "call_latency_ms", "setup"):
             assert a.get(field) == b.get(field), field
+
+
+def test_cli_measured_latency_records_each_calls_wall_time(tmp_path: Path) -> None:
+    assert _cli(tmp_path, "--latency-model", "measured") == 0
+    records = {r["method"]: r for r in read_results(tmp_path / "run" / RESULTS_FILE)}
+    cl = records["cl"]
+    assert cl["realtime"]["model"] == "measured" and cl["realtime"]["latency_ms"] is None
+    assert cl["realtime"]["delay_steps"] is None and cl["realtime"]["max_delay_steps"] >= 1
+    assert len(cl["call_latency_ms"]) == cl["model_calls"] and all(ms > 0 for ms in cl["call_latency_ms"])
+    assert json.loads(cl["key"])[5] == {"realtime": {"model": "measured", "latency_ms": None, "idle": "still"}}
+
+
+@pytest.mark.slow
+def test_batched_diffusion_rows_in_real_time(tmp_path: Path) -> None:
+    """A LeRobot DiffusionPolicy, 3 rows per batched call: in real time each row asks only when its call is done."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+    from eval_libero.runner import run_episodes
+    from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
+
+    policy = make_tiny_diffusion(
+        state_dim=STATE_DIM, env_state_dim=ENV_STATE_DIM, action_dim=ACTION_DIM, horizon=16, n_action_steps=8,
+        num_inference_steps=3,
+    )
+    stats = {
+        key: {"mean": torch.zeros(dim), "std": torch.ones(dim), "min": -torch.ones(dim), "max": torch.ones(dim)}
+        for key, dim in (("observation.state", STATE_DIM), ("observation.environment_state", ENV_STATE_DIM),
+                         ("action", ACTION_DIM))
+    }
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
+    folder = tmp_path / "ckpt"
+    policy.save_pretrained(folder)
+    pre.save_pretrained(folder)
+    post.save_pretrained(folder)
+    from eval_libero.policies import LeRobotSource
+
+    source = LeRobotSource(str(folder))
+    rt = RealtimeSettings(latency_ms=100.0)
+    settings = EnvSettings(max_steps=12, realtime=rt)
+    episodes = _episodes(["cl", "ol", "ac", "sg"], rt)
+    records = run_episodes(episodes, source, tmp_path / "out", settings=settings, progress=False, envs_per_worker=3)
+    by_method = {r["method"]: r for r in records}
+    for record in records:
+        assert record["error"] is None, record.get("traceback")
+        assert record["steps"] == 12 and record["realtime"]["latency_ms"] == 100.0
+    assert by_method["cl"]["model_calls"] == by_method["ac"]["model_calls"] == 6  # a call every k = 2 steps
+    assert by_method["ol"]["model_calls"] == 2 and by_method["sg"]["model_calls"] == 6
