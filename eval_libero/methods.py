@@ -8,12 +8,14 @@ method      what runs (parameters from the config's ``methods:`` section)
 ``cl``      :func:`~sgac_vla.executors.ClosedLoop`: query every step, execute the first action
 ``ema``     :class:`~sgac_vla.executors.TemporalEnsemble` ``(lam)``
 ``bid``     :class:`~sgac_vla.executors.BidirectionalDecoding` ``(h, num_samples, num_modes, beta)``, with
-            ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: strong only
+            ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: the one the
+            policy ships (``<checkpoint>/weak``, as the built-in policy does), else strong samples only
 ``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric)``
 ``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``) with the ``executor``
             named (``cl``)
 ``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``tau``, ``metric``)
-``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``) with ``executor``
+``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``; ``null``: the one the
+            policy ships) with ``executor``
 ``rtc``     real-time chunking (LeRobot's RTC, π0 / π0.5 / SmolVLA checkpoints): :class:`~sgac_vla.executors.OpenLoop`
             ``(h)`` under :class:`~sgac_vla.realtime.RealtimeExecutor` ``(rtc=True)``: the next call starts after
             ``h`` actions while the chunk keeps running, its first k actions inpainted onto them
@@ -198,8 +200,6 @@ def _validate(spec: MethodSpec) -> None:
         if schedule not in RTC_SCHEDULES:
             raise ValueError(f"methods.rtc.schedule must be one of {', '.join(RTC_SCHEDULES)}, got {schedule!r}")
     weak = p.get("weak_checkpoint")
-    if spec.name == "ag" and weak is None:
-        raise ValueError("method 'ag' needs methods.ag.weak_checkpoint: a weaker LeRobot checkpoint directory")
     if weak is not None and not (Path(str(weak)) / "config.json").is_file():
         raise ValueError(f"methods.{spec.name}.weak_checkpoint {weak!r} is not a LeRobot checkpoint directory")
     try:
@@ -209,14 +209,20 @@ def _validate(spec: MethodSpec) -> None:
 
 
 def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
-    """Refuse guided methods for a policy that has no model to guide, and ``rtc`` for one without real-time
-    chunking (before any episode starts)."""
+    """Refuse guided methods for a policy that has no model to guide, ``ag`` without a weak checkpoint (given or
+    shipped with the policy), and ``rtc`` for one without real-time chunking (before any episode starts)."""
     guided = [s.name for s in specs if s.name in GUIDED_METHODS]
     if guided and not source.guidable:
         raise ValueError(
             f"methods {guided} need a generative model to guide, but policy {source.describe()['policy']!r} has "
             "none (the scripted expert is a controller); use a LeRobot checkpoint or a plugin with a model"
         )
+    for spec in specs:
+        if spec.name == "ag" and spec.params.get("weak_checkpoint") is None and source.weak_checkpoint() is None:
+            raise ValueError(
+                "method 'ag' needs methods.ag.weak_checkpoint: a weaker LeRobot checkpoint directory (policy "
+                f"{source.describe()['policy']!r} ships none in a 'weak' sub-folder)"
+            )
     if any(s.name == "rtc" for s in specs) and not source.supports_rtc:
         raise ValueError(
             f"method 'rtc' (real-time chunking) needs a LeRobot pi0 / pi05 / smolvla checkpoint; policy "
@@ -265,10 +271,13 @@ def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
     """The composition of ``spec`` over ``policy`` (guidance installed on ``policy.model`` when guided)."""
     if spec.name in GUIDED_METHODS and policy.model is None:
         raise ValueError(f"method {spec.name!r} needs a model to guide; this policy has none")
-    weak_model = _weak_model(str(spec.params["weak_checkpoint"])) if spec.name == "ag" else None
+    weak_path = spec.params.get("weak_checkpoint") or policy.weak_checkpoint
+    if spec.name == "ag" and weak_path is None:
+        raise ValueError("method 'ag' needs methods.ag.weak_checkpoint (a weaker LeRobot checkpoint directory)")
+    weak_model = _weak_model(str(weak_path)) if spec.name == "ag" else None
     weak = None
-    if spec.name == "bid" and spec.params.get("weak_checkpoint") is not None:
-        bid_weak = _weak_model(str(spec.params["weak_checkpoint"]))
+    if spec.name == "bid" and weak_path is not None:
+        bid_weak = _weak_model(str(weak_path))
         num_samples = int(spec.params["num_samples"])
         weak = lambda obs: policy.sample_with(bid_weak, obs, num_samples)  # noqa: E731
     config = spec.config(weak_model=weak_model)

@@ -56,6 +56,8 @@ __all__ = [
 ]
 
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_policy"
+WEAK_SUBDIR = "weak"
+"""Sub-folder of a checkpoint holding its weak model (BID's / AutoGuidance's), when it ships one."""
 RTC_POLICY_TYPES = ("pi0", "pi05", "smolvla")
 """LeRobot policy types with real-time chunking (``predict_action_chunk(batch, inference_delay=k,
 prev_chunk_left_over=...)``)."""
@@ -72,6 +74,9 @@ class EpisodePolicy(ABC):
     """
 
     model: Any = None
+    weak_checkpoint: str | None = None
+    """The weak checkpoint the policy ships (``<checkpoint>/weak``), used by BID and AutoGuidance when their
+    ``weak_checkpoint`` parameter is ``null``."""
 
     def reset(self) -> None:
         """Start a new episode."""
@@ -127,6 +132,12 @@ class PolicySource(ABC):
 
     def n_action_steps(self) -> int | None:
         """The actions the policy was trained to execute per chunk (OL's default ``h``), ``None`` if unknown."""
+        return None
+
+    def weak_checkpoint(self) -> str | None:
+        """The weak checkpoint shipped with the policy (a LeRobot checkpoint folder ``<checkpoint>/weak``: an early
+        snapshot of the same training run), or ``None``. BID and AutoGuidance use it when their
+        ``weak_checkpoint`` parameter is ``null``, so the built-in policy runs ``bid`` and ``ag`` with no flag."""
         return None
 
     def load_shared(self) -> Any:
@@ -454,13 +465,19 @@ class LeRobotSource(PolicySource):
         return policy, pre, post
 
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
-        return _LeRobotPolicy(*self.load(), convention=self.convention)  # type: ignore[arg-type]
+        return self.bind_shared(env, self.load())
 
     def load_shared(self) -> tuple[Any, Callable[..., Any], Callable[..., Any]]:
         return self.load()
 
     def bind_shared(self, env: LiberoSpatialEnv, shared: Any) -> EpisodePolicy:
-        return _LeRobotPolicy(*shared, convention=self.convention)  # type: ignore[arg-type]
+        policy = _LeRobotPolicy(*shared, convention=self.convention)  # type: ignore[arg-type]
+        policy.weak_checkpoint = self.weak_checkpoint()
+        return policy
+
+    def weak_checkpoint(self) -> str | None:  # type: ignore[override]
+        weak = Path(self.path) / WEAK_SUBDIR
+        return str(weak) if (weak / "config.json").is_file() else None
 
     def chunk_horizon(self, shared: Any) -> int | None:
         config = shared[0].config
@@ -478,6 +495,7 @@ class LeRobotSource(PolicySource):
         return {
             **self.describe(),
             "files_sha256": files_sha256(self.path),
+            **({"weak_sha256": files_sha256(weak)} if (weak := self.weak_checkpoint()) is not None else {}),
             "ddim_steps": self.num_inference_steps,
             "full_chunk": self.full_chunk,
             "device": torch.device(device).type,

@@ -63,6 +63,7 @@ class TimedPolicy(EpisodePolicy):
     def __init__(self, inner: EpisodePolicy) -> None:
         self.inner = inner
         self.model = inner.model
+        self.weak_checkpoint = inner.weak_checkpoint
         self.latencies: list[float] = []
 
     def reset(self) -> None:

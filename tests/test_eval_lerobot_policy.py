@@ -96,3 +96,34 @@ def test_a_weak_checkpoint_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> 
 
     with pytest.raises(ValueError, match="methods.bid.weak_checkpoint '/no/such/dir' is not a LeRobot checkpoint"):
         method_spec("bid", {"weak_checkpoint": "/no/such/dir"})
+
+
+def test_a_checkpoint_shipping_its_weak_model_runs_bid_and_ag_with_no_flag(
+    checkpoint: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from eval_libero.policies import LeRobotSource
+
+    # without a weak checkpoint, ag is refused before any episode (exit 2, naming the key)
+    argv = ["--methods", "bid", "ag", "--P", "0", "--tasks", "0", "--episodes", "1", "--no-progress"]
+    config = tmp_path / "short.yaml"
+    config.write_text("env: {max_steps: 3}\nmethods: {bid: {num_samples: 3, num_modes: 2}}\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--policy", str(checkpoint), *argv, "--config", str(config), "--out", str(tmp_path / "no_weak")])
+    assert exit_info.value.code == 2
+    assert "methods.ag.weak_checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "no_weak" / RESULTS_FILE).exists()
+
+    shipped = tmp_path / "shipped"
+    shutil.copytree(checkpoint, shipped)
+    shutil.copytree(checkpoint, shipped / "weak")
+    source = LeRobotSource(str(shipped), device="cpu")
+    assert source.weak_checkpoint() == str(shipped / "weak")
+    assert "weak_sha256" in source.identity() and "weak_sha256" not in LeRobotSource(str(checkpoint)).identity()
+    out = tmp_path / "run"
+    assert main(["--policy", str(shipped), *argv, "--config", str(config), "--out", str(out)]) == 0
+    records = {r["method"]: r for r in read_results(out / RESULTS_FILE)}
+    assert set(records) == {"bid", "ag"}
+    assert all(r["error"] is None and r["steps"] == 3 and r["params"]["weak_checkpoint"] is None
+               for r in records.values()), records
