@@ -379,7 +379,9 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     workers = args.workers if args.workers is not None else int(defaults.get("workers", run["workers"]))
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
-    envs = args.envs_per_worker if args.envs_per_worker is not None else run["envs_per_worker"]
+    envs = args.envs_per_worker
+    if envs is None:
+        envs = int(defaults.get("envs_per_worker", run["envs_per_worker"]))
     if envs < 1:
         raise ValueError(f"--envs-per-worker: must be >= 1, got {envs}")
     if envs > 1:
@@ -398,15 +400,16 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         settings = replace(settings, video_dir=str(out / "videos"))
     realtime = _realtime_settings(args, env_cfg["realtime"], where)
     if realtime is not None:
-        if envs > 1:
+        if envs > 1 and args.envs_per_worker is not None:
             raise ValueError(f"--envs-per-worker {envs}: the real-time mode runs one environment per worker")
+        envs = 1
         settings = replace(settings, realtime=realtime)
         try:
             check_realtime(realtime, [m.name for m in methods], horizon)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
     planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime)
-    setup = run_setup(source, settings, planned)
+    setup = run_setup(source, settings, planned, envs)
     try:
         check_resume(out, setup)
     except SetupMismatchError as exc:

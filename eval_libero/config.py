@@ -85,12 +85,14 @@ QUICK_RUN: dict[str, Any] = {
     "episodes": 3,
     "seeds": [7],
     "workers": 2,
+    "envs_per_worker": 8,
     "out": "runs/sgac-eval-quick",
 }
 """What ``sgac-eval`` with no arguments runs (the main job, ``make demo``): methods ol, cl, ema, bid, ac — plus
 sg and sg+ac when the policy has a model to guide — × P ∈ {0, 2} cm/s × tasks 0, 3, 6 × init states 0–2, on 2
-worker processes: 126 episodes with the built-in policy, sized to finish in well under 20 minutes on a 2-core
-CPU (measured time in ``docs/RESULTS.md``)."""
+worker processes of 8 environments each (the best N measured by ``benchmarks/bench_batched_eval.py``): 126
+episodes with the built-in policy, sized to finish in well under 20 minutes on a 2-core CPU (measured time in
+the README)."""
 
 
 _OPEN_MAPPINGS = ("options", "rename_map", "method_latency_ms")

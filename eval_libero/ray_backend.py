@@ -424,7 +424,7 @@ def run_episodes_ray(
             :class:`~eval_libero.batched.SharedBatchedRunner`, ``envs_per_worker`` episodes in flight per actor).
     """
     settings = settings or EnvSettings()
-    setup = setup if setup is not None else run_setup(source, settings, episodes)
+    setup = setup if setup is not None else run_setup(source, settings, episodes, envs_per_worker)
     options = options or RayOptions()
     stats = stats if stats is not None else RaySweepStats()
 

@@ -201,22 +201,31 @@ class ResultsWriter:
 
 
 # ---------------------------------------------------------------------------------------------- setup
-def run_setup(source: PolicySource, settings: EnvSettings, episodes: Sequence[Episode] = ()) -> dict[str, Any]:
-    """The run's setup: policy identity, environment settings and the weak checkpoints ``episodes`` use.
+def run_setup(
+    source: PolicySource, settings: EnvSettings, episodes: Sequence[Episode] = (), envs_per_worker: int = 1
+) -> dict[str, Any]:
+    """The run's setup: policy identity, environment settings, the weak checkpoints ``episodes`` use and, when
+    batched, the environments per worker (a batched call rounds differently from a call of one row).
 
-    Returns ``{"policy": ..., "env": ..., "weak_checkpoints": {path: sha256}}`` (plain JSON data).
+    Returns ``{"policy": ..., "env": ..., "weak_checkpoints": {path: sha256}}`` plus ``"run": {"envs_per_worker":
+    N}`` for N > 1 (plain JSON data; absent at N = 1, so setups recorded before batching existed still match).
     """
     weak: dict[str, str] = {}
     for episode in episodes:
         path = episode.method.params.get("weak_checkpoint")
         if path is not None and str(path) not in weak:
             weak[str(path)] = files_sha256(str(path))
-    return {"policy": source.identity(), "env": settings.outcome_fields(), "weak_checkpoints": weak}
+    setup: dict[str, Any] = {"policy": source.identity(), "env": settings.outcome_fields(), "weak_checkpoints": weak}
+    if envs_per_worker > 1:
+        setup["run"] = {"envs_per_worker": int(envs_per_worker)}
+    return setup
 
 
 def setup_id(setup: Mapping[str, Any]) -> str:
     """Short stable id of a setup's policy and environment (written into each record as ``setup``)."""
     core = {"policy": setup["policy"], "env": setup["env"]}
+    if setup.get("run"):
+        core["run"] = setup["run"]
     return hashlib.sha256(json.dumps(core, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -116,7 +116,7 @@ def run_episodes(
     if isinstance(envs_per_worker, bool) or not isinstance(envs_per_worker, int) or envs_per_worker < 1:
         raise ValueError(f"envs_per_worker must be an int >= 1, got {envs_per_worker!r}")
     settings = settings or EnvSettings()
-    setup = setup if setup is not None else run_setup(source, settings, episodes)
+    setup = setup if setup is not None else run_setup(source, settings, episodes, envs_per_worker)
 
     def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
         n = envs_per_worker

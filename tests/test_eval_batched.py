@@ -148,3 +148,20 @@ def test_cli_envs_per_worker_resumes_after_sigkill_without_duplicates(checkpoint
     subprocess.run(argv, check=True, timeout=600, **quiet)
     keys = Counter(json.loads(line)["key"] for line in (out / RESULTS_FILE).read_bytes().splitlines())
     assert len(keys) == 12 and set(keys.values()) == {1}
+
+
+def test_envs_per_worker_is_checked_and_enters_the_run_setup(tmp_path: Path, capsys) -> None:
+    from eval_libero.cli import main
+
+    config = tmp_path / "c.yaml"
+    config.write_text("env: {max_steps: 2}\n")
+    argv = ["--policy", "scripted", "--methods", "cl", "--P", "0", "--tasks", "0", "--episodes", "1",
+            "--config", str(config), "--no-progress"]
+    with pytest.raises(SystemExit) as info:
+        main([*argv, "--envs-per-worker", "0", "--out", str(tmp_path / "bad")])
+    assert info.value.code == 2 and "--envs-per-worker: must be >= 1, got 0" in capsys.readouterr().err
+    out = str(tmp_path / "run")
+    assert main([*argv, "--envs-per-worker", "2", "--out", out]) == 0
+    with pytest.raises(SystemExit):  # resuming at another N would mix roundings: refused
+        main([*argv, "--envs-per-worker", "1", "--out", out])
+    assert "run.envs_per_worker: 2 -> '(absent)'" in capsys.readouterr().err
