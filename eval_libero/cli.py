@@ -399,10 +399,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
     realtime = _realtime_settings(args, env_cfg["realtime"], where)
-    if realtime is not None:
-        if envs > 1 and args.envs_per_worker is not None:
-            raise ValueError(f"--envs-per-worker {envs}: the real-time mode runs one environment per worker")
-        envs = 1
+    if realtime is not None:  # batched rows run in real time too (eval_libero.batched wraps each row's executor)
         settings = replace(settings, realtime=realtime)
         try:
             check_realtime(realtime, [m.name for m in methods], horizon)

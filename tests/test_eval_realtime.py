@@ -265,3 +265,14 @@ def test_batched_diffusion_rows_in_real_time(tmp_path: Path) -> None:
         assert record["steps"] == 12 and record["realtime"]["latency_ms"] == 100.0
     assert by_method["cl"]["model_calls"] == by_method["ac"]["model_calls"] == 6  # a call every k = 2 steps
     assert by_method["ol"]["model_calls"] == 2 and by_method["sg"]["model_calls"] == 6
+
+
+def test_cli_realtime_with_several_envs_per_worker_gives_the_same_records(tmp_path: Path) -> None:
+    assert _cli(tmp_path, "--realtime", "--latency-ms", "100", out="one") == 0
+    assert _cli(tmp_path, "--realtime", "--latency-ms", "100", "--envs-per-worker", "2", out="two") == 0
+    one = {r["key"]: r for r in read_results(tmp_path / "one" / RESULTS_FILE)}
+    two = {r["key"]: r for r in read_results(tmp_path / "two" / RESULTS_FILE)}
+    assert set(one) == set(two) and len(one) == 2
+    for key, record in one.items():
+        for field in (*_OUTCOME, "realtime", "call_latency_ms"):
+            assert two[key].get(field) == record.get(field), (record["method"], field)
