@@ -11,10 +11,11 @@ Per control step:
 2. *probe*: each slot's executor steps; one that needs a chunk asks its chunk source, which raises
    :class:`NeedChunk` before the executor changes any state, so the step is simply repeated in 4.; OL and BID rows
    that still have queued actions do not ask and are not part of the call;
-3. one model call per kind of request — chunks, or ``n`` samples per row for BID — whose results go to the rows
-   that asked. The call always has all N rows (rows that did not ask are computed and dropped), and each row's
-   prior noise is drawn from its own episode's generator (seeded with the episode seed): with fixed shapes a
-   row's chunk does not depend on which other rows share the call, so a record depends on its episode and N only;
+3. **one** model call for the chunks of all asking rows. It always has all N rows (rows that did not ask are
+   computed and dropped), and each row's prior noise is drawn from its own episode's generator (seeded with the
+   episode seed): with fixed shapes a row's chunk does not depend on which other rows share the call, so a record
+   depends on its episode and N only. A BID row's ``n`` samples are one call of ``n`` rows of its own (already a
+   batch; padding it to N rows would cost N times the samples);
 4. the asking slots step again and get their chunk; every running slot's environment steps.
 
 A slot whose episode ended takes the next episode at once. Guided methods run in *waves*: the guidance of one
@@ -45,7 +46,7 @@ import torch
 from torch import Tensor
 
 from eval_libero.env import LiberoSpatialEnv
-from eval_libero.methods import GUIDED_METHODS, MethodSpec, _weak_model
+from eval_libero.methods import GUIDED_METHODS, MethodSpec, _weak_model, method_config
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
@@ -82,6 +83,10 @@ class _Rows:
     """How a slot's observations become model inputs and chunks: one call for many rows, or one per row."""
 
     batched = False
+
+    def batches(self, copies: int) -> bool:
+        """Whether requests of ``copies`` (0: one chunk) are served by one call for all asking rows."""
+        return False
 
     def start(self, slot: _Slot) -> None:
         """A new episode in ``slot`` (its row's past is forgotten)."""
@@ -159,14 +164,20 @@ class _DiffusionRows(_Rows):
     def _call(self, model: Any, slots: Sequence[_Slot], copies: int) -> Tensor:
         """``(copies · rows, H, D)``, sample-major, for the rows of ``slots``.
 
-        The call always runs all N rows (rows that did not ask get zero noise and are dropped): a fixed shape
-        keeps each row's numbers independent of how many rows asked, so a record depends on its episode and N
-        only; and a guided call needs every row its handle records.
+        A chunk call (``copies == 0``) always runs all N rows (rows that did not ask get zero noise and are
+        dropped): a fixed shape keeps each row's numbers independent of how many rows asked, so a record depends on
+        its episode and N only; and a guided call needs every row its handle records. A sampling call (BID's
+        ``copies`` samples) runs the one asking row (``slots`` holds one slot): its shape is fixed by ``copies``,
+        so it needs no padding — which would cost N times the samples.
         """
         from sgac_vla.diffusion.batching import repeat_rows
 
-        inputs = dict(self._history.window())
-        rows = list(range(self.n))
+        window = self._history.window()
+        rows = list(range(self.n)) if copies == 0 else [s.index for s in slots]
+        if copies > 0 and len(rows) != 1:
+            raise ValueError(f"a sampling call runs one row at a time, got {len(rows)}")
+        index = torch.as_tensor(rows)
+        inputs = {k: v.index_select(0, index.to(v.device)) for k, v in window.items()}
         if copies > 1:
             inputs = {k: repeat_rows(v, copies) for k, v in inputs.items()}
         config = model.config
@@ -183,21 +194,22 @@ class _DiffusionRows(_Rows):
             else:
                 chunk = model.diffusion.generate_actions(inputs, noise=noise)
         chunk = self._post(chunk).to(torch.float32)
+        if copies > 0:
+            return chunk
         keep = torch.as_tensor([s.index for s in slots])  # the asking rows only
-        chunk = chunk.view(max(copies, 1), self.n, *chunk.shape[1:]).index_select(1, keep.to(chunk.device))
-        return chunk.reshape(-1, *chunk.shape[2:])
+        return chunk.index_select(0, keep.to(chunk.device))
+
+    def batches(self, copies: int) -> bool:
+        return copies == 0
 
     def chunks(self, slots: Sequence[_Slot], copies: int) -> list[Tensor]:
+        if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
+            return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
         chunk = self._call(self.model, slots, copies)
-        b = len(slots)
-        if copies == 0:
-            return [chunk[i : i + 1] for i in range(b)]
-        per = chunk.view(copies, b, *chunk.shape[1:]).transpose(0, 1)  # (B, copies, H, D)
-        return [per[i : i + 1] for i in range(b)]
+        return [chunk[i : i + 1] for i in range(len(slots))]
 
     def weak(self, slot: _Slot, model: Any, copies: int) -> Tensor:
-        chunk = self._call(model, [slot], copies)
-        return chunk.view(copies, 1, *chunk.shape[1:]).transpose(0, 1)
+        return self._call(model, [slot], copies).unsqueeze(0)
 
 
 def _guidance(model: Any) -> Any:
@@ -395,7 +407,9 @@ class BatchedRunner:
             rows = self._rows
             assert rows is not None
             weak = lambda obs: self._timed(slot, lambda: rows.weak(slot, weak_model, copies), join=True)  # noqa: E731
-        config = replace(spec.config(), guidance=None)  # the wave's guidance is installed once, on the model
+        assert slot.policy is not None
+        # the wave's guidance is installed once, on the model; AC's stats are the slot policy's (stats: checkpoint)
+        config = replace(method_config(spec, slot.policy), guidance=None)
         executor = config.compose(slot.source, weak=weak).executor
         if self.settings.realtime is None:
             return executor
@@ -499,7 +513,7 @@ class BatchedRunner:
             except Exception as exc:  # noqa: BLE001
                 self._fail(slot, exc)
         for copies, group in asking.items():
-            calls = [group] if rows.batched else [[slot] for slot in group]  # one call, or one per row
+            calls = [group] if rows.batches(copies) else [[slot] for slot in group]  # one call, or one per row
             for call in calls:
                 start = time.perf_counter()
                 try:

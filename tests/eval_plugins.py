@@ -36,3 +36,25 @@ def counting(log: str, horizon: int = 16) -> ConstantPolicy:
     with open(log, "a", encoding="utf-8") as stream:
         stream.write(f"{os.getpid()}\n")
     return ConstantPolicy(horizon=horizon)
+
+
+def save_tiny_lowdim_checkpoint(folder: Path) -> Path:
+    """A random tiny LeRobot DiffusionPolicy in the harness's low-dim layout (9-d state, 45-d environment state,
+    7-d action, H = 16, 3 DDIM steps), saved with its processors into ``folder`` like a trained checkpoint."""
+    import torch
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+    from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
+
+    policy = make_tiny_diffusion(state_dim=STATE_DIM, env_state_dim=ENV_STATE_DIM, action_dim=ACTION_DIM,
+                                 horizon=16, n_action_steps=8, num_inference_steps=3)
+    stats = {
+        key: {"mean": torch.zeros(dim), "std": torch.ones(dim) * 0.5, "min": -torch.ones(dim), "max": torch.ones(dim)}
+        for key, dim in (("observation.state", STATE_DIM), ("observation.environment_state", ENV_STATE_DIM),
+                         ("action", ACTION_DIM))
+    }
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
+    for part in (policy, pre, post):
+        part.save_pretrained(folder)
+    return folder

@@ -10,10 +10,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import torch
 
 from eval_libero.batched import BatchedRunner, batch_order, run_batched
-from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, LiberoSpatialEnv
+from eval_libero.env import LiberoSpatialEnv
 from eval_libero.methods import method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource
 from eval_libero.records import RESULTS_FILE, read_results
@@ -24,22 +23,9 @@ _VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup",
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from lerobot.policies.factory import make_pre_post_processors
+    from eval_plugins import save_tiny_lowdim_checkpoint
 
-    from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
-
-    policy = make_tiny_diffusion(state_dim=STATE_DIM, env_state_dim=ENV_STATE_DIM, action_dim=ACTION_DIM,
-                                 horizon=16, n_action_steps=8, num_inference_steps=3)
-    stats = {
-        key: {"mean": torch.zeros(dim), "std": torch.ones(dim) * 0.5, "min": -torch.ones(dim), "max": torch.ones(dim)}
-        for key, dim in (("observation.state", STATE_DIM), ("observation.environment_state", ENV_STATE_DIM),
-                         ("action", ACTION_DIM))
-    }
-    pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
-    folder = tmp_path_factory.mktemp("ckpt")
-    for part in (policy, pre, post):
-        part.save_pretrained(folder)
-    return folder
+    return save_tiny_lowdim_checkpoint(tmp_path_factory.mktemp("ckpt"))
 
 
 def _comparable(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:

@@ -343,3 +343,18 @@ def test_first_init_shifts_the_init_states_and_is_checked(tmp_path: Path, capsys
         plan_episodes([method_spec("cl")], [0.0], [0], episodes=2, seeds=[7], first_init=49)
     err = _refused(capsys, tmp_path, "--policy", "scripted", "--methods", "cl", "--episodes", "5", "--first-init", "48")
     assert "--first-init 48 with --episodes 5" in err
+
+
+@pytest.mark.slow
+def test_4_sg_with_the_noised_and_timestep_negatives_runs(tmp_path: Path) -> None:
+    from eval_plugins import save_tiny_lowdim_checkpoint
+
+    ckpt = save_tiny_lowdim_checkpoint(tmp_path / "ckpt")
+    for negative in ("noised", "timestep"):
+        text = f"env: {{max_steps: 3}}\nmethods: {{sg: {{negative: {negative}}}}}\n"
+        config = _config(tmp_path, text, f"{negative}.yaml")
+        out = tmp_path / negative
+        argv = ["--policy", str(ckpt), "--methods", "sg", "--tasks", "0", "--episodes", "1", "--P", "0"]
+        assert _run(tmp_path, *argv, out=out, config=config) == 0
+        (record,) = read_results(out / RESULTS_FILE)
+        assert record["error"] is None and record["params"]["negative"] == negative
