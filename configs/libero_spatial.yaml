@@ -19,9 +19,11 @@ methods:               # parameters of each method (see eval_libero/methods.py)
   cl: {}                                           # closed loop: replan every step
   ema: {lam: 0.5}                                  # temporal ensembling, weight of the old plan
   bid: {h: 8, num_samples: 15, num_modes: 3, beta: 0.99, weak_checkpoint: null}   # null: strong samples only
-  ac: {tau: 0.97, metric: cos}                     # tau 0.97 closed-loop setting; 0.99 in the open-loop one
+  ac: {tau: 0.97, metric: cos, stats: raw, chunk: null}   # tau 0.97 closed-loop setting; 0.99 in the open-loop one
+  # stats: raw (env units) | checkpoint (the checkpoint's normalised actions); chunk: null (the whole predicted
+  # future) | N (AC sees the first N actions of each chunk, e.g. 8 = n_action_steps)
   sg: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, executor: cl}
-  sg+ac: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, tau: 0.97, metric: cos}
+  sg+ac: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, tau: 0.97, metric: cos, stats: raw, chunk: null}
   # kind: auto (velocity guidance for pi0/pi05/SmolVLA, epsilon for DiffusionPolicy) | activation (steer the
   # transformer blocks in layers, e.g. [-2, -1], OpenVLA-OFT style) | velocity | epsilon
   ag: {w: 1.0, weak_checkpoint: null, executor: cl}   # AutoGuidance needs a weaker checkpoint directory

@@ -10,10 +10,11 @@ method      what runs (parameters from the config's ``methods:`` section)
 ``bid``     :class:`~sgac_vla.executors.BidirectionalDecoding` ``(h, num_samples, num_modes, beta)``, with
             ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: the one the
             policy ships (``<checkpoint>/weak``, as the built-in policy does), else strong samples only
-``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric)``
+``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric, stats, chunk)``
 ``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``) with the ``executor``
             named (``cl``)
-``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``tau``, ``metric``)
+``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``tau``, ``metric``, ``stats``,
+            ``chunk``)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``; ``null``: the one the
             policy ships) with ``executor``
 ``rtc``     real-time chunking (LeRobot's RTC, π0 / π0.5 / SmolVLA checkpoints): :class:`~sgac_vla.executors.OpenLoop`
@@ -36,8 +37,17 @@ transformer blocks ``layers``, e.g. ``[-2, -1]``, on the same checkpoint); ``vel
 adapter. ``kind`` and ``layers`` stay out of a method's identity (:attr:`MethodSpec.label`) at their defaults
 (``auto``, ``null``), so results recorded before they existed keep their keys.
 
+AC's ``stats`` and ``chunk`` (``ac`` / ``sg+ac``) pick what AC compares: ``stats: raw`` (default) compares the
+actions in env units, ``checkpoint`` in the checkpoint's own normalised action space
+(:class:`~sgac_vla.executors.ActionStats` from its postprocessor's statistics,
+:attr:`~eval_libero.policies.EpisodePolicy.action_stats`); ``chunk: null`` (default) gives AC the whole
+predicted future the policy returns, an int only its first ``chunk`` actions (8: the built-in policy's
+``n_action_steps``). At their defaults they are left out of :attr:`MethodSpec.params` (so of records, labels and
+episode keys): runs recorded before they existed stay identical.
+
 A policy without a model (the scripted expert) cannot be guided: :func:`check_methods` rejects guided methods
-before any episode runs, rather than report unguided numbers under a guided name.
+before any episode runs, rather than report unguided numbers under a guided name; likewise ``stats: checkpoint``
+for a policy without action statistics.
 """
 
 from __future__ import annotations
@@ -52,7 +62,7 @@ from torch import Tensor
 
 from eval_libero.policies import EpisodePolicy, PolicySource
 from sgac_vla import Composition, GuidanceHandle, SGACConfig
-from sgac_vla.executors import ChunkExecutor, executor_defaults
+from sgac_vla.executors import ActionStats, ChunkExecutor, executor_defaults
 from sgac_vla.guidance import check_weight
 
 __all__ = [
@@ -64,6 +74,7 @@ __all__ = [
     "OL_DEFAULT_H",
     "build_method",
     "check_methods",
+    "method_config",
     "method_spec",
 ]
 
@@ -81,6 +92,9 @@ def _defaults(executor: str, *keys: str) -> dict[str, Any]:
 _GUIDANCE_DEFAULTS: dict[str, Any] = {"w": 1.0, "delta_t": 1, "negative": "past"}
 _KIND_DEFAULTS: dict[str, Any] = {"kind": "auto", "layers": None}
 """Which self-guidance ``sg`` / ``sg+ac`` run; at these values they are left out of :attr:`MethodSpec.label`."""
+_AC_DEFAULTS: dict[str, Any] = {"stats": "raw", "chunk": None}
+"""What AC of ``ac`` / ``sg+ac`` compares; at these values they are left out of :attr:`MethodSpec.params`."""
+AC_STATS: tuple[str, ...] = ("raw", "checkpoint")
 OL_DEFAULT_H = 8
 """OL's ``h`` when the config leaves it ``null`` and the policy has no ``n_action_steps`` (H/2 for H = 16)."""
 
@@ -89,9 +103,9 @@ DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "cl": {},
     "ema": _defaults("ema", "lam"),
     "bid": {**_defaults("bid", "h", "num_samples", "num_modes", "beta"), "weak_checkpoint": None},
-    "ac": _defaults("ac", "tau", "metric"),
+    "ac": {**_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
     "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, "executor": "cl"},
-    "sg+ac": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_defaults("ac", "tau", "metric")},
+    "sg+ac": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
     "ag": {"w": 1.0, "weak_checkpoint": None, "executor": "cl"},
     "rtc": {"h": None, "execution_horizon": 10, "max_guidance_weight": 10.0, "schedule": "linear"},
 }
@@ -103,7 +117,8 @@ RTC_SCHEDULES: tuple[str, ...] = ("zeros", "ones", "linear", "exp")
 
 @dataclass(frozen=True)
 class MethodSpec:
-    """A method and its full parameter set (defaults merged with the config)."""
+    """A method and its full parameter set (defaults merged with the config; AC's ``stats`` / ``chunk`` only
+    when they differ from ``raw`` / ``null``)."""
 
     name: str
     params: Mapping[str, Any]
@@ -133,8 +148,10 @@ class MethodSpec:
             "prefix_attention_schedule": str(p["schedule"]).upper(),
         }
 
-    def config(self, weak_model: Any = None) -> SGACConfig:
-        """The method as one composition (``weak_model``: AutoGuidance's loaded weak policy, for ``ag``).
+    def config(self, weak_model: Any = None, action_stats: ActionStats | None = None) -> SGACConfig:
+        """The method as one composition (``weak_model``: AutoGuidance's loaded weak policy, for ``ag``;
+        ``action_stats``: AC's comparison space under ``stats: checkpoint``, raw actions when ``None``: build
+        runs through :func:`method_config`, which refuses a policy without them).
 
         Raises:
             ValueError: a parameter value the guidance or the executor refuses (naming it).
@@ -143,6 +160,8 @@ class MethodSpec:
         executor = self.executor_name
         known = executor_defaults(executor)
         flat: dict[str, Any] = {k: p[k] for k in known if k in p}
+        if "stats" in known:
+            flat["stats"] = action_stats if p.get("stats") == "checkpoint" else None
         if self.name == "ag":
             flat.update(w=p["w"], negative="weak")
             if weak_model is not None:
@@ -176,6 +195,9 @@ def method_spec(
         params[key] = value
     if name in ("ol", "rtc") and params["h"] is None:
         params["h"] = OL_DEFAULT_H if n_action_steps is None else int(n_action_steps)
+    for key, default in _AC_DEFAULTS.items():
+        if key in params and params[key] == default and type(params[key]) is type(default):
+            del params[key]  # at its default AC's comparison is today's: records and keys stay as they were
     if isinstance(params.get("layers"), (list, tuple)):
         params["layers"] = list(params["layers"])
     spec = MethodSpec(name=name, params=params)
@@ -191,6 +213,11 @@ def _validate(spec: MethodSpec) -> None:
         raise ValueError(
             f"method {spec.name!r}: executor must be one of {sorted(_SG_EXECUTORS)}, got {p['executor']!r}"
         )
+    if p.get("stats", "raw") not in AC_STATS:
+        raise ValueError(f"methods.{spec.name}.stats must be one of {', '.join(AC_STATS)}, got {p['stats']!r}")
+    chunk = p.get("chunk")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise ValueError(f"methods.{spec.name}.chunk must be an int >= 1 or null, got {chunk!r}")
     if spec.name == "rtc":
         horizon, weight, schedule = p["execution_horizon"], p["max_guidance_weight"], p["schedule"]
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
@@ -210,7 +237,14 @@ def _validate(spec: MethodSpec) -> None:
 
 def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
     """Refuse guided methods for a policy that has no model to guide, ``ag`` without a weak checkpoint (given or
-    shipped with the policy), and ``rtc`` for one without real-time chunking (before any episode starts)."""
+    shipped with the policy), ``rtc`` for one without real-time chunking and ``stats: checkpoint`` for one
+    without action normalisation statistics (before any episode starts)."""
+    normalized = [s.name for s in specs if s.params.get("stats") == "checkpoint"]
+    if normalized and source.action_stats() is None:
+        raise ValueError(
+            f"methods.{normalized[0]}.stats: checkpoint needs the action normalisation statistics of a LeRobot "
+            f"checkpoint (its postprocessor's); policy {source.describe()['policy']!r} has none"
+        )
     guided = [s.name for s in specs if s.name in GUIDED_METHODS]
     if guided and not source.guidable:
         raise ValueError(
@@ -267,6 +301,22 @@ def _weak_model(path: str) -> Any:
     return policy
 
 
+def method_config(spec: MethodSpec, policy: EpisodePolicy, weak_model: Any = None) -> SGACConfig:
+    """:meth:`MethodSpec.config` for ``spec`` on ``policy``: under ``stats: checkpoint`` AC compares in the
+    policy's :attr:`~eval_libero.policies.EpisodePolicy.action_stats`.
+
+    Raises:
+        ValueError: ``stats: checkpoint`` and the policy has no action statistics.
+    """
+    stats = None
+    if spec.params.get("stats") == "checkpoint":
+        stats = policy.action_stats
+        if stats is None:
+            raise ValueError(f"methods.{spec.name}.stats: checkpoint needs the policy's action normalisation "
+                             f"statistics; {type(policy).__name__} has none")
+    return spec.config(weak_model=weak_model, action_stats=stats)
+
+
 def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
     """The composition of ``spec`` over ``policy`` (guidance installed on ``policy.model`` when guided)."""
     if spec.name in GUIDED_METHODS and policy.model is None:
@@ -280,7 +330,7 @@ def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
         bid_weak = _weak_model(str(weak_path))
         num_samples = int(spec.params["num_samples"])
         weak = lambda obs: policy.sample_with(bid_weak, obs, num_samples)  # noqa: E731
-    config = spec.config(weak_model=weak_model)
+    config = method_config(spec, policy, weak_model=weak_model)
     if spec.name == "rtc":
         return MethodRun(spec=spec, run=config.compose(_RTCChunks(policy, spec.rtc_options())))
     return MethodRun(spec=spec, run=config.compose(policy, model=policy.model, weak=weak))

@@ -40,6 +40,7 @@ from torch import Tensor
 
 from eval_libero.conventions import Convention, check_convention, check_features, detect_convention
 from eval_libero.env import ACTION_DIM, LiberoSpatialEnv, ObsMode
+from sgac_vla.executors import ActionStats
 
 __all__ = [
     "DEFAULT_POLICY_DIR",
@@ -50,6 +51,7 @@ __all__ = [
     "PolicySource",
     "RTC_POLICY_TYPES",
     "ScriptedSource",
+    "action_stats_of",
     "default_policy_source",
     "files_sha256",
     "resolve_policy",
@@ -77,6 +79,9 @@ class EpisodePolicy(ABC):
     weak_checkpoint: str | None = None
     """The weak checkpoint the policy ships (``<checkpoint>/weak``), used by BID and AutoGuidance when their
     ``weak_checkpoint`` parameter is ``null``."""
+    action_stats: ActionStats | None = None
+    """The statistics the checkpoint normalises its actions with (``(7,)`` tensors, env units), AC's comparison
+    space under ``stats: checkpoint``; ``None`` when the policy has none (the scripted expert, plugins)."""
 
     def reset(self) -> None:
         """Start a new episode."""
@@ -153,6 +158,11 @@ class PolicySource(ABC):
 
     def chunk_horizon(self, shared: Any) -> int | None:
         """The chunk length H the policy returns (``None`` when it cannot be known before the first call)."""
+        return None
+
+    def action_stats(self) -> ActionStats | None:
+        """What :attr:`EpisodePolicy.action_stats` of a bound policy will be, read before any episode (``None``:
+        the policy has no action normalisation statistics)."""
         return None
 
     @abstractmethod
@@ -279,6 +289,7 @@ class _LeRobotPolicy(EpisodePolicy):
         from sgac_vla.diffusion.source import LeRobotChunks
 
         self.model = policy
+        self.action_stats = action_stats_of(postprocess)
         self._pre = preprocess
         self._convention = convention
         self._source = LeRobotChunks(policy, postprocess=lambda chunk: postprocess(chunk).to(torch.float32))
@@ -479,6 +490,16 @@ class LeRobotSource(PolicySource):
         weak = Path(self.path) / WEAK_SUBDIR
         return str(weak) if (weak / "config.json").is_file() else None
 
+    def action_stats(self) -> ActionStats | None:  # type: ignore[override]
+        """From the saved postprocessor alone (no model load)."""
+        from lerobot.processor import PolicyProcessorPipeline
+        from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME
+
+        name = f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json"
+        if not (Path(self.path) / name).is_file():
+            return None
+        return action_stats_of(PolicyProcessorPipeline.from_pretrained(self.path, name, local_files_only=True))
+
     def chunk_horizon(self, shared: Any) -> int | None:
         config = shared[0].config
         if config.type == "diffusion":  # predict_action_chunk returns n_action_steps actions
@@ -504,6 +525,35 @@ class LeRobotSource(PolicySource):
             **({"convention": self.convention} if self.convention != "lowdim" else {}),
             **({"rename_map": dict(self.rename_map)} if self.rename_map else {}),
         }
+
+
+def action_stats_of(postprocessor: Any) -> ActionStats | None:
+    """The statistics a LeRobot postprocessor un-normalises ``action`` with (its ``UnnormalizerProcessorStep``),
+    as :class:`~sgac_vla.executors.ActionStats` of ``(D,)`` float32 tensors in env units.
+
+    ``MEAN_STD`` gives mean / std; ``MIN_MAX`` min / max; ``QUANTILES`` (``QUANTILE10``) the q01 / q99 (q10 / q90)
+    range as min / max, which is the same affine map onto [−1, 1]. ``None`` when there is no such step, the action
+    is not normalised (``IDENTITY``) or its statistics are missing.
+    """
+    from lerobot.configs.types import FeatureType, NormalizationMode
+    from lerobot.processor import UnnormalizerProcessorStep
+
+    names = {
+        NormalizationMode.MEAN_STD: ("mean", "std"),
+        NormalizationMode.MIN_MAX: ("min", "max"),
+        NormalizationMode.QUANTILES: ("q01", "q99"),
+        NormalizationMode.QUANTILE10: ("q10", "q90"),
+    }
+    for step in getattr(postprocessor, "steps", ()):
+        if not isinstance(step, UnnormalizerProcessorStep):
+            continue
+        keys = names.get(step.norm_map.get(FeatureType.ACTION, NormalizationMode.IDENTITY))
+        stats = (step.stats or {}).get("action") or {}
+        if keys is None or not all(k in stats for k in keys):
+            return None
+        a, b = (torch.as_tensor(stats[k]).detach().to("cpu", torch.float32).reshape(-1) for k in keys)
+        return ActionStats(mean=a, std=b) if keys[0] == "mean" else ActionStats(min=a, max=b)
+    return None
 
 
 # ---------------------------------------------------------------------------------------------- plugin

@@ -262,18 +262,23 @@ def sweep_points(
     records: Iterable[Mapping[str, Any]], method: str, param: str
 ) -> dict[float, list[tuple[Any, int, int]]]:
     """Per P, ``(value, successes, trials)`` of ``method``'s records grouped by ``params[param]`` (sorted;
-    errors left out)."""
+    errors left out). A record without ``param`` ran it at its default (AC's ``stats`` / ``chunk`` are left out
+    of the params there): value ``None``."""
     groups: dict[tuple[float, Any], list[bool]] = {}
     for r in _distinct(records):
-        if not _ran(r) or r["method"] != method or param not in r["params"]:
+        if not _ran(r) or r["method"] != method:
             continue
-        groups.setdefault((float(r["P"]), r["params"][param]), []).append(bool(r["success"]))
+        groups.setdefault((float(r["P"]), r["params"].get(param)), []).append(bool(r["success"]))
     out: dict[float, list[tuple[Any, int, int]]] = {}
     for (level, value), outcomes in groups.items():
         out.setdefault(level, []).append((value, sum(outcomes), len(outcomes)))
     for points in out.values():
-        points.sort(key=lambda point: (not isinstance(point[0], int | float), point[0]))
+        points.sort(key=lambda p: (p[0] is not None, not _numeric(p[0]), p[0] if _numeric(p[0]) else str(p[0])))
     return dict(sorted(out.items()))
+
+
+def _numeric(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
 
 
 def plot_sweeps(
@@ -283,8 +288,13 @@ def plot_sweeps(
     plt = _pyplot()
     fig, axes = plt.subplots(1, len(sweeps), figsize=(4.5 * len(sweeps), 3.6), dpi=110, squeeze=False)
     for ax, (method, param) in zip(axes[0], sweeps, strict=True):
-        for level, points in sweep_points(records, method, param).items():
-            xs = [float(v) for v, _, _ in points]
+        by_level = sweep_points(records, method, param)
+        values = list(dict.fromkeys(v for points in by_level.values() for v, _, _ in points))
+        categorical = not all(_numeric(v) for v in values)  # e.g. metric cos / l2, stats raw / checkpoint
+        if categorical:
+            ax.set_xticks(range(len(values)), ["default" if v is None else str(v) for v in values])
+        for level, points in by_level.items():
+            xs = [values.index(v) if categorical else float(v) for v, _, _ in points]
             rates = [s / n for _, s, n in points]
             bounds = [wilson_interval(s, n) for _, s, n in points]
             yerr = [[max(0.0, r - lo) for r, (lo, _) in zip(rates, bounds, strict=True)],

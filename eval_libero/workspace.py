@@ -64,6 +64,7 @@ class TimedPolicy(EpisodePolicy):
         self.inner = inner
         self.model = inner.model
         self.weak_checkpoint = inner.weak_checkpoint
+        self.action_stats = inner.action_stats
         self.latencies: list[float] = []
 
     def reset(self) -> None:

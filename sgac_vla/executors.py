@@ -408,6 +408,9 @@ class AdaptiveChunking(ChunkExecutor):
             ``math.inf`` to always replan (exactly closed loop); for ``l1``/``l2`` a distance ≥ 0 (0.1 in the paper).
         metric: ``"cos"`` (default), ``"l1"`` or ``"l2"``.
         stats: compare in a normalised action space (:class:`ActionStats` or a stats mapping) instead of raw.
+        chunk: use only the first ``chunk`` actions of every predicted chunk (e.g. the ``n_action_steps`` a
+            policy was trained to execute), so H = ``chunk`` for everything the executor does; ``None``: all H.
+            A policy returning fewer actions is an error.
     """
 
     name = "ac"
@@ -418,9 +421,17 @@ class AdaptiveChunking(ChunkExecutor):
         tau: float = DEFAULT_TAU,
         metric: Metric = "cos",
         stats: ActionStats | Mapping[str, Any] | None = None,
+        chunk: int | None = None,
         horizon: int | None = None,
     ) -> None:
+        if chunk is not None:
+            if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+                raise ValueError(f"chunk (actions of each chunk AC uses) must be an int >= 1 or None, got {chunk!r}")
+            if horizon is not None and chunk > horizon:
+                raise ValueError(f"chunk={chunk} must lie in [1, H={horizon}]")
+            policy, horizon = _FirstActions(policy, chunk), None if horizon is None else chunk
         super().__init__(policy, horizon)
+        self.chunk = chunk
         self.rule = ACRule(tau=tau, metric=metric, stats=stats)
 
     @property
@@ -463,7 +474,24 @@ class AdaptiveChunking(ChunkExecutor):
         return action, torch.ones(batch, dtype=torch.bool), replace, sim
 
     def describe(self) -> dict[str, Any]:
-        return {"executor": self.name, "tau": self.tau, "metric": self.metric, "normalized": self.stats is not None}
+        out = {"executor": self.name, "tau": self.tau, "metric": self.metric, "normalized": self.stats is not None}
+        return out if self.chunk is None else {**out, "chunk": self.chunk}
+
+
+class _FirstActions:
+    """``policy`` with each ``(B, H, D)`` chunk cut to its first ``n`` actions (AC's ``chunk``)."""
+
+    def __init__(self, policy: ChunkPolicy, n: int) -> None:
+        self.policy = policy
+        self.n = n
+
+    def __call__(self, obs: Any) -> Any:
+        chunk = self.policy(obs)
+        if not (isinstance(chunk, Tensor) and chunk.dim() == 3):
+            return chunk  # the executor's check names what is wrong with it
+        if chunk.shape[1] < self.n:
+            raise ValueError(f"ac: chunk={self.n} must lie in [1, H={chunk.shape[1]}] (the policy's chunk length)")
+        return chunk[:, : self.n]
 
 
 def _pairwise_chunk_distance(a: Tensor, b: Tensor) -> Tensor:

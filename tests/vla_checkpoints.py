@@ -133,9 +133,9 @@ def loading(kind: str) -> Iterator[None]:
     if kind == "smolvla":
         yield
         return
-    from sgac_vla.testing.lerobot_policies import TinyGemmaSizes, _tiny_gemma
+    from sgac_vla.testing.lerobot_policies import TinyGemmaSizes, tiny_gemma
 
-    with _tiny_gemma(_modeling(kind), TinyGemmaSizes()):
+    with tiny_gemma(_modeling(kind), TinyGemmaSizes()):
         yield
 
 

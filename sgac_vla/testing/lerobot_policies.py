@@ -40,6 +40,7 @@ __all__ = [
     "make_tiny_diffusion",
     "make_batch",
     "count_parameters",
+    "tiny_gemma",
     "write_tiny_smolvlm",
 ]
 
@@ -111,8 +112,11 @@ def count_parameters(module: torch.nn.Module) -> int:
 
 # ------------------------------------------------------------------------------------------- π0 / π0.5
 @contextlib.contextmanager
-def _tiny_gemma(modeling: Any, sizes: TinyGemmaSizes) -> Iterator[None]:
-    """Swap the three config/class names of a π0-family modeling module while a policy is built."""
+def tiny_gemma(modeling: Any, sizes: TinyGemmaSizes) -> Iterator[None]:
+    """Inside, a π0 / π0.5 built from ``modeling`` (``lerobot.policies.pi0.modeling_pi0`` or
+    ``...pi05.modeling_pi05``) gets the tiny Gemma / SigLIP ``sizes``: the module's ``get_gemma_config``,
+    ``PaliGemmaForConditionalGenerationWithPiGemma`` and ``PiGemmaForCausalLM`` are swapped for shrinking
+    versions and restored on exit (the classes built are LeRobot's own)."""
     names = ("get_gemma_config", "PaliGemmaForConditionalGenerationWithPiGemma", "PiGemmaForCausalLM")
     saved = {name: getattr(modeling, name) for name in names}
     vlm_class = saved["PaliGemmaForConditionalGenerationWithPiGemma"]
@@ -209,7 +213,7 @@ def _build_pi(
         **config_overrides,
     )
     torch.manual_seed(seed)
-    with _tiny_gemma(modeling, sizes):
+    with tiny_gemma(modeling, sizes):
         policy = policy_class(config)
     return policy.to(device).eval()
 
