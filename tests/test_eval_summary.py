@@ -73,8 +73,9 @@ def test_method_parameters_are_validated_with_names() -> None:
         method_spec("ac", {"tau": 1.5})
     with pytest.raises(ValueError, match="-1"):
         method_spec("sg", {"w": -1})
-    with pytest.raises(ValueError, match="weak_checkpoint"):
-        method_spec("ag")
+    # null: the policy's own weak checkpoint; a policy without one is refused by check_methods (see
+    # test_eval_lerobot_policy::test_a_checkpoint_shipping_its_weak_model_runs_bid_and_ag_with_no_flag)
+    assert method_spec("ag").params["weak_checkpoint"] is None
     with pytest.raises(ValueError, match="'zz'"):
         method_spec("zz")
 
