@@ -401,4 +401,5 @@ def test_ray_actors_holding_two_envs_give_the_local_records(local_ray: Any, tmp_
         envs_per_worker=2,
     )
     assert _keys_in_file(tmp_path / "ray") == Counter(e.key for e in episodes)
+    assert all(r.pop("envs_per_worker") == 2 for r in distributed)
     assert [_comparable(r) for r in distributed] == [_comparable(r) for r in local]
