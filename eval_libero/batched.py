@@ -20,9 +20,10 @@ Per control step:
 
 A slot whose episode ended takes the next episode at once. Guided methods run in *waves*: the guidance of one
 guided method is installed on the model while only episodes of that method run (its handle sees the N-row batch
-every step); episodes of another method wait until the wave drains. A handle that can forget single rows
-(``reset(rows=...)``) lets a refilled row restart its own past; with one that cannot, rows of a guided wave start
-together and refill when all of them ended (synchronous waves).
+every step); episodes of another method wait until the wave drains. The LeRobot handles forget single rows
+(``reset(rows=...)``), so a refilled row restarts its own past (its first call is its row of the unguided call)
+while the others stay guided; with a handle that cannot, rows of a guided wave start together and refill when all
+of them ended (synchronous waves).
 Guided batching needs a LeRobot DiffusionPolicy checkpoint; other sources (the scripted expert, plugins, the π0
 family) step in lockstep with one call per asking row.
 

@@ -148,10 +148,19 @@ class ObservationHistory:
     def __len__(self) -> int:
         return len(self._frames)
 
+    @property
+    def batch(self) -> int | None:
+        """Rows of the recorded frames (``None`` before the first push / after a full reset)."""
+        return None if self._count is None else int(self._count.shape[0])
+
+    def rows_with_past(self, lag: int | None = None) -> Tensor:
+        """``(B,)`` bool: rows with a genuine frame ``lag`` (default Δt) steps back (empty before any push)."""
+        lag = self.delta_t if lag is None else lag
+        return torch.zeros(0, dtype=torch.bool) if self._count is None else self._count > lag
+
     def has_past(self, lag: int | None = None) -> bool:
         """True when every row has a genuine frame ``lag`` (default Δt) steps back (no warm-up clamping)."""
-        lag = self.delta_t if lag is None else lag
-        return self._count is not None and bool((self._count > lag).all())
+        return self._count is not None and bool(self.rows_with_past(lag).all())
 
     def _check_lag(self, lag: int, span: int) -> None:
         if not self._frames:

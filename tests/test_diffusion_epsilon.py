@@ -325,3 +325,39 @@ def test_a_registered_negative_that_is_not_a_branch_kind_is_refused(dp: Any) -> 
         assert_unpatched(dp)
     finally:
         NEGATIVES.pop("not_a_branch")
+
+
+def test_reset_of_one_row_makes_only_its_next_call_unguided(dp: Any) -> None:
+    """reset(rows=[1]) in a batch of 3: row 1's next guided output is its row of the unguided call (bit for
+    bit), rows 0 and 2 keep their past (equal to a run without the reset), and the random draws are unchanged."""
+    frames, restart = episode(dp, length=3, rows=3), episode(dp, length=1, rows=3, first_seed=50)
+    first, current = window(frames, 1), window(frames, 2)  # windowed (offline) batches
+    restarted = {k: torch.cat([v[:1], window(restart, 0)[k][1:2], v[2:]]) for k, v in current.items()}
+
+    def call(batch: Mapping[str, Tensor], seed: int) -> Tensor:
+        torch.manual_seed(seed)
+        return dp.predict_action_chunk(dict(batch))
+
+    plain = call(restarted, 2)
+    after_plain = torch.randn(3)
+    with apply_self_guidance(dp, w=W) as handle:
+        call(first, 1)
+        kept = call(current, 2)
+        handle.reset()
+        call(first, 1)
+        handle.reset(rows=[1])
+        guided = call(restarted, 2)
+        after_guided = torch.randn(3)
+        assert handle.trace[-1].path == "batched" and "rows [1]" in str(handle.trace[-1].reason)
+        with pytest.raises(ValueError, match="out of range"):
+            handle.reset(rows=[3])
+        with pytest.raises(ValueError, match="integer row indices"):
+            handle.reset(rows=[0.5])
+        handle.reset()
+        call(first, 1)
+        handle.reset(rows=torch.tensor([False, True, False]))  # a mask works as the indices do
+        assert torch.equal(call(restarted, 2), guided)
+    assert torch.equal(guided[1], plain[1])
+    assert torch.equal(guided[[0, 2]], kept[[0, 2]])
+    assert not torch.allclose(guided[[0, 2]], plain[[0, 2]])  # rows 0 and 2 are guided
+    assert torch.equal(after_guided, after_plain)

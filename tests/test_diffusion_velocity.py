@@ -468,3 +468,30 @@ def test_a_registered_observation_negative_runs_through_velocity_guidance(pi0: A
         torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
     finally:
         NEGATIVES.pop("zeroed_state")
+
+
+@pytest.mark.parametrize("mode", ["batched", "cached"])
+def test_reset_of_one_row_makes_only_its_next_call_unguided(flow_policy: Any, mode: str) -> None:
+    """reset(rows=[1]) in a batch of 3: row 1's next guided chunk is its row of the unguided call (bit for
+    bit), rows 0 and 2 keep their past (equal to a run without the reset), and the random draws are unchanged."""
+    first, current = make_batch(flow_policy, 3, seed=1), make_batch(flow_policy, 3, seed=2)
+    restart = make_batch(flow_policy, 3, seed=3)
+    restarted = {
+        k: torch.cat([v[:1], restart[k][1:2], v[2:]]) if isinstance(v, Tensor) else [v[0], restart[k][1], v[2]]
+        for k, v in current.items()
+    }
+    plain = seeded_chunk(flow_policy, restarted, seed=11)
+    after_plain = torch.randn(3)
+    with apply_self_guidance(flow_policy, w=W, mode=mode) as handle:
+        seeded_chunk(flow_policy, first, seed=10)
+        kept = seeded_chunk(flow_policy, current, seed=11)
+        handle.reset()
+        seeded_chunk(flow_policy, first, seed=10)
+        handle.reset(rows=[1])
+        guided = seeded_chunk(flow_policy, restarted, seed=11)
+        after_guided = torch.randn(3)
+        assert handle.trace[-1].path == mode and "rows [1]" in str(handle.trace[-1].reason)
+    assert torch.equal(guided[1], plain[1])
+    assert torch.equal(guided[[0, 2]], kept[[0, 2]])
+    assert not torch.allclose(guided[[0, 2]], plain[[0, 2]])  # rows 0 and 2 are guided
+    assert torch.equal(after_guided, after_plain)

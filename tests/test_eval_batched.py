@@ -151,3 +151,56 @@ def test_envs_per_worker_is_checked_and_enters_the_run_setup(tmp_path: Path, cap
     with pytest.raises(SystemExit):  # resuming at another N would mix roundings: refused
         main([*argv, "--envs-per-worker", "1", "--out", out])
     assert "run.envs_per_worker: 2 -> '(absent)'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_guided_rows_refill_one_at_a_time_and_give_the_records_of_synchronous_waves(
+    checkpoint: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """sg+ac at N = 4 with episodes ending at steps 3 and 8: a handle with reset(rows=...) refills a freed row at
+    once (its next episode starts while the other rows run) and gives the records of the wave-based run."""
+    import eval_libero.batched as batched
+
+    _end_task_1_early(monkeypatch)
+    source = LeRobotSource(str(checkpoint), device="cpu")
+    settings = EnvSettings(max_steps=8)
+    episodes = plan_episodes(_specs("sg+ac"), [0.0], [1, 0], 3, [7])  # 6 episodes, 3 end at step 3
+    events: list[tuple[str, int]] = []
+    admit, step = BatchedRunner.admit, BatchedRunner.step
+
+    def logged_admit(self: BatchedRunner, episode: Any) -> None:
+        events.append(("admit", self.running))
+        admit(self, episode)
+
+    def logged_step(self: BatchedRunner) -> list[dict[str, Any]]:
+        events.append(("step", self.running))
+        return step(self)
+
+    monkeypatch.setattr(BatchedRunner, "admit", logged_admit)
+    monkeypatch.setattr(BatchedRunner, "step", logged_step)
+
+    def run(refill: bool) -> tuple[dict[str, dict[str, Any]], bool]:
+        events.clear()
+        monkeypatch.setattr(batched, "resets_rows", lambda handle: refill)  # False: synchronous waves
+        records = list(run_batched(episodes, source, settings, n=4))
+        assert all(r["error"] is None for r in records), [r.get("traceback") for r in records if r["error"]]
+        # an episode admitted right after a step while other rows still run joined a running wave
+        pairs = zip(events[:-1], events[1:], strict=True)
+        joined = any(e[0] == "admit" and e[1] > 0 and prev[0] == "step" for prev, e in pairs)
+        return _comparable(records), joined
+
+    refilled, joined = run(refill=True)
+    assert joined  # a row started its next episode before the others finished
+    waves, joined = run(refill=False)
+    assert not joined  # synchronous waves: rows join only when the wave has drained
+    # A refilled episode takes the freed row (row 3 here) where its wave would put it on row 0; a batched UNet
+    # pass rounds a row's float32 numbers differently at another position (about 1 ulp; its content and the
+    # other rows' content do not matter), so AC's similarities may differ in their last bits: everything else,
+    # AC's decisions included, is equal.
+    assert sorted(refilled) == sorted(waves) and len(refilled) == len(episodes)
+    for key, record in refilled.items():
+        other = waves[key]
+        assert {k: v for k, v in record.items() if k != "trace"} == {k: v for k, v in other.items() if k != "trace"}
+        assert record["trace"]["replanned"] == other["trace"]["replanned"]
+        for a, b in zip(record["trace"]["similarity"], other["trace"]["similarity"], strict=True):
+            assert (a is None and b is None) or abs(a - b) <= 1e-5, (key, a, b)

@@ -10,8 +10,12 @@ never imports LeRobot (``import sgac_vla`` stays cheap) and never mistakes a loo
 (``select_action``, ``predict_action_chunk``) record the observation of every outside call; a composed
 executor instead calls :meth:`~LeRobotGuidanceHandle.observe` once per control step and queries inside
 :meth:`~LeRobotGuidanceHandle.querying`, so steps at which the executor does not query still advance the past.
-The first call after apply / reset has no past and runs unguided. Non-finite observations are refused before
-they are recorded: a NaN would otherwise become the *next* call's past and poison its guided prediction.
+The first call after apply / reset has no past and runs unguided. ``reset(rows=...)`` forgets the past of some
+rows only (a batch of episodes that restarts one row): while some rows have a past and others not, an SG call
+runs guided and each row without one gets, bit for bit, its row of the unguided call on the same inputs and
+noise (computed first, with the random state restored, so the guided call draws the same numbers).
+Non-finite observations are refused before they are recorded: a NaN would otherwise become the *next* call's
+past and poison its guided prediction.
 """
 
 from __future__ import annotations
@@ -22,13 +26,14 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, TypedDict
 
+import torch
 from torch import Tensor
 
 from sgac_vla.diffusion.branches import check_weak_model, reject_layers, resolve_branch
 from sgac_vla.diffusion.recording import CallRecorder
 from sgac_vla.guidance import NegativeBranch, check_negative
 from sgac_vla.handle import GuidanceHandle, GuidanceTrace
-from sgac_vla.history import ObservationHistory
+from sgac_vla.history import ObservationHistory, rows_mask
 from sgac_vla.patching import PatchSet
 
 __all__ = [
@@ -175,12 +180,32 @@ class LeRobotGuidanceHandle(GuidanceHandle):
                 f"{self.negative.name!r} has kind {self.negative.kind!r}"
             )
         self.recorder = CallRecorder(history)
+        self._plain_rows: Tensor | None = None  # (B,) rows of the current SG call that have no past
 
     # ------------------------------------------------------------------ episode state
     @property
     def history(self) -> ObservationHistory:
         """The recorded observations of the current episode (frames ``(B, ...)``)."""
         return self.recorder.history
+
+    def reset(self, rows: Sequence[int] | Tensor | None = None) -> None:
+        """Start a new episode for all rows (``None``: the next call is unguided; clears the trace), or only for
+        ``rows`` (indices or a ``(B,)`` bool mask): their next call uses its own present as its past, so those
+        rows get exactly the unguided output while the other rows keep their past (and the negative its state).
+
+        Raises:
+            ValueError: ``rows`` fractional, out of range, or a mask of another shape than the recorded batch.
+        """
+        if rows is None:
+            super().reset()
+            return
+        batch = self.history.batch
+        if batch is None:  # nothing recorded: no row has a past to forget (the rows are still checked)
+            index = torch.as_tensor(rows)
+            size = index.numel() if index.dtype == torch.bool or index.is_floating_point() else None
+            rows_mask(rows, size if size is not None else int(index.max()) + 1 if index.numel() else 0)
+            return
+        self.history.reset(rows_mask(rows, batch))
 
     def _reset(self) -> None:
         self.recorder.reset()
@@ -211,17 +236,42 @@ class LeRobotGuidanceHandle(GuidanceHandle):
         ``"cached"`` (SG) or the negative's name; dispatch on the branch's ``kind`` for the rest."""
         call = self.recorder.calls
         reason = None
+        self._plain_rows = None
+        past = self.history.rows_with_past() if self.negative.uses_past else None
         if self.w == 0:
             path, reason = "unguided", "w=0"
-        elif self.negative.uses_past and not (self.recorder.inside_call and self.recorder.has_past()):
+        elif past is not None and not (self.recorder.inside_call and bool(past.any())):
             path, reason = "unguided", "no past yet"
-        elif self.negative.uses_past:
+        elif past is not None:
             path = self._past_path(call)
+            if not bool(past.all()):
+                self._plain_rows = ~past
+                reason = f"rows {self._plain_rows.nonzero().flatten().tolist()} have no past yet: unguided"
         else:
             path = self.negative.name
         return self.record(
             GuidanceTrace(call=call, rows=rows, w=self.w, path=path, guided=path != "unguided", reason=reason)
         )
+
+    def unguided_rows(self, unguided: Callable[[], Tensor]) -> Tensor | None:
+        """The unguided output ``(B, ...)`` for the rows of this call without a past (``None`` if every row has
+        one), run with the random state restored afterwards (the guided call then draws the same numbers)."""
+        if self._plain_rows is None:
+            return None
+        device = next(self.model.parameters()).device
+        cuda = [] if device.type != "cuda" else [torch.cuda.current_device() if device.index is None else device.index]
+        with torch.random.fork_rng(devices=cuda):
+            return unguided()
+
+    def merge_rows(self, plain: Tensor | None, guided: Tensor) -> Tensor:
+        """``guided`` with the rows without a past taken from ``plain`` (bit for bit); a call of k copies per
+        recorded row (BID's samples, sample-major as :func:`~sgac_vla.diffusion.batching.tile_rows`) repeats the
+        rows' mask block-wise."""
+        if plain is None or self._plain_rows is None:
+            return guided
+        mask = self._plain_rows.repeat(guided.shape[0] // self._plain_rows.numel())
+        mask = mask.to(guided.device).view(-1, *([1] * (guided.dim() - 1)))
+        return torch.where(mask, plain.to(guided), guided)
 
     # ------------------------------------------------------------------ installation
     def install_recording(self, entries: Mapping[str, Callable[..., Any]]) -> None:

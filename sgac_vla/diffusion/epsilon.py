@@ -16,7 +16,8 @@ noisier timestep t̃ (``"timestep"``, clipped to the last training timestep) or 
 Observations are recorded at ``select_action`` and ``predict_action_chunk`` (outside calls only). Per-step
 observations (state (B, D)) form windows; a batch that already carries windows (state (B, n_obs_steps, D), the
 offline ``predict_action_chunk`` use) is taken as the window itself, and the window recorded Δt calls
-earlier is the past. The first call after apply / reset is exactly unguided; the prior noise and DDPM's
+earlier is the past (``reset(rows=...)``: see :mod:`sgac_vla.diffusion.base`). The first call after apply /
+reset is exactly unguided; the prior noise and DDPM's
 per-step noise are drawn for B rows from the same generator as in unguided sampling, so ``w = 0`` is
 bit-identical.
 """
@@ -62,6 +63,7 @@ class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
         kind = self.negative.kind
         if path == "unguided":
             return original(batch, noise=noise)
+        plain = self.unguided_rows(lambda: original(batch, noise=noise))  # rows without a past (reset rows)
         diffusion = self.model.diffusion
         call_patches = PatchSet(f"epsilon guidance call {self.recorder.calls}")
         try:
@@ -88,7 +90,7 @@ class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
                     call_patches.setattr(
                         diffusion.unet, "forward", self._weak_unet(unet_forward, weak_condition)
                     )
-                return original(batch, noise=noise)
+                return self.merge_rows(plain, original(batch, noise=noise))
         finally:
             call_patches.restore()
 

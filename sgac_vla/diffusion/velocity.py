@@ -21,7 +21,8 @@ How one call runs (``B`` rows):
   (first call, after a reset, no model call happened exactly Δt calls ago, or the observation layout changed).
 
 History contract: every observation passing through ``select_action`` or ``predict_action_chunk`` is recorded;
-the first call after apply / ``handle.reset()`` / ``policy.reset()`` has no past and runs exactly unguided,
+the first call after apply / ``handle.reset()`` / ``policy.reset()`` has no past and runs exactly unguided
+(``handle.reset(rows=...)``: those rows only, see :mod:`sgac_vla.diffusion.base`),
 and a guided call draws the same random numbers as the unguided one, so ``w = 0`` is bit-identical to the
 plain policy.
 """
@@ -210,6 +211,21 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
         rows = batch_size(batch)
         call = self.recorder.calls
         path = self.open_call(rows).path
+        if path == "unguided":
+            return self._sample(original, batch, path, call, rows, args, kwargs)
+        plain = self.unguided_rows(lambda: original(batch, *args, **kwargs))  # rows without a past (reset rows)
+        return self.merge_rows(plain, self._sample(original, batch, path, call, rows, args, kwargs))
+
+    def _sample(
+        self,
+        original: Callable[..., Tensor],
+        batch: Mapping[str, Any],
+        path: str,
+        call: int,
+        rows: int,
+        args: tuple[Any, ...],
+        kwargs: dict[str, Any],
+    ) -> Tensor:
         kind = self.negative.kind
         inner = self.model.model
         call_patches = PatchSet(f"velocity guidance call {call}")
