@@ -44,7 +44,7 @@ from eval_libero.runner import (
     run_episodes,
 )
 
-_WAIT_FOR_KILL_S = 60.0
+_WAIT_FOR_KILL_S = 300.0  # a deadline, not a sleep: Ray start-up on a loaded 2-core box took over 60 s
 _VOLATILE_FIELDS = ("wall_s", "latency_p50_ms", "latency_p95_ms", "setup", "attempt")
 """Record fields measured in wall time: they differ between any two runs."""
 
