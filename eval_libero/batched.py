@@ -33,13 +33,11 @@ times of the calls the row took part in. With N = 1 the records equal the unbatc
 
 from __future__ import annotations
 
-import math
 import time
 import traceback
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -51,10 +49,8 @@ from eval_libero.methods import GUIDED_METHODS, MethodSpec, _weak_model, method_
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
-from eval_libero.realtime import realtime_executor, realtime_fields
-from eval_libero.video import video_name, write_video
-from eval_libero.workspace import TRACED_METHODS, _base_record, latency_percentiles
-from sgac_vla.realtime import RealtimeExecutor
+from eval_libero.realtime import realtime_executor
+from eval_libero.workspace import _base_record, close_record
 
 __all__ = ["BatchedRunner", "NeedChunk", "SharedBatchedRunner", "batch_order", "run_batched"]
 
@@ -443,29 +439,7 @@ class BatchedRunner:
         record.pop("_done", None)
         episode = slot.episode
         assert episode is not None
-        if slot.executor is not None:
-            trace = slot.executor.trace
-            record["steps"] = len(trace)
-            record["model_calls"] = slot.executor.num_queries
-            record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
-            if episode.method.name in TRACED_METHODS:
-                sims = [float(t.similarity[0]) for t in trace]
-                record["trace"] = {
-                    "replanned": [bool(t.replanned[0]) for t in trace],
-                    "similarity": [None if math.isnan(v) else v for v in sims],
-                }
-            if isinstance(slot.executor, RealtimeExecutor) and self.settings.realtime is not None:
-                record.update(realtime_fields(slot.executor, self.settings.realtime, episode.method.name))
-        if slot.frames:
-            try:
-                video = write_video(slot.frames, Path(str(self.settings.video_dir)) / video_name(episode))
-                record["video"] = str(video)
-            except Exception as exc:  # noqa: BLE001 - a failed video must not lose the episode's result
-                record["video_error"] = f"{type(exc).__name__}: {exc}"
-        p50, p95 = latency_percentiles(slot.latencies)
-        record["latency_p50_ms"] = None if math.isnan(p50) else p50
-        record["latency_p95_ms"] = None if math.isnan(p95) else p95
-        record["wall_s"] = time.perf_counter() - slot.started
+        close_record(record, episode, slot.executor, self.settings, slot.frames, slot.latencies, slot.started)
         if self.n > 1:
             record["envs_per_worker"] = self.n  # batched numbers differ from N = 1 in floating-point rounding
         slot.episode, slot.executor, slot.record = None, None, {}

@@ -251,27 +251,47 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
         record["error"] = f"{type(exc).__name__}: {exc}"
         record["traceback"] = traceback.format_exc(limit=5)
     finally:
-        if executor is not None:
-            trace = executor.trace
-            record["steps"] = len(trace)
-            record["model_calls"] = executor.num_queries
-            record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
-            if episode.method.name in TRACED_METHODS:
-                sims = [float(t.similarity[0]) for t in trace]
-                record["trace"] = {
-                    "replanned": [bool(t.replanned[0]) for t in trace],
-                    "similarity": [None if math.isnan(v) else v for v in sims],
-                }
-            if isinstance(executor, RealtimeExecutor) and workspace.settings.realtime is not None:
-                record.update(realtime_fields(executor, workspace.settings.realtime, episode.method.name))
-        if frames:
-            try:
-                video = write_video(frames, Path(str(workspace.settings.video_dir)) / video_name(episode))
-                record["video"] = str(video)
-            except Exception as exc:  # noqa: BLE001 - a failed video must not lose the episode's result
-                record["video_error"] = f"{type(exc).__name__}: {exc}"
-    p50, p95 = latency_percentiles(policy.latencies if policy is not None else [])
+        close_record(
+            record, episode, executor, workspace.settings, frames, policy.latencies if policy is not None else [], start
+        )
+    return record
+
+
+def close_record(
+    record: dict[str, Any],
+    episode: Episode,
+    executor: Any,
+    settings: EnvSettings,
+    frames: list[np.ndarray] | None,
+    latencies: Sequence[float],
+    start: float,
+) -> None:
+    """Fill in what an episode's executor, video and timing give its record (both episode loops end with this).
+
+    ``executor``: the episode's executor (``None`` when the episode failed before building it); ``frames``: the
+    video frames (written to ``settings.video_dir``); ``latencies``: model-call wall times in seconds; ``start``:
+    the episode's ``time.perf_counter()`` start.
+    """
+    if executor is not None:
+        trace = executor.trace
+        record["steps"] = len(trace)
+        record["model_calls"] = executor.num_queries
+        record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
+        if episode.method.name in TRACED_METHODS:
+            sims = [float(t.similarity[0]) for t in trace]
+            record["trace"] = {
+                "replanned": [bool(t.replanned[0]) for t in trace],
+                "similarity": [None if math.isnan(v) else v for v in sims],
+            }
+        if isinstance(executor, RealtimeExecutor) and settings.realtime is not None:
+            record.update(realtime_fields(executor, settings.realtime, episode.method.name))
+    if frames:
+        try:
+            video = write_video(frames, Path(str(settings.video_dir)) / video_name(episode))
+            record["video"] = str(video)
+        except Exception as exc:  # noqa: BLE001 - a failed video must not lose the episode's result
+            record["video_error"] = f"{type(exc).__name__}: {exc}"
+    p50, p95 = latency_percentiles(latencies)
     record["latency_p50_ms"] = None if math.isnan(p50) else p50
     record["latency_p95_ms"] = None if math.isnan(p95) else p95
     record["wall_s"] = time.perf_counter() - start
-    return record
