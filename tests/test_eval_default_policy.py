@@ -17,7 +17,8 @@ import torch
 from eval_libero.env import ACTION_DIM, LiberoSpatialEnv
 from eval_libero.policies import DEFAULT_POLICY_DIR, LeRobotSource, resolve_policy
 
-WEIGHTS_SHA256 = "5ddef72c880378dfc4a0a3f0638adf80f4b8555fbca5c1511f27af01dccd9337"
+WEIGHTS_SHA256 = "54457c56eb76ab1b7007d6732e3cb276875fbaee4842e9ef4a0a5a376b8bc54c"
+WEAK_WEIGHTS_SHA256 = "6f36e4eed6ac49028aa8671f1b376a464f10e2a238f9f9d941d022f9b4e72a4e"
 MAX_FOLDER_BYTES = 20 * 1024 * 1024
 
 
@@ -31,6 +32,13 @@ def test_default_policy_folder_is_intact_and_small() -> None:
     assert (config["n_obs_steps"], config["horizon"], config["n_action_steps"]) == (2, 16, 8)
     assert config["noise_scheduler_type"] == "DDIM"
     assert set(config["input_features"]) == {"observation.state", "observation.environment_state"}
+    # BID's and AutoGuidance's weak model ships beside it: the step-5000 snapshot of the same training run
+    weak = DEFAULT_POLICY_DIR / "weak"
+    assert hashlib.sha256((weak / "model.safetensors").read_bytes()).hexdigest() == WEAK_WEIGHTS_SHA256
+    assert json.loads((weak / "config.json").read_text())["input_features"] == config["input_features"]
+    from eval_libero.policies import default_policy_source
+
+    assert default_policy_source(quiet=True).weak_checkpoint() == str(weak)
 
 
 @pytest.mark.slow
