@@ -120,6 +120,11 @@ def episode_id(record: Mapping[str, Any]) -> tuple[Any, ...]:
     return (int(record["task"]), int(record["init"]), int(record["seed"]), float(record["P"]))
 
 
+def _identity(record: Mapping[str, Any]) -> str:
+    """One record per episode key *and* run setup: two setups (e.g. two policies) may run the same episode keys."""
+    return json.dumps([record.get("setup"), record["key"]])
+
+
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     records: dict[Any, dict[str, Any]] = {}
     if not path.is_file():
@@ -131,7 +136,7 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
             record = json.loads(line)
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}:{number}: not a JSON record ({exc})") from exc
-        records[json.dumps(record["key"])] = record
+        records[_identity(record)] = record
     return list(records.values())
 
 
@@ -158,7 +163,7 @@ def load_study(folder: Path) -> Study:
 
 def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
     """Copy the runs' records into ``study_dir/results.jsonl`` trimmed to :data:`KEPT_FIELDS` (the current one per
-    key, in key order, so the file diffs cleanly as it grows); returns the number written."""
+    run setup and key, in that order, so the file diffs cleanly as it grows); returns the number written."""
     latest: dict[str, dict[str, Any]] = {}
     for run_dir in run_dirs:
         source = Path(run_dir) / "results.jsonl"
@@ -170,7 +175,7 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
             except json.JSONDecodeError:
                 continue  # a torn last line of a run still in progress
             if isinstance(record, dict) and "key" in record:
-                latest[json.dumps(record["key"])] = {k: record[k] for k in KEPT_FIELDS if k in record}
+                latest[_identity(record)] = {k: record[k] for k in KEPT_FIELDS if k in record}
     lines = [json.dumps(latest[k], sort_keys=True) for k in sorted(latest)]
     (study_dir / "results.jsonl").write_text("".join(line + "\n" for line in lines), encoding="utf-8")
     return len(lines)

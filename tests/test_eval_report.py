@@ -117,6 +117,10 @@ def test_export_trims_records_keeps_the_current_one_per_key_and_skips_a_torn_lin
     assert report.export_records([run], study) == 1
     (kept,) = [json.loads(line) for line in (study / "results.jsonl").read_text().splitlines()]
     assert kept["success"] is True and "trace" not in kept and set(kept) <= set(report.KEPT_FIELDS)
+    other = tmp_path / "other"  # the same episode key from another run setup (another policy) is kept apart
+    other.mkdir()
+    (other / "results.jsonl").write_text(json.dumps({**first, "setup": "b"}) + "\n")
+    assert report.export_records([run, other], study) == 2
 
 
 def test_check_fails_when_the_page_is_stale_and_passes_after_regeneration(tmp_path: Path) -> None:
