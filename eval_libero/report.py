@@ -9,7 +9,12 @@ A *study* is a folder ``docs/results/<name>/`` with
   ``P``, ``tasks``, ``inits``, ``seeds``, ``references`` (arm labels every arm is paired against, e.g. OL and CL;
   they may live in the study named by ``reference_study``), ``commands`` (a list of ``sgac-eval`` argument lists,
   one per run, that produce the records; ``run`` below uses them), and for sweeps ``groups`` (``title``,
-  ``param``, ``arms``);
+  ``param``, ``arms``) and optionally ``overlay: true`` (one plot, one line per group, against ``param``);
+  an arm may take its records from another study (``"from": "main"``: that study's records of the arm's method and
+  params, e.g. real time at L = 0 from the paused main table) and give its plot position as ``x``; and
+  ``check_against`` (``{"study": ..., "where": {...}}``) compares this study's records selected by ``where`` with
+  the other study's records of the same method, params and episode (outcome and step count), e.g. to show that
+  ``--realtime --latency-ms 0`` reproduces the paused harness;
 * ``results.jsonl`` — the records, trimmed to the fields a page needs (:data:`KEPT_FIELDS`).
 
 ``python -m eval_libero.report`` rewrites docs/RESULTS.md (and the plots next to each study's records) from those
@@ -64,14 +69,24 @@ class Arm:
     method: str
     params: Mapping[str, Any]
     where: Mapping[str, Any] = field(default_factory=dict)
+    source: str | None = None
+    """The study whose records this arm uses (``None``: its own study's)."""
+    x: Any = None
+    """The arm's position in a sweep plot (``None``: its value of the group's param)."""
 
     def matches(self, record: Mapping[str, Any]) -> bool:
-        """Same method, the listed params equal, and each ``where`` entry (a dotted path into the record, e.g.
-        ``"realtime.latency_ms"``) equal."""
+        """From the arm's source study, the same method, the listed params equal, and each ``where`` entry (a
+        dotted path into the record, e.g. ``"realtime.latency_ms"``) equal."""
+        if record.get(_FROM) != self.source:
+            return False
         params = record.get("params") or {}
         if record.get("method") != self.method or any(params.get(k) != v for k, v in self.params.items()):
             return False
         return all(_lookup(record, path) == value for path, value in self.where.items())
+
+
+_FROM = "_from_study"
+"""In-memory field of a record imported from another study (:func:`load_studies`); never written to a file."""
 
 
 def _lookup(record: Mapping[str, Any], path: str) -> Any:
@@ -152,7 +167,10 @@ def load_study(folder: Path) -> Study:
             raise ValueError(f"{spec_path}: missing key {key!r}")
     if spec["kind"] not in ("table", "sweep"):
         raise ValueError(f"{spec_path}: kind must be 'table' or 'sweep', got {spec['kind']!r}")
-    arms = [Arm(a["label"], a["method"], dict(a.get("params", {})), dict(a.get("where", {}))) for a in spec["arms"]]
+    arms = [
+        Arm(a["label"], a["method"], dict(a.get("params", {})), dict(a.get("where", {})), a.get("from"), a.get("x"))
+        for a in spec["arms"]
+    ]
     records = _read_jsonl(folder / "results.jsonl")
     for r in records:
         hits = [a.label for a in arms if a.matches(r)]
@@ -287,8 +305,39 @@ def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
     return out
 
 
+def _check_lines(studies: Mapping[str, Study], study: Study) -> list[str]:
+    """``check_against``: this study's records selected by ``where`` beside the other study's records of the same
+    method, params and episode; how many agree in outcome and in step count."""
+    check = study.spec.get("check_against")
+    if not check:
+        return []
+    other = studies.get(check["study"])
+    if other is None:
+        raise ValueError(f"{study.folder / 'study.json'}: check_against names no study {check['study']!r}")
+    where = Arm("check", "", {}, dict(check.get("where", {})))
+
+    def ident(r: Mapping[str, Any]) -> str:
+        return json.dumps([r["method"], r.get("params") or {}, *episode_id(r)], sort_keys=True)
+
+    theirs = {ident(r): r for r in other.records if r.get(_FROM) is None and r.get("error") is None}
+    pairs = [
+        (r, theirs[ident(r)])
+        for r in study.records
+        if r.get(_FROM) is None and r.get("error") is None
+        and all(_lookup(r, k) == v for k, v in where.where.items()) and ident(r) in theirs
+    ]
+    same = sum(a["success"] == b["success"] for a, b in pairs)
+    steps = sum(a.get("steps") == b.get("steps") for a, b in pairs)
+    text = check.get("text", f"records where {where.where} against `{other.name}`")
+    if not pairs:
+        return [f"Check — {text}: no episode is in both yet.", ""]
+    return [f"Check — {text}: {len(pairs)} episodes are in both; {same} have the same outcome and {steps} the same "
+            "number of control steps.", ""]
+
+
 def _sweep_section(studies: Mapping[str, Study], study: Study, plots: list[str]) -> list[str]:
     out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
+    out += _check_lines(studies, study)
     refs = study.spec.get("references", [])
     for group in study.spec.get("groups", []):
         out += [f"### {group['title']}", ""]
@@ -358,14 +407,19 @@ def _plot_table(study: Study, page_dir: Path) -> list[str]:
 
 
 def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
+    """One panel per group (x: the group's param as text, a line per P), or with ``overlay`` one panel with a line
+    per group against the numeric param (e.g. success against latency, one line per method)."""
     from eval_libero.summary import _pyplot, _save, _success_axes
 
     groups = study.spec.get("groups", [])
     if not groups:
         return []
+    overlay = bool(study.spec.get("overlay"))
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(groups), figsize=(4.2 * len(groups), 3.6), dpi=110, squeeze=False)
-    for ax, group in zip(axes[0], groups, strict=True):
+    panels = 1 if overlay else len(groups)
+    fig, axes = plt.subplots(1, panels, figsize=(6.4 if overlay else 4.2 * panels, 3.8), dpi=110, squeeze=False)
+    for g, group in enumerate(groups):
+        ax = axes[0][0 if overlay else g]
         for p in (float(v) for v in study.spec["P"]):
             xs, ys, lo, hi = [], [], [], []
             for label in group["arms"]:
@@ -375,12 +429,18 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
                 k, n = sum(o.values()), len(o)
                 a, b = wilson_interval(k, n)
                 arm = study.arm(label)
-                xs.append(str(arm.params.get(group["param"], arm.where.get(group["param"], label))))
+                x = arm.x if arm.x is not None else arm.params.get(group["param"], arm.where.get(group["param"], label))
+                xs.append(x if overlay else str(x))
                 ys.append(k / n), lo.append(k / n - a), hi.append(b - k / n)
             if xs:
-                ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=f"P={p:g}")
-        ax.set_xlabel(group["title"])
-        _success_axes(ax)
+                name = group.get("label", group["title"]) if overlay else f"P={p:g}"
+                ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=name)
+        if not overlay:
+            ax.set_xlabel(group["title"])
+            _success_axes(ax)
+    if overlay:
+        axes[0][0].set_xlabel(study.spec.get("overlay_xlabel", groups[0]["param"]))
+        _success_axes(axes[0][0])
     return [os.path.relpath(_save(plt, fig, study.folder / "sweeps.png"), page_dir)]
 
 
@@ -389,7 +449,17 @@ def load_studies(results_dir: Path = RESULTS_DIR) -> dict[str, Study]:
     folders = sorted(p.parent for p in results_dir.glob("*/study.json"))
     studies = [load_study(f) for f in folders]
     studies.sort(key=lambda s: (s.spec.get("order", 100), s.name))
-    return {s.name: s for s in studies}
+    by_name = {s.name: s for s in studies}
+    for study in studies:  # arms with "from": import the source study's records of that arm (in memory only)
+        for arm in study.arms:
+            if arm.source is None:
+                continue
+            if arm.source not in by_name or arm.source == study.name:
+                raise ValueError(f"{study.folder / 'study.json'}: arm {arm.label!r} takes its records from "
+                                 f"{arm.source!r}, which is no other study under {results_dir}")
+            own = Arm(arm.label, arm.method, arm.params, arm.where)
+            study.records += [{**r, _FROM: arm.source} for r in by_name[arm.source].records if own.matches(r)]
+    return by_name
 
 
 def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plots: bool = True) -> str:

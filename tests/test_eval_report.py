@@ -133,6 +133,39 @@ def test_check_fails_when_the_page_is_stale_and_passes_after_regeneration(tmp_pa
     assert report.main([*args, "--check"]) == 0
 
 
+def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matching_records(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    main = [_record(m, 1, 0, i, i != 10) for m in ("ol", "cl") for i in range(10, 14)]
+    _study(results / "main", main, arms=[{"label": m, "method": m} for m in ("ol", "cl")], commands=[])
+    def timed(record: dict, latency: float) -> dict:  # a real-time record: its latency is part of its key
+        return {**record, "key": [*record["key"], latency], "realtime": {"latency_ms": latency}}
+
+    rt = [timed(_record("ol", 1, 0, i, i not in (10, 11)), 100.0) for i in range(10, 14)]
+    rt += [timed(_record("ol", 1, 0, i, i != 10), 0.0) for i in (10, 11)]
+    rt[-1]["steps"] = 11  # one L = 0 record with another step count
+    _study(
+        results / "rt", rt, kind="sweep", P=[1], references=["ol L=0"], overlay=True,
+        arms=[{"label": "ol L=0", "method": "ol", "from": "main", "x": 0.0},
+              {"label": "ol L=100", "method": "ol", "where": {"realtime.latency_ms": 100.0}}],
+        groups=[{"title": "ol", "param": "realtime.latency_ms", "arms": ["ol L=0", "ol L=100"]}],
+        check_against={"study": "main", "where": {"realtime.latency_ms": 0.0}, "text": "L = 0 against main"},
+    )
+    studies = report.load_studies(results)
+    assert len(studies["rt"].outcomes("ol L=0", 1.0)) == 4  # main's ol records only, not rt's own L = 0 ones
+    assert len(studies["rt"].outcomes("ol L=100", 1.0)) == 4
+    page = report.render_page(studies, tmp_path, plots=True)
+    assert "| ol L=100 | 1 | 50 % [15, 85] (2/4) | -25 [" in page  # paired with main's ol on the 4 episodes
+    assert "L = 0 against main: 2 episodes are in both; 2 have the same outcome and 1 the same" in page
+    assert (results / "rt" / "sweeps.png").is_file()
+    assert "realtime`: 8 of 8" not in page and "`rt`: 8 of 8 planned episodes" in page
+    (results / "rt" / "study.json").write_text(
+        json.dumps({**json.loads((results / "rt" / "study.json").read_text()),
+                    "arms": [{"label": "ol L=0", "method": "ol", "from": "nowhere"}]})
+    )
+    with pytest.raises(ValueError, match="takes its records from 'nowhere'"):
+        report.load_studies(results)
+
+
 def test_committed_results_page_is_generated_from_the_committed_records() -> None:
     studies = report.load_studies(REPO / "docs" / "results")
     expected = report.render_page(studies, REPO / "docs", plots=False)
