@@ -60,6 +60,12 @@ PAPER_TABLE1 = {  # So et al., Table 1 (Push-T, mean ± s.d. over 3 seeds × 100
     "SG + AC (ours)": (0.819, 0.718, 0.413, 0.261),
 }
 
+PAPER_LIBERO = {  # So et al., the LIBERO table (pi0 and OpenVLA-OFT on moving-target LIBERO; P = 1 and 5), quoted
+    "open loop": (0.820, 0.122),
+    "closed loop": (0.734, 0.144),
+    "SG + AC (ours)": (0.838, 0.199),
+}
+
 
 @dataclass(frozen=True)
 class Arm:
@@ -277,6 +283,28 @@ def _plan_line(study: Study) -> str:
     )
 
 
+def _findings(studies: Mapping[str, Study], study: Study, labels: Sequence[str], level: float) -> list[str]:
+    """One generated line per reference: which of ``labels`` are better / worse than it at ``level`` (the paired
+    95 % interval excludes 0) and which show no detectable difference; episodes paired as in the tables."""
+    lines = []
+    for ref in study.spec.get("references", []):
+        ref_outcomes = _reference(studies, study, ref).outcomes(ref, level)
+        verdicts: dict[str, list[str]] = {"better": [], "worse": [], "no detectable difference": []}
+        for label in labels:
+            if label == ref:
+                continue
+            c = paired_comparison(study.outcomes(label, level), ref_outcomes)
+            if c.n:
+                verdicts[_verdict(c)].append(f"{label} ({100 * c.delta:+.0f})")
+        if any(verdicts.values()):
+            lines.append(
+                f"- P={level:g}, against {ref}: "
+                + "; ".join(f"{k}: {', '.join(v)}" for k, v in verdicts.items() if v)
+                + "."
+            )
+    return lines
+
+
 def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
     levels = [float(p) for p in study.spec["P"]]
     out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
@@ -301,6 +329,10 @@ def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
                 continue
             row = [_diff(paired_comparison(study.outcomes(arm.label, p), ref_study.outcomes(ref, p))) for p in levels]
             out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    found = [line for p in levels for line in _findings(studies, study, [a.label for a in study.arms], p)]
+    if found:
+        out += ["", "In words (generated from the paired differences above; differences in percentage points):", ""]
+        out += found
     out.append("")
     return out
 
@@ -350,15 +382,58 @@ def _sweep_section(studies: Mapping[str, Study], study: Study, plots: list[str])
                     _diff(paired_comparison(o, _reference(studies, study, r).outcomes(r, p))) for r in refs
                 ]
                 out.append(f"| {label} | {p:g} | {_cell(sum(o.values()), len(o))} | " + " | ".join(diffs) + " |")
+        found = [line for p in (float(v) for v in study.spec["P"]) for line in
+                 _findings(studies, study, group["arms"], p)]
+        out += ([""] + found) if found else []
         out.append("")
     if plots:
         out += [f"![{study.name}]({p})" for p in plots] + [""]
     return out
 
 
+def _claims_table(main: Study, claims: Sequence[tuple[str, str, str]], levels: Sequence[float]) -> list[str]:
+    labels = {a.label for a in main.arms}
+    out = ["| claim | " + " | ".join(f"P={p:g}" for p in levels) + " |", "|---|" + "---|" * len(levels)]
+    for a, r, text in claims:
+        if a not in labels or r not in labels:
+            continue
+        row = []
+        for p in levels:
+            c = paired_comparison(main.outcomes(a, p), main.outcomes(r, p))
+            row.append(f"{_verdict(c)} ({_pct(c.delta) if c.n else '–'})")
+        out.append(f"| {text} ({a} vs {r}) | " + " | ".join(row) + " |")
+    return out
+
+
+def _sensitivity_lines(studies: Mapping[str, Study]) -> list[str]:
+    """The paper's sensitivity claim (EMA's λ matters, AC's τ does not), from every study with ``sensitivity``:
+    per named set of arms, the spread of success over the arms and the paired difference of its two extremes."""
+    out = []
+    for study in studies.values():
+        for entry in study.spec.get("sensitivity", []):
+            for p in (float(v) for v in study.spec["P"]):
+                rates = []
+                for label in entry["arms"]:
+                    o = study.outcomes(label, p)
+                    if o:
+                        rates.append((sum(o.values()) / len(o), label, len(o)))
+                if len(rates) < 2:
+                    out.append(f"- {entry['label']} at P={p:g}: fewer than two of its arms have records yet.")
+                    continue
+                lo, hi = min(rates), max(rates)
+                c = paired_comparison(study.outcomes(hi[1], p), study.outcomes(lo[1], p))
+                out.append(
+                    f"- {entry['label']} at P={p:g} ({len(rates)} arms, n = {min(r[2] for r in rates)}–"
+                    f"{max(r[2] for r in rates)} each): success spans {_pct(lo[0])} ({lo[1]}) to {_pct(hi[0])} "
+                    f"({hi[1]}); best minus worst on the same episodes {_diff(c)} — the extremes are picked after "
+                    "the fact, so this interval is optimistic."
+                )
+    return out
+
+
 def _paper_section(studies: Mapping[str, Study]) -> list[str]:
     main = next((s for s in studies.values() if s.spec["kind"] == "table" and s.spec.get("main")), None)
-    out = ["## Against the paper's Table 1", ""]
+    out = ["## Against the paper", ""]
     out.append(
         "The paper's Table 1 (Push-T, a moving T-block, mean ± s.d. over 3 × 100 episodes), quoted: "
         + "; ".join(f"{k} {', '.join(f'{v:.3f}' for v in vals)} at P = 0, 1, 2, 3" for k, vals in PAPER_TABLE1.items())
@@ -368,19 +443,24 @@ def _paper_section(studies: Mapping[str, Study]) -> list[str]:
     out.append("")
     if main is None:
         return out + ["No main study has records yet.", ""]
-    claims = [("sg+ac", "ol", "SG + AC beats vanilla"), ("bid", "ol", "BID beats vanilla"),
-              ("ema", "ol", "EMA is not better than vanilla"), ("sg+ac", "bid", "SG + AC beats BID")]
-    labels = {a.label for a in main.arms}
-    out.append("| claim | " + " | ".join(f"P={float(p):g}" for p in main.spec["P"]) + " |")
-    out.append("|---|" + "---|" * len(main.spec["P"]))
-    for a, r, text in claims:
-        if a not in labels or r not in labels:
-            continue
-        row = []
-        for p in (float(v) for v in main.spec["P"]):
-            c = paired_comparison(main.outcomes(a, p), main.outcomes(r, p))
-            row.append(f"{_verdict(c)} ({_pct(c.delta) if c.n else '–'})")
-        out.append(f"| {text} ({a} vs {r}) | " + " | ".join(row) + " |")
+    levels = [float(p) for p in main.spec["P"]]
+    out += _claims_table(main, [("sg+ac", "ol", "SG + AC beats vanilla"), ("bid", "ol", "BID beats vanilla"),
+                                ("ema", "ol", "EMA is not better than vanilla"), ("sg+ac", "bid", "SG + AC beats BID")],
+                         levels)
+    out += ["", (
+        "The paper's LIBERO table (π0 and OpenVLA-OFT on moving-target LIBERO, quoted; the paper prints the same "
+        "numbers for both models): " + "; ".join(
+            f"{k} {100 * a:.1f} % at P = 1, {100 * b:.1f} % at P = 5" for k, (a, b) in PAPER_LIBERO.items())
+        + ". Its claims, checked here with the built-in DiffusionPolicy (another policy; P is this harness's plate "
+        "speed in cm/s, and the paper's LIBERO scale may differ):"
+    ), ""]
+    out += _claims_table(main, [("cl", "ol", "closed loop is worse than open loop"),
+                                ("sg+ac", "ol", "SG + AC beats open loop"),
+                                ("sg+ac", "cl", "SG + AC beats closed loop")], levels)
+    sens = _sensitivity_lines(studies)
+    if sens:
+        out += ["", "The paper's sensitivity claim (its sensitivity figure: EMA's best λ varies, AC is robust to "
+                "τ), on the investigation's episodes:", "", *sens]
     return out + [""]
 
 

@@ -93,6 +93,7 @@ def test_page_reports_paired_differences_errors_and_incomplete_cells(tmp_path: P
     assert "24 planned" in page and "sg+ac @ P=0: 3/4" in page and "1 not started" in page
     assert "**incomplete**" in page
     assert "BID beats vanilla" not in page  # no bid arm: the claim is not checked
+    assert "- P=0, against ol: no detectable difference: cl (+50), sg+ac (+33)." in page  # generated words
 
 
 def test_a_record_matching_two_arms_and_a_bad_plan_are_refused(tmp_path: Path) -> None:
@@ -157,6 +158,7 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
     assert "| ol L=100 | 1 | 50 % [15, 85] (2/4) | -25 [" in page  # paired with main's ol on the 4 episodes
     assert "L = 0 against main: 2 episodes are in both; 2 have the same outcome and 1 the same" in page
     assert (results / "rt" / "sweeps.png").is_file()
+    assert "- P=1, against ol L=0: no detectable difference: ol L=100 (-25)." in page
     assert "realtime`: 8 of 8" not in page and "`rt`: 8 of 8 planned episodes" in page
     (results / "rt" / "study.json").write_text(
         json.dumps({**json.loads((results / "rt" / "study.json").read_text()),
