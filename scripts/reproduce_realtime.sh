@@ -6,8 +6,9 @@
 #   STUDY=/tmp/rt/realtime RUNS=/tmp/rt/runs TASKS="0" FIRST_INIT=0 EPISODES=1 MAX_STEPS=40 \
 #       scripts/reproduce_realtime.sh                      # a tiny plan on the development set, outside docs/
 #
-# The commands are the study plan's own (STUDY/study.json "commands", one sgac-eval run per latency; the default
-# STUDY is docs/results/realtime); TASKS / FIRST_INIT / EPISODES / MAX_STEPS shrink them for a check, WORKERS sets
+# The commands are the study plan's own (STUDY/study.json "commands": the L = 0 check on task 0, then one sgac-eval
+# run per latency L > 0; the default STUDY is docs/results/realtime). The L = 0 arms are the main table's P = 1
+# records (`python -m eval_libero.report run main`); TASKS / FIRST_INIT / EPISODES / MAX_STEPS shrink them for a check, WORKERS sets
 # --workers (default 2). After every run the records are exported (trimmed) into STUDY/results.jsonl with
 # `python -m eval_libero.report export`, so the study file grows as the runs finish; `python -m eval_libero.report`
 # then renders docs/RESULTS.md from it.
