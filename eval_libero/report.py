@@ -498,6 +498,8 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
     plt = _pyplot()
     panels = 1 if overlay else len(groups)
     fig, axes = plt.subplots(1, panels, figsize=(6.4 if overlay else 4.2 * panels, 3.8), dpi=110, squeeze=False)
+    ticks: set[float] = set()
+    dodge = float(study.spec.get("overlay_dodge", 0.0))
     for g, group in enumerate(groups):
         ax = axes[0][0 if overlay else g]
         for p in (float(v) for v in study.spec["P"]):
@@ -514,12 +516,16 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
                 ys.append(k / n), lo.append(k / n - a), hi.append(b - k / n)
             if xs:
                 name = group.get("label", group["title"]) if overlay else f"P={p:g}"
+                if overlay:  # dodge the lines sideways so their intervals stay apart; ticks at the true values
+                    ticks.update(xs)
+                    xs = [x + dodge * (g - (len(groups) - 1) / 2) for x in xs]
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=name)
         if not overlay:
             ax.set_xlabel(group["title"])
             _success_axes(ax)
     if overlay:
         axes[0][0].set_xlabel(study.spec.get("overlay_xlabel", groups[0]["param"]))
+        axes[0][0].set_xticks(sorted(ticks))
         _success_axes(axes[0][0])
     return [os.path.relpath(_save(plt, fig, study.folder / "sweeps.png"), page_dir)]
 
