@@ -329,6 +329,12 @@ class BatchedRunner:
             return self._handle is None or resets_rows(self._handle) or self._wave_steps == 0
         return not guided or self.running == 0
 
+    def _weak_path(self, spec: MethodSpec) -> str | None:
+        """The weak checkpoint of ``spec`` (``bid`` / ``ag``): its ``weak_checkpoint`` parameter, else the one the
+        policy ships (``<checkpoint>/weak``), as :func:`~eval_libero.methods.build_method` resolves it."""
+        path = spec.params.get("weak_checkpoint") or self.source.weak_checkpoint()
+        return None if path is None else str(path)
+
     def _weak_model(self, path: str) -> Any:
         if path not in self._weak:
             self._weak[path] = _weak_model(path)
@@ -341,7 +347,13 @@ class BatchedRunner:
         if spec is not None:
             self._ensure_loaded()
             model = self._shared[0] if isinstance(self._shared, tuple) else getattr(self._shared, "model", None)
-            weak = self._weak_model(str(spec.params["weak_checkpoint"])) if spec.name == "ag" else None
+            weak = None
+            if spec.name == "ag":
+                path = self._weak_path(spec)
+                if path is None:
+                    raise ValueError("method 'ag' needs methods.ag.weak_checkpoint (a weaker LeRobot checkpoint "
+                                     "directory)")
+                weak = self._weak_model(path)
             config = spec.config(weak_model=weak)
             assert config.guidance is not None
             if not (self._rows is not None and self._rows.batched) and self.n > 1:
@@ -398,8 +410,9 @@ class BatchedRunner:
             raise ValueError("method 'rtc' passes each row's own RTC arguments to its call: run it with "
                              "--envs-per-worker 1")
         weak = None
-        if spec.name == "bid" and spec.params.get("weak_checkpoint") is not None:
-            weak_model = self._weak_model(str(spec.params["weak_checkpoint"]))
+        weak_path = self._weak_path(spec) if spec.name == "bid" else None
+        if weak_path is not None:
+            weak_model = self._weak_model(weak_path)
             copies = int(spec.params["num_samples"])
             rows = self._rows
             assert rows is not None

@@ -596,7 +596,10 @@ def _run_study(name: str, workers: int | None, results_dir: Path) -> int:
         args = [sys.executable, "-m", "eval_libero.cli", *command, "--out", str(out)]
         if workers is not None:
             args += ["--workers", str(workers)]
-        code = code or subprocess.call(args)
+        rc = subprocess.call(args)  # every command runs, also after one that failed (e.g. a method's errors)
+        if rc:
+            print(f"command {k} of study {name!r} exited {rc}: {' '.join(args)}", file=sys.stderr)
+        code = code or rc
         outs += [out] if (out / "results.jsonl").is_file() else []
         if outs:  # export after every command, so the committed file grows as the study runs
             print(f"exported {export_records(outs, study.folder)} records into {study.folder / 'results.jsonl'}")

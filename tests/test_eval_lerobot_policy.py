@@ -127,3 +127,29 @@ def test_a_checkpoint_shipping_its_weak_model_runs_bid_and_ag_with_no_flag(
     assert set(records) == {"bid", "ag"}
     assert all(r["error"] is None and r["steps"] == 3 and r["params"]["weak_checkpoint"] is None
                for r in records.values()), records
+
+
+def test_batched_workers_use_the_shipped_weak_model_for_bid_and_ag(
+    checkpoint: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--envs-per-worker N > 1 resolves the weak checkpoint as the serial runner does (param, else ``weak/``)."""
+    import shutil
+
+    from eval_libero import batched
+
+    shipped = tmp_path / "shipped"
+    shutil.copytree(checkpoint, shipped)
+    shutil.copytree(checkpoint, shipped / "weak")
+    loaded: list[str] = []
+    real = batched._weak_model
+    monkeypatch.setattr(batched, "_weak_model", lambda path: loaded.append(path) or real(path))
+    config = tmp_path / "short.yaml"
+    config.write_text("env: {max_steps: 3}\nmethods: {bid: {num_samples: 3, num_modes: 2}}\n")
+    out = tmp_path / "run"
+    argv = ["--policy", str(shipped), "--methods", "bid", "ag", "--P", "0", "--tasks", "0", "--episodes", "2",
+            "--envs-per-worker", "2", "--no-progress", "--config", str(config), "--out", str(out)]
+    assert main(argv) == 0
+    records = read_results(out / RESULTS_FILE)
+    assert sorted(r["method"] for r in records) == ["ag", "ag", "bid", "bid"]
+    assert all(r["error"] is None and r["steps"] == 3 for r in records), records
+    assert set(loaded) == {str(shipped / "weak")}  # one load per path, used by bid's rows and by ag's wave
