@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from eval_libero.env import LiberoSpatialEnv
-from eval_libero.methods import GUIDED_METHODS, MethodSpec, _weak_model, method_config
+from eval_libero.methods import GUIDED_METHODS, MethodSpec, _weak_model, method_config, weak_checkpoint_for
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
@@ -330,10 +330,8 @@ class BatchedRunner:
         return not guided or self.running == 0
 
     def _weak_path(self, spec: MethodSpec) -> str | None:
-        """The weak checkpoint of ``spec`` (``bid`` / ``ag``): its ``weak_checkpoint`` parameter, else the one the
-        policy ships (``<checkpoint>/weak``), as :func:`~eval_libero.methods.build_method` resolves it."""
-        path = spec.params.get("weak_checkpoint") or self.source.weak_checkpoint()
-        return None if path is None else str(path)
+        """The weak checkpoint of ``spec`` (``bid`` / ``ag``), by :func:`~eval_libero.methods.weak_checkpoint_for`."""
+        return weak_checkpoint_for(spec, self.source.weak_checkpoint())
 
     def _weak_model(self, path: str) -> Any:
         if path not in self._weak:
@@ -347,13 +345,8 @@ class BatchedRunner:
         if spec is not None:
             self._ensure_loaded()
             model = self._shared[0] if isinstance(self._shared, tuple) else getattr(self._shared, "model", None)
-            weak = None
-            if spec.name == "ag":
-                path = self._weak_path(spec)
-                if path is None:
-                    raise ValueError("method 'ag' needs methods.ag.weak_checkpoint (a weaker LeRobot checkpoint "
-                                     "directory)")
-                weak = self._weak_model(path)
+            path = self._weak_path(spec) if spec.name == "ag" else None  # raises for ag without one
+            weak = None if path is None else self._weak_model(path)
             config = spec.config(weak_model=weak)
             assert config.guidance is not None
             if not (self._rows is not None and self._rows.batched) and self.n > 1:
@@ -426,7 +419,11 @@ class BatchedRunner:
         # real time: the row runs its queue (or idles) while its call is in flight, and asks only when none is;
         # a measured latency is the batched call's wall time
         return realtime_executor(
-            executor, self.settings.realtime, spec.name, measure=lambda: 1000.0 * slot.latencies[-1]
+            executor,
+            self.settings.realtime,
+            spec.name,
+            measure=lambda: 1000.0 * slot.latencies[-1],
+            prefetch=bool(spec.params.get("prefetch")),
         )
 
     def _timed(self, slot: _Slot, fn: Callable[[], Tensor], join: bool = False) -> Tensor:

@@ -41,7 +41,7 @@ from eval_libero.moving_target import Bounds
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.ray_backend import RayOptions, run_episodes_ray
 from eval_libero.realtime import RealtimeSettings, check_realtime
-from eval_libero.records import SetupMismatchError, check_resume, run_setup
+from eval_libero.records import SetupMismatchError, check_resume, run_setup, seed_records
 from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
 from eval_libero.summary import (
     markdown_table,
@@ -93,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="environments each worker steps in lockstep, one batched policy call per step (run.envs_per_worker)",
     )
     parser.add_argument("--out", help="output folder (rerun with the same folder to resume)")
+    parser.add_argument(
+        "--resume-from",
+        metavar="RESULTS_JSONL",
+        help="seed --out with this file's records of the same setup and planned episodes (e.g. a study's committed "
+        "docs/results/<study>/results.jsonl), so those episodes are not run again",
+    )
     parser.add_argument("--config", help="YAML config, e.g. configs/libero_spatial.yaml")
     parser.add_argument("--start", choices=("first_step", "grasp"), help="when the plate starts moving")
     parser.add_argument("--device", help="torch device for checkpoint policies (default: CUDA if available)")
@@ -173,9 +179,12 @@ def _floats(values: Sequence[str], what: str) -> list[float]:
 
 
 def _sweep_value(text: str) -> Any:
-    """``"3"`` → 3, ``"0.5"`` → 0.5, ``"inf"`` → inf, ``"cos"`` → ``"cos"``, ``"null"`` → None."""
+    """``"3"`` → 3, ``"0.5"`` → 0.5, ``"inf"`` → inf, ``"cos"`` → ``"cos"``, ``"null"`` → None, ``"true"`` /
+    ``"false"`` → bool."""
     if text == "null":
         return None
+    if text in ("true", "false"):
+        return text == "true"
     for kind in (int, float):
         try:
             return kind(text)
@@ -399,12 +408,21 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
     realtime = _realtime_settings(args, env_cfg["realtime"], where)
+    early = [m.name for m in methods if m.params.get("prefetch")]
+    if early and realtime is None:
+        raise ValueError(
+            f"{where}: methods.{early[0]}.prefetch = true only changes when a real-time call starts; it needs "
+            "--realtime (env.realtime.enabled)"
+        )
     if realtime is not None:  # batched rows run in real time too (eval_libero.batched wraps each row's executor)
         settings = replace(settings, realtime=realtime)
         try:
             check_realtime(realtime, [m.name for m in methods], horizon)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
+    resume_from = getattr(args, "resume_from", None)
+    if resume_from is not None and not Path(resume_from).is_file():
+        raise ValueError(f"--resume-from: no records file {resume_from!r}")
     planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime)
     setup = run_setup(source, settings, planned, envs)
     try:
@@ -430,6 +448,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         "max_attempts": run["max_attempts"],
         "config": config,
         "sweeps": [parse_sweep(text)[:2] for text in sweeps],
+        "resume_from": resume_from,
     }
 
 
@@ -503,6 +522,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
     }
     (out / "run_config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n", encoding="utf-8")
+    if plan["resume_from"] is not None:
+        seeded = seed_records(out, plan["resume_from"], plan["setup"], [e.key for e in episodes])
+        print(f"sgac-eval: seeded {out / 'results.jsonl'} with {seeded} record(s) from {plan['resume_from']}")
     common = {"setup": plan["setup"], "max_attempts": plan["max_attempts"]}
     if plan["ray"] is not None:
         plan.pop("shared")  # the actors load their own

@@ -45,6 +45,11 @@ predicted future the policy returns, an int only its first ``chunk`` actions (8:
 ``n_action_steps``). At their defaults they are left out of :attr:`MethodSpec.params` (so of records, labels and
 episode keys): runs recorded before they existed stay identical.
 
+OL's and BID's ``prefetch`` (``ol`` / ``bid``, real time only): ``true`` asks for the next chunk while ``k`` actions
+are still planned, so it arrives as they run out (:class:`~sgac_vla.realtime.RealtimeExecutor` ``(prefetch=True)``,
+LeRobot's async client's early request); ``false`` (default, left out of the params like AC's ``stats``) asks when
+the plan is empty. Without ``--realtime`` it changes nothing, so it is refused there.
+
 A policy without a model (the scripted expert) cannot be guided: :func:`check_methods` rejects guided methods
 before any episode runs, rather than report unguided numbers under a guided name; likewise ``stats: checkpoint``
 for a policy without action statistics.
@@ -94,15 +99,19 @@ _KIND_DEFAULTS: dict[str, Any] = {"kind": "auto", "layers": None}
 """Which self-guidance ``sg`` / ``sg+ac`` run; at these values they are left out of :attr:`MethodSpec.label`."""
 _AC_DEFAULTS: dict[str, Any] = {"stats": "raw", "chunk": None}
 """What AC of ``ac`` / ``sg+ac`` compares; at these values they are left out of :attr:`MethodSpec.params`."""
+_PREFETCH_DEFAULT: dict[str, Any] = {"prefetch": False}
+"""OL's / BID's real-time request schedule; at ``false`` it is left out of :attr:`MethodSpec.params`."""
+_QUIET_DEFAULTS: dict[str, Any] = {**_AC_DEFAULTS, **_PREFETCH_DEFAULT}
+"""Parameters added after records existed: at their defaults they stay out of params, labels and episode keys."""
 AC_STATS: tuple[str, ...] = ("raw", "checkpoint")
 OL_DEFAULT_H = 8
 """OL's ``h`` when the config leaves it ``null`` and the policy has no ``n_action_steps`` (H/2 for H = 16)."""
 
 DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
-    "ol": {"h": None},
+    "ol": {"h": None, **_PREFETCH_DEFAULT},
     "cl": {},
     "ema": _defaults("ema", "lam"),
-    "bid": {**_defaults("bid", "h", "num_samples", "num_modes", "beta"), "weak_checkpoint": None},
+    "bid": {**_defaults("bid", "h", "num_samples", "num_modes", "beta"), "weak_checkpoint": None, **_PREFETCH_DEFAULT},
     "ac": {**_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
     "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, "executor": "cl"},
     "sg+ac": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
@@ -195,9 +204,9 @@ def method_spec(
         params[key] = value
     if name in ("ol", "rtc") and params["h"] is None:
         params["h"] = OL_DEFAULT_H if n_action_steps is None else int(n_action_steps)
-    for key, default in _AC_DEFAULTS.items():
+    for key, default in _QUIET_DEFAULTS.items():
         if key in params and params[key] == default and type(params[key]) is type(default):
-            del params[key]  # at its default AC's comparison is today's: records and keys stay as they were
+            del params[key]  # at its default the method is today's: records and keys stay as they were
     if isinstance(params.get("layers"), (list, tuple)):
         params["layers"] = list(params["layers"])
     spec = MethodSpec(name=name, params=params)
@@ -215,6 +224,8 @@ def _validate(spec: MethodSpec) -> None:
         )
     if p.get("stats", "raw") not in AC_STATS:
         raise ValueError(f"methods.{spec.name}.stats must be one of {', '.join(AC_STATS)}, got {p['stats']!r}")
+    if not isinstance(p.get("prefetch", False), bool):
+        raise ValueError(f"methods.{spec.name}.prefetch must be true or false, got {p['prefetch']!r}")
     chunk = p.get("chunk")
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"methods.{spec.name}.chunk must be an int >= 1 or null, got {chunk!r}")
@@ -235,6 +246,19 @@ def _validate(spec: MethodSpec) -> None:
         raise ValueError(f"methods.{spec.name}: {err}") from err
 
 
+def weak_checkpoint_for(spec: MethodSpec, shipped: str | None) -> str | None:
+    """The weak checkpoint directory ``bid`` / ``ag`` use: the method's ``weak_checkpoint`` parameter, else
+    ``shipped`` (the policy's own ``<checkpoint>/weak``), else ``None``. The one rule every runner uses.
+
+    Raises:
+        ValueError: ``ag`` (which cannot run without one) and neither is given.
+    """
+    path = spec.params.get("weak_checkpoint") or shipped
+    if path is None and spec.name == "ag":
+        raise ValueError("method 'ag' needs methods.ag.weak_checkpoint (a weaker LeRobot checkpoint directory)")
+    return None if path is None else str(path)
+
+
 def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
     """Refuse guided methods for a policy that has no model to guide, ``ag`` without a weak checkpoint (given or
     shipped with the policy), ``rtc`` for one without real-time chunking and ``stats: checkpoint`` for one
@@ -252,11 +276,11 @@ def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
             "none (the scripted expert is a controller); use a LeRobot checkpoint or a plugin with a model"
         )
     for spec in specs:
-        if spec.name == "ag" and spec.params.get("weak_checkpoint") is None and source.weak_checkpoint() is None:
-            raise ValueError(
-                "method 'ag' needs methods.ag.weak_checkpoint: a weaker LeRobot checkpoint directory (policy "
-                f"{source.describe()['policy']!r} ships none in a 'weak' sub-folder)"
-            )
+        try:
+            weak_checkpoint_for(spec, source.weak_checkpoint())
+        except ValueError as exc:
+            policy = source.describe()["policy"]
+            raise ValueError(f"{exc}; policy {policy!r} ships none in a 'weak' sub-folder") from None
     if any(s.name == "rtc" for s in specs) and not source.supports_rtc:
         raise ValueError(
             f"method 'rtc' (real-time chunking) needs a LeRobot pi0 / pi05 / smolvla checkpoint; policy "
@@ -321,13 +345,11 @@ def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
     """The composition of ``spec`` over ``policy`` (guidance installed on ``policy.model`` when guided)."""
     if spec.name in GUIDED_METHODS and policy.model is None:
         raise ValueError(f"method {spec.name!r} needs a model to guide; this policy has none")
-    weak_path = spec.params.get("weak_checkpoint") or policy.weak_checkpoint
-    if spec.name == "ag" and weak_path is None:
-        raise ValueError("method 'ag' needs methods.ag.weak_checkpoint (a weaker LeRobot checkpoint directory)")
-    weak_model = _weak_model(str(weak_path)) if spec.name == "ag" else None
+    weak_path = weak_checkpoint_for(spec, policy.weak_checkpoint)  # raises for ag without one
+    weak_model = _weak_model(weak_path) if spec.name == "ag" and weak_path is not None else None
     weak = None
     if spec.name == "bid" and weak_path is not None:
-        bid_weak = _weak_model(str(weak_path))
+        bid_weak = _weak_model(weak_path)
         num_samples = int(spec.params["num_samples"])
         weak = lambda obs: policy.sample_with(bid_weak, obs, num_samples)  # noqa: E731
     config = method_config(spec, policy, weak_model=weak_model)

@@ -140,14 +140,21 @@ def realtime_executor(
     settings: RealtimeSettings,
     method: str,
     measure: Callable[[], float] | None = None,
+    prefetch: bool = False,
 ) -> RealtimeExecutor:
     """``executor`` (the method's, batch of one environment) under ``settings``' latency for ``method``.
 
     ``measure``: the wall time (ms) of the call just made, when chunks are computed elsewhere (a batched call).
-    Method ``rtc`` runs with ``rtc=True`` (real-time chunking).
+    Method ``rtc`` runs with ``rtc=True`` (real-time chunking); ``prefetch``: OL's / BID's early request (the
+    method's ``prefetch`` parameter).
     """
     return RealtimeExecutor(
-        executor, settings.latency(method), idle=idle_rule(settings.idle), measure=measure, rtc=method == "rtc"
+        executor,
+        settings.latency(method),
+        idle=idle_rule(settings.idle),
+        measure=measure,
+        rtc=method == "rtc",
+        prefetch=prefetch,
     )
 
 

@@ -25,6 +25,10 @@ Resume (:func:`record_episodes`). An episode whose latest record has no error is
 episode whose latest record is an error is run again, up to ``max_attempts`` attempts in all; every attempt stays in
 the file, and the new record lists the earlier errors in ``previous_errors``. An episode's *current* record is its
 latest one.
+
+Seeding (:func:`seed_records`). A committed, trimmed copy of a run's records (``docs/results/<study>/results.jsonl``)
+can seed a fresh output folder: its current records of *this* run's setup and planned episodes are appended, so a
+resume on a fresh clone skips the episodes the copy already holds instead of running them again.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ __all__ = [
     "record_episodes",
     "repair_tail",
     "run_setup",
+    "seed_records",
     "setup_id",
 ]
 
@@ -302,6 +307,40 @@ def check_resume(out_dir: str | os.PathLike[str], setup: Mapping[str, Any]) -> N
 
 
 # ---------------------------------------------------------------------------------------------- resume
+def seed_records(
+    out_dir: str | os.PathLike[str], source: str | os.PathLike[str], setup: Mapping[str, Any], keys: Sequence[str]
+) -> int:
+    """Append to ``out_dir/results.jsonl`` the current records of ``source`` (e.g. a study's committed, trimmed
+    records) that belong to ``setup`` (same :func:`setup_id`) and to one of ``keys``, skipping keys the folder
+    already has; returns how many were appended.
+
+    Call it after :func:`check_resume` accepted the folder: a seeded record then resumes exactly like one the run
+    wrote itself (an error is retried, anything else is done). Records of other setups are ignored, never mixed.
+
+    Raises:
+        ValueError: ``source`` is not a file.
+    """
+    file = Path(source)
+    if not file.is_file():
+        raise ValueError(f"no records file {str(file)!r} to seed {str(out_dir)!r} from")
+    sid, wanted = setup_id(setup), set(keys)
+    path = Path(out_dir) / RESULTS_FILE
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResultsFileWarning)
+        have = set(_current(read_history(path)))
+    ours = _current([r for r in read_history(file) if r.get("setup") == sid])  # a file may hold several setups
+    new = [dict(v[-1]) for k, v in ours.items() if k in wanted and k not in have]
+    if new:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        writer = ResultsWriter(path)
+        try:
+            for record in new:
+                writer.write(record)
+        finally:
+            writer.close()
+    return len(new)
+
+
 def _default_postfix(record: Mapping[str, Any]) -> str:
     return f"{record['method']} P={record['P']:g} task={record['task']}"
 

@@ -11,17 +11,20 @@ A *study* is a folder ``docs/results/<name>/`` with
   one per run, that produce the records; ``run`` below uses them), and for sweeps ``groups`` (``title``,
   ``param``, ``arms``) and optionally ``overlay: true`` (one plot, one line per group, against ``param``);
   an arm may take its records from another study (``"from": "main"``: that study's records of the arm's method and
-  params, e.g. real time at L = 0 from the paused main table) and give its plot position as ``x``; and
-  ``check_against`` (``{"study": ..., "where": {...}}``) compares this study's records selected by ``where`` with
-  the other study's records of the same method, params and episode (outcome and step count), e.g. to show that
-  ``--realtime --latency-ms 0`` reproduces the paused harness;
+  params, e.g. real time at L = 0 from the paused main table) and give its plot position as ``x``;
+  ``matrix`` (rows × columns of arms ``"<row> <column>"``, each row paired with a ``reference`` row in the same
+  column, e.g. every method against OL at the same latency); and ``check_against`` (``{"study": ...,
+  "where": {...}}``) compares this study's records selected by ``where`` with the other study's records of the
+  same method, params and episode (outcome and step count), e.g. to show that ``--realtime --latency-ms 0``
+  reproduces the paused harness;
 * ``results.jsonl`` — the records, trimmed to the fields a page needs (:data:`KEPT_FIELDS`).
 
 ``python -m eval_libero.report`` rewrites docs/RESULTS.md (and the plots next to each study's records) from those
 files alone; no number in the page is typed by hand. ``--check`` exits 1 when the committed page differs from what
 the data gives (a test runs it). ``run STUDY`` runs (or resumes) the study's ``sgac-eval`` commands into
-``runs/studies/STUDY/<k>`` and exports their records into the study folder; ``export STUDY --from DIR ...`` only
-exports.
+``runs/studies/STUDY/<k>`` (seeded with the committed records of the same setup, ``sgac-eval --resume-from``, so a
+fresh clone does not rerun them) and merges their records into the study folder; ``export STUDY --from DIR ...`` only
+merges. A merge never drops a committed record; withdrawing one is an explicit edit of ``results.jsonl``.
 
 Every comparison is paired (same task, init state, seed and P): :mod:`eval_libero.stats`. A cell is *complete* when
 every planned episode has an outcome; the page says which cells are not.
@@ -186,9 +189,16 @@ def load_study(folder: Path) -> Study:
 
 
 def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
-    """Copy the runs' records into ``study_dir/results.jsonl`` trimmed to :data:`KEPT_FIELDS` (the current one per
-    run setup and key, in that order, so the file diffs cleanly as it grows); returns the number written."""
-    latest: dict[str, dict[str, Any]] = {}
+    """Merge the runs' records into ``study_dir/results.jsonl`` trimmed to :data:`KEPT_FIELDS`; returns the number
+    of records the file then holds.
+
+    The file keeps every record it already had (a fresh clone's run folders hold only what ran there, and committed
+    episodes must never be lost); a run's record replaces the file's record of the same run setup and key. The
+    current one per run setup and key is written, sorted, so the file diffs cleanly as it grows. Withdrawing
+    records is therefore an explicit edit of the file, never a side effect of an export.
+    """
+    target = study_dir / "results.jsonl"
+    latest = {_identity(r): {k: r[k] for k in KEPT_FIELDS if k in r} for r in _read_jsonl(target)}
     for run_dir in run_dirs:
         source = Path(run_dir) / "results.jsonl"
         if not source.is_file():
@@ -201,7 +211,7 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
             if isinstance(record, dict) and "key" in record:
                 latest[_identity(record)] = {k: record[k] for k in KEPT_FIELDS if k in record}
     lines = [json.dumps(latest[k], sort_keys=True) for k in sorted(latest)]
-    (study_dir / "results.jsonl").write_text("".join(line + "\n" for line in lines), encoding="utf-8")
+    target.write_text("".join(line + "\n" for line in lines), encoding="utf-8")
     return len(lines)
 
 
@@ -283,6 +293,11 @@ def _plan_line(study: Study) -> str:
     )
 
 
+def _words(verdicts: Mapping[str, Sequence[str]]) -> str:
+    """``"better: a (+5); no detectable difference: b (-1)"``: each verdict with its arms, empty ones left out."""
+    return "; ".join(f"{k}: {', '.join(v)}" for k, v in verdicts.items() if v)
+
+
 def _findings(studies: Mapping[str, Study], study: Study, labels: Sequence[str], level: float) -> list[str]:
     """One generated line per reference: which of ``labels`` are better / worse than it at ``level`` (the paired
     95 % interval excludes 0) and which show no detectable difference; episodes paired as in the tables."""
@@ -299,7 +314,7 @@ def _findings(studies: Mapping[str, Study], study: Study, labels: Sequence[str],
         if any(verdicts.values()):
             lines.append(
                 f"- P={level:g}, against {ref}: "
-                + "; ".join(f"{k}: {', '.join(v)}" for k, v in verdicts.items() if v)
+                + _words(verdicts)
                 + "."
             )
     return lines
@@ -367,9 +382,56 @@ def _check_lines(studies: Mapping[str, Study], study: Study) -> list[str]:
             "number of control steps.", ""]
 
 
+def _matrix_section(studies: Mapping[str, Study], study: Study) -> list[str]:
+    """``matrix`` (``{"title", "rows", "columns", "reference", "text"}``): one table of arm ``"<row> <column>"``
+    (e.g. ``"sg+ac L=100"``) per row and column at the study's first P, then each row's paired difference to
+    ``"<reference> <column>"``, the reference *in the same column* (e.g. OL at the same latency), with generated
+    lines per column."""
+    spec = study.spec.get("matrix")
+    if not spec:
+        return []
+    rows, columns, ref = list(spec["rows"]), list(spec["columns"]), spec["reference"]
+    labels = {a.label for a in study.arms}
+    missing = [f"{r} {c}" for r in [*rows, ref] for c in columns if f"{r} {c}" not in labels]
+    if missing:
+        raise ValueError(f"{study.folder / 'study.json'}: matrix names arms it does not have: {missing}")
+    level = float(study.spec["P"][0])
+    header = "| method | " + " | ".join(columns) + " |"
+    rule = "|---|" + "---|" * len(columns)
+    out = [f"### {spec['title']}", "", spec.get("text", ""), "", "Success rate, 95 % Wilson interval:", "", header,
+           rule]
+    for row in rows:
+        cells = []
+        for c in columns:
+            o = study.outcomes(f"{row} {c}", level)
+            cells.append(_cell(sum(o.values()), len(o)))
+        out.append(f"| {row} | " + " | ".join(cells) + " |")
+    out += ["", f"Paired difference to **{ref} in the same column** on the same episodes, percentage points, 95 % "
+            "Newcombe interval, exact McNemar p:", "", header, rule]
+    verdicts: dict[str, dict[str, list[str]]] = {c: {} for c in columns}
+    for row in rows:
+        if row == ref:
+            continue
+        cells = []
+        for c in columns:
+            comp = paired_comparison(study.outcomes(f"{row} {c}", level), study.outcomes(f"{ref} {c}", level))
+            cells.append(_diff(comp))
+            if comp.n:
+                verdicts[c].setdefault(_verdict(comp), []).append(f"{row} ({100 * comp.delta:+.0f})")
+        out.append(f"| {row} | " + " | ".join(cells) + " |")
+    found = [
+        f"- {c}, against {ref} {c}: {_words(found_c)}."
+        for c, found_c in verdicts.items() if found_c
+    ]
+    if found:
+        out += ["", "In words (generated; differences in percentage points):", "", *found]
+    return [*out, ""]
+
+
 def _sweep_section(studies: Mapping[str, Study], study: Study, plots: list[str]) -> list[str]:
     out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
     out += _check_lines(studies, study)
+    out += _matrix_section(studies, study)
     refs = study.spec.get("references", [])
     for group in study.spec.get("groups", []):
         out += [f"### {group['title']}", ""]
@@ -590,10 +652,13 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
 
 def _run_study(name: str, workers: int | None, results_dir: Path) -> int:
     study = load_study(results_dir / name)
+    committed = study.folder / "results.jsonl"
     code, outs = 0, []
     for k, command in enumerate(study.spec["commands"]):
         out = Path("runs/studies") / name / str(k)
         args = [sys.executable, "-m", "eval_libero.cli", *command, "--out", str(out)]
+        if committed.is_file():  # a fresh clone resumes from the committed records instead of rerunning them
+            args += ["--resume-from", str(committed)]
         if workers is not None:
             args += ["--workers", str(workers)]
         rc = subprocess.call(args)  # every command runs, also after one that failed (e.g. a method's errors)

@@ -232,7 +232,9 @@ def run_episode(episode: Episode, workspace: Workspace) -> dict[str, Any]:
         policy.reset()
         run.reset()
         if s.realtime is not None:  # the world keeps moving while the policy computes (eval_libero.realtime)
-            executor = realtime_executor(run.executor, s.realtime, episode.method.name)
+            executor = realtime_executor(
+                run.executor, s.realtime, episode.method.name, prefetch=bool(episode.method.params.get("prefetch"))
+            )
         elif episode.method.name == "rtc":  # real-time chunking with no delay in the paused world
             executor = realtime_executor(run.executor, RealtimeSettings(), "rtc")
         while True:

@@ -11,7 +11,8 @@
 # records (`python -m eval_libero.report run main`); TASKS / FIRST_INIT / EPISODES / MAX_STEPS shrink them for a check, WORKERS sets
 # --workers (default 2). After every run the records are exported (trimmed) into STUDY/results.jsonl with
 # `python -m eval_libero.report export`, so the study file grows as the runs finish; `python -m eval_libero.report`
-# then renders docs/RESULTS.md from it.
+# then renders docs/RESULTS.md from it. Each run is seeded with STUDY/results.jsonl (`sgac-eval --resume-from`), so
+# on a fresh clone, where runs/ is empty, the committed episodes are not run again; an export never drops one.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 STUDY=${STUDY:-docs/results/realtime}
@@ -49,7 +50,10 @@ for line in "${RUN_ARGS[@]}"; do
     eval "args=($line)"
     out="$RUNS/$k"
     echo "== run $k: sgac-eval ${args[*]} --out $out" >&2
-    "$PY" -m eval_libero.cli "${args[@]}" --config "$CONFIG" --workers "${WORKERS:-2}" --no-progress --out "$out"
+    seed=()  # a fresh clone resumes from the committed records (same setup only) instead of rerunning them
+    [ -f "$STUDY/results.jsonl" ] && seed=(--resume-from "$STUDY/results.jsonl")
+    "$PY" -m eval_libero.cli "${args[@]}" --config "$CONFIG" --workers "${WORKERS:-2}" --no-progress --out "$out" \
+        "${seed[@]}"
     outs=()
     for j in $(seq 0 "$k"); do [ -f "$RUNS/$j/results.jsonl" ] && outs+=("$RUNS/$j"); done
     "$PY" -m eval_libero.report --results "$(dirname "$STUDY")" export "$(basename "$STUDY")" --from "${outs[@]}"

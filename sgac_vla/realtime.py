@@ -15,6 +15,10 @@ not: guidance lives in the chunk policy) under that latency, independently per r
    CL / EMA / AC, and for OL / BID with ``h = 1``; when its ``h`` actions are spent for OL / BID) and none is in
    flight, so every-step executors start the next call at the step the previous one arrives (the policy never
    idles), while OL runs its ``h`` actions and then waits k steps for the next chunk.
+   ``prefetch=True`` (OL / BID with ``h > 1``, as LeRobot's async client asks when its queue runs low) starts
+   the next call as soon as the plan holds no more than k̂ actions, k̂ the expected delay (the fixed k, or the
+   largest measured so far): the chunk then arrives as the plan runs out, the row never idles after its first chunk,
+   and each chunk contributes its actions k … k+h−1 (its first k ran from the previous chunk meanwhile).
 
 Merge rules, on the aligned chunk C' and the row's plan Q (Q[0] is the action planned for the current step):
 
@@ -208,6 +212,8 @@ class RealtimeExecutor:
             take the keyword arguments ``inference_delay`` and ``prev_chunk_left_over``.
         measure: for ``model="measured"``, returns the wall time (ms) of the call just made, when the chunk was
             computed elsewhere (a batched call); default: the time the chunk policy took here.
+        prefetch: OL / BID (``h > 1``): start the next call when the plan holds at most the expected delay's
+            worth of actions, instead of when it is empty (see the module docstring).
 
     Re-entrant: when the chunk policy raises (e.g. a batched runner's "chunk not computed yet" signal), nothing
     but the arrivals of this step has happened, and calling :meth:`step` again for the same step resumes it.
@@ -224,6 +230,7 @@ class RealtimeExecutor:
         force_general: bool = False,
         rtc: bool = False,
         measure: Callable[[], float] | None = None,
+        prefetch: bool = False,
     ) -> None:
         if not isinstance(executor, (OpenLoop, TemporalEnsemble, AdaptiveChunking, BidirectionalDecoding)):
             raise TypeError(f"RealtimeExecutor has no latency rule for {type(executor).__name__}")
@@ -233,11 +240,19 @@ class RealtimeExecutor:
             raise TypeError(f"idle must be callable (last action -> action), got {type(idle).__name__}")
         if rtc and (type(executor) is not OpenLoop):
             raise TypeError(f"rtc=True runs an OpenLoop(h) executor's chunks, got {type(executor).__name__}")
+        if prefetch and (rtc or not isinstance(executor, (OpenLoop, BidirectionalDecoding)) or executor.h < 2):
+            h = getattr(executor, "h", None)
+            what = "rtc" if rtc else type(executor).__name__ + ("" if h is None else f"(h={h})")
+            raise TypeError(
+                "prefetch=True asks early for an OpenLoop / BidirectionalDecoding executor with h > 1 (the others "
+                f"ask every step; rtc has its own schedule), got {what}"
+            )
         self.executor = executor
         self.latency = latency
         self.idle = idle
         self.rtc = rtc
         self.measure = measure
+        self.prefetch = bool(prefetch)
         self.name = "rtc" if rtc else executor.name
         self._delegate = latency.is_zero and not force_general and not rtc
         self.calls: list[CallRecord] = []
@@ -279,6 +294,8 @@ class RealtimeExecutor:
     def describe(self) -> dict[str, Any]:
         """The executor's description plus the latency model."""
         out = {**self.executor.describe(), "realtime": self.latency.describe()}
+        if self.prefetch:
+            out["realtime"] = {**out["realtime"], "prefetch": True}
         return {**out, "executor": "rtc"} if self.rtc else out
 
     def reset(self, rows: Sequence[int] | Tensor | None = None) -> None:
@@ -359,8 +376,16 @@ class RealtimeExecutor:
             assert isinstance(ex, OpenLoop)
             return row.fresh or row.plan is None or row.plan.shape[0] == 0 or row.executed >= ex.h
         if isinstance(ex, (OpenLoop, BidirectionalDecoding)) and ex.h > 1:  # OL and BID: when h actions are spent
-            return row.fresh or row.plan is None or row.plan.shape[0] == 0
+            left = 0 if row.fresh or row.plan is None else row.plan.shape[0]
+            return left <= (self._expected_delay() if self.prefetch else 0)  # prefetch: when they soon will be
         return True  # CL (one action per chunk), EMA and AC query every step
+
+    def _expected_delay(self) -> int:
+        """k̂, the delay the next call is expected to have: the fixed k, or under the measured model the largest k
+        measured so far (0 before any call)."""
+        if self.latency.model == "fixed":
+            return self.latency.steps(self.latency.ms)
+        return max((c.delay_steps for c in self.calls), default=0)
 
     def _check_delay(self, k: int, horizon: int, latency_ms: float) -> None:
         if k >= horizon:
@@ -375,10 +400,7 @@ class RealtimeExecutor:
             return None
         if rows is not None and len(rows) != 1:
             raise ValueError(f"rtc runs one row per executor, got a batch of {len(rows)}")
-        if self.latency.model == "fixed":
-            k = self.latency.steps(self.latency.ms)
-        else:
-            k = max((c.delay_steps for c in self.calls), default=0)
+        k = self._expected_delay()
         row = None if rows is None else rows[0]
         left = None if row is None or row.fresh or row.plan is None or row.plan.shape[0] == 0 else row.plan
         return {"inference_delay": k, "prev_chunk_left_over": None if left is None else left[None]}

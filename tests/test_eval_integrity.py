@@ -358,3 +358,37 @@ def test_4_sg_with_the_noised_and_timestep_negatives_runs(tmp_path: Path) -> Non
         assert _run(tmp_path, *argv, out=out, config=config) == 0
         (record,) = read_results(out / RESULTS_FILE)
         assert record["error"] is None and record["params"]["negative"] == negative
+
+
+def test_a_fresh_folder_resumes_from_the_committed_trimmed_records_and_runs_only_the_rest(
+    tmp_path: Path, capsys
+) -> None:
+    """``--resume-from``: a fresh clone has the study's committed records but no run folder; the episodes those
+    records hold are seeded, not run again (a trimmed record has no ``wall_s``), records of another setup are
+    ignored, and the rest runs."""
+    from eval_libero.report import export_records
+
+    argv = ["--policy", "scripted", "--methods", "cl", "--tasks", "0", "--P", "0", "--seeds", "1"]
+    assert _run(tmp_path, *argv, "--episodes", "2") == 0
+    committed = tmp_path / "study"
+    committed.mkdir()
+    assert export_records([tmp_path / "run"], committed) == 2
+    copy = committed / RESULTS_FILE
+    stranger = {**json.loads(copy.read_text().splitlines()[0]), "setup": "another", "success": True}
+    copy.write_text(copy.read_text() + json.dumps(stranger) + "\n")
+
+    fresh = tmp_path / "fresh"
+    assert _run(tmp_path, *argv, "--episodes", "3", "--resume-from", str(copy), out=fresh) == 0
+    assert "seeded" in capsys.readouterr().out
+    records = read_results(fresh / RESULTS_FILE)
+    assert len(records) == 3 and len({r["setup"] for r in records}) == 1
+    assert ["wall_s" in r for r in records] == [False, False, True]  # two seeded, one run
+    trimmed = {r["key"]: r for r in read_history(copy) if r["setup"] != "another"}
+    assert [r for r in records[:2]] == [trimmed[r["key"]] for r in records[:2]]
+    assert _run(tmp_path, *argv, "--episodes", "3", "--resume-from", str(copy), out=fresh) == 0
+    assert len(read_history(fresh / RESULTS_FILE)) == 3  # seeding twice adds nothing
+
+    err = _refused(capsys, tmp_path, *argv, "--episodes", "1", "--resume-from", str(tmp_path / "nope.jsonl"),
+                   out=tmp_path / "untouched")
+    assert "--resume-from: no records file" in err and str(tmp_path / "nope.jsonl") in err
+    assert not (tmp_path / "untouched" / SETUP_FILE).exists()

@@ -276,3 +276,28 @@ def test_cli_realtime_with_several_envs_per_worker_gives_the_same_records(tmp_pa
     for key, record in one.items():
         for field in (*_OUTCOME, "realtime", "call_latency_ms"):
             assert two[key].get(field) == record.get(field), (record["method"], field)
+
+
+def test_cli_prefetching_open_loop_asks_early_and_never_idles_after_its_first_chunk(tmp_path: Path, capsys) -> None:
+    sweep = ["--methods", "ol", "--sweep", "ol.prefetch=false,true", "--realtime", "--latency-ms", "100"]
+    assert _cli(tmp_path, *sweep) == 0
+    records = read_results(tmp_path / "run" / RESULTS_FILE)
+    by = {bool(r["params"].get("prefetch")): r for r in records}
+    assert "prefetch" not in by[False]["params"] and by[True]["params"]["prefetch"] is True  # old keys unchanged
+    # k = 2, h = 8: plain OL idles 2 steps per chunk (at 0-1 and 10-11); prefetching OL asks at 8, with 2 left
+    assert by[False]["realtime"]["idle_steps"] == 4 and by[True]["realtime"]["idle_steps"] == 2
+    assert _cli(tmp_path, *sweep, "--envs-per-worker", "2", out="two") == 0  # batched rows: the same records
+    two = {r["key"]: r for r in read_results(tmp_path / "two" / RESULTS_FILE)}
+    for record in records:
+        for field in (*_OUTCOME, "realtime", "call_latency_ms"):
+            assert two[record["key"]].get(field) == record.get(field), field
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
+        _cli(tmp_path, "--methods", "ol", "--sweep", "ol.prefetch=true", out="paused")
+    assert exit_info.value.code == 2
+    assert "methods.ol.prefetch = true only changes when a real-time call starts; it needs --realtime" in (
+        capsys.readouterr().err
+    )
+    with pytest.raises(SystemExit):
+        _cli(tmp_path, "--methods", "ol", "--sweep", "ol.prefetch=1", "--realtime", out="bad")
+    assert "methods.ol.prefetch must be true or false, got 1" in capsys.readouterr().err

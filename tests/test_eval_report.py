@@ -124,6 +124,17 @@ def test_export_trims_records_keeps_the_current_one_per_key_and_skips_a_torn_lin
     assert report.export_records([run, other], study) == 2
 
 
+def test_export_merges_into_the_committed_records_and_never_drops_one(tmp_path: Path) -> None:
+    study = _study(tmp_path / "results" / "main", [_record("ol", 0, 0, 10, True), _record("ol", 0, 0, 11, False)])
+    run = tmp_path / "run"  # a fresh clone's run folder holds only what ran there
+    run.mkdir()
+    (run / "results.jsonl").write_text(json.dumps(_record("ol", 0, 0, 11, True)) + "\n"
+                                       + json.dumps(_record("ol", 0, 0, 12, True)) + "\n")
+    assert report.export_records([run], study) == 3
+    by_init = {r["init"]: r["success"] for r in map(json.loads, (study / "results.jsonl").read_text().splitlines())}
+    assert by_init == {10: True, 11: True, 12: True}  # kept, replaced by the run's record, added
+
+
 def test_check_fails_when_the_page_is_stale_and_passes_after_regeneration(tmp_path: Path) -> None:
     _study(tmp_path / "results" / "main", [_record("ol", 0, 0, 10, True)])
     page = tmp_path / "RESULTS.md"
@@ -166,6 +177,32 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
     )
     with pytest.raises(ValueError, match="takes its records from 'nowhere'"):
         report.load_studies(results)
+
+
+def test_the_matrix_pairs_each_method_with_the_reference_in_the_same_column(tmp_path: Path) -> None:
+    def timed(record: dict, latency: float) -> dict:
+        return {**record, "key": [*record["key"], latency], "realtime": {"latency_ms": latency}}
+
+    records = [timed(_record("ol", 1, 0, i, i < 12), 100.0) for i in range(10, 14)]  # ol L=100: 2/4
+    records += [timed(_record("ol", 1, 0, i, True), 0.0) for i in range(10, 14)]  # ol L=0: 4/4
+    records += [timed(_record("cl", 1, 0, i, True), 100.0) for i in range(10, 14)]  # cl L=100: 4/4
+    records += [timed(_record("cl", 1, 0, i, i < 11), 0.0) for i in range(10, 14)]  # cl L=0: 1/4
+    arms = [{"label": f"{m} L={L}", "method": m, "where": {"realtime.latency_ms": float(L)}}
+            for m in ("ol", "cl") for L in (0, 100)]
+    matrix = {"title": "At each latency", "rows": ["ol", "cl"], "columns": ["L=0", "L=100"], "reference": "ol",
+              "text": "Against OL at the same L."}
+    _study(tmp_path / "r" / "rt", records, kind="sweep", P=[1], references=["ol L=0"], arms=arms, matrix=matrix,
+           groups=[{"title": m, "param": "realtime.latency_ms", "arms": [f"{m} L=0", f"{m} L=100"]} for m in
+                   ("ol", "cl")])
+    page = report.render_page(report.load_studies(tmp_path / "r"), tmp_path, plots=False)
+    assert "| ol | 100 % [51, 100] (4/4) | 50 % [15, 85] (2/4) |" in page
+    assert "| cl | 25 % [5, 70] (1/4) | 100 % [51, 100] (4/4) |" in page
+    assert "| cl | -75 [" in page and "| +50 [" in page  # cl vs ol at L=0, and at L=100: not vs ol L=0 (+0)
+    assert "- L=100, against ol L=100: no detectable difference: cl (+50)." in page
+    bad = {**matrix, "rows": ["ol", "sg"]}
+    _study(tmp_path / "b" / "rt", records, kind="sweep", P=[1], arms=arms, matrix=bad, groups=[])
+    with pytest.raises(ValueError, match=r"matrix names arms it does not have: \['sg L=0', 'sg L=100'\]"):
+        report.render_page(report.load_studies(tmp_path / "b"), tmp_path, plots=False)
 
 
 def test_committed_results_page_is_generated_from_the_committed_records() -> None:

@@ -330,3 +330,31 @@ def test_a_step_repeated_after_the_policy_raised_resumes_it() -> None:
     _same_trace(plain.trace, probed_rt.trace)
     assert [c.step for c in probed_rt.calls] == [c.step for c in plain.calls] == [0, 2, 4, 6, 8]
     assert all(c.measured_ms == 12.5 for c in probed_rt.calls)
+
+
+def test_prefetching_open_loop_asks_when_k_actions_are_left_and_never_idles_after_its_first_chunk() -> None:
+    policy = Clock()
+    actions, rt = _run(OpenLoop(policy, h=4), 100, 14, prefetch=True)
+    # k = 2: call at 0 → arrives at 2 (actions for 2..5); 2 actions are left at 4: call at 4 (sees obs 4), arrives
+    # at 6 with actions for 6..9, and so on; only the first chunk's k steps idle
+    assert policy.calls == [0, 4, 8, 12]
+    assert actions == [0, 0, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13]
+    assert rt.idle_steps == [2] and rt.describe()["realtime"]["prefetch"] is True
+    # every executed action is the one planned for its step (the clock), from a call k steps before its chunk
+    plain, _ = _run(OpenLoop(Clock(), h=4), 100, 14)
+    assert plain != actions
+
+
+def test_prefetching_bid_selects_on_time_and_prefetch_is_refused_where_it_means_nothing() -> None:
+    policy = Clock(n=3)
+    actions, rt = _run(BidirectionalDecoding(policy, h=4, num_samples=3, num_modes=1), 150, 20, prefetch=True)
+    # k = 3: each chunk's actions k … k+3 run; the next call starts when 3 are left, so it arrives as they run out
+    assert policy.calls == [0, 4, 8, 12, 16]
+    assert actions == [0, 0, 0, *range(3, 20)] and rt.idle_steps == [3]
+    k_big, _ = _run(BidirectionalDecoding(Clock(n=3), h=4, num_samples=3, num_modes=1), 300, 14, prefetch=True)
+    assert k_big[6:8] == [6, 7] and k_big[8:12] == [7, 7, 7, 7]  # k = 6, H = 8: 2 fresh actions, then a wait
+    for executor in (ClosedLoop(Clock()), TemporalEnsemble(Clock(), lam=0.5), AdaptiveChunking(Clock())):
+        with pytest.raises(TypeError, match="prefetch=True asks early"):
+            RealtimeExecutor(executor, Latency(100), prefetch=True)
+    with pytest.raises(TypeError, match="prefetch=True asks early"):
+        RealtimeExecutor(OpenLoop(Clock(), h=4), Latency(100), prefetch=True, rtc=True)
