@@ -96,8 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--resume-from",
         metavar="RESULTS_JSONL",
-        help="seed --out with this file's records of the same setup and planned episodes (e.g. a study's committed "
-        "docs/results/<study>/results.jsonl), so those episodes are not run again",
+        nargs="+",
+        help="seed --out with these files' records of the same setup and planned episodes (e.g. a study's committed "
+        "docs/results/<study>/results.jsonl), so those episodes are not run again; an episode in several files is "
+        "taken from the first",
     )
     parser.add_argument("--config", help="YAML config, e.g. configs/libero_spatial.yaml")
     parser.add_argument("--start", choices=("first_step", "grasp"), help="when the plate starts moving")
@@ -421,8 +423,11 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         except ValueError as exc:
             raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
     resume_from = getattr(args, "resume_from", None)
-    if resume_from is not None and not Path(resume_from).is_file():
-        raise ValueError(f"--resume-from: no records file {resume_from!r}")
+    if isinstance(resume_from, str):
+        resume_from = [resume_from]
+    for file in resume_from or ():
+        if not Path(file).is_file():
+            raise ValueError(f"--resume-from: no records file {file!r}")
     planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime)
     setup = run_setup(source, settings, planned, envs)
     try:
@@ -522,9 +527,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
     }
     (out / "run_config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n", encoding="utf-8")
-    if plan["resume_from"] is not None:
-        seeded = seed_records(out, plan["resume_from"], plan["setup"], [e.key for e in episodes])
-        print(f"sgac-eval: seeded {out / 'results.jsonl'} with {seeded} record(s) from {plan['resume_from']}")
+    for file in plan["resume_from"] or ():  # in order: a key the folder already has is skipped
+        seeded = seed_records(out, file, plan["setup"], [e.key for e in episodes])
+        print(f"sgac-eval: seeded {out / 'results.jsonl'} with {seeded} record(s) from {file}")
     common = {"setup": plan["setup"], "max_attempts": plan["max_attempts"]}
     if plan["ray"] is not None:
         plan.pop("shared")  # the actors load their own

@@ -650,6 +650,11 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
     return "\n".join(out).rstrip() + "\n"
 
 
+def _reference_records(study: Study, results_dir: Path) -> Path | None:
+    ref = study.spec.get("reference_study")
+    return results_dir / ref / "results.jsonl" if ref else None
+
+
 def _run_study(name: str, workers: int | None, results_dir: Path) -> int:
     study = load_study(results_dir / name)
     committed = study.folder / "results.jsonl"
@@ -657,8 +662,12 @@ def _run_study(name: str, workers: int | None, results_dir: Path) -> int:
     for k, command in enumerate(study.spec["commands"]):
         out = Path("runs/studies") / name / str(k)
         args = [sys.executable, "-m", "eval_libero.cli", *command, "--out", str(out)]
-        if committed.is_file():  # a fresh clone resumes from the committed records instead of rerunning them
-            args += ["--resume-from", str(committed)]
+        # a fresh clone resumes from the committed records instead of rerunning them; a study that pairs with a
+        # reference study also takes that study's records of the very same episodes (e.g. the investigation's
+        # default-valued arms are the main table's P = 1 episodes 10–14)
+        seeds = [f for f in (committed, _reference_records(study, results_dir)) if f is not None and f.is_file()]
+        if seeds:
+            args += ["--resume-from", *map(str, seeds)]
         if workers is not None:
             args += ["--workers", str(workers)]
         rc = subprocess.call(args)  # every command runs, also after one that failed (e.g. a method's errors)

@@ -388,6 +388,16 @@ def test_a_fresh_folder_resumes_from_the_committed_trimmed_records_and_runs_only
     assert _run(tmp_path, *argv, "--episodes", "3", "--resume-from", str(copy), out=fresh) == 0
     assert len(read_history(fresh / RESULTS_FILE)) == 3  # seeding twice adds nothing
 
+    # several files: each adds the planned episodes the folder still lacks, the first file winning a shared key
+    first, second = tmp_path / "first.jsonl", tmp_path / "second.jsonl"
+    lines = copy.read_text().splitlines()
+    first.write_text(lines[0] + "\n")
+    flipped = {**json.loads(lines[0]), "success": not json.loads(lines[0])["success"]}
+    second.write_text(json.dumps(flipped) + "\n" + lines[1] + "\n")
+    both = tmp_path / "both"
+    assert _run(tmp_path, *argv, "--episodes", "2", "--resume-from", str(first), str(second), out=both) == 0
+    assert read_results(both / RESULTS_FILE) == [trimmed[r["key"]] for r in records[:2]]
+
     err = _refused(capsys, tmp_path, *argv, "--episodes", "1", "--resume-from", str(tmp_path / "nope.jsonl"),
                    out=tmp_path / "untouched")
     assert "--resume-from: no records file" in err and str(tmp_path / "nope.jsonl") in err

@@ -212,3 +212,20 @@ def test_committed_results_page_is_generated_from_the_committed_records() -> Non
     assert current == expected, (
         "docs/RESULTS.md is out of date with docs/results/: run `python -m eval_libero.report`"
     )
+
+
+def test_run_seeds_each_command_from_the_study_and_its_reference_study(tmp_path: Path, monkeypatch) -> None:
+    """``report run``: every command resumes from the study's committed records, then from its reference study's
+    (the investigation's default-valued arms are the main table's episodes), in that order."""
+    results = tmp_path / "results"
+    _study(results / "main", [_record("ol", 1, 0, 10, True)])
+    _study(results / "inv", [_record("sg", 1, 0, 10, True)], kind="sweep", reference_study="main",
+           commands=[["--methods", "sg"], ["--methods", "ac"]])
+    calls: list[list[str]] = []
+    monkeypatch.setattr(report.subprocess, "call", lambda args: calls.append(args) or 0)
+    monkeypatch.chdir(tmp_path)
+    assert report._run_study("inv", None, results) == 0
+    assert len(calls) == 2
+    for args in calls:
+        i = args.index("--resume-from")
+        assert args[i + 1 : i + 3] == [str(results / "inv" / "results.jsonl"), str(results / "main" / "results.jsonl")]
