@@ -201,6 +201,8 @@ def method_spec(
     for key, value in (overrides or {}).items():
         if key not in params:
             raise ValueError(f"method {name!r} has no parameter {key!r}; its parameters: {sorted(params)}")
+        if isinstance(params[key], float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)  # a float parameter given as an int (`--sweep sg.w=1`, `w: 1`): one method, one key
         params[key] = value
     if name in ("ol", "rtc") and params["h"] is None:
         params["h"] = OL_DEFAULT_H if n_action_steps is None else int(n_action_steps)

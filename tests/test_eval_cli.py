@@ -134,6 +134,16 @@ def test_parse_sweep_reads_numbers_and_names() -> None:
     assert parse_sweep("ac.metric=cos,l2") == ("ac", "metric", ["cos", "l2"])
 
 
+def test_a_float_parameter_given_as_an_int_is_the_same_method_with_the_same_key() -> None:
+    """``--sweep sg.w=0.5,1,2`` parses ``1`` as an int; its arm must be the default SG (w = 1.0), whose records
+    exist already, not a second method with another episode key."""
+    from eval_libero.methods import method_spec
+
+    assert method_spec("sg", {"w": 1}) == method_spec("sg")
+    assert method_spec("sg", {"w": 1}).label == method_spec("sg", {"w": 1.0}).label
+    assert method_spec("ema", {"lam": 1}).params["lam"] == 1.0 and method_spec("ol", {"h": 4}).params["h"] == 4
+
+
 def test_the_main_job_plan_is_the_quick_run_with_guided_methods_for_the_built_in_policy(tmp_path: Path) -> None:
     from eval_libero.cli import build_parser, prepare_run
     from eval_libero.config import QUICK_RUN
