@@ -422,9 +422,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
             check_realtime(realtime, [m.name for m in methods], horizon)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
-    resume_from = getattr(args, "resume_from", None)
-    if isinstance(resume_from, str):
-        resume_from = [resume_from]
+    resume_from = getattr(args, "resume_from", None)  # argparse: a list of files (nargs="+") or None
     for file in resume_from or ():
         if not Path(file).is_file():
             raise ValueError(f"--resume-from: no records file {file!r}")
