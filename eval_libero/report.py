@@ -564,6 +564,9 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
     dodge = float(study.spec.get("overlay_dodge", 0.0))
     for g, group in enumerate(groups):
         ax = axes[0][0 if overlay else g]
+        # every planned arm keeps its tick, in the group's order, whether or not it has records yet
+        categories = [str(_arm_x(study.arm(label), group["param"], label)) for label in group["arms"]]
+        drawn = False
         for p in (float(v) for v in study.spec["P"]):
             xs, ys, lo, hi = [], [], [], []
             for label in group["arms"]:
@@ -572,9 +575,8 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
                     continue
                 k, n = sum(o.values()), len(o)
                 a, b = wilson_interval(k, n)
-                arm = study.arm(label)
-                x = arm.x if arm.x is not None else arm.params.get(group["param"], arm.where.get(group["param"], label))
-                xs.append(x if overlay else str(x))
+                x = _arm_x(study.arm(label), group["param"], label)
+                xs.append(x if overlay else categories.index(str(x)))
                 ys.append(k / n), lo.append(k / n - a), hi.append(b - k / n)
             if xs:
                 name = group.get("label", group["title"]) if overlay else f"P={p:g}"
@@ -582,7 +584,12 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
                     ticks.update(xs)
                     xs = [x + dodge * (g - (len(groups) - 1) / 2) for x in xs]
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=name)
+                drawn = True
         if not overlay:
+            ax.set_xticks(range(len(categories)), categories)
+            ax.set_xlim(-0.5, len(categories) - 0.5)
+            if not drawn:
+                ax.text(0.5, 0.5, "no records yet", transform=ax.transAxes, ha="center", va="center", color="gray")
             ax.set_xlabel(group["title"])
             _success_axes(ax)
     if overlay:
@@ -590,6 +597,11 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
         axes[0][0].set_xticks(sorted(ticks))
         _success_axes(axes[0][0])
     return [os.path.relpath(_save(plt, fig, study.folder / "sweeps.png"), page_dir)]
+
+
+def _arm_x(arm: Arm, param: str, label: str) -> Any:
+    """The value an arm sits at on its group's x axis: its explicit ``x``, else its ``param`` value."""
+    return arm.x if arm.x is not None else arm.params.get(param, arm.where.get(param, label))
 
 
 def load_studies(results_dir: Path = RESULTS_DIR) -> dict[str, Study]:

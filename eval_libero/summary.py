@@ -201,7 +201,8 @@ def _success_axes(ax: Any) -> None:
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:  # an empty panel gets no empty legend box
+        ax.legend(fontsize=8)
 
 
 def _save(plt: Any, fig: Any, path: str | os.PathLike[str]) -> Path:

@@ -229,3 +229,37 @@ def test_run_seeds_each_command_from_the_study_and_its_reference_study(tmp_path:
     for args in calls:
         i = args.index("--resume-from")
         assert args[i + 1 : i + 3] == [str(results / "inv" / "results.jsonl"), str(results / "main" / "results.jsonl")]
+
+
+def test_a_sweep_panel_keeps_every_planned_tick_and_an_empty_panel_gets_no_legend(tmp_path: Path) -> None:
+    import warnings
+
+    results = tmp_path / "results"
+    records = [_record("sg", 1, 0, i, i != 10, w=1.0) for i in range(10, 14)]
+    _study(
+        results / "inv", records, kind="sweep", P=[1], references=[], commands=[],
+        arms=[{"label": f"sg w={w}", "method": "sg", "params": {"w": w}} for w in (0.5, 1.0, 2.0)]
+        + [{"label": f"ac τ={t}", "method": "ac", "params": {"tau": t}} for t in (0.97, 0.99)],
+        groups=[{"title": "SG w", "param": "w", "arms": ["sg w=0.5", "sg w=1.0", "sg w=2.0"]},
+                {"title": "AC τ", "param": "tau", "arms": ["ac τ=0.97", "ac τ=0.99"]}],
+    )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    captured: list = []
+    real_close = plt.close
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # matplotlib's "No artists with labels" would fail here
+        plt.close = lambda fig=None: captured.append(fig)  # keep the figure to inspect it
+        try:
+            report.render_page(report.load_studies(results), tmp_path, plots=True)
+        finally:
+            plt.close = real_close
+    fig = captured[-1]
+    sg_ax, ac_ax = fig.axes
+    assert [t.get_text() for t in sg_ax.get_xticklabels()] == ["0.5", "1.0", "2.0"]  # unrun arms keep ticks
+    assert sg_ax.get_legend() is not None and ac_ax.get_legend() is None
+    assert any(t.get_text() == "no records yet" for t in ac_ax.texts)
+    real_close(fig)
