@@ -484,9 +484,11 @@ def _sensitivity_lines(studies: Mapping[str, Study]) -> list[str]:
                     continue
                 lo, hi = min(rates), max(rates)
                 c = paired_comparison(study.outcomes(hi[1], p), study.outcomes(lo[1], p))
+                n_lo, n_hi = min(r[2] for r in rates), max(r[2] for r in rates)
+                sizes = f"{n_lo}" if n_lo == n_hi else f"{n_lo}–{n_hi}"
                 out.append(
-                    f"- {entry['label']} at P={p:g} ({len(rates)} arms, n = {min(r[2] for r in rates)}–"
-                    f"{max(r[2] for r in rates)} each): success spans {_pct(lo[0])} ({lo[1]}) to {_pct(hi[0])} "
+                    f"- {entry['label']} at P={p:g} ({len(rates)} arms, n = {sizes} each): success spans "
+                    f"{_pct(lo[0])} ({lo[1]}) to {_pct(hi[0])} "
                     f"({hi[1]}); best minus worst on the same episodes {_diff(c)} — the extremes are picked after "
                     "the fact, so this interval is optimistic."
                 )
