@@ -566,19 +566,20 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
     dodge = float(study.spec.get("overlay_dodge", 0.0))
     for g, group in enumerate(groups):
         ax = axes[0][0 if overlay else g]
-        # every planned arm keeps its tick, in the group's order, whether or not it has records yet
-        categories = [str(_arm_x(study.arm(label), group["param"], label)) for label in group["arms"]]
+        values = []  # each arm's x: its explicit ``x``, else its value of the group's param
+        for label in group["arms"]:
+            arm, param = study.arm(label), group["param"]
+            values.append(arm.x if arm.x is not None else arm.params.get(param, arm.where.get(param, label)))
         drawn = False
         for p in (float(v) for v in study.spec["P"]):
             xs, ys, lo, hi = [], [], [], []
-            for label in group["arms"]:
+            for i, label in enumerate(group["arms"]):
                 o = study.outcomes(label, p)
                 if not o:
                     continue
                 k, n = sum(o.values()), len(o)
                 a, b = wilson_interval(k, n)
-                x = _arm_x(study.arm(label), group["param"], label)
-                xs.append(x if overlay else categories.index(str(x)))
+                xs.append(values[i] if overlay else i)  # a panel: one tick per planned arm, in the group's order
                 ys.append(k / n), lo.append(k / n - a), hi.append(b - k / n)
             if xs:
                 name = group.get("label", group["title"]) if overlay else f"P={p:g}"
@@ -588,8 +589,8 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=name)
                 drawn = True
         if not overlay:
-            ax.set_xticks(range(len(categories)), categories)
-            ax.set_xlim(-0.5, len(categories) - 0.5)
+            ax.set_xticks(range(len(values)), [str(v) for v in values])  # arms without records keep their tick
+            ax.set_xlim(-0.5, len(values) - 0.5)
             if not drawn:
                 ax.text(0.5, 0.5, "no records yet", transform=ax.transAxes, ha="center", va="center", color="gray")
             ax.set_xlabel(group["title"])
@@ -599,11 +600,6 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
         axes[0][0].set_xticks(sorted(ticks))
         _success_axes(axes[0][0])
     return [os.path.relpath(_save(plt, fig, study.folder / "sweeps.png"), page_dir)]
-
-
-def _arm_x(arm: Arm, param: str, label: str) -> Any:
-    """The value an arm sits at on its group's x axis: its explicit ``x``, else its ``param`` value."""
-    return arm.x if arm.x is not None else arm.params.get(param, arm.where.get(param, label))
 
 
 def load_studies(results_dir: Path = RESULTS_DIR) -> dict[str, Study]:

@@ -231,7 +231,9 @@ def test_run_seeds_each_command_from_the_study_and_its_reference_study(tmp_path:
         assert args[i + 1 : i + 3] == [str(results / "inv" / "results.jsonl"), str(results / "main" / "results.jsonl")]
 
 
-def test_a_sweep_panel_keeps_every_planned_tick_and_an_empty_panel_gets_no_legend(tmp_path: Path) -> None:
+def test_a_sweep_panel_keeps_every_planned_tick_and_an_empty_panel_gets_no_legend(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import warnings
 
     results = tmp_path / "results"
@@ -250,13 +252,10 @@ def test_a_sweep_panel_keeps_every_planned_tick_and_an_empty_panel_gets_no_legen
 
     captured: list = []
     real_close = plt.close
+    monkeypatch.setattr(plt, "close", captured.append)  # keep the figure to inspect it
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # matplotlib's "No artists with labels" would fail here
-        plt.close = lambda fig=None: captured.append(fig)  # keep the figure to inspect it
-        try:
-            report.render_page(report.load_studies(results), tmp_path, plots=True)
-        finally:
-            plt.close = real_close
+        report.render_page(report.load_studies(results), tmp_path, plots=True)
     fig = captured[-1]
     sg_ax, ac_ax = fig.axes
     assert [t.get_text() for t in sg_ax.get_xticklabels()] == ["0.5", "1.0", "2.0"]  # unrun arms keep ticks
