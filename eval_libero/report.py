@@ -462,7 +462,11 @@ def _claims_table(main: Study, claims: Sequence[tuple[str, str, str]], levels: S
         row = []
         for p in levels:
             c = paired_comparison(main.outcomes(a, p), main.outcomes(r, p))
-            row.append(f"{_verdict(c)} ({_pct(c.delta) if c.n else '–'})")
+            if c.n == 0:
+                row.append("not measured")
+                continue
+            lo, hi = c.interval
+            row.append(f"{_verdict(c)} ({100 * c.delta:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}])")
         out.append(f"| {text} ({a} vs {r}) | " + " | ".join(row) + " |")
     return out
 
@@ -502,7 +506,7 @@ def _paper_section(studies: Mapping[str, Study]) -> list[str]:
         "The paper's Table 1 (Push-T, a moving T-block, mean ± s.d. over 3 × 100 episodes), quoted: "
         + "; ".join(f"{k} {', '.join(f'{v:.3f}' for v in vals)} at P = 0, 1, 2, 3" for k, vals in PAPER_TABLE1.items())
         + ". Its claims, checked on this harness's paired episodes (\"better\"/\"worse\": the 95 % interval of the "
-        "paired difference excludes 0):"
+        "paired difference excludes 0; in brackets the difference and its interval, percentage points):"
     )
     out.append("")
     if main is None:
