@@ -554,9 +554,32 @@ def _plot_table(study: Study, page_dir: Path) -> list[str]:
     return [os.path.relpath(_save(plt, fig, study.folder / "success_vs_P.png"), page_dir)]
 
 
-def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
+def _episodes_run(study: Study, level: float) -> set[tuple[Any, ...]]:
+    """The episode ids (task, init, seed, P) that any of the study's arms has an outcome for at P."""
+    return {e for arm in study.arms for e in study.outcomes(arm.label, level)}
+
+
+def _reference_bands(ax: Any, studies: Mapping[str, Study], study: Study, level: float, many: bool) -> None:
+    """Each of the study's ``references`` at P as a dashed line with its Wilson band, over the episodes the study's
+    arms ran only (a reference from another study, e.g. main's OL, is cut to those episodes)."""
+    planned = _episodes_run(study, level)
+    for j, ref in enumerate(study.spec.get("references", [])):
+        o = {e: v for e, v in _reference(studies, study, ref).outcomes(ref, level).items() if e in planned}
+        if not o:
+            continue
+        k, n = sum(o.values()), len(o)
+        a, b = wilson_interval(k, n)
+        color = f"C{j + 1}"
+        name = f"{ref}{f' P={level:g}' if many else ''}, same episodes (n={n})"
+        ax.axhline(k / n, color=color, linestyle="--", linewidth=1, label=name)
+        ax.axhspan(a, b, color=color, alpha=0.08, linewidth=0)
+
+
+def _plot_sweep(study: Study, page_dir: Path, studies: Mapping[str, Study] | None = None) -> list[str]:
     """One panel per group (x: the group's param as text, a line per P), or with ``overlay`` one panel with a line
-    per group against the numeric param (e.g. success against latency, one line per method)."""
+    per group against the numeric param (e.g. success against latency, one line per method). With
+    ``reference_lines`` in study.json each panel also draws the study's references (e.g. OL and CL) as dashed lines
+    with their Wilson bands, over the same episodes."""
     from eval_libero.summary import _pyplot, _save, _success_axes
 
     groups = study.spec.get("groups", [])
@@ -592,6 +615,10 @@ def _plot_sweep(study: Study, page_dir: Path) -> list[str]:
                     xs = [x + dodge * (g - (len(groups) - 1) / 2) for x in xs]
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=name)
                 drawn = True
+        if not overlay and study.spec.get("reference_lines"):
+            levels = [float(v) for v in study.spec["P"]]
+            for p in levels:
+                _reference_bands(ax, studies or {study.name: study}, study, p, many=len(levels) > 1)
         if not overlay:
             ax.set_xticks(range(len(values)), [str(v) for v in values])  # arms without records keep their tick
             ax.set_xlim(-0.5, len(values) - 0.5)
@@ -657,7 +684,7 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
                 out += [f"![{study.name}]({os.path.relpath(study.folder / 'success_vs_P.png', page_dir)})", ""]
         else:
             if plots and study.records:
-                _plot_sweep(study, page_dir)
+                _plot_sweep(study, page_dir, studies)
             links = [os.path.relpath(study.folder / "sweeps.png", page_dir)] if study.records else []
             out += _sweep_section(studies, study, links)
     out += _paper_section(studies)

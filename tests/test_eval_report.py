@@ -262,3 +262,35 @@ def test_a_sweep_panel_keeps_every_planned_tick_and_an_empty_panel_gets_no_legen
     assert sg_ax.get_legend() is not None and ac_ax.get_legend() is None
     assert any(t.get_text() == "no records yet" for t in ac_ax.texts)
     real_close(fig)
+
+
+def test_reference_lines_draw_the_reference_over_the_sweeps_episodes_only(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    results = tmp_path / "results"
+    main = [_record("ol", 1, 0, i, i < 14) for i in range(10, 18)]  # 10–13 succeed, 14–17 fail
+    _study(results / "main", main, P=[1], arms=[{"label": "ol", "method": "ol"}], references=["ol"], order=1)
+    _study(
+        results / "inv", order=2, records=[_record("sg", 1, 0, i, i == 10, w=2.0) for i in range(10, 14)],
+        kind="sweep", P=[1],
+        reference_study="main", references=["ol"], reference_lines=True, commands=[], main=False,
+        arms=[{"label": "sg w=2.0", "method": "sg", "params": {"w": 2.0}}],
+        groups=[{"title": "SG w", "param": "w", "arms": ["sg w=2.0"]}],
+    )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    captured: list = []
+    real_close = plt.close
+    monkeypatch.setattr(plt, "close", captured.append)
+    report.render_page(report.load_studies(results), tmp_path, plots=True)
+    fig = captured[-1]
+    (ax,) = fig.axes
+    dashed = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
+    assert [line.get_label() for line in dashed] == ["ol, same episodes (n=4)"]  # main's 8 cut to the sweep's 4
+    assert list(dashed[0].get_ydata()) == [1.0, 1.0]
+    real_close(fig)
+    for f in captured[:-1]:
+        real_close(f)
