@@ -227,11 +227,14 @@ def _cell(successes: int, n: int) -> str:
     return f"{100 * successes / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] ({successes}/{n})"
 
 
-def _diff(c: PairedComparison) -> str:
-    if c.n == 0:
-        return "–"
+def _delta(c: PairedComparison) -> str:
+    """``"+5 [-3, +12]"``: the paired difference and its 95 % interval, percentage points."""
     lo, hi = c.interval
-    return f"{100 * c.delta:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}] p={c.p_value:.2g} (n={c.n})"
+    return f"{100 * c.delta:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}]"
+
+
+def _diff(c: PairedComparison) -> str:
+    return "–" if c.n == 0 else f"{_delta(c)} p={c.p_value:.2g} (n={c.n})"
 
 
 def _verdict(c: PairedComparison) -> str:
@@ -462,11 +465,7 @@ def _claims_table(main: Study, claims: Sequence[tuple[str, str, str]], levels: S
         row = []
         for p in levels:
             c = paired_comparison(main.outcomes(a, p), main.outcomes(r, p))
-            if c.n == 0:
-                row.append("not measured")
-                continue
-            lo, hi = c.interval
-            row.append(f"{_verdict(c)} ({100 * c.delta:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}])")
+            row.append(f"{_verdict(c)} ({_delta(c)})" if c.n else _verdict(c))
         out.append(f"| {text} ({a} vs {r}) | " + " | ".join(row) + " |")
     return out
 
@@ -554,28 +553,23 @@ def _plot_table(study: Study, page_dir: Path) -> list[str]:
     return [os.path.relpath(_save(plt, fig, study.folder / "success_vs_P.png"), page_dir)]
 
 
-def _episodes_run(study: Study, level: float) -> set[tuple[Any, ...]]:
-    """The episode ids (task, init, seed, P) that any of the study's arms has an outcome for at P."""
-    return {e for arm in study.arms for e in study.outcomes(arm.label, level)}
+def _reference_bands(studies: Mapping[str, Study], study: Study) -> list[tuple[str, float, float, float, str]]:
+    """(label, rate, Wilson low, Wilson high, colour) of each of the study's ``references`` at each P, over the
+    episodes the study's arms ran only (a reference from another study, e.g. main's OL, is cut to those episodes)."""
+    levels = [float(v) for v in study.spec["P"]]
+    bands = []
+    for p in levels:
+        ran = {e for arm in study.arms for e in study.outcomes(arm.label, p)}
+        for j, ref in enumerate(study.spec.get("references", [])):
+            o = [v for e, v in _reference(studies, study, ref).outcomes(ref, p).items() if e in ran]
+            if o:
+                k, n = sum(o), len(o)
+                name = f"{ref}{f' P={p:g}' if len(levels) > 1 else ''}, same episodes (n={n})"
+                bands.append((name, k / n, *wilson_interval(k, n), f"C{j + 1}"))
+    return bands
 
 
-def _reference_bands(ax: Any, studies: Mapping[str, Study], study: Study, level: float, many: bool) -> None:
-    """Each of the study's ``references`` at P as a dashed line with its Wilson band, over the episodes the study's
-    arms ran only (a reference from another study, e.g. main's OL, is cut to those episodes)."""
-    planned = _episodes_run(study, level)
-    for j, ref in enumerate(study.spec.get("references", [])):
-        o = {e: v for e, v in _reference(studies, study, ref).outcomes(ref, level).items() if e in planned}
-        if not o:
-            continue
-        k, n = sum(o.values()), len(o)
-        a, b = wilson_interval(k, n)
-        color = f"C{j + 1}"
-        name = f"{ref}{f' P={level:g}' if many else ''}, same episodes (n={n})"
-        ax.axhline(k / n, color=color, linestyle="--", linewidth=1, label=name)
-        ax.axhspan(a, b, color=color, alpha=0.08, linewidth=0)
-
-
-def _plot_sweep(study: Study, page_dir: Path, studies: Mapping[str, Study] | None = None) -> list[str]:
+def _plot_sweep(study: Study, page_dir: Path, studies: Mapping[str, Study]) -> list[str]:
     """One panel per group (x: the group's param as text, a line per P), or with ``overlay`` one panel with a line
     per group against the numeric param (e.g. success against latency, one line per method). With
     ``reference_lines`` in study.json each panel also draws the study's references (e.g. OL and CL) as dashed lines
@@ -591,6 +585,7 @@ def _plot_sweep(study: Study, page_dir: Path, studies: Mapping[str, Study] | Non
     fig, axes = plt.subplots(1, panels, figsize=(6.4 if overlay else 4.2 * panels, 3.8), dpi=110, squeeze=False)
     ticks: set[float] = set()
     dodge = float(study.spec.get("overlay_dodge", 0.0))
+    bands = _reference_bands(studies, study) if study.spec.get("reference_lines") and not overlay else []
     for g, group in enumerate(groups):
         ax = axes[0][0 if overlay else g]
         values = []  # each arm's x: its explicit ``x``, else its value of the group's param
@@ -615,10 +610,9 @@ def _plot_sweep(study: Study, page_dir: Path, studies: Mapping[str, Study] | Non
                     xs = [x + dodge * (g - (len(groups) - 1) / 2) for x in xs]
                 ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=name)
                 drawn = True
-        if not overlay and study.spec.get("reference_lines"):
-            levels = [float(v) for v in study.spec["P"]]
-            for p in levels:
-                _reference_bands(ax, studies or {study.name: study}, study, p, many=len(levels) > 1)
+        for name, rate, a, b, color in bands:  # the same references in every panel
+            ax.axhline(rate, color=color, linestyle="--", linewidth=1, label=name)
+            ax.axhspan(a, b, color=color, alpha=0.08, linewidth=0)
         if not overlay:
             ax.set_xticks(range(len(values)), [str(v) for v in values])  # arms without records keep their tick
             ax.set_xlim(-0.5, len(values) - 0.5)

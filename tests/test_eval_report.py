@@ -231,11 +231,28 @@ def test_run_seeds_each_command_from_the_study_and_its_reference_study(tmp_path:
         assert args[i + 1 : i + 3] == [str(results / "inv" / "results.jsonl"), str(results / "main" / "results.jsonl")]
 
 
+def _rendered_figures(results: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> list:
+    """Render the page with plots and return its figures in drawing order (closed as usual: a closed figure can
+    still be inspected). Any warning while plotting fails, e.g. matplotlib's "No artists with labels"."""
+    import warnings
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figures: list = []
+    real_close = plt.close
+    with monkeypatch.context() as m, warnings.catch_warnings():
+        m.setattr(plt, "close", lambda fig: (figures.append(fig), real_close(fig)))
+        warnings.simplefilter("error")
+        report.render_page(report.load_studies(results), tmp_path, plots=True)
+    return figures
+
+
 def test_a_sweep_panel_keeps_every_planned_tick_and_an_empty_panel_gets_no_legend(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import warnings
-
     results = tmp_path / "results"
     records = [_record("sg", 1, 0, i, i != 10, w=1.0) for i in range(10, 14)]
     _study(
@@ -245,23 +262,10 @@ def test_a_sweep_panel_keeps_every_planned_tick_and_an_empty_panel_gets_no_legen
         groups=[{"title": "SG w", "param": "w", "arms": ["sg w=0.5", "sg w=1.0", "sg w=2.0"]},
                 {"title": "AC τ", "param": "tau", "arms": ["ac τ=0.97", "ac τ=0.99"]}],
     )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    captured: list = []
-    real_close = plt.close
-    monkeypatch.setattr(plt, "close", captured.append)  # keep the figure to inspect it
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # matplotlib's "No artists with labels" would fail here
-        report.render_page(report.load_studies(results), tmp_path, plots=True)
-    fig = captured[-1]
-    sg_ax, ac_ax = fig.axes
+    sg_ax, ac_ax = _rendered_figures(results, tmp_path, monkeypatch)[-1].axes
     assert [t.get_text() for t in sg_ax.get_xticklabels()] == ["0.5", "1.0", "2.0"]  # unrun arms keep ticks
     assert sg_ax.get_legend() is not None and ac_ax.get_legend() is None
     assert any(t.get_text() == "no records yet" for t in ac_ax.texts)
-    real_close(fig)
 
 
 def test_reference_lines_draw_the_reference_over_the_sweeps_episodes_only(
@@ -277,20 +281,7 @@ def test_reference_lines_draw_the_reference_over_the_sweeps_episodes_only(
         arms=[{"label": "sg w=2.0", "method": "sg", "params": {"w": 2.0}}],
         groups=[{"title": "SG w", "param": "w", "arms": ["sg w=2.0"]}],
     )
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    captured: list = []
-    real_close = plt.close
-    monkeypatch.setattr(plt, "close", captured.append)
-    report.render_page(report.load_studies(results), tmp_path, plots=True)
-    fig = captured[-1]
-    (ax,) = fig.axes
+    (ax,) = _rendered_figures(results, tmp_path, monkeypatch)[-1].axes
     dashed = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
     assert [line.get_label() for line in dashed] == ["ol, same episodes (n=4)"]  # main's 8 cut to the sweep's 4
     assert list(dashed[0].get_ydata()) == [1.0, 1.0]
-    real_close(fig)
-    for f in captured[:-1]:
-        real_close(f)
