@@ -4,16 +4,18 @@ Writing. One JSON line per finished episode attempt, written whole, flushed and 
 driver) alone, so a run killed at any instant — SIGKILL included — loses at most the episodes in flight.
 
 Reading (:func:`read_history`, :func:`read_results`) survives any byte sequence: a line that is not a complete
-record (a torn write, NUL bytes left by a crash, invalid UTF-8, JSON that is not a record or lacks a field) is
-skipped with a :class:`ResultsFileWarning` giving its line number; NUL bytes and blanks around a record are
-ignored; a complete last record that only lacks its newline is kept (and the newline is added before the next
-append, while a torn last line is cut off).
+record (a torn write, NUL bytes left by a crash, invalid UTF-8, JSON that is not a record, lacks a field or has a
+field the record schema rejects) is skipped with a :class:`ResultsFileWarning` giving its line number; NUL bytes
+and blanks around a record are ignored; a complete last record that only lacks its newline is kept (and the
+newline is added before the next append, while a torn last line is cut off).
 
 Records (one JSON object per line): ``key, method, params, P, task, init, seed, success, steps, model_calls,
 replans, wall_s, latency_p50_ms, latency_p95_ms, error`` (``null`` or the exception text), ``traceback`` (with an
 error), ``trace`` (AC methods: per-step ``replanned``, ``similarity``), ``video`` (with ``--video``), and, written
 by :func:`record_episodes`: ``setup`` (the id of the run setup), ``attempt`` (1, 2, …) and, on a retry,
-``previous_errors``. Records written before ``setup``/``attempt`` existed still load.
+``previous_errors``. Records written before ``setup``/``attempt`` existed still load. The fields' types and
+ranges are :mod:`eval_libero.schema`'s (``success`` a JSON boolean, counts integers >= 0, ...): the writer
+refuses a record it rejects, the reader skips one with a warning naming the file and line.
 
 Setup. Everything that changes an episode's outcome and is not in its key — the policy's identity (for a
 checkpoint the SHA-256 of its config, weights and processor files), the environment and perturbation settings,
@@ -44,9 +46,11 @@ from typing import Any
 
 import numpy as np
 
+from eval_libero.lock import write_atomic
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource, files_sha256
 from eval_libero.progress import Progress
+from eval_libero.schema import check_record, record_problem
 
 __all__ = [
     "MAX_ATTEMPTS",
@@ -70,20 +74,6 @@ SETUP_FILE = "setup.json"
 MAX_ATTEMPTS = 3
 """Attempts of an episode that keeps ending in an error (its first run and two retries on resume)."""
 
-_REQUIRED: dict[str, tuple[type, ...]] = {
-    "key": (str,),
-    "method": (str,),
-    "params": (dict,),
-    "P": (int, float),
-    "task": (int,),
-    "init": (int,),
-    "seed": (int,),
-    "success": (bool,),
-    "steps": (int,),
-    "model_calls": (int,),
-    "replans": (int,),
-}
-"""Fields every record has (and their JSON types); a line without them is not a record."""
 _STRIP = b"\x00 \t\r\n"
 
 
@@ -105,19 +95,9 @@ def _parse(line: bytes) -> tuple[dict[str, Any] | None, str]:
         return None, "not UTF-8"
     except (ValueError, RecursionError):
         return None, "not a complete JSON value" + (" (NUL bytes)" if b"\x00" in line else "")
-    if not isinstance(value, dict):
-        return None, f"a JSON {type(value).__name__}, not a record"
-    missing = [k for k in _REQUIRED if k not in value]
-    if missing:
-        return None, f"a record without {', '.join(missing)}"
-    bad = [
-        k for k, kinds in _REQUIRED.items()
-        if not isinstance(value[k], kinds) or (isinstance(value[k], bool) and bool not in kinds)
-    ]
-    if bad:
-        return None, f"a record with fields of the wrong type: {', '.join(bad)}"
-    if value.get("error") is not None and not isinstance(value["error"], str):
-        return None, "a record whose error is not text"
+    problem = record_problem(value)  # the one record schema (eval_libero.schema)
+    if problem is not None:
+        return None, problem
     return value, ""
 
 
@@ -193,10 +173,14 @@ class ResultsWriter:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         repair_tail(path)
+        self.path = Path(path)
         self._stream = Path(path).open("ab")  # noqa: SIM115 - closed by close()
 
     def write(self, record: Mapping[str, Any]) -> None:
+        """Append ``record`` as one line; a record the schema (:mod:`eval_libero.schema`) rejects once written as
+        JSON raises :class:`~eval_libero.schema.RecordError` naming the field, and nothing is written."""
         line = json.dumps(record, allow_nan=False, default=_json_default) + "\n"
+        check_record(json.loads(line), path=str(self.path))
         self._stream.write(line.encode())
         self._stream.flush()
         os.fsync(self._stream.fileno())
@@ -258,7 +242,9 @@ def check_resume(out_dir: str | os.PathLike[str], setup: Mapping[str, Any]) -> N
     """Refuse to add records of ``setup`` to a folder whose records come from another setup; else record it.
 
     Raises :class:`SetupMismatchError` naming each differing field (recorded -> now). On success ``setup.json``
-    holds the setup (the union of the weak checkpoints seen), written atomically.
+    holds the setup (the union of the weak checkpoints seen), written atomically (unique temporary file and
+    ``os.replace``). Check-then-write is safe only under the folder's lock (:class:`eval_libero.lock.OutputLock`),
+    which ``sgac-eval`` holds around this call and the whole run.
     """
     folder = Path(out_dir)
     setup_file, results = folder / SETUP_FILE, folder / RESULTS_FILE
@@ -300,10 +286,8 @@ def check_resume(out_dir: str | os.PathLike[str], setup: Mapping[str, Any]) -> N
     if stored is not None:
         merged["weak_checkpoints"] = {**stored.get("weak_checkpoints", {}), **setup.get("weak_checkpoints", {})}
     if merged != stored:
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / (SETUP_FILE + ".tmp")
-        tmp.write_text(json.dumps(merged, indent=2, sort_keys=True, default=str) + "\n", encoding="utf-8")
-        os.replace(tmp, setup_file)
+        folder.mkdir(parents=True, exist_ok=True)  # a unique temporary name: simultaneous writers never share one
+        write_atomic(setup_file, json.dumps(merged, indent=2, sort_keys=True, default=str) + "\n")
 
 
 # ---------------------------------------------------------------------------------------------- resume

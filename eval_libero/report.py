@@ -43,6 +43,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from eval_libero.lock import write_atomic
+from eval_libero.schema import RecordError, check_record
 from eval_libero.stats import PairedComparison, paired_comparison
 from eval_libero.summary import wilson_interval
 
@@ -149,18 +151,31 @@ def _identity(record: Mapping[str, Any]) -> str:
     return json.dumps([record.get("setup"), record["key"]])
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+def _read_jsonl(path: Path, *, torn_tail: bool = False) -> list[dict[str, Any]]:
+    """The records of ``path`` (one per setup and key, the last one winning), each checked against the record
+    schema (:mod:`eval_libero.schema`).
+
+    Raises :class:`~eval_libero.schema.RecordError` (a ``ValueError``) naming ``path:line`` for a line that is not
+    JSON, not valid UTF-8 or a record the schema rejects. ``torn_tail``: a last line without its newline that is
+    not complete JSON (the record a running ``sgac-eval`` is writing) is skipped instead.
+    """
     records: dict[Any, dict[str, Any]] = {}
     if not path.is_file():
         return []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    for number, raw in enumerate(lines, start=1):
+        if not raw.strip():
             continue
         try:
-            record = json.loads(line)
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}:{number}: not a JSON record ({exc})") from exc
-        records[_identity(record)] = record
+            record = json.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            raise RecordError(f"not UTF-8 text ({exc.reason} at byte {exc.start})", str(path), number) from None
+        except (json.JSONDecodeError, RecursionError) as exc:
+            if torn_tail and number == len(lines):  # no newline after it: still being written
+                continue
+            raise RecordError(f"not a JSON record ({exc})", str(path), number) from None
+        records[_identity(check_record(record, str(path), number))] = record
     return list(records.values())
 
 
@@ -196,6 +211,11 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
     episodes must never be lost); a run's record replaces the file's record of the same run setup and key. The
     current one per run setup and key is written, sorted, so the file diffs cleanly as it grows. Withdrawing
     records is therefore an explicit edit of the file, never a side effect of an export.
+
+    Every record read (the study file's and the runs') and written is checked against the record schema
+    (:mod:`eval_libero.schema`): a malformed one raises :class:`~eval_libero.schema.RecordError` naming its file
+    and line and nothing is written; only a run's torn last line (a record still being written) is skipped. The
+    file is replaced atomically.
     """
     target = study_dir / "results.jsonl"
     latest = {_identity(r): {k: r[k] for k in KEPT_FIELDS if k in r} for r in _read_jsonl(target)}
@@ -203,15 +223,12 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
         source = Path(run_dir) / "results.jsonl"
         if not source.is_file():
             raise ValueError(f"--from: no results.jsonl in {str(run_dir)!r}")
-        for line in source.read_bytes().decode("utf-8", errors="replace").splitlines():
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a torn last line of a run still in progress
-            if isinstance(record, dict) and "key" in record:
-                latest[_identity(record)] = {k: record[k] for k in KEPT_FIELDS if k in record}
-    lines = [json.dumps(latest[k], sort_keys=True) for k in sorted(latest)]
-    target.write_text("".join(line + "\n" for line in lines), encoding="utf-8")
+        for record in _read_jsonl(source, torn_tail=True):  # a malformed record refuses the whole export
+            latest[_identity(record)] = {k: record[k] for k in KEPT_FIELDS if k in record}
+    for record in latest.values():  # the trimmed records must still be records
+        check_record(record, str(target), None)
+    lines = [json.dumps(latest[k], sort_keys=True, allow_nan=False) for k in sorted(latest)]
+    write_atomic(target, "".join(line + "\n" for line in lines))
     return len(lines)
 
 

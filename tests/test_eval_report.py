@@ -60,7 +60,7 @@ def test_paired_comparison_uses_only_the_episodes_both_completed() -> None:
 
 def _record(method: str, P: float, task: int, init: int, success: bool, error: str | None = None, **params: object):
     return {
-        "key": [method, sorted(params.items()), P, task, init, 0],
+        "key": json.dumps([method, sorted(params.items()), P, task, init, 0]),
         "method": method, "params": params, "P": P, "task": task, "init": init, "seed": 1000 + init,
         "success": success, "error": error, "steps": 10, "model_calls": 2, "replans": 1, "trace": {"x": [1]},
     }
@@ -150,7 +150,7 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
     main = [_record(m, 1, 0, i, i != 10) for m in ("ol", "cl") for i in range(10, 14)]
     _study(results / "main", main, arms=[{"label": m, "method": m} for m in ("ol", "cl")], commands=[])
     def timed(record: dict, latency: float) -> dict:  # a real-time record: its latency is part of its key
-        return {**record, "key": [*record["key"], latency], "realtime": {"latency_ms": latency}}
+        return {**record, "key": json.dumps([*json.loads(record["key"]), latency]), "realtime": {"latency_ms": latency}}
 
     rt = [timed(_record("ol", 1, 0, i, i not in (10, 11)), 100.0) for i in range(10, 14)]
     rt += [timed(_record("ol", 1, 0, i, i != 10), 0.0) for i in (10, 11)]
@@ -181,7 +181,7 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
 
 def test_the_matrix_pairs_each_method_with_the_reference_in_the_same_column(tmp_path: Path) -> None:
     def timed(record: dict, latency: float) -> dict:
-        return {**record, "key": [*record["key"], latency], "realtime": {"latency_ms": latency}}
+        return {**record, "key": json.dumps([*json.loads(record["key"]), latency]), "realtime": {"latency_ms": latency}}
 
     records = [timed(_record("ol", 1, 0, i, i < 12), 100.0) for i in range(10, 14)]  # ol L=100: 2/4
     records += [timed(_record("ol", 1, 0, i, True), 0.0) for i in range(10, 14)]  # ol L=0: 4/4
