@@ -10,8 +10,12 @@ episodes, methods and plate speeds) and prints the success table. Examples::
     sgac-eval --methods sg --sweep sg.w=0,0.5,1,1.5,2,3 --P 0 2 --tasks all --episodes 5 --out runs/w_sweep
     sgac-eval --methods ol cl ac --P 1 --realtime --latency-ms 100 --out runs/rt100   # the world keeps moving
 
-All arguments are checked before any episode starts; a bad value exits with status 2 and a message naming it.
-Rerunning with the same ``--out`` resumes: finished episodes (in ``results.jsonl``) are not run again.
+All arguments are checked before any episode starts; a bad value exits with status 2 and a message naming it
+(physical settings included: a plate speed the scene's bounds cannot hold, a latency longer than an episode).
+Rerunning with the same ``--out`` resumes: finished episodes (in ``results.jsonl``) are not run again. One run at a
+time per ``--out``: a run holds the folder's lock (:mod:`eval_libero.lock`) from its resume check to its summary,
+and a second run into it exits 2 naming the holder. SIGINT / SIGTERM stop the run cleanly (:mod:`eval_libero.shutdown`):
+workers stopped, ``summary.md`` written for the recorded episodes, exit status 130 / 143, no traceback.
 Outputs in ``--out``: ``results.jsonl``, ``summary.md``, ``summary_by_task.md``, ``success_vs_P.png``,
 ``ac_trace.png`` (when an AC method ran), ``sweeps.png`` (with ``--sweep``), ``run_config.json`` and, with
 ``--video``, ``videos/*.mp4``.
@@ -29,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -36,13 +41,23 @@ from typing import Any
 
 from eval_libero.config import QUICK_RUN, load_config
 from eval_libero.env import NUM_TASKS
+from eval_libero.lock import OutputLock, write_atomic
 from eval_libero.methods import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_methods, method_spec
-from eval_libero.moving_target import Bounds
+from eval_libero.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.ray_backend import RayOptions, run_episodes_ray
 from eval_libero.realtime import RealtimeSettings, check_realtime
-from eval_libero.records import SetupMismatchError, check_resume, run_setup, seed_records
+from eval_libero.records import (
+    RESULTS_FILE,
+    ResultsFileWarning,
+    SetupMismatchError,
+    check_resume,
+    read_results,
+    run_setup,
+    seed_records,
+)
 from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
+from eval_libero.shutdown import RunInterrupted, exit_code, stop_on_signals
 from eval_libero.summary import (
     markdown_table,
     plot_ac_trace,
@@ -302,16 +317,51 @@ def _realtime_settings(args: argparse.Namespace, section: Mapping[str, Any], whe
         raise ValueError(f"{where}: env.realtime: {exc}") from None
 
 
+def _check_latency_bound(
+    realtime: RealtimeSettings, methods: Sequence[MethodSpec], max_steps: int, flag: bool, where: str
+) -> None:
+    """Refuse a fixed latency no shorter than an episode (``max_steps`` control steps of 50 ms): no chunk would
+    arrive before the episode ends. (A latency of H or more steps, every action stale, is ``check_realtime``'s.)"""
+    episode_ms = max_steps * CONTROL_PERIOD_S * 1000.0
+    for spec in methods:
+        ms = realtime.latency_ms_for(spec.name)
+        if ms is None or ms < episode_ms:
+            continue
+        if spec.name in realtime.method_latency_ms:
+            name = f"{where}: env.realtime.method_latency_ms.{spec.name}"
+        else:
+            name = "--latency-ms" if flag else f"{where}: env.realtime.latency_ms"
+        raise ValueError(
+            f"{name}: a latency of {ms:g} ms must be shorter than an episode ({max_steps} control steps × "
+            f"{CONTROL_PERIOD_S * 1000:g} ms = {episode_ms:g} ms; env.max_steps), or no chunk arrives before it ends"
+        )
+
+
 def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the run (no episode runs here). Raises ``ValueError`` naming a bad value.
+
+    The returned plan's ``lock`` (:class:`~eval_libero.lock.OutputLock`) holds ``--out`` from before the resume
+    check on (taken before the policy loads when the folder exists already); the caller releases it when the run
+    is over (``main`` does). On an error it is released here. A folder another run holds raises
+    :class:`~eval_libero.lock.OutputLockedError` (a ``ValueError``) naming the holder.
 
     Loads the policy once (a checkpoint that cannot load is refused here, not in every episode) and checks the
     output folder against the run's setup. Returns a dict with ``source``, ``shared`` (the loaded model, see
     :meth:`~eval_libero.policies.PolicySource.load_shared`), ``horizon``, ``methods`` (:class:`MethodSpec` list),
     ``levels``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``ray`` (:class:`~eval_libero.ray_backend.RayOptions`
-    for ``--backend ray``, else ``None``), ``out``, ``settings``, ``setup``, ``max_attempts``, ``config`` and
-    ``sweeps``.
+    for ``--backend ray``, else ``None``), ``out``, ``settings``, ``setup``, ``max_attempts``, ``config``,
+    ``sweeps`` and ``lock``.
     """
+    held: list[OutputLock] = []
+    try:
+        return _prepare_run(args, held)
+    except BaseException:
+        for lock in held:
+            lock.release()
+        raise
+
+
+def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, Any]:
     config = load_config(args.config)
     where = f"--config {args.config}" if args.config else "the built-in config"
     run = config["run"]
@@ -321,6 +371,10 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out or defaults["out"])
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r}: exists and is not a folder")
+    lock = OutputLock(out)
+    held.append(lock)
+    if out.is_dir():  # a folder in use is refused before the policy loads
+        lock.acquire()
     pol = config["policy"]
     source: PolicySource = resolve_policy(
         args.policy,
@@ -364,6 +418,14 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     for level in levels:
         if not level >= 0 or level == float("inf"):
             raise ValueError(f"--P: perturbation level must be a finite plate speed >= 0 cm/s, got {level!r}")
+    top = max_plate_speed(Bounds(**config["moving_target"]["bounds"]))
+    for level in levels:
+        if level > top:
+            name = "--P" if flags["P"] else "the default levels"
+            raise ValueError(
+                f"{name}: plate speed {level:g} cm/s exceeds {top:g} cm/s, the most the plate bounds "
+                f"(moving_target.bounds) hold in one {CONTROL_PERIOD_S * 1000:g} ms control step"
+            )
     task_args = _split(flags["tasks"])
     default_tasks = defaults["tasks"]
     if task_args == ["all"] or (not task_args and default_tasks == "all"):
@@ -422,12 +484,15 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
             check_realtime(realtime, [m.name for m in methods], horizon)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
+        flag = getattr(args, "latency_ms", None) is not None
+        _check_latency_bound(realtime, methods, settings.max_steps, flag, where)
     resume_from = getattr(args, "resume_from", None)  # argparse: a list of files (nargs="+") or None
     for file in resume_from or ():
         if not Path(file).is_file():
             raise ValueError(f"--resume-from: no records file {file!r}")
     planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime)
     setup = run_setup(source, settings, planned, envs)
+    lock.acquire()  # the resume check and everything after it run under the folder's lock
     try:
         check_resume(out, setup)
     except SetupMismatchError as exc:
@@ -452,6 +517,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         "config": config,
         "sweeps": [parse_sweep(text)[:2] for text in sweeps],
         "resume_from": resume_from,
+        "lock": lock,
     }
 
 
@@ -498,18 +564,57 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``sgac-eval`` console script; returns the exit status.
 
     0: every method had at least one episode that ran to an outcome; 1: every episode of some method ended in an
-    error (the closing lines give each method's first error); 2: a bad argument or setting (nothing ran).
+    error (the closing lines give each method's first error); 2: a bad argument or setting, or an output folder
+    another run holds (nothing ran); 130 / 143: stopped by SIGINT / SIGTERM (workers stopped, ``summary.md``
+    written for the episodes recorded so far; a rerun with the same ``--out`` resumes).
     """
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        plan = prepare_run(args)
-        episodes = plan_episodes(
-            plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"], plan["first_init"],
-            realtime=plan["settings"].realtime,
-        )
-    except (ValueError, TypeError) as exc:
-        parser.error(str(exc))
+    plan: dict[str, Any] | None = None
+    episodes: list[Any] = []
+    with stop_on_signals():
+        try:
+            try:
+                plan = prepare_run(args)
+                episodes = plan_episodes(
+                    plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"],
+                    plan["first_init"], realtime=plan["settings"].realtime,
+                )
+            except (ValueError, TypeError) as exc:
+                parser.error(str(exc))
+            return _run(args, plan, episodes)
+        except RunInterrupted as stop:
+            return _stopped(stop, plan, episodes)
+        finally:
+            if plan is not None:
+                plan["lock"].release()
+
+
+def _stopped(stop: RunInterrupted, plan: dict[str, Any] | None, episodes: Sequence[Any]) -> int:
+    """After SIGINT / SIGTERM (the run has unwound: workers terminated, results closed): ``summary.md`` and the
+    other outputs for the planned episodes recorded so far, one line on stderr; returns ``128 + signal``."""
+    code = exit_code(stop.signum)
+    if plan is None:
+        print(f"sgac-eval: stopped by {stop.name} before any episode ran", file=sys.stderr)
+        return code
+    out: Path = plan["out"]
+    wanted = {e.key for e in episodes}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResultsFileWarning)
+        records = [r for r in read_results(out / RESULTS_FILE) if r["key"] in wanted]
+    if records:
+        _write_outputs(out, records, plan["sweeps"])
+    print(
+        f"sgac-eval: stopped by {stop.name}; {len(records)} of {len(wanted)} planned episodes are recorded in "
+        f"{out / RESULTS_FILE}" + (f" and summarised in {out / 'summary.md'}" if records else "")
+        + "; rerun with the same --out to resume",
+        file=sys.stderr,
+    )
+    return code
+
+
+def _run(args: argparse.Namespace, plan: dict[str, Any], episodes: Sequence[Any]) -> int:
+    """Run the prepared plan (the folder's lock held) and write its outputs; returns the exit status."""
     out: Path = plan["out"]
     out.mkdir(parents=True, exist_ok=True)
     run_config = {
@@ -524,7 +629,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "settings": settings_dict(plan["settings"]),
         "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
     }
-    (out / "run_config.json").write_text(json.dumps(run_config, indent=2, default=str) + "\n", encoding="utf-8")
+    write_atomic(out / "run_config.json", json.dumps(run_config, indent=2, default=str) + "\n")
     for file in plan["resume_from"] or ():  # in order: a key the folder already has is skipped
         seeded = seed_records(out, file, plan["setup"], [e.key for e in episodes])
         print(f"sgac-eval: seeded {out / 'results.jsonl'} with {seeded} record(s) from {file}")

@@ -15,7 +15,8 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
                    ``realtime``: ``enabled`` (false), ``latency_ms`` (0), ``model`` (``fixed`` | ``measured``),
                    ``method_latency_ms`` (method → ms), ``idle`` (``still`` | ``repeat``), see
                    :mod:`eval_libero.realtime`
-``moving_target``  ``levels`` (P in cm/s), ``start`` (``first_step`` | ``grasp``), ``bounds`` (x/y min/max, m)
+``moving_target``  ``levels`` (P in cm/s, at most :func:`~eval_libero.moving_target.max_plate_speed` of the
+                   bounds: 600 cm/s by default), ``start`` (``first_step`` | ``grasp``), ``bounds`` (x/y min/max, m)
 ``run``            ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
                    corresponding command-line flags; ``max_attempts`` (attempts in all of an episode that keeps
                    ending in an error: resumes retry it until then), ``first_init`` (the first init state: a run
@@ -39,6 +40,7 @@ from typing import Any
 from eval_libero.conventions import CONVENTIONS
 from eval_libero.env import NUM_INIT_STATES, NUM_TASKS
 from eval_libero.methods import DEFAULT_METHOD_PARAMS, METHOD_NAMES
+from eval_libero.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
 
 __all__ = ["CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "load_config", "merge_config"]
 
@@ -215,6 +217,13 @@ def check_config(config: Mapping[str, Any], where: str = "config") -> None:
     b = config["moving_target"]["bounds"]
     if not (b["x_min"] < b["x_max"] and b["y_min"] < b["y_max"]):
         raise ValueError(f"{where}: moving_target.bounds must have x_min < x_max and y_min < y_max, got {dict(b)}")
+    top = max_plate_speed(Bounds(**b))
+    fast = [p for p in config["moving_target"]["levels"] if p > top]
+    if fast:
+        raise ValueError(
+            f"{where}: moving_target.levels must be plate speeds <= {top:g} cm/s (the most moving_target.bounds "
+            f"hold in one {CONTROL_PERIOD_S * 1000:g} ms control step), got {fast[0]!r}"
+        )
 
 
 def load_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:

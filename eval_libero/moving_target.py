@@ -7,9 +7,11 @@ Each episode draws a heading uniformly in [0, 2π) from its seed. The plate is t
 step (free-joint ``qpos`` shifted in x/y, its velocity zeroed), which tracks the commanded path to a fraction
 of a millimetre. It stays inside a reachable rectangle of the table (world x ∈ [−0.20, 0.10] m,
 y ∈ [0.00, 0.32] m by default): at an edge the heading reflects like a billiard ball, so the speed stays
-constant. Motion starts at the first control step (``start="first_step"``) or once the bowl is lifted 2 cm off
-its resting height (``start="grasp"``), and stops for good once the bowl touches the plate — a plate that keeps
-sliding would leave a placed bowl behind and undo a success.
+constant. A reflection keeps the plate inside only while one step is no longer than the rectangle's narrower
+side, so P is bounded by :func:`max_plate_speed` (600 cm/s for the default rectangle); faster is refused.
+Motion starts at the first control step (``start="first_step"``) or once the bowl is lifted 2 cm off its resting
+height (``start="grasp"``), and stops for good once the bowl touches the plate — a plate that keeps sliding would
+leave a placed bowl behind and undo a success.
 """
 
 from __future__ import annotations
@@ -20,7 +22,15 @@ from typing import Literal
 
 import numpy as np
 
-__all__ = ["CONTROL_PERIOD_S", "DEFAULT_LEVELS", "Bounds", "MovingTarget", "StartRule", "heading_from_seed"]
+__all__ = [
+    "CONTROL_PERIOD_S",
+    "DEFAULT_LEVELS",
+    "Bounds",
+    "MovingTarget",
+    "StartRule",
+    "heading_from_seed",
+    "max_plate_speed",
+]
 
 CONTROL_PERIOD_S = 0.05
 """Seconds of simulated time per control step (LIBERO runs its OSC controller at 20 Hz)."""
@@ -45,6 +55,15 @@ class Bounds:
     def __post_init__(self) -> None:
         if not (self.x_min < self.x_max and self.y_min < self.y_max):
             raise ValueError(f"empty bounds: {self}")
+
+
+def max_plate_speed(bounds: Bounds) -> float:
+    """The fastest plate speed P (cm/s) the scene holds: one control step may not carry the plate further than the
+    narrower side of ``bounds`` (else the bounce at an edge lands it past the opposite edge, off the table).
+
+    ``100 · min(x_max − x_min, y_max − y_min) / CONTROL_PERIOD_S``: 600 cm/s for the default 0.30 × 0.32 m bounds.
+    """
+    return 100.0 * min(bounds.x_max - bounds.x_min, bounds.y_max - bounds.y_min) / CONTROL_PERIOD_S
 
 
 def heading_from_seed(seed: int) -> float:
@@ -84,6 +103,12 @@ class MovingTarget:
         speed = self.speed_cm_s
         if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not math.isfinite(speed) or speed < 0:
             raise ValueError(f"perturbation level P (plate speed, cm/s) must be a finite number >= 0, got {speed!r}")
+        if speed > max_plate_speed(self.bounds):
+            raise ValueError(
+                f"perturbation level P (plate speed, cm/s) must be <= {max_plate_speed(self.bounds):g} cm/s, the "
+                f"most the plate bounds {self.bounds} hold in one {CONTROL_PERIOD_S * 1000:g} ms control step, "
+                f"got {speed!r}"
+            )
         if self.start not in ("first_step", "grasp"):
             raise ValueError(f"moving-target start must be 'first_step' or 'grasp', got {self.start!r}")
         self.speed_cm_s = float(speed)

@@ -5,6 +5,8 @@ Each worker keeps one :class:`~eval_libero.workspace.Workspace` (or, with severa
 out one at a time — in task order, or for batched workers in :func:`~eval_libero.batched.batch_order`, a worker
 taking the next one whenever a slot is free — and each record reaches the parent (the only writer of
 ``results.jsonl``) the moment its episode ends. A batched worker whose parent died stops at its next record.
+Workers ignore SIGINT; when the parent stops (an error, SIGINT, SIGTERM: :mod:`eval_libero.shutdown`) the pool's
+exit terminates them, so none outlives the run.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import torch
 
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource
+from eval_libero.shutdown import ignore_sigint
 from eval_libero.workspace import Workspace, run_episode
 
 __all__ = ["run_parallel", "run_parallel_batched", "run_serial"]
@@ -28,6 +31,7 @@ _WORKER: Workspace | None = None
 
 def _worker_init(source: PolicySource, settings: EnvSettings) -> None:
     global _WORKER
+    ignore_sigint()  # a Ctrl-C reaches the whole process group; the parent terminates its workers
     torch.set_num_threads(1)
     _WORKER = Workspace(source, settings)
 
@@ -63,6 +67,7 @@ def run_parallel(
 def _batched_worker(source: PolicySource, settings: EnvSettings, n: int, tasks: Any, results: Any) -> None:
     from eval_libero.batched import BatchedRunner
 
+    ignore_sigint()  # a Ctrl-C reaches the whole process group; the parent terminates its workers
     torch.set_num_threads(1)
     parent = os.getppid()
     results.cancel_join_thread()  # a dead parent must not keep this process waiting to flush

@@ -22,17 +22,21 @@ and resolve it through :func:`resolve_negative`:
 from __future__ import annotations
 
 import math
+import numbers
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
 __all__ = [
     "guide",
     "check_weight",
+    "is_weight",
+    "real_scalar",
     "NEGATIVE_KINDS",
     "NegativeBranch",
     "NegativeKind",
@@ -50,14 +54,51 @@ __all__ = [
 ]
 
 
-def check_weight(w: float) -> float:
-    """Validate a guidance weight: a finite real number ≥ 0. Returns it as ``float``."""
-    if isinstance(w, bool) or not isinstance(w, (int, float)):
-        raise ValueError(f"guidance weight w must be a finite number >= 0, got {w!r}")
-    w = float(w)
-    if not math.isfinite(w) or w < 0:
-        raise ValueError(f"guidance weight w must be a finite number >= 0, got {w!r}")
-    return w
+def real_scalar(value: Any) -> float | None:
+    """``value`` as a Python ``float`` when it is one real number, else ``None``.
+
+    Real numbers: ``int`` / ``float`` and every other ``numbers.Real`` (``fractions.Fraction``, ...), numpy's real
+    scalars and 0-d arrays (``np.float32``, ``np.int64``, ``np.array(1.0)``) and 0-d real torch tensors
+    (``torch.tensor(0.5)``). Not numbers: booleans (``True``, ``np.bool_``), complex numbers, strings, tensors or
+    arrays with a dimension.
+    """
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    if isinstance(value, torch.Tensor):
+        if value.ndim != 0 or value.dtype == torch.bool or value.is_complex():
+            return None
+        return float(value.item())
+    if isinstance(value, np.ndarray):
+        if value.ndim != 0 or value.dtype.kind not in "iuf":
+            return None
+        return float(value.item())
+    if isinstance(value, (numbers.Real, np.integer, np.floating)):
+        return float(value)
+    return None
+
+
+def is_weight(w: Any) -> bool:
+    """Whether ``w`` is a valid guidance weight: a real scalar (:func:`real_scalar`), finite and ≥ 0."""
+    value = real_scalar(w)
+    return value is not None and math.isfinite(value) and value >= 0
+
+
+def check_weight(w: Any) -> float:
+    """Validate a guidance weight: a finite real number ≥ 0 of any real scalar type (``int``, ``float``, numpy
+    scalars such as ``np.float32`` / ``np.int64``, 0-d arrays and 0-d torch tensors). Returns it as ``float``.
+
+    Raises:
+        ValueError: not a real number (``"w must be a real number ..., got str '1'"``), or not finite and ≥ 0.
+    """
+    value = real_scalar(w)
+    if value is None:
+        raise ValueError(
+            "guidance weight w must be a real number (int, float, a numpy scalar or a 0-d tensor), "
+            f"got {type(w).__name__} {w!r}"
+        )
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"guidance weight w must be a finite number >= 0, got {value!r}")
+    return value
 
 
 def guide(cond: Tensor, neg: Tensor, w: float) -> Tensor:
