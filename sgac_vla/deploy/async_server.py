@@ -20,10 +20,18 @@ loop and streams observations; the ``policy_server`` answers each observation wi
   the dataset's bounds before ``robot.send_action`` (``max_relative_target`` then applies in the robot) and
   times the loop.
 
+Security (:mod:`sgac_vla.deploy.wire`, :mod:`sgac_vla.deploy.secure`): LeRobot's transport pickles its messages;
+both sides here decode every message with an allow-list unpickler (only the protocol's types: no code a peer sends
+ever runs), check its fields and refuse it above a size limit; a refused call ends with a clear gRPC status
+(``INVALID_ARGUMENT``, ``RESOURCE_EXHAUSTED``) and the server keeps serving. Optional: a shared token on every
+call (``UNAUTHENTICATED`` without it) and TLS. The server binds 127.0.0.1 by default and refuses a network host
+without token and TLS.
+
 Run (see ``docs/deploy_so100.md``)::
 
     python -m sgac_vla.deploy.async_server --host=127.0.0.1 --port=8080 --fps=30 --sgac.w=1.0
-    # client: SGACRobotClient(...) from Python, see docs/deploy_so100.md section 3
+    # on a network: --host=0.0.0.0 --security.token_file=token --security.tls_cert=cert.pem --security.tls_key=key.pem
+    # client: SGACRobotClient(..., security=ClientSecurity(token_file=..., root_cert=...)), docs/deploy_so100.md 3
 
 No ``from __future__ import annotations`` here: ``draccus.wrap`` parses into the *annotation object* of
 ``serve``'s parameter, which must be the dataclass itself, not its name as a string.
@@ -47,11 +55,24 @@ from sgac_vla.composition import SGACConfig
 from sgac_vla.deploy.flags import GuidanceFlags
 from sgac_vla.deploy.guidance_trace import chunk_was_guided
 from sgac_vla.deploy.safety import ActionBounds, ActionClamp
+from sgac_vla.deploy.secure import (
+    ClientSecurity,
+    SafeActionReceiver,
+    SecurityOptions,
+    abort,
+    build_server,
+    check_token,
+    client_channel,
+    receive_stream,
+)
 from sgac_vla.deploy.timing import ControlTimer
+from sgac_vla.deploy.wire import WireError, decode
 from sgac_vla.diffusion.sgac_policy import SGACPolicy
 from sgac_vla.executors import DEFAULT_TAU, ACRule, Metric
 
 __all__ = [
+    "ClientSecurity",
+    "SecurityOptions",
     "SGACServerOptions",
     "SGACPolicyServerConfig",
     "SGACPolicyServer",
@@ -76,9 +97,13 @@ class SGACServerOptions(GuidanceFlags):
 
 @dataclass
 class SGACPolicyServerConfig(PolicyServerConfig):
-    """LeRobot's ``PolicyServerConfig`` plus ``--sgac.*``."""
+    """LeRobot's ``PolicyServerConfig`` plus ``--sgac.*`` and ``--security.*``; the host defaults to 127.0.0.1
+    (this machine only; a network host needs ``--security`` token and TLS, see :func:`~sgac_vla.deploy.secure.
+    build_server`)."""
 
+    host: str = "127.0.0.1"
     sgac: SGACServerOptions = field(default_factory=SGACServerOptions)
+    security: SecurityOptions = field(default_factory=SecurityOptions)
 
 
 class SGACPolicyServer(PolicyServer):
@@ -89,16 +114,23 @@ class SGACPolicyServer(PolicyServer):
         policy_loader: how to load the policy a client names; default: LeRobot's own (``from_pretrained``
             on the client's ``pretrained_name_or_path`` plus its processors).
 
+    Every message is decoded with the allow-list codec (:func:`sgac_vla.deploy.wire.decode`) and, when a token
+    is configured, every call must carry it; refusals end the call with a gRPC status and leave the server
+    serving.
+
     Attributes:
         trace: one dict per chunk served: ``client``, ``timestep`` (of the observation), ``past_timestep``
             (of the client's previous observation, ``None`` at an episode start), ``lag_steps`` and
             ``guided``.
         timer: latency of each guided ``predict_action_chunk``.
+        security: the ``--security.*`` options.
     """
 
     def __init__(self, config: SGACPolicyServerConfig, policy_loader: PolicyLoader | None = None) -> None:
         super().__init__(config)
         self.sgac = config.sgac
+        self.security: SecurityOptions = getattr(config, "security", None) or SecurityOptions()
+        self._token = self.security.resolved_token()
         self.policy_loader = policy_loader
         self.trace: list[dict[str, Any]] = []
         self.timer = ControlTimer(config.fps)
@@ -109,15 +141,23 @@ class SGACPolicyServer(PolicyServer):
 
     # ------------------------------------------------------------------ gRPC handlers
     def Ready(self, request: Any, context: Any) -> Any:  # noqa: N802 - gRPC name
+        check_token(context, self._token)
         with self._lock:
             self._forget(context.peer())
         return super().Ready(request, context)
 
+    def GetActions(self, request: Any, context: Any) -> Any:  # noqa: N802 - gRPC name
+        check_token(context, self._token)
+        return super().GetActions(request, context)
+
     def SendPolicyInstructions(self, request: Any, context: Any) -> Any:  # noqa: N802 - gRPC name
-        if self.policy_loader is None:
-            reply = super().SendPolicyInstructions(request, context)
-        else:
-            reply = self._load_with(self.policy_loader, request)
+        check_token(context, self._token)
+        if self.policy_loader is None and not self.running:
+            from lerobot.transport import services_pb2  # type: ignore
+
+            logger.warning("policy server: not running; ignoring policy instructions")
+            return services_pb2.Empty()
+        reply = self._load_with(self.policy_loader or self._lerobot_loader, request, context)
         if self.policy is not None and not isinstance(self.policy, SGACPolicy):
             try:
                 self.policy = SGACPolicy(self.policy, SGACConfig(guidance=self.sgac.guidance_config()))
@@ -128,21 +168,63 @@ class SGACPolicyServer(PolicyServer):
         return reply
 
     def SendObservations(self, request_iterator: Any, context: Any) -> Any:  # noqa: N802 - gRPC name
-        self._sender.peer = context.peer()
+        """LeRobot's handler with a bounded stream and the allow-list codec (no ``pickle.loads``)."""
+        from lerobot.transport import services_pb2  # type: ignore
+
+        check_token(context, self._token)
+        self._sender.peer = context.peer() if context is not None else "unknown"
         try:
-            return super().SendObservations(request_iterator, context)
+            try:
+                data = receive_stream(request_iterator, self.security.max_message_bytes)
+                if data is None or self.shutdown_event.is_set():
+                    return services_pb2.Empty()
+                observation = decode(data, "observation", self.security.max_message_bytes)
+            except WireError as err:
+                logger.warning("policy server: refused an observation from %s: %s", self._sender.peer, err)
+                abort(context, err.status, f"observation refused: {err}")
+            self.fps_tracker.calculate_fps_metrics(observation.get_timestamp())
+            if not self._enqueue_observation(observation):
+                logger.debug("observation #%s filtered out", observation.get_timestep())
+            return services_pb2.Empty()
         finally:
             self._sender.peer = None
 
     # ------------------------------------------------------------------ internals
-    def _load_with(self, loader: PolicyLoader, request: Any) -> Any:
-        import pickle  # nosec - the same trusted-client protocol as LeRobot's server
+    def _lerobot_loader(self, specs: RemotePolicyConfig) -> tuple[Any, Any, Any]:
+        """LeRobot's own loading (its ``SendPolicyInstructions``): the checkpoint the client names, on the device
+        it asks for, with its processors."""
+        from lerobot.async_inference.constants import SUPPORTED_POLICIES
+        from lerobot.policies import get_policy_class, make_pre_post_processors
 
+        if specs.policy_type not in SUPPORTED_POLICIES:
+            raise ValueError(f"Policy type {specs.policy_type} not supported. Supported policies: {SUPPORTED_POLICIES}")
+        policy = get_policy_class(specs.policy_type).from_pretrained(specs.pretrained_name_or_path)
+        policy.to(specs.device)
+        device = {"device": specs.device}
+        pre, post = make_pre_post_processors(
+            policy.config,
+            pretrained_path=specs.pretrained_name_or_path,
+            preprocessor_overrides={
+                "device_processor": device,
+                "rename_observations_processor": {"rename_map": specs.rename_map},
+            },
+            postprocessor_overrides={"device_processor": device},
+        )
+        return policy, pre, post
+
+    def _load_with(self, loader: PolicyLoader, request: Any, context: Any = None) -> Any:
+        """Decode the client's policy instructions with the allow-list codec and load the policy they name."""
         from lerobot.transport import services_pb2  # type: ignore
 
-        specs = pickle.loads(request.data)  # nosec
-        if not isinstance(specs, RemotePolicyConfig):
-            raise TypeError(f"Policy specs must be a RemotePolicyConfig. Got {type(specs)}")
+        try:
+            specs = decode(request.data, "policy_config", self.security.max_message_bytes)
+        except WireError as err:
+            logger.warning("policy server: refused policy instructions: %s", err)
+            abort(context, err.status, f"policy instructions refused: {err}")
+        allowed = self.security.allowed_policies
+        if allowed is not None and specs.pretrained_name_or_path not in allowed:
+            abort(context, "PERMISSION_DENIED", f"policy {specs.pretrained_name_or_path!r} is not in "
+                                                 f"--security.allowed_policies {allowed}")
         self.device = specs.device
         self.policy_type = specs.policy_type
         self.lerobot_features = specs.lerobot_features
@@ -234,14 +316,17 @@ class ACMerge:
         return [merged[t] for t in sorted(merged)]
 
 
-class SGACRobotClient(RobotClient):
-    """LeRobot's ``RobotClient`` with AC merging, an action clamp and control timing.
+class SGACRobotClient(SafeActionReceiver, RobotClient):
+    """LeRobot's ``RobotClient`` with AC merging, an action clamp and control timing; the action chunks it receives
+    are decoded with the allow-list codec (a chunk that is not one is dropped and counted in ``refused_chunks``).
 
     Args:
         config: LeRobot's client configuration.
         tau: AC threshold (cosine similarity).
         bounds: clamp bounds in robot units (``None``: no clamp); see
             :class:`~sgac_vla.deploy.safety.ActionBounds`.
+        security: token, TLS root certificate and size limit (``None``: plaintext, the token from
+            ``SGAC_POLICY_TOKEN`` if set, 64 MiB).
 
     Attributes:
         ac: the merge rule and its trace.
@@ -250,9 +335,20 @@ class SGACRobotClient(RobotClient):
     """
 
     def __init__(
-        self, config: RobotClientConfig, *, tau: float = DEFAULT_TAU, bounds: ActionBounds | None = None
+        self,
+        config: RobotClientConfig,
+        *,
+        tau: float = DEFAULT_TAU,
+        bounds: ActionBounds | None = None,
+        security: ClientSecurity | None = None,
     ) -> None:
         super().__init__(config)
+        self.security = security or ClientSecurity()
+        self._max_message_bytes = self.security.max_message_bytes
+        from lerobot.transport.utils import grpc_channel_options
+
+        options = grpc_channel_options(initial_backoff=f"{config.environment_dt:.4f}s")
+        self._use_channel(client_channel(self.server_address, self.security, options))  # TLS, token, limit
         self.ac = ACMerge(tau=tau)
         self.clamp = ActionClamp(bounds=bounds)
         self.timer = ControlTimer(config.fps)
@@ -280,17 +376,17 @@ class SGACRobotClient(RobotClient):
 
 @draccus.wrap()
 def serve(cfg: SGACPolicyServerConfig) -> None:
-    """``python -m sgac_vla.deploy.async_server``: LeRobot's ``serve`` with :class:`SGACPolicyServer`."""
-    from concurrent import futures
-
-    import grpc
-    from lerobot.transport import services_pb2_grpc  # type: ignore
-
+    """``python -m sgac_vla.deploy.async_server``: LeRobot's ``serve`` with :class:`SGACPolicyServer`, the
+    ``--security.*`` options (token, TLS, size limit) and a local default bind."""
     policy_server = SGACPolicyServer(cfg)
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-    services_pb2_grpc.add_AsyncInferenceServicer_to_server(policy_server, server)
-    server.add_insecure_port(f"{cfg.host}:{cfg.port}")
-    logger.info("SGAC policy server on %s:%s (w=%s)", cfg.host, cfg.port, cfg.sgac.w)
+    try:
+        server, _ = build_server(policy_server, cfg.host, cfg.port, cfg.security)
+    except ValueError as exc:
+        raise SystemExit(f"sgac-policy-server: {exc}") from None
+    logger.info(
+        "SGAC policy server on %s:%s (w=%s, %s, %s)", cfg.host, cfg.port, cfg.sgac.w,
+        "TLS" if cfg.security.tls else "plaintext", "token required" if policy_server._token else "no token",
+    )
     server.start()
     server.wait_for_termination()
 
