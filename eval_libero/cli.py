@@ -66,7 +66,7 @@ from eval_libero.summary import (
     summarize,
     task_table,
 )
-from sgac_vla.realtime import Latency
+from sgac_vla.execution import Latency
 
 __all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
 
@@ -266,10 +266,10 @@ def _check_batchable(source: PolicySource, shared: Any, methods: Sequence[Method
     """Guided methods share one model among a worker's rows only for LeRobot DiffusionPolicy checkpoints."""
     from eval_libero.policies import LeRobotSource
 
-    if any(m.name == "rtc" for m in methods):
+    if any(m.rtc for m in methods):
         raise ValueError("--envs-per-worker > 1 with method rtc: each RTC call carries its row's own delay and "
                          "leftover, so it runs one environment per worker (use --envs-per-worker 1)")
-    guided = [m.name for m in methods if m.name in GUIDED_METHODS]
+    guided = [m.name for m in methods if m.guided]
     diffusion = isinstance(source, LeRobotSource) and shared[0].config.type == "diffusion"
     if guided and not diffusion:
         raise ValueError(

@@ -18,7 +18,7 @@ method      what runs (parameters from the config's ``methods:`` section)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``; ``null``: the one the
             policy ships) with ``executor``
 ``rtc``     real-time chunking (LeRobot's RTC, π0 / π0.5 / SmolVLA checkpoints): :class:`~sgac_vla.executors.OpenLoop`
-            ``(h)`` under :class:`~sgac_vla.realtime.RealtimeExecutor` ``(rtc=True)``: the next call starts after
+            ``(h)`` by :class:`~sgac_vla.execution.rules.RTCRule`: the next call starts after
             ``h`` actions while the chunk keeps running, its first k actions inpainted onto them
             (``execution_horizon``, ``max_guidance_weight``, ``schedule``: LeRobot's ``RTCConfig``); under
             ``--realtime`` with the run's latency, else with k = 0
@@ -46,7 +46,7 @@ predicted future the policy returns, an int only its first ``chunk`` actions (8:
 episode keys): runs recorded before they existed stay identical.
 
 OL's and BID's ``prefetch`` (``ol`` / ``bid``, real time only): ``true`` asks for the next chunk while ``k`` actions
-are still planned, so it arrives as they run out (:class:`~sgac_vla.realtime.RealtimeExecutor` ``(prefetch=True)``,
+are still planned, so it arrives as they run out (the rule's ``prefetch``,
 LeRobot's async client's early request); ``false`` (default, left out of the params like AC's ``stats``) asks when
 the plan is empty. Without ``--realtime`` it changes nothing, so it is refused there.
 
@@ -60,25 +60,26 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from torch import Tensor
-
 from eval_libero.policies import EpisodePolicy, PolicySource
-from sgac_vla import Composition, GuidanceHandle, SGACConfig
-from sgac_vla.executors import ActionStats, ChunkExecutor, executor_defaults
-from sgac_vla.guidance import check_weight
+from sgac_vla import Composition, SGACConfig
+from sgac_vla.execution import ChunkDriver, RTCRule
+from sgac_vla.executors import ActionStats, executor_defaults
+from sgac_vla.guidance import DEFAULT_W, check_weight
 
 __all__ = [
     "DEFAULT_METHOD_PARAMS",
     "GUIDED_METHODS",
     "METHOD_NAMES",
-    "MethodRun",
     "MethodSpec",
     "OL_DEFAULT_H",
+    "arm_driver",
     "build_method",
     "check_methods",
+    "load_weak_model",
     "method_config",
     "method_spec",
 ]
@@ -94,7 +95,7 @@ def _defaults(executor: str, *keys: str) -> dict[str, Any]:
     return {key: defaults[key] for key in keys}
 
 
-_GUIDANCE_DEFAULTS: dict[str, Any] = {"w": 1.0, "delta_t": 1, "negative": "past"}
+_GUIDANCE_DEFAULTS: dict[str, Any] = {"w": DEFAULT_W, "delta_t": 1, "negative": "past"}
 _KIND_DEFAULTS: dict[str, Any] = {"kind": "auto", "layers": None}
 """Which self-guidance ``sg`` / ``sg+ac`` run; at these values they are left out of :attr:`MethodSpec.label`."""
 _AC_DEFAULTS: dict[str, Any] = {"stats": "raw", "chunk": None}
@@ -115,7 +116,7 @@ DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "ac": {**_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
     "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, "executor": "cl"},
     "sg+ac": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
-    "ag": {"w": 1.0, "weak_checkpoint": None, "executor": "cl"},
+    "ag": {"w": DEFAULT_W, "weak_checkpoint": None, "executor": "cl"},
     "rtc": {"h": None, "execution_horizon": 10, "max_guidance_weight": 10.0, "schedule": "linear"},
 }
 """The paper's settings (H = 16): OL executes the checkpoint's n_action_steps (H/2), EMA λ = 0.5, BID N = 15 /
@@ -138,6 +139,27 @@ class MethodSpec:
         they differ from ``auto`` / ``null``)."""
         params = {k: v for k, v in self.params.items() if not (k in _KIND_DEFAULTS and v == _KIND_DEFAULTS[k])}
         return f"{self.name}{json.dumps(params, sort_keys=True)}"
+
+    @cached_property
+    def typed(self) -> SGACConfig:
+        """The arm as its typed configuration (no runtime objects: no weak model, raw AC statistics)."""
+        return self.config()
+
+    @property
+    def guided(self) -> bool:
+        """The arm guides the model (its configuration has guidance)."""
+        return self.typed.guidance is not None
+
+    @property
+    def uses_weak_model(self) -> bool:
+        """The arm's guidance is against a weaker checkpoint (AutoGuidance's ``negative="weak"``)."""
+        guidance = self.typed.guidance
+        return guidance is not None and guidance.negative == "weak"
+
+    @property
+    def rtc(self) -> bool:
+        """The arm runs OL's chunks by real-time chunking (:class:`~sgac_vla.execution.rules.RTCRule`)."""
+        return self.name == "rtc"
 
     @property
     def executor_name(self) -> str:
@@ -179,12 +201,6 @@ class MethodSpec:
             flat.update(w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
             flat.update(kind=p.get("kind", "auto"), layers=p.get("layers"))
         return SGACConfig.from_flat(executor=executor, guided=self.name in GUIDED_METHODS, **flat)
-
-
-def _executor(spec: MethodSpec, chunk_policy: Any) -> ChunkExecutor:
-    """The executor of ``spec`` on ``chunk_policy`` (kept for ``eval_libero.cli`` until it calls
-    ``spec.config().executor.check_horizon(H)``)."""
-    return spec.config().executor.build(chunk_policy)
 
 
 def method_spec(
@@ -290,37 +306,8 @@ def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
         )
 
 
-@dataclass
-class MethodRun:
-    """A method bound to one environment's policy: its :class:`~sgac_vla.Composition`."""
-
-    spec: MethodSpec
-    run: Composition
-
-    @property
-    def executor(self) -> ChunkExecutor:
-        """The executor (its trace and query count describe the episode)."""
-        return self.run.executor
-
-    @property
-    def handle(self) -> GuidanceHandle | None:
-        """The guidance handle while the method is guided and installed, else ``None``."""
-        return self.run.guidance
-
-    def step(self, obs: Mapping[str, Any]) -> Tensor:
-        """One control step: the policy observes ``obs``, the executor returns the action ``(1, 7)``."""
-        return self.run.step(obs)
-
-    def reset(self) -> None:
-        """New episode: forget the executor's plans and the guidance's past."""
-        self.run.reset()
-
-    def close(self) -> None:
-        """Undo the guidance patches (the model is plain again)."""
-        self.run.remove()
-
-
-def _weak_model(path: str) -> Any:
+def load_weak_model(path: str) -> Any:
+    """The LeRobot policy of the weak checkpoint directory ``path`` (BID's forward contrast, AutoGuidance)."""
     from eval_libero.policies import LeRobotSource
 
     policy, _, _ = LeRobotSource(path).load()
@@ -343,39 +330,40 @@ def method_config(spec: MethodSpec, policy: EpisodePolicy, weak_model: Any = Non
     return spec.config(weak_model=weak_model, action_stats=stats)
 
 
-def build_method(spec: MethodSpec, policy: EpisodePolicy) -> MethodRun:
-    """The composition of ``spec`` over ``policy`` (guidance installed on ``policy.model`` when guided)."""
-    if spec.name in GUIDED_METHODS and policy.model is None:
+def arm_driver(spec: MethodSpec, policy: EpisodePolicy, realtime: Any = None) -> ChunkDriver:
+    """The driver that runs ``spec``'s chunks for one environment bound to ``policy``.
+
+    Its rule is the arm's executor's (AC compares in ``policy``'s statistics under ``stats: checkpoint``; OL / BID
+    ask early under ``prefetch``; ``rtc`` is :class:`~sgac_vla.execution.rules.RTCRule` on OL's ``h``). Calls take
+    ``realtime``'s latency for the arm (a :class:`~eval_libero.realtime.RealtimeSettings`, or ``None``: no time),
+    and a row with an empty plan runs ``realtime``'s idle action.
+    """
+    from eval_libero.realtime import RealtimeSettings, idle_rule
+
+    config = method_config(spec, policy)
+    if spec.rtc:
+        rule: Any = RTCRule(h=int(spec.params["h"]))
+        realtime = RealtimeSettings() if realtime is None else realtime  # RTC with no delay in the paused world
+    else:
+        rule = config.executor.rule(**({"prefetch": True} if spec.params.get("prefetch") else {}))
+    if realtime is None:
+        return ChunkDriver(rule)
+    return ChunkDriver(rule, latency=realtime.latency(spec.name), idle=idle_rule(realtime.idle))
+
+
+def build_method(spec: MethodSpec, policy: EpisodePolicy) -> Composition:
+    """The composition of ``spec`` over one bound ``policy`` (guidance installed on ``policy.model`` when guided;
+    :meth:`~sgac_vla.Composition.remove` undoes it) — to inspect an arm's executor outside the episode loop."""
+    if spec.guided and policy.model is None:
         raise ValueError(f"method {spec.name!r} needs a model to guide; this policy has none")
+    if spec.rtc:
+        raise ValueError("method 'rtc' runs in the episode loop only (its calls take RTC's arguments)")
     weak_path = weak_checkpoint_for(spec, policy.weak_checkpoint)  # raises for ag without one
-    weak_model = _weak_model(weak_path) if spec.name == "ag" and weak_path is not None else None
+    weak_model = load_weak_model(weak_path) if spec.uses_weak_model and weak_path is not None else None
     weak = None
-    if spec.name == "bid" and weak_path is not None:
-        bid_weak = _weak_model(weak_path)
+    if spec.executor_name == "bid" and weak_path is not None:
+        bid_weak = load_weak_model(weak_path)
         num_samples = int(spec.params["num_samples"])
         weak = lambda obs: policy.sample_with(bid_weak, obs, num_samples)  # noqa: E731
     config = method_config(spec, policy, weak_model=weak_model)
-    if spec.name == "rtc":
-        return MethodRun(spec=spec, run=config.compose(_RTCChunks(policy, spec.rtc_options())))
-    return MethodRun(spec=spec, run=config.compose(policy, model=policy.model, weak=weak))
-
-
-class _RTCChunks:
-    """The chunk source of an ``rtc`` method: each call is :meth:`EpisodePolicy.chunk_rtc` with RTC's arguments
-    (what :class:`~sgac_vla.realtime.RealtimeExecutor` passes with ``rtc=True``)."""
-
-    def __init__(self, policy: EpisodePolicy, options: Mapping[str, Any]) -> None:
-        self.policy = policy
-        self.options = dict(options)
-
-    def observe(self, obs: Any) -> None:
-        self.policy.observe(obs)
-
-    def reset(self) -> None:
-        self.policy.reset()
-
-    def __call__(self, obs: Any, inference_delay: int = 0, prev_chunk_left_over: Tensor | None = None) -> Tensor:
-        return self.policy.chunk_rtc(obs, inference_delay, prev_chunk_left_over, self.options)
-
-    def sample(self, obs: Any, n: int) -> Tensor:
-        raise ValueError("method 'rtc' samples one chunk per call")
+    return config.compose(policy, model=policy.model, weak=weak)

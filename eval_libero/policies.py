@@ -89,6 +89,10 @@ class EpisodePolicy(ABC):
     def observe(self, obs: Mapping[str, Any]) -> None:
         """See the observation of the current control step (called every step, before any query)."""
 
+    def attach(self, handle: Any) -> None:
+        """The live guidance handle on :attr:`model` (``None``: none), for a policy that records observations for
+        it; hooks-based guidance needs nothing here."""
+
     @abstractmethod
     def __call__(self, obs: Mapping[str, Any]) -> Tensor:
         """One action chunk for the current step, ``(1, H, 7)``."""
@@ -298,6 +302,9 @@ class _LeRobotPolicy(EpisodePolicy):
     def reset(self) -> None:
         self._batch = None
         self._source.reset()
+
+    def attach(self, handle: Any) -> None:
+        self._source.attach(handle)
 
     def preprocess(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """The LeRobot batch of one env observation: every preprocessor tensor ``(1, ...)`` and ``task``

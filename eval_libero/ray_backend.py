@@ -2,8 +2,8 @@
 
 The local backend (:func:`eval_libero.runner.run_episodes`) runs episodes in this process or in a pool of
 ``spawn``-ed processes. This backend only changes *where* episodes run: on Ray actors, each holding its own
-:class:`~eval_libero.workspace.Workspace` (the model loaded once, one environment at a time) for its whole life,
-with its own
+:class:`~eval_libero.loop.SharedEpisodeLoop` (the model loaded once, ``envs_per_worker`` environments in lockstep) for
+its whole life, with its own
 resources (``num_cpus_per_worker``, ``num_gpus_per_worker``: a GPU worker gets that share of a GPU through
 ``CUDA_VISIBLE_DEVICES``, and checkpoint policies default to CUDA when one is visible). Everything else is
 the runner's: the episode function, the episode identity and seeds, the ``results.jsonl`` writer (one
@@ -41,10 +41,10 @@ from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
+from eval_libero.loop import SharedEpisodeLoop, batch_order, error_record
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource
 from eval_libero.records import MAX_ATTEMPTS, record_episodes, run_setup
-from eval_libero.workspace import Workspace, error_record, run_episode
 
 __all__ = [
     "RayOptions",
@@ -262,7 +262,7 @@ def schedule_on_ray[ItemT, StateT, ResultT](
 
     Each actor calls ``make_state()`` once and then ``run_item(state, item)`` for the items given to it, up to
     ``concurrency`` at a time (on that many threads of the actor: ``run_item`` must then be thread-safe, as a
-    :class:`~eval_libero.batched.SharedBatchedRunner` is). ``make_state`` and ``run_item`` must be picklable
+    :class:`~eval_libero.loop.SharedEpisodeLoop` is). ``make_state`` and ``run_item`` must be picklable
     (module-level functions, ``functools.partial``). The actors are killed when the generator finishes or is
     closed. When an actor dies, every item it was running goes back to the queue (one death counted).
 
@@ -372,14 +372,9 @@ def schedule_on_ray[ItemT, StateT, ResultT](
 
 
 # ---------------------------------------------------------------------------------------------- harness
-def _run_in_workspace(workspace: Workspace, episode: Episode) -> dict[str, Any]:
-    """Actor side: the runner's episode function on the actor's workspace."""
-    return run_episode(episode, workspace)
-
-
-def _run_in_batched(runner: Any, episode: Episode) -> dict[str, Any]:
-    """Actor side, with several environments per actor: the episode joins the actor's lockstep runner."""
-    return runner.run_episode(episode)
+def _run_in_loop(loop: SharedEpisodeLoop, episode: Episode) -> dict[str, Any]:
+    """Actor side: the episode joins the actor's episode loop."""
+    return loop.run_episode(episode)
 
 
 def lost_record(episode: Episode, message: str) -> dict[str, Any]:
@@ -421,7 +416,7 @@ def run_episodes_ray(
         setup: the run's setup (default: :func:`eval_libero.records.run_setup`); see
             :func:`eval_libero.records.check_resume`.
         envs_per_worker: environments each actor steps in lockstep (a
-            :class:`~eval_libero.batched.SharedBatchedRunner`, ``envs_per_worker`` episodes in flight per actor).
+            :class:`~eval_libero.loop.SharedEpisodeLoop`, ``envs_per_worker`` episodes in flight per actor).
     """
     settings = settings or EnvSettings()
     setup = setup if setup is not None else run_setup(source, settings, episodes, envs_per_worker)
@@ -429,18 +424,11 @@ def run_episodes_ray(
     stats = stats if stats is not None else RaySweepStats()
 
     def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
-        if envs_per_worker > 1:
-            from eval_libero.batched import SharedBatchedRunner, batch_order
-
-            make_state: Any = functools.partial(SharedBatchedRunner, source, settings, envs_per_worker)
-            run_item: Any = _run_in_batched
-            todo = batch_order(todo)
-        else:
-            make_state, run_item = functools.partial(Workspace, source, settings), _run_in_workspace
+        make_state = functools.partial(SharedEpisodeLoop, source, settings, envs_per_worker)
         stream = schedule_on_ray(
-            todo,
+            batch_order(todo),
             make_state,
-            run_item,
+            _run_in_loop,
             options,
             lost_result=lost_record,
             stats=stats,

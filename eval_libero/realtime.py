@@ -4,7 +4,7 @@ Without it the harness pauses the world during every policy call, so a method's 
 success rate. With it, each call has a latency L and spans k = ⌈L / 50 ms⌉ control steps (20 Hz): the plate keeps
 sliding and the robot runs what the executor still has queued, or the *idle* action when the queue is empty; the
 chunk arrives k steps after the observation it was computed from and its first k (stale) actions are dropped;
-then the method's executor merges it by its own rule (:mod:`sgac_vla.realtime` states the semantics per executor).
+then the method's executor merges it by its own rule (:mod:`sgac_vla.execution` states the semantics per rule).
 
 Settings (config ``env.realtime``; ``--realtime``, ``--latency-ms``, ``--latency-model``):
 
@@ -28,7 +28,7 @@ and ``call_latency_ms`` (L of every call, ms).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -36,15 +36,13 @@ import torch
 from torch import Tensor
 
 from eval_libero.env import NOOP_ACTION
-from sgac_vla.executors import ChunkExecutor
-from sgac_vla.realtime import LATENCY_MODELS, Latency, RealtimeExecutor, delay_steps
+from sgac_vla.execution import LATENCY_MODELS, ChunkDriver, IdleRule, Latency, delay_steps
 
 __all__ = [
     "IDLE_RULES",
     "RealtimeSettings",
     "check_realtime",
     "idle_rule",
-    "realtime_executor",
     "realtime_fields",
 ]
 
@@ -117,7 +115,7 @@ class RealtimeSettings:
         }
 
 
-def idle_rule(name: IdleName):  # noqa: ANN201 - returns sgac_vla.realtime's IdleRule
+def idle_rule(name: IdleName) -> IdleRule:
     """The idle action of a row whose queue is empty: ``still`` / ``repeat`` (see the module docstring)."""
     noop = torch.as_tensor(NOOP_ACTION, dtype=torch.float32)
     if name not in IDLE_RULES:
@@ -135,41 +133,11 @@ def idle_rule(name: IdleName):  # noqa: ANN201 - returns sgac_vla.realtime's Idl
     return idle
 
 
-def realtime_executor(
-    executor: ChunkExecutor,
-    settings: RealtimeSettings,
-    method: str,
-    measure: Callable[[], float] | None = None,
-    prefetch: bool = False,
-) -> RealtimeExecutor:
-    """``executor`` (the method's, batch of one environment) under ``settings``' latency for ``method``.
-
-    ``measure``: the wall time (ms) of the call just made, when chunks are computed elsewhere (a batched call).
-    Method ``rtc`` runs with ``rtc=True`` (real-time chunking); ``prefetch``: OL's / BID's early request (the
-    method's ``prefetch`` parameter).
-    """
-    return RealtimeExecutor(
-        executor,
-        settings.latency(method),
-        idle=idle_rule(settings.idle),
-        measure=measure,
-        rtc=method == "rtc",
-        prefetch=prefetch,
-    )
-
-
-def realtime_fields(
-    executor: RealtimeExecutor, settings: RealtimeSettings, method: str, row: int = 0
-) -> dict[str, Any]:
-    """The record fields of a real-time episode (row ``row`` of the executor's batch)."""
-    calls = [c for c in executor.calls if row in c.rows]
-    latency = executor.latency
-    if latency.is_zero:  # delegated: every call took no simulated time
-        n = executor.num_queries
-        per_call, delays = [0.0] * n, [0] * n
-    else:
-        per_call, delays = [c.latency_ms for c in calls], [c.delay_steps for c in calls]
-    idle = executor.idle_steps
+def realtime_fields(driver: ChunkDriver, settings: RealtimeSettings, method: str, row: int = 0) -> dict[str, Any]:
+    """The record fields of a real-time episode (row ``row`` of the driver's batch)."""
+    calls = [c for c in driver.calls if row in c.rows]
+    per_call, delays = [c.latency_ms for c in calls], [c.delay_steps for c in calls]
+    idle = driver.idle_steps
     tag = settings.tag(method)
     fixed = tag["latency_ms"]
     return {

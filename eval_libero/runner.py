@@ -4,12 +4,11 @@
 
 ==========================  =====================================================================================
 :mod:`eval_libero.planning`   the plan: :class:`EnvSettings`, :class:`Episode`, keys, seeds, deduplicated plans
-:mod:`eval_libero.workspace`  a worker's :class:`Workspace` (model loaded once, one environment at a time) and the
-                              episode loop :func:`run_episode`
+:mod:`eval_libero.loop`       the episode loop: N ≥ 1 environments per worker in lockstep, the model loaded once,
+                              one policy call per step for the rows that ask
 :mod:`eval_libero.video`      episode videos
 :mod:`eval_libero.records`    ``results.jsonl``: robust reading, the fsynced writer, the run setup, resume and
                               error retries (:func:`record_episodes`, shared by every backend)
-:mod:`eval_libero.batched`    N environments per worker in lockstep, one batched policy call per step
 :mod:`eval_libero.pool`       this process or a pool of spawned worker processes
 :mod:`eval_libero.progress`   the progress bar
 ==========================  =====================================================================================
@@ -25,10 +24,10 @@ import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
-from eval_libero.batched import run_batched
+from eval_libero.loop import error_record, latency_percentiles
 from eval_libero.planning import EnvSettings, Episode, episode_key, episode_seed, plan_episodes, settings_dict
 from eval_libero.policies import PolicySource
-from eval_libero.pool import run_parallel, run_parallel_batched, run_serial
+from eval_libero.pool import run_parallel, run_serial
 from eval_libero.records import (
     MAX_ATTEMPTS,
     RESULTS_FILE,
@@ -42,7 +41,6 @@ from eval_libero.records import (
     run_setup,
 )
 from eval_libero.video import video_name, write_video
-from eval_libero.workspace import TimedPolicy, Workspace, error_record, latency_percentiles, run_episode
 
 __all__ = [
     "MAX_ATTEMPTS",
@@ -52,8 +50,6 @@ __all__ = [
     "Episode",
     "ResultsFileWarning",
     "SetupMismatchError",
-    "TimedPolicy",
-    "Workspace",
     "episode_key",
     "episode_seed",
     "error_record",
@@ -62,7 +58,6 @@ __all__ = [
     "read_history",
     "read_results",
     "record_episodes",
-    "run_episode",
     "run_episodes",
     "run_setup",
     "settings_dict",
@@ -86,7 +81,6 @@ def run_episodes(
     setup: Mapping[str, Any] | None = None,
     shared: Any = None,
     envs_per_worker: int = 1,
-    workspace: Workspace | None = None,
 ) -> list[dict[str, Any]]:
     """Run the planned episodes not yet done in ``out_dir/results.jsonl``; returns their current records.
 
@@ -104,13 +98,8 @@ def run_episodes(
         shared: ``source.load_shared()`` when the caller loaded it already (used when this process runs the
             episodes, ``workers == 1``; worker processes load their own).
         envs_per_worker: environments each worker steps in lockstep, with one batched policy call per step
-            (:mod:`eval_libero.batched`); ``1``: one environment, the plain episode loop.
-        workspace: a workspace whose loaded model is used as ``shared`` (older callers; it is closed).
+            (:mod:`eval_libero.loop`); ``1``: one environment.
     """
-    if workspace is not None:
-        if shared is None and workspace.loaded:
-            shared = workspace.shared
-        workspace.close()
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an int >= 1, got {workers!r}")
     if isinstance(envs_per_worker, bool) or not isinstance(envs_per_worker, int) or envs_per_worker < 1:
@@ -120,15 +109,9 @@ def run_episodes(
 
     def run_todo(todo: Sequence[Episode]) -> Iterator[dict[str, Any]]:
         n = envs_per_worker
-        local = workers == 1 or len(todo) <= (1 if n == 1 else n)
-        if n > 1:
-            if local:
-                return run_batched(todo, source, settings, n, **({} if shared is None else {"shared": shared}))
-            return run_parallel_batched(todo, source, settings, min(workers, -(-len(todo) // n)), n)
-        if local:
-            workspace = Workspace(source, settings) if shared is None else Workspace(source, settings, shared)
-            return run_serial(todo, source, settings, workspace)
-        return run_parallel(todo, source, settings, min(workers, len(todo)))
+        if workers == 1 or len(todo) <= n:
+            return run_serial(todo, source, settings, n, shared)
+        return run_parallel(todo, source, settings, min(workers, -(-len(todo) // n)), n)
 
     return record_episodes(
         episodes, out_dir, run_todo, setup=setup, max_attempts=max_attempts, progress=progress, on_record=on_record

@@ -19,6 +19,7 @@ adapters that use them, when they are used.
 
 from sgac_vla.adapters import ADAPTERS, apply_self_guidance, register_adapter
 from sgac_vla.composition import ChunkSource, Composition, ExecutorConfig, GuidanceConfig, SGACConfig
+from sgac_vla.execution import ChunkDriver, Latency, Rule
 from sgac_vla.executors import (
     EXECUTORS,
     ACRule,
@@ -28,6 +29,7 @@ from sgac_vla.executors import (
     ChunkExecutor,
     ClosedLoop,
     OpenLoop,
+    RealtimeExecutor,
     StepTrace,
     TemporalEnsemble,
     executor_defaults,
@@ -56,6 +58,7 @@ __all__ = [
     "ActionStats",
     "AdaptiveChunking",
     "BidirectionalDecoding",
+    "ChunkDriver",
     "ChunkExecutor",
     "ChunkSource",
     "ClosedLoop",
@@ -64,11 +67,14 @@ __all__ = [
     "GuidanceConfig",
     "GuidanceHandle",
     "GuidanceTrace",
+    "Latency",
     "ModelNegative",
     "NegativeBranch",
     "ObservationHistory",
     "ObservationNegative",
     "OpenLoop",
+    "RealtimeExecutor",
+    "Rule",
     "SGACConfig",
     "StepTrace",
     "TemporalEnsemble",

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from sgac_vla.diffusion.base import lerobot_class, supported_names
-from sgac_vla.guidance import check_weight
+from sgac_vla.guidance import DEFAULT_W, check_weight
 from sgac_vla.handle import GuidanceHandle
 
 __all__ = ["Adapter", "ADAPTERS", "register_adapter", "apply_self_guidance"]
@@ -112,7 +112,7 @@ def _supported() -> str:
 
 
 def apply_self_guidance(
-    model: Any, w: float = 1.0, layers: Any = None, *, method: str | None = None, **options: Any
+    model: Any, w: float = DEFAULT_W, layers: Any = None, *, method: str | None = None, **options: Any
 ) -> GuidanceHandle:
     """Make ``model`` self-guided in place and return the handle that undoes it.
 

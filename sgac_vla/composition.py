@@ -33,8 +33,11 @@ from typing import Any, Protocol, runtime_checkable
 from torch import Tensor
 
 from sgac_vla.adapters import ADAPTERS, apply_self_guidance
-from sgac_vla.executors import EXECUTORS, ChunkExecutor, executor_defaults, make_executor
-from sgac_vla.guidance import NEGATIVES, NegativeBranch, check_weight
+from sgac_vla.execution.driver import ChunkDriver, IdleRule
+from sgac_vla.execution.latency import Latency
+from sgac_vla.execution.rules import Rule
+from sgac_vla.executors import EXECUTORS, ChunkExecutor, executor_defaults, make_executor, make_rule
+from sgac_vla.guidance import DEFAULT_W, NEGATIVES, NegativeBranch, check_weight
 from sgac_vla.handle import GuidanceHandle
 
 __all__ = [
@@ -98,7 +101,7 @@ class GuidanceConfig:
         ValueError: a bad value, naming the field.
     """
 
-    w: float = 1.0
+    w: float = DEFAULT_W
     kind: str = "auto"
     negative: str | NegativeBranch = "past"
     delta_t: int | None = None
@@ -183,25 +186,32 @@ class ExecutorConfig:
         for key, default in known.items():
             if default is inspect.Parameter.empty and key not in self.params:
                 raise SettingError(f"<executor>={self.name} needs <{key}>")
-        self.build(_no_policy)  # every range check of the executor, before any episode runs
+        self.rule()  # every range check of the executor, before any episode runs
 
     def resolved(self) -> dict[str, Any]:
-        """All parameters: the class's defaults overridden by :attr:`params`."""
+        """All parameters: the rule's defaults overridden by :attr:`params`."""
         defaults = {k: v for k, v in executor_defaults(self.name).items() if v is not inspect.Parameter.empty}
         return {**defaults, **self.params}
 
     def check_horizon(self, horizon: int) -> None:
         """Raise ``ValueError`` when the parameters do not fit chunks of length H = ``horizon`` (e.g. OL's
         ``h > H``), before any chunk exists."""
-        self.build(_no_policy, horizon=horizon)
+        self.rule().check_horizon(horizon)
+
+    def rule(self, **schedule: Any) -> Rule:
+        """The execution rule (:mod:`sgac_vla.execution.rules`); ``schedule``: ``prefetch=`` for OL / BID."""
+        return make_rule(self.name, **self.params, **schedule)
+
+    def driver(
+        self, latency: Latency | None = None, idle: IdleRule | None = None, horizon: int | None = None, **schedule: Any
+    ) -> ChunkDriver:
+        """A :class:`~sgac_vla.execution.driver.ChunkDriver` of the rule (``latency``: how long calls take)."""
+        return ChunkDriver(self.rule(**schedule), latency=latency, idle=idle, horizon=horizon)
 
     def build(self, chunk_policy: Any, **runtime: Any) -> ChunkExecutor:
-        """The executor on ``chunk_policy``; ``runtime``: ``horizon=``, BID's ``weak=`` sampling policy."""
+        """The executor on ``chunk_policy``; ``runtime``: ``horizon=``, BID's ``weak=`` sampling policy,
+        ``latency=``, ``idle=``."""
         return make_executor(self.name, chunk_policy, **self.params, **runtime)
-
-
-def _no_policy(obs: Any) -> Tensor:
-    raise RuntimeError("ExecutorConfig validation never queries its stand-in policy")
 
 
 @runtime_checkable
@@ -210,7 +220,9 @@ class ChunkSource(Protocol):
 
     ``observe(obs)`` is called once per control step before any query (history-conditioned policies and
     self-guidance see every frame, also when the executor does not query); ``reset()`` starts an episode;
-    ``__call__(obs)`` returns ``(B, H, D)`` and ``sample(obs, n)`` ``(B, n, H, D)`` (BID).
+    ``__call__(obs)`` returns ``(B, H, D)`` and ``sample(obs, n)`` ``(B, n, H, D)`` (BID). A source that feeds
+    a guidance handle (records observations for it, marks its queries) may also have ``attach(handle)``: the
+    composition calls it with the live handle when it installs the guidance and with ``None`` when it removes it.
     """
 
     def observe(self, obs: Any) -> None: ...
@@ -250,26 +262,42 @@ class SGACConfig:
         guidance = GuidanceConfig(**guidance_part) if guided else None
         return cls(guidance=guidance, executor=ExecutorConfig(executor, given))
 
-    def compose(self, source: ChunkSource, *, model: Any = None, weak: Any = None) -> Composition:
-        """Install the guidance on ``model`` (when guided) and build the executor on ``source``.
+    def compose(
+        self,
+        source: ChunkSource,
+        *,
+        model: Any = None,
+        weak: Any = None,
+        latency: Latency | None = None,
+        idle: IdleRule | None = None,
+    ) -> Composition:
+        """Install the guidance on ``model`` (when guided), hand its handle to ``source`` and build the executor
+        on ``source``.
 
         Args:
-            source: the chunk source (its ``sample`` is used for BID).
+            source: the chunk source (its ``sample`` is used for BID; its ``attach(handle)``, when it has one, gets
+                the live guidance handle).
             model: what :class:`GuidanceConfig` guides (required when guided).
             weak: BID's weak sampling policy, ``obs -> (B, M, H, D)``.
+            latency: how long each policy call takes (default: no time).
+            idle: the action of a row whose plan ran out while its call is in flight (see
+                :data:`~sgac_vla.execution.driver.IdleRule`).
 
         Raises:
             ValueError: guided without a ``model``.
         """
         if self.guidance is not None and model is None:
             raise ValueError("a guided configuration needs the model to guide (model=None)")
+        runtime: dict[str, Any] = {"latency": latency, "idle": idle}
         if self.executor.name == "bid":
             num_samples = int(self.executor.resolved()["num_samples"])
-            runtime = {"weak": weak} if weak is not None else {}
+            if weak is not None:
+                runtime["weak"] = weak
             executor = self.executor.build(lambda obs: source.sample(obs, num_samples), **runtime)
         else:
-            executor = self.executor.build(source)
+            executor = self.executor.build(source, **runtime)
         handle = None if self.guidance is None else self.guidance.apply(model)
+        _attach(source, handle)
         return Composition(config=self, source=source, executor=executor, guidance=handle)
 
     def describe(self) -> dict[str, Any]:
@@ -301,19 +329,34 @@ class Composition:
     executor: ChunkExecutor
     guidance: GuidanceHandle | None
 
+    @property
+    def driver(self) -> ChunkDriver:
+        """The executor's driver (per-row plans, in-flight calls, the trace)."""
+        return self.executor.driver
+
     def step(self, obs: Any) -> Tensor:
-        """One control step: the source sees ``obs``, then the executor returns the action ``(B, D)``."""
+        """One control step: the source sees ``obs``; then the rows that want a chunk get one from the source
+        (:func:`~sgac_vla.execution.driver.drive_step`) and every row acts; returns the action ``(B, D)``."""
         self.source.observe(obs)
         return self.executor.step(obs)
 
     def reset(self) -> None:
-        """New episode: no plan, no past."""
+        """New episode: no plan, no past, a fresh source."""
         self.executor.reset()
         if self.guidance is not None:
             self.guidance.reset()
+        self.source.reset()
 
     def remove(self) -> None:
-        """Undo the guidance (the model is exactly as before); idempotent."""
+        """Undo the guidance (the model is exactly as before) and detach it from the source; idempotent."""
         if self.guidance is not None:
             self.guidance.remove()
             self.guidance = None
+            _attach(self.source, None)
+
+
+def _attach(source: Any, handle: GuidanceHandle | None) -> None:
+    """Hand the live guidance handle (or ``None``) to a source that records observations for it."""
+    attach = getattr(source, "attach", None)
+    if callable(attach):
+        attach(handle)

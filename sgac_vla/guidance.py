@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "DEFAULT_W",
     "guide",
     "check_weight",
     "is_weight",
@@ -52,6 +53,9 @@ __all__ = [
     "resolve_negative",
     "check_negative",
 ]
+
+DEFAULT_W: float = 1.0
+"""The guidance weight w when none is given (the paper's); the one place it is written."""
 
 
 def real_scalar(value: Any) -> float | None:

@@ -8,6 +8,7 @@ forgotten, so the next call is unguided.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
@@ -15,10 +16,11 @@ from typing import Any
 from sgac_vla.guidance import check_weight
 from sgac_vla.patching import PatchSet
 
-__all__ = ["GuidanceHandle", "GuidanceTrace", "GUIDED_MARKER", "guidance_of"]
+__all__ = ["GuidanceHandle", "GuidanceTrace", "guidance_of"]
 
-GUIDED_MARKER = "_sgac_guidance_handle"
-"""Instance attribute naming the live handle that guides a model (set by the adapters, undone on remove)."""
+_GUIDED: weakref.WeakKeyDictionary[Any, GuidanceHandle] = weakref.WeakKeyDictionary()
+"""The registry of guided models: model → the live handle guiding it (registered by :meth:`GuidanceHandle.claim`,
+dropped on remove). Nothing is written onto the model; a model that is garbage-collected leaves the registry."""
 
 
 @dataclass
@@ -49,9 +51,13 @@ class GuidanceTrace:
 
 
 def guidance_of(model: Any) -> GuidanceHandle | None:
-    """The live handle guiding ``model`` (through any adapter), or ``None``."""
-    handle = getattr(model, "__dict__", {}).get(GUIDED_MARKER)
-    return handle if isinstance(handle, GuidanceHandle) and handle.active else None
+    """The live handle guiding ``model`` (through any adapter), or ``None``. For refusing a second guidance on
+    the same model; code that runs a guided model is handed its handle explicitly (a composition's ``attach``)."""
+    try:
+        handle = _GUIDED.get(model)
+    except TypeError:  # not weak-referenceable: it was never registered
+        return None
+    return handle if handle is not None and handle.active else None
 
 
 class GuidanceHandle:
@@ -94,7 +100,7 @@ class GuidanceHandle:
 
     # -------------------------------------------------------------- lifecycle
     def claim(self, model: Any) -> None:
-        """Mark ``model`` as guided by this handle (undone with the other patches).
+        """Register ``model`` as guided by this handle (dropped with the other patches on remove).
 
         Raises:
             ValueError: ``model`` is already guided by a live handle (stacking two would guide the negative
@@ -105,7 +111,15 @@ class GuidanceHandle:
             raise ValueError(
                 f"{type(model).__name__} is already guided by {existing!r}; call remove() on that handle first"
             )
-        self.patches.setattr(model, GUIDED_MARKER, self)
+        _GUIDED[model] = self
+        ref = weakref.ref(model)
+
+        def unregister() -> None:
+            target = ref()
+            if target is not None and _GUIDED.get(target) is self:
+                del _GUIDED[target]
+
+        self.patches.on_restore("guidance registry", unregister)
 
     def record(self, entry: GuidanceTrace) -> GuidanceTrace:
         """Append one trace entry (bounded by ``max_trace``); returns it."""

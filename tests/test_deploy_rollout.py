@@ -116,9 +116,9 @@ def test_sync_engine_pi0_velocity_sg_with_ac(
     _check_clamped(report, sent)
     assert report["engine"] == "sync" and report["guidance"]["method"] == "velocity"
     assert report["executor"] == {"executor": "ac", "tau": 0.97, "metric": "cos", "normalized": False}
-    from sgac_vla.handle import GUIDED_MARKER
+    from sgac_vla.handle import guidance_of
 
-    assert GUIDED_MARKER not in policy.__dict__  # run_rollout removed the guidance from the shared policy
+    assert guidance_of(policy) is None  # run_rollout removed the guidance from the shared policy
 
 
 def test_sync_engine_diffusion_epsilon_sg_keeps_max_relative_target(

@@ -115,7 +115,7 @@ def test_stats_checkpoint_gives_ac_the_checkpoints_action_stats(checkpoint: Path
             stats = run.executor.stats
             assert stats is not None and torch.equal(stats.min, ACTION_MIN) and torch.equal(stats.max, ACTION_MAX)
         finally:
-            run.close()
+            run.remove()
     assert build_method(method_spec("ac"), policy).executor.stats is None  # raw: env units, as before
 
 
@@ -132,36 +132,42 @@ def test_chunk_8_makes_ac_see_the_first_8_actions_of_each_chunk(checkpoint: Path
         try:
             seen: list[torch.Tensor] = []
             inner = run.executor.policy
-            run.executor.policy = lambda obs, inner=inner, seen=seen: seen.append(inner(obs)) or seen[-1]
+            trim = run.executor.rule.trim  # what AC uses of each chunk
+
+            def spy(obs, inner=inner, seen=seen, trim=trim):
+                seen.append(trim(inner(obs)))
+                return seen[-1]
+
+            run.executor.policy = spy
             torch.manual_seed(0)
             run.step(_obs())
             assert [tuple(c.shape) for c in seen] == [(1, 8, ACTION_DIM)] and run.executor.horizon == 8
             if name == "ac":  # unguided: the same draw, cut to its first 8 actions
                 assert torch.equal(seen[0], full[:, :8])
         finally:
-            run.close()
+            run.remove()
 
 
 @pytest.mark.slow
 def test_serial_and_batched_runs_honour_stats_and_chunk(checkpoint: Path, tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    from eval_libero.batched import BatchedRunner, run_batched
+    import eval_libero.loop as loop
+    from eval_libero.loop import run_loop
 
     built: list[Any] = []
-    original = BatchedRunner._executor
-    monkeypatch.setattr(BatchedRunner, "_executor",
-                        lambda self, spec, slot: built.append(original(self, spec, slot)) or built[-1])
+    original = loop.arm_driver
+    monkeypatch.setattr(loop, "arm_driver", lambda *a, **kw: built.append(original(*a, **kw)) or built[-1])
     source, settings = LeRobotSource(str(checkpoint), device="cpu"), EnvSettings(max_steps=5)
     specs = [method_spec("ac", {"stats": "checkpoint"}), method_spec("ac", {"chunk": 8}),
              method_spec("sg+ac", {"stats": "checkpoint", "chunk": 8})]
     episodes = plan_episodes(specs, [0.0], [0], 1, [7])
     serial = run_episodes(episodes, source, tmp_path / "serial", settings=settings, progress=False)
-    batched = list(run_batched(episodes, source, settings, n=1))
+    batched = list(run_loop(episodes, source, settings, n=1))
     assert all(r["error"] is None for r in serial + batched), [r.get("traceback") for r in serial + batched]
     assert _comparable(batched) == _comparable(serial)
-    by_params = {(e.stats is not None, e.chunk) for e in built}
+    by_params = {(e.rule.stats is not None, e.rule.chunk) for e in built}
     assert by_params == {(True, None), (False, 8), (True, 8)}
-    assert all(e.horizon == (e.chunk or 15) for e in built)
+    assert all(e.horizon == (e.rule.chunk or 15) for e in built)
 
 
 def test_a_sweep_over_stats_groups_the_default_records_apart_and_plots_them(tmp_path: Path) -> None:

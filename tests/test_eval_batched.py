@@ -11,8 +11,8 @@ from typing import Any
 
 import pytest
 
-from eval_libero.batched import BatchedRunner, batch_order, run_batched
 from eval_libero.env import LiberoSpatialEnv
+from eval_libero.loop import EpisodeLoop, batch_order, run_loop
 from eval_libero.methods import method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource
 from eval_libero.records import RESULTS_FILE, read_results
@@ -43,7 +43,7 @@ def test_n1_records_equal_the_unbatched_runner(checkpoint: Path, tmp_path: Path)
     settings = EnvSettings(max_steps=6)
     episodes = plan_episodes(_specs("cl", "ol", "ema", "ac", "bid", "sg", "sg+ac"), [0.0, 2.0], [0], 1, [7])
     plain = run_episodes(episodes, source, tmp_path / "plain", settings=settings, progress=False)
-    batched = list(run_batched(episodes, source, settings, n=1))
+    batched = list(run_loop(episodes, source, settings, n=1))
     assert all(r["error"] is None for r in plain + batched), [r.get("traceback") for r in plain + batched]
     assert _comparable(batched) == _comparable(plain)
 
@@ -69,7 +69,7 @@ def test_n4_runs_each_episode_once_refills_rows_and_mixes_methods(
     source = LeRobotSource(str(checkpoint), device="cpu")
     settings = EnvSettings(max_steps=8)
     episodes = plan_episodes(_specs("ol", "cl", "ac", "sg+ac"), [0.0], [1, 0], 1, [7])  # 8 episodes
-    runner = BatchedRunner(source, settings, n=4)
+    runner = EpisodeLoop(source, settings, n=4)
     try:
         records = list(runner.run(batch_order(episodes)))
         assert runner.loads == 1
@@ -92,15 +92,15 @@ def test_a_record_depends_on_its_episode_and_n_only(checkpoint: Path, monkeypatc
     settings = EnvSettings(max_steps=8)
     full = plan_episodes(_specs("cl", "ol", "sg"), [0.0, 2.0], [1, 0], 1, [7])
     alone = [e for e in full if e.task == 0 and e.P == 2.0]
-    first = _comparable(list(run_batched(full, source, settings, n=4)))
-    second = _comparable(list(run_batched(alone, source, settings, n=4)))
+    first = _comparable(list(run_loop(full, source, settings, n=4)))
+    second = _comparable(list(run_loop(alone, source, settings, n=4)))
     assert second == {k: first[k] for k in second}
 
 
 def test_scripted_rows_step_in_lockstep_with_one_call_per_asking_row() -> None:
     settings = EnvSettings(max_steps=5)
     episodes = plan_episodes(_specs("cl", "ol"), [0.0], [0], 2, [7])
-    batched = _comparable(list(run_batched(episodes, ScriptedSource(), settings, n=3)))
+    batched = _comparable(list(run_loop(episodes, ScriptedSource(), settings, n=3)))
     assert len(batched) == 4
     assert {r["method"]: r["model_calls"] for r in batched.values()} == {"cl": 5, "ol": 1}
 
@@ -159,30 +159,30 @@ def test_guided_rows_refill_one_at_a_time_and_give_the_records_of_synchronous_wa
 ) -> None:
     """sg+ac at N = 4 with episodes ending at steps 3 and 8: a handle with reset(rows=...) refills a freed row at
     once (its next episode starts while the other rows run) and gives the records of the wave-based run."""
-    import eval_libero.batched as batched
+    import eval_libero.loop as batched
 
     _end_task_1_early(monkeypatch)
     source = LeRobotSource(str(checkpoint), device="cpu")
     settings = EnvSettings(max_steps=8)
     episodes = plan_episodes(_specs("sg+ac"), [0.0], [1, 0], 3, [7])  # 6 episodes, 3 end at step 3
     events: list[tuple[str, int]] = []
-    admit, step = BatchedRunner.admit, BatchedRunner.step
+    admit, step = EpisodeLoop.admit, EpisodeLoop.step
 
-    def logged_admit(self: BatchedRunner, episode: Any) -> None:
+    def logged_admit(self: EpisodeLoop, episode: Any) -> None:
         events.append(("admit", self.running))
         admit(self, episode)
 
-    def logged_step(self: BatchedRunner) -> list[dict[str, Any]]:
+    def logged_step(self: EpisodeLoop) -> list[dict[str, Any]]:
         events.append(("step", self.running))
         return step(self)
 
-    monkeypatch.setattr(BatchedRunner, "admit", logged_admit)
-    monkeypatch.setattr(BatchedRunner, "step", logged_step)
+    monkeypatch.setattr(EpisodeLoop, "admit", logged_admit)
+    monkeypatch.setattr(EpisodeLoop, "step", logged_step)
 
     def run(refill: bool) -> tuple[dict[str, dict[str, Any]], bool]:
         events.clear()
         monkeypatch.setattr(batched, "resets_rows", lambda handle: refill)  # False: synchronous waves
-        records = list(run_batched(episodes, source, settings, n=4))
+        records = list(run_loop(episodes, source, settings, n=4))
         assert all(r["error"] is None for r in records), [r.get("traceback") for r in records if r["error"]]
         # an episode admitted right after a step while other rows still run joined a running wave
         pairs = zip(events[:-1], events[1:], strict=True)

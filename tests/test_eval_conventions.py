@@ -207,10 +207,10 @@ def test_a_renamed_checkpoint_reads_lerobots_keys_through_its_rename_step(tmp_pa
         policy.reset()
         for _ in range(2):
             assert tuple(run.step(obs).shape) == (1, 7)
-        past = run.handle.history.frame(1)
+        past = run.guidance.history.frame(1)
         assert {"observation.language.tokens", "observation.language.attention_mask", keys[0]} <= set(past)
     finally:
-        run.close()
+        run.remove()
 
 
 def test_activation_kind_is_a_method_parameter_and_default_labels_do_not_change() -> None:

@@ -283,20 +283,21 @@ def test_the_policy_is_loaded_once_for_a_run_over_several_tasks(tmp_path: Path) 
     assert log.read_text().split() == [str(os.getpid())]  # one load, reused for the checks and all three tasks
 
 
-def test_a_workspace_loads_a_checkpoint_policy_once_over_tasks(monkeypatch: pytest.MonkeyPatch) -> None:
-    from eval_libero.workspace import Workspace
+def test_an_episode_loop_loads_a_checkpoint_policy_once_over_tasks(monkeypatch: pytest.MonkeyPatch) -> None:
+    from eval_libero.loop import EpisodeLoop
 
     calls = []
     source = ScriptedSource()
-    monkeypatch.setattr(ScriptedSource, "load_shared", lambda self: calls.append(1) or "model")
-    workspace = Workspace(source, EnvSettings(max_steps=2))
+    real = ScriptedSource.load_shared
+    monkeypatch.setattr(ScriptedSource, "load_shared", lambda self: calls.append(1) or real(self))
+    loop = EpisodeLoop(source, EnvSettings(max_steps=2))
     try:
         for task in (0, 1, 0):
             (episode,) = plan_episodes([method_spec("cl")], [0.0], [task], episodes=1, seeds=[7])
-            workspace.get(episode)
+            assert loop.run_one(episode)["error"] is None
     finally:
-        workspace.close()
-    assert calls == [1] and workspace.loads == 1
+        loop.close()
+    assert calls == [1] and loop.loads == 1
 
 
 # ---------------------------------------------------------------------------------------------- SIGKILL x 20

@@ -135,14 +135,14 @@ def test_batched_workers_use_the_shipped_weak_model_for_bid_and_ag(
     """--envs-per-worker N > 1 resolves the weak checkpoint as the serial runner does (param, else ``weak/``)."""
     import shutil
 
-    from eval_libero import batched
+    from eval_libero import loop as batched
 
     shipped = tmp_path / "shipped"
     shutil.copytree(checkpoint, shipped)
     shutil.copytree(checkpoint, shipped / "weak")
     loaded: list[str] = []
-    real = batched._weak_model
-    monkeypatch.setattr(batched, "_weak_model", lambda path: loaded.append(path) or real(path))
+    real = batched.load_weak_model
+    monkeypatch.setattr(batched, "load_weak_model", lambda path: loaded.append(path) or real(path))
     config = tmp_path / "short.yaml"
     config.write_text("env: {max_steps: 3}\nmethods: {bid: {num_samples: 3, num_modes: 2}}\n")
     out = tmp_path / "run"

@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from eval_libero.cli import main
+from eval_libero.loop import EpisodeLoop, run_loop
 from eval_libero.methods import method_spec
 from eval_libero.moving_target import CONTROL_PERIOD_S
 from eval_libero.planning import EnvSettings, plan_episodes
 from eval_libero.policies import ScriptedSource
 from eval_libero.realtime import RealtimeSettings, check_realtime, idle_rule
 from eval_libero.records import RESULTS_FILE, read_results
-from eval_libero.workspace import Workspace, run_episode
 
 STEPS = 24
 _OUTCOME = ("key", "success", "steps", "model_calls", "replans", "error", "trace")
@@ -28,9 +28,9 @@ def _episodes(methods, realtime=None, P=2.0):  # noqa: N803 - P is the paper's n
     return plan_episodes(specs, [P], [0], episodes=1, seeds=[7], realtime=realtime)
 
 
-def _run(settings: EnvSettings, episodes) -> tuple[list[dict], Workspace]:
-    workspace = Workspace(ScriptedSource(), settings)
-    return [run_episode(e, workspace) for e in episodes], workspace
+def _run(settings: EnvSettings, episodes) -> tuple[list[dict], EpisodeLoop]:
+    loop = EpisodeLoop(ScriptedSource(), settings)
+    return [loop.run_one(e) for e in episodes], loop
 
 
 def test_zero_latency_gives_todays_records() -> None:
@@ -48,14 +48,14 @@ def test_zero_latency_gives_todays_records() -> None:
 
 def test_100_ms_advances_two_control_steps_per_call_and_the_plate_keeps_time() -> None:
     rt = RealtimeSettings(latency_ms=100.0)
-    (record,), workspace = _run(EnvSettings(max_steps=STEPS, realtime=rt), _episodes(["cl"], rt, P=2.0))
+    (record,), loop = _run(EnvSettings(max_steps=STEPS, realtime=rt), _episodes(["cl"], rt, P=2.0))
     assert record["error"] is None, record.get("traceback")
     assert record["steps"] == STEPS
     # CL starts a call at every arrival: calls at steps 0, 2, 4, ...: 2 control steps of simulation per call
     assert record["model_calls"] == STEPS // 2 and record["realtime"]["calls"] == STEPS // 2
     assert record["call_latency_ms"] == [100.0] * (STEPS // 2) and record["realtime"]["delay_steps"] == 2
     assert record["realtime"]["idle_steps"] == 2 + (STEPS - 2) // 2  # before the first chunk, then every 2nd step
-    env = workspace._env
+    env = loop.environment()
     assert env is not None and env.target is not None and env.steps == STEPS
     # the plate moved P cm/s for the whole simulated time: STEPS control steps of 50 ms, inference included
     elapsed_s = STEPS * CONTROL_PERIOD_S
@@ -184,13 +184,11 @@ def test_rtc_runs_a_lerobot_pi0_checkpoint_in_real_time(tmp_path: Path) -> None:
 
 
 def test_batched_rows_in_real_time_give_the_unbatched_records() -> None:
-    from eval_libero.batched import run_batched
-
     rt = RealtimeSettings(latency_ms=100.0)
     settings = EnvSettings(max_steps=STEPS, realtime=rt)
     episodes = _episodes(["ol", "cl", "ac"], rt)
     alone, _ = _run(settings, episodes)
-    batched = {r["key"]: r for r in run_batched(episodes, ScriptedSource(), settings, 3)}
+    batched = {r["key"]: r for r in run_loop(episodes, ScriptedSource(), settings, 3)}
     for record in alone:
         other = batched[record["key"]]
         assert other["error"] is None, other.get("traceback")

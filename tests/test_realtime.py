@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from sgac_vla import AdaptiveChunking, BidirectionalDecoding, ClosedLoop, OpenLoop, TemporalEnsemble
-from sgac_vla.realtime import Latency, RealtimeExecutor, delay_steps
+from sgac_vla.execution import Latency, delay_steps
+from sgac_vla.executors import RealtimeExecutor
 
 H, D = 8, 3
 
@@ -74,9 +75,9 @@ def _same_trace(a, b) -> None:
 
 
 @pytest.mark.parametrize("batch", [1, 3])
-def test_zero_latency_latency_path_is_bit_identical_to_each_executor(batch: int) -> None:
+def test_zero_latency_is_bit_identical_to_each_synchronous_executor(batch: int) -> None:
     for name, (plain, wrapped) in _executors(batch, seed=11).items():
-        rt = RealtimeExecutor(wrapped, Latency(0.0), force_general=True)
+        rt = RealtimeExecutor(wrapped, Latency(0.0))
         for step in range(23):
             if step == 9:  # a new episode in some rows
                 plain.reset(rows=[0])
@@ -88,14 +89,6 @@ def test_zero_latency_latency_path_is_bit_identical_to_each_executor(batch: int)
         if name == "ac":
             replans = sum(int(t.replanned.sum()) for t in rt.trace)
             assert 0 < replans < 23 * batch  # both branches of AC's rule ran
-
-
-def test_a_fixed_zero_latency_delegates_to_the_executor() -> None:
-    plain, wrapped = _executors(2, seed=3)["ac"]
-    rt = RealtimeExecutor(wrapped, Latency(0.0))
-    for step in range(10):
-        assert torch.equal(plain.step(step), rt.step(step))
-    assert rt.trace is wrapped.trace and rt.num_queries == plain.num_queries == 10
 
 
 def test_delay_steps_is_the_ceiling_of_latency_over_the_control_period() -> None:
@@ -187,13 +180,13 @@ def test_ac_under_latency_replaces_a_disagreeing_plan_with_the_aligned_chunk() -
 def test_bid_under_latency_scores_candidates_against_the_prior_aligned_in_time() -> None:
     ex = BidirectionalDecoding(Clock(n=3), h=2, num_samples=3, num_modes=1)
     seen = []
-    select = ex.select
+    select = ex.rule.select
 
     def spy(candidates, prior, weak=None):
         seen.append((candidates.clone(), None if prior is None else prior.clone()))
         return select(candidates, prior, weak)
 
-    ex.select = spy  # type: ignore[method-assign]
+    object.__setattr__(ex.rule, "select", spy)  # the rule is frozen; the spy wraps its own select
     actions, rt = _run(ex, 100, 10)
     # call at 0 → arrives 2 (actions 2, 3); call at 4 → arrives 6 (actions 6, 7); holds at 4, 5, 8, 9
     assert actions == [0, 0, 2, 3, 3, 3, 6, 7, 7, 7]

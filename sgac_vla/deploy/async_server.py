@@ -68,7 +68,7 @@ from sgac_vla.deploy.secure import (
 from sgac_vla.deploy.timing import ControlTimer
 from sgac_vla.deploy.wire import WireError, decode
 from sgac_vla.diffusion.sgac_policy import SGACPolicy
-from sgac_vla.executors import DEFAULT_TAU, ACRule, Metric
+from sgac_vla.execution.rules import DEFAULT_TAU, AdaptiveChunkingRule, Metric, RowState
 
 __all__ = [
     "ClientSecurity",
@@ -274,9 +274,10 @@ class SGACPolicyServer(PolicyServer):
 class ACMerge:
     """Adaptive-chunking merge of a timed action queue with an incoming chunk (client side).
 
-    The decision is the executor's own rule (:class:`~sgac_vla.executors.ACRule`, as in
-    :class:`~sgac_vla.executors.AdaptiveChunking`), applied at the first timestep both the queue and the new
-    chunk cover: keep the queued plan where the rule keeps it, else replace the overlap.
+    The merge is the executor's own rule (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`, the one
+    :class:`~sgac_vla.executors.AdaptiveChunking` and the harness run), on the plan aligned to the first timestep
+    both the queue and the new chunk cover: the queued actions from there on are the row's plan, the new chunk's
+    are the aligned chunk; the rule keeps the plan (and appends the new chunk's later timesteps) or replaces it.
 
     Args:
         tau: AC's threshold (cosine similarity ≥ ``tau`` keeps; ``math.inf`` always replaces).
@@ -293,27 +294,26 @@ class ACMerge:
     trace: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.rule = ACRule(tau=self.tau, metric=self.metric)
+        self.rule = AdaptiveChunkingRule(tau=self.tau, metric=self.metric)
 
     def merge(self, queued: list[TimedAction], incoming: list[TimedAction], latest: int) -> list[TimedAction]:
         """The new queue: actions after timestep ``latest``, ordered by timestep."""
         current = {a.get_timestep(): a for a in queued if a.get_timestep() > latest}
-        fresh = [a for a in incoming if a.get_timestep() > latest]
-        shared = sorted(set(current) & {a.get_timestep() for a in fresh})
-        if shared:
-            first = shared[0]
-            new_first = next(a for a in fresh if a.get_timestep() == first)
-            queued_action = current[first].get_action().double().reshape(1, -1)
-            similarity = self.rule.similarity(queued_action, new_first.get_action().double().reshape(1, -1))
-            sim, replaced = float(similarity[0]), not bool(self.rule.keep(similarity)[0])
-        else:
-            first, sim, replaced = None, math.nan, True
-        merged = dict(current)
-        for action in fresh:
-            if replaced or action.get_timestep() not in merged:
-                merged[action.get_timestep()] = action
-        self.trace.append({"timestep": first, "similarity": sim, "replaced": replaced})
-        return [merged[t] for t in sorted(merged)]
+        fresh = {a.get_timestep(): a for a in incoming if a.get_timestep() > latest}
+        shared = sorted(set(current) & set(fresh))
+        if not shared:  # nothing to compare: the new chunk's timesteps join the queue
+            self.trace.append({"timestep": None, "similarity": math.nan, "replaced": True})
+            merged = {**current, **fresh}
+            return [merged[t] for t in sorted(merged)]
+        first = shared[0]
+        before = [current[t] for t in sorted(current) if t < first]
+        plan = [current[t] for t in sorted(current) if t >= first]
+        new = [fresh[t] for t in sorted(fresh) if t >= first]
+        row = RowState(plan=torch.stack([a.get_action().double().reshape(-1) for a in plan]), fresh=False)
+        result = self.rule.merge(row, torch.stack([a.get_action().double().reshape(-1) for a in new]))
+        take = 0 if result.replanned else len(plan)  # the rule's plan is plan[:take] ⧺ new[take:]
+        self.trace.append({"timestep": first, "similarity": result.similarity, "replaced": result.replanned})
+        return before + plan[:take] + new[take:]
 
 
 class SGACRobotClient(SafeActionReceiver, RobotClient):

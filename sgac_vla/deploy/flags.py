@@ -7,6 +7,7 @@ No ``from __future__ import annotations``: draccus reads these dataclasses' anno
 from dataclasses import dataclass
 
 from sgac_vla.composition import GuidanceConfig, SettingError
+from sgac_vla.guidance import DEFAULT_W
 
 __all__ = ["FLAG_NAMES", "GuidanceFlags", "flag_error"]
 
@@ -51,7 +52,7 @@ class GuidanceFlags:
         ValueError: a bad flag, named (e.g. ``--sgac.w (guidance weight) must be a finite number >= 0``).
     """
 
-    w: float = 1.0
+    w: float = DEFAULT_W
     method: str = "auto"
     layers: list[int] | None = None
     mode: str | None = None

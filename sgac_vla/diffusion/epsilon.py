@@ -32,7 +32,7 @@ from torch import Tensor
 
 from sgac_vla.diffusion.base import LeRobotGuidanceHandle, LeRobotGuidanceOptions, lerobot_class, read_options
 from sgac_vla.diffusion.batching import batch_size, repeat_rows, stack_cameras, stack_rows, tile_rows
-from sgac_vla.guidance import ModelNegative, ObservationNegative, TimestepNegative, guide
+from sgac_vla.guidance import DEFAULT_W, ModelNegative, ObservationNegative, TimestepNegative, guide
 from sgac_vla.history import ObservationHistory
 from sgac_vla.patching import PatchSet
 
@@ -182,7 +182,7 @@ def _scalar(timestep: Tensor | int) -> bool:
 
 
 def apply_epsilon_guidance(
-    model: Any, w: float = 1.0, layers: Any = None, **options: Unpack[LeRobotGuidanceOptions]
+    model: Any, w: float = DEFAULT_W, layers: Any = None, **options: Unpack[LeRobotGuidanceOptions]
 ) -> EpsilonGuidanceHandle:
     """Make a LeRobot ``DiffusionPolicy`` ε-guided, in place.
 

@@ -28,6 +28,7 @@ from sgac_vla.composition import Composition, ExecutorConfig, GuidanceConfig, SG
 from sgac_vla.diffusion.base import lerobot_class, supported_names
 from sgac_vla.diffusion.source import LeRobotChunks
 from sgac_vla.executors import ChunkExecutor
+from sgac_vla.guidance import DEFAULT_W
 from sgac_vla.handle import GuidanceHandle
 
 __all__ = ["SGACPolicy"]
@@ -72,7 +73,7 @@ class SGACPolicy(nn.Module):
         policy: Any,
         config: SGACConfig | None = None,
         *,
-        w: float = 1.0,
+        w: float = DEFAULT_W,
         executor: str = "ac",
         executor_params: Mapping[str, Any] | None = None,
         **guidance_options: Any,

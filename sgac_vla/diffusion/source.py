@@ -24,7 +24,6 @@ from torch import Tensor
 
 from sgac_vla.diffusion.base import LeRobotGuidanceHandle, lerobot_class, supported_names
 from sgac_vla.diffusion.batching import batch_size, repeat_rows, stack_cameras
-from sgac_vla.handle import guidance_of
 
 __all__ = ["LeRobotChunks"]
 
@@ -35,24 +34,39 @@ class LeRobotChunks:
     """Chunks of a LeRobot π0 / π0.5 / SmolVLA / DiffusionPolicy for each control step's observation.
 
     Args:
-        policy: the LeRobot policy (guided or not; guidance installed later is found when used).
+        policy: the LeRobot policy.
         postprocess: applied to every chunk (normalised actions → robot units); ``None``: chunks as sampled.
+        guidance: the live velocity / ε guidance handle on ``policy`` (or ``None``); a
+            :class:`~sgac_vla.composition.Composition` hands it over with :meth:`attach`.
 
     Raises:
         TypeError: ``policy`` is not one of the supported LeRobot policies.
     """
 
-    def __init__(self, policy: Any, postprocess: Callable[[Tensor], Tensor] | None = None) -> None:
+    def __init__(
+        self,
+        policy: Any,
+        postprocess: Callable[[Tensor], Tensor] | None = None,
+        guidance: LeRobotGuidanceHandle | None = None,
+    ) -> None:
         entry = lerobot_class(policy)
         if entry is None:
             raise TypeError(f"LeRobotChunks supports LeRobot {supported_names()}; got {type(policy).__name__}")
         self.policy = policy
         self.postprocess = postprocess
         self.is_diffusion = entry.adapter == "epsilon"
+        self.guidance: LeRobotGuidanceHandle | None = None
+        self.attach(guidance)
+
+    def attach(self, handle: Any) -> None:
+        """Use ``handle`` (a live guidance handle on :attr:`policy`, or ``None``) from now on: it records every
+        observation and marks every query. Handles of other kinds (activation steering hooks the model itself)
+        need nothing from the source and are ignored."""
+        self.guidance = handle if isinstance(handle, LeRobotGuidanceHandle) else None
 
     def _handle(self) -> LeRobotGuidanceHandle | None:
-        handle = guidance_of(self.policy)
-        return handle if isinstance(handle, LeRobotGuidanceHandle) else None
+        handle = self.guidance
+        return handle if handle is not None and handle.active else None
 
     def reset(self) -> None:
         """New episode: the policy's queues (and, through its chained ``reset``, its guidance's past)."""

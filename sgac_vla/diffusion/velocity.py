@@ -46,6 +46,7 @@ from sgac_vla.diffusion.base import (
 from sgac_vla.diffusion.batching import batch_size, repeat_rows, signature, stack_rows, tile_rows
 from sgac_vla.diffusion.kv_cache import cache_rows, cache_signature, concat_caches, repeat_cache
 from sgac_vla.guidance import (
+    DEFAULT_W,
     ModelNegative,
     NegativeBranch,
     ObservationNegative,
@@ -447,7 +448,7 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
 
 
 def apply_velocity_guidance(
-    model: Any, w: float = 1.0, layers: Any = None, **options: Unpack[LeRobotGuidanceOptions]
+    model: Any, w: float = DEFAULT_W, layers: Any = None, **options: Unpack[LeRobotGuidanceOptions]
 ) -> VelocityGuidanceHandle:
     """Make a LeRobot π0 / π0.5 / SmolVLA policy velocity-guided, in place.
 

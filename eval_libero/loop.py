@@ -1,43 +1,42 @@
-"""Batched evaluation: N environments per worker in lockstep, one batched policy call per control step.
+"""The episode loop: N ≥ 1 environments per worker in lockstep, one policy call per step for the rows that ask.
 
-A :class:`BatchedRunner` holds N *slots*. Each slot runs one episode at a time in its own environment (rebuilt
-when its next episode is of another task), with its own executor (batch 1: exactly the executor an unbatched
-episode uses, so every row follows its own method's rules — OL, CL, EMA, AC and BID rows can share a worker).
-Per control step:
+Every backend (this process, a process pool, Ray actors) runs episodes through an :class:`EpisodeLoop` of N *slots*;
+N = 1 is the lockstep loop with one row. Each slot runs one episode at a time in its own environment (rebuilt when
+its next episode is of another task) with its own :class:`~sgac_vla.execution.driver.ChunkDriver` (batch 1: every
+row follows its own method's rule, so OL, CL, EMA, AC and BID rows can share a worker). Per control step:
 
-1. every running slot's observation is preprocessed (as the unbatched policy does) and the N rows are stacked;
-   a DiffusionPolicy's observation window comes from an N-row :class:`~sgac_vla.history.ObservationHistory`
-   (a refilled row restarts its window: the warm-up rule repeats its first frame, as LeRobot's queues do);
-2. *probe*: each slot's executor steps; one that needs a chunk asks its chunk source, which raises
-   :class:`NeedChunk` before the executor changes any state, so the step is simply repeated in 4.; OL and BID rows
-   that still have queued actions do not ask and are not part of the call;
-3. **one** model call for the chunks of all asking rows. It always has all N rows (rows that did not ask are
-   computed and dropped), and each row's prior noise is drawn from its own episode's generator (seeded with the
-   episode seed): with fixed shapes a row's chunk does not depend on which other rows share the call, so a record
-   depends on its episode and N only. A BID row's ``n`` samples are one call of ``n`` rows of its own (already a
-   batch; padding it to N rows would cost N times the samples);
-4. the asking slots step again and get their chunk; every running slot's environment steps.
+1. every running slot's observation is recorded (:meth:`_Rows.observe`; a DiffusionPolicy's rows are stacked into
+   an N-row :class:`~sgac_vla.history.ObservationHistory`, and a live guidance handle records the N-row batch);
+2. each slot's driver says whether its row wants a chunk (:meth:`~sgac_vla.execution.driver.ChunkDriver.wants`);
+3. **one** model call for the chunks of all asking rows (a DiffusionPolicy's call always has all N rows — rows that
+   did not ask are computed and dropped — and each row's prior noise comes from its own episode's generator, so a
+   record depends on its episode and N only; a BID row's ``n`` samples are one call of ``n`` rows of its own; other
+   sources get one call per asking row), delivered to the asking slots' drivers with the call's wall time;
+4. every running slot's driver acts and its environment steps.
 
-A slot whose episode ended takes the next episode at once. Guided methods run in *waves*: the guidance of one
-guided method is installed on the model while only episodes of that method run (its handle sees the N-row batch
-every step); episodes of another method wait until the wave drains. The LeRobot handles forget single rows
-(``reset(rows=...)``), so a refilled row restarts its own past (its first call is its row of the unguided call)
-while the others stay guided; with a handle that cannot, rows of a guided wave start together and refill when all
-of them ended (synchronous waves).
-Guided batching needs a LeRobot DiffusionPolicy checkpoint; other sources (the scripted expert, plugins, the π0
-family) step in lockstep with one call per asking row.
+A slot whose episode ended takes the next episode at once. Guided methods run in *waves*: the guidance of one guided
+arm is installed on the model (and handed explicitly to the rows that record observations for it) while only
+episodes of that arm run; episodes of another arm wait until the wave drains. A handle that forgets single rows
+(``reset(rows=...)``) lets a refilled row restart its own past while the others stay guided; with one that cannot,
+rows of a wave start together (synchronous waves). Several guided rows need a LeRobot DiffusionPolicy checkpoint.
 
-Records are those of :func:`eval_libero.workspace.run_episode` (same keys and fields); ``latency_*`` are the wall
-times of the calls the row took part in. With N = 1 the records equal the unbatched runner's.
+Records (see :mod:`eval_libero.records`): :func:`base_record` fields, completed by :func:`close_record` from the
+slot's driver (steps, model calls, replans, AC's trace, the real-time fields), its video and its call times. An
+episode never raises: an exception — a policy crash, a diverged simulation — becomes the record's ``error`` and
+``traceback``. Determinism: the environment is rebuilt from the init state, the plate's heading and torch's RNG
+are seeded from the episode seed.
 """
 
 from __future__ import annotations
 
+import inspect
+import math
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -45,48 +44,142 @@ import torch
 from torch import Tensor
 
 from eval_libero.env import LiberoSpatialEnv
-from eval_libero.methods import GUIDED_METHODS, MethodSpec, _weak_model, method_config, weak_checkpoint_for
+from eval_libero.methods import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
 from eval_libero.moving_target import MovingTarget, heading_from_seed
 from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
-from eval_libero.realtime import realtime_executor
-from eval_libero.workspace import _base_record, close_record
+from eval_libero.realtime import realtime_fields
+from eval_libero.video import video_name, write_video
+from sgac_vla.execution import AdaptiveChunkingRule, ChunkDriver
 
-__all__ = ["BatchedRunner", "NeedChunk", "SharedBatchedRunner", "batch_order", "run_batched"]
+__all__ = [
+    "EpisodeLoop",
+    "SharedEpisodeLoop",
+    "base_record",
+    "batch_order",
+    "close_record",
+    "error_record",
+    "latency_percentiles",
+    "run_loop",
+]
 
 _UNLOADED = object()
 
 
-class NeedChunk(Exception):  # noqa: N818 - a control-flow signal, not an error
-    """Raised by a slot's chunk source when the executor asks for a chunk that is not computed yet."""
-
-    def __init__(self, copies: int) -> None:
-        super().__init__(copies)
-        self.copies = copies
+def latency_percentiles(latencies_s: Sequence[float]) -> tuple[float, float]:
+    """p50 and p95 of model-call latencies, in milliseconds (NaN when there were no calls)."""
+    if not latencies_s:
+        return math.nan, math.nan
+    ms = np.asarray(latencies_s, dtype=np.float64) * 1000.0
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
 
 
 def batch_order(episodes: Iterable[Episode]) -> list[Episode]:
-    """The order a batched worker takes episodes in: unguided methods first, task-major (they share calls),
-    then each guided method as one wave, task-major."""
+    """The order a worker takes episodes in: unguided arms first, task-major (they share calls), then each guided
+    arm as one wave, task-major."""
     return sorted(
         episodes,
-        key=lambda e: (e.method.name in GUIDED_METHODS, e.method.label if e.method.name in GUIDED_METHODS else "",
-                       e.task, e.init, e.seed, e.P),
+        key=lambda e: (e.method.guided, e.method.label if e.method.guided else "", e.task, e.init, e.seed, e.P),
     )
+
+
+# ---------------------------------------------------------------------------------------------- records
+def base_record(episode: Episode) -> dict[str, Any]:
+    """The fields every record has before its episode runs (identity, and a not-yet-successful outcome)."""
+    record: dict[str, Any] = {
+        "key": episode.key,
+        "method": episode.method.name,
+        "params": dict(episode.method.params),
+        "P": episode.P,
+        "task": episode.task,
+        "init": episode.init,
+        "seed": episode.seed,
+        "success": False,
+        "steps": 0,
+        "model_calls": 0,
+        "replans": 0,
+        "error": None,
+    }
+    if episode.realtime is not None:  # a real-time episode's tag (completed by realtime_fields when it ran)
+        record["realtime"] = dict(episode.realtime)
+    return record
+
+
+def error_record(episode: Episode, error: str) -> dict[str, Any]:
+    """The record of an episode that could not run: every field of a finished one, ``error`` = ``error``."""
+    record = base_record(episode)
+    record.update(error=error, latency_p50_ms=None, latency_p95_ms=None, wall_s=0.0)
+    return record
+
+
+def close_record(
+    record: dict[str, Any],
+    episode: Episode,
+    driver: ChunkDriver | None,
+    settings: EnvSettings,
+    frames: list[np.ndarray] | None,
+    latencies: Sequence[float],
+    start: float,
+) -> None:
+    """Fill in what an episode's driver, video and timing give its record.
+
+    ``driver``: the episode's driver (``None`` when the episode failed before building it); ``frames``: the video
+    frames (written to ``settings.video_dir``); ``latencies``: model-call wall times in seconds; ``start``: the
+    episode's ``time.perf_counter()`` start.
+    """
+    if driver is not None:
+        trace = driver.trace
+        record["steps"] = len(trace)
+        record["model_calls"] = driver.num_queries
+        record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
+        if isinstance(driver.rule, AdaptiveChunkingRule):
+            sims = [float(t.similarity[0]) for t in trace]
+            record["trace"] = {
+                "replanned": [bool(t.replanned[0]) for t in trace],
+                "similarity": [None if math.isnan(v) else v for v in sims],
+            }
+        if settings.realtime is not None:
+            record.update(realtime_fields(driver, settings.realtime, episode.method.name))
+    if frames:
+        try:
+            video = write_video(frames, Path(str(settings.video_dir)) / video_name(episode))
+            record["video"] = str(video)
+        except Exception as exc:  # noqa: BLE001 - a failed video must not lose the episode's result
+            record["video_error"] = f"{type(exc).__name__}: {exc}"
+    p50, p95 = latency_percentiles(latencies)
+    record["latency_p50_ms"] = None if math.isnan(p50) else p50
+    record["latency_p95_ms"] = None if math.isnan(p95) else p95
+    record["wall_s"] = time.perf_counter() - start
 
 
 # ---------------------------------------------------------------------------------------------- models
 class _Rows:
-    """How a slot's observations become model inputs and chunks: one call for many rows, or one per row."""
+    """How the slots' observations become model inputs and chunks: one call per asking row, through the slot's
+    bound policy (the scripted expert, plugins, the π0 family)."""
 
     batched = False
 
-    def batches(self, copies: int) -> bool:
-        """Whether requests of ``copies`` (0: one chunk) are served by one call for all asking rows."""
-        return False
+    def __init__(self) -> None:
+        self.guidance: Any = None
+
+    def attach(self, handle: Any, slots: Sequence[_Slot]) -> None:
+        """The wave's live guidance handle (``None``: no wave), handed to every bound policy."""
+        self.guidance = handle
+        for slot in slots:
+            if slot.policy is not None:
+                slot.policy.attach(handle)
+
+    def bound(self, slot: _Slot) -> None:
+        """``slot`` has a newly bound policy (a new environment)."""
+        assert slot.policy is not None
+        slot.policy.attach(self.guidance)
 
     def start(self, slot: _Slot) -> None:
         """A new episode in ``slot`` (its row's past is forgotten)."""
+        assert slot.policy is not None
+        slot.policy.reset()
+        if self.guidance is not None:
+            self.guidance.reset()
 
     def observe(self, slot: _Slot) -> None:
         """Record the step's observation of a running slot (``slot.obs``)."""
@@ -96,18 +189,31 @@ class _Rows:
     def commit(self, slots: Sequence[_Slot]) -> None:
         """All running slots observed: complete the step's record (the N-row batch, for batched rows)."""
 
-    def chunks(self, slots: Sequence[_Slot], copies: int) -> list[Tensor]:
-        """Per slot, a chunk ``(1, H, D)`` (``copies == 0``) or ``copies`` samples ``(1, copies, H, D)``."""
+    def batches(self, copies: int) -> bool:
+        """Whether requests of ``copies`` (0: one chunk) are served by one call for all asking rows."""
+        return False
+
+    def chunks(self, slots: Sequence[_Slot], copies: int, request: dict[str, Any]) -> list[Tensor]:
+        """Per slot, a chunk ``(1, H, D)`` (``copies == 0``) or ``copies`` samples ``(1, copies, H, D)``;
+        ``request``: the rule's keyword arguments (RTC's delay and leftover, one slot)."""
         out = []
         for slot in slots:
             assert slot.policy is not None
-            out.append(slot.policy(slot.obs) if copies == 0 else slot.policy.sample(slot.obs, copies))
+            if request:
+                out.append(slot.policy.chunk_rtc(slot.obs, options=slot.rtc_options, **request))
+            else:
+                out.append(slot.policy(slot.obs) if copies == 0 else slot.policy.sample(slot.obs, copies))
         return out
 
     def weak(self, slot: _Slot, model: Any, copies: int) -> Tensor:
         """BID's weak samples for one slot, ``(1, copies, H, D)``."""
         assert slot.policy is not None
         return slot.policy.sample_with(model, slot.obs, copies)
+
+
+def resets_rows(handle: Any) -> bool:
+    """Whether a guidance handle can forget the past of some rows only (``reset(rows=...)``)."""
+    return "rows" in inspect.signature(handle.reset).parameters
 
 
 class _DiffusionRows(_Rows):
@@ -119,6 +225,7 @@ class _DiffusionRows(_Rows):
         from sgac_vla.diffusion.batching import stack_cameras
         from sgac_vla.history import ObservationHistory
 
+        super().__init__()
         self.model, self._pre, self._post = shared
         self.n = n
         self._stack_cameras = stack_cameras
@@ -126,6 +233,12 @@ class _DiffusionRows(_Rows):
         self._history = ObservationHistory(n_obs_steps=int(self.model.config.n_obs_steps))
         self._rows: list[dict[str, Any] | None] = [None] * n
         self._fresh: set[int] = set()
+
+    def attach(self, handle: Any, slots: Sequence[_Slot]) -> None:
+        self.guidance = handle  # the slots' policies only preprocess: the handle records the N-row batch here
+
+    def bound(self, slot: _Slot) -> None:
+        pass
 
     def start(self, slot: _Slot) -> None:
         self._fresh.add(slot.index)
@@ -143,7 +256,7 @@ class _DiffusionRows(_Rows):
                 stacked[key] = torch.cat([r[key] for r in rows], dim=0)
             else:
                 stacked[key] = [item for r in rows for item in r[key]]
-        handle = _guidance(self.model)
+        handle = self.guidance
         if self._fresh:
             fresh = sorted(self._fresh)
             self._history.reset(rows=fresh)
@@ -151,7 +264,7 @@ class _DiffusionRows(_Rows):
                 if resets_rows(handle):
                     handle.reset(rows=fresh)  # the other rows keep their past
                 else:
-                    handle.reset()  # a new synchronous wave: every row starts now (see BatchedRunner.accepts)
+                    handle.reset()  # a new synchronous wave: every row starts now (see EpisodeLoop.accepts)
             self._fresh.clear()
         if handle is not None:
             handle.observe(stacked)
@@ -183,7 +296,7 @@ class _DiffusionRows(_Rows):
         parts = [torch.randn(shape, generator=by_row[r]) if r in by_row else torch.zeros(shape) for r in rows]
         noise = torch.stack(parts, dim=1).reshape(-1, *shape[1:])  # sample-major: sample k of row b at k·B + b
         noise = noise.to(device=next(model.parameters()).device, dtype=next(model.parameters()).dtype)
-        handle = _guidance(model) if model is self.model else None
+        handle = self.guidance if model is self.model else None
         with torch.no_grad():
             if handle is not None:
                 with handle.querying():
@@ -199,7 +312,9 @@ class _DiffusionRows(_Rows):
     def batches(self, copies: int) -> bool:
         return copies == 0
 
-    def chunks(self, slots: Sequence[_Slot], copies: int) -> list[Tensor]:
+    def chunks(self, slots: Sequence[_Slot], copies: int, request: dict[str, Any]) -> list[Tensor]:
+        if request:
+            raise ValueError("a DiffusionPolicy's sampler takes no keyword arguments (method 'rtc')")
         if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
             return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
         chunk = self._call(self.model, slots, copies)
@@ -209,63 +324,26 @@ class _DiffusionRows(_Rows):
         return self._call(model, [slot], copies).unsqueeze(0)
 
 
-def _guidance(model: Any) -> Any:
-    from sgac_vla.handle import guidance_of
-
-    return guidance_of(model)
-
-
-def resets_rows(handle: Any) -> bool:
-    """Whether a guidance handle can forget the past of some rows only (``reset(rows=...)``)."""
-    import inspect
-
-    return "rows" in inspect.signature(handle.reset).parameters
-
-
 # ---------------------------------------------------------------------------------------------- slots
-class _SlotSource:
-    """The chunk source a slot's executor sees: chunks computed by the batched call, else :class:`NeedChunk`."""
-
-    def __init__(self) -> None:
-        self.ready: dict[int, Tensor] = {}
-
-    def observe(self, obs: Any) -> None:
-        """Observations are recorded by the runner for all rows at once."""
-
-    def reset(self) -> None:
-        self.ready.clear()
-
-    def _take(self, copies: int) -> Tensor:
-        chunk = self.ready.pop(copies, None)
-        if chunk is None:
-            raise NeedChunk(copies)
-        return chunk
-
-    def __call__(self, obs: Any) -> Tensor:
-        return self._take(0)
-
-    def sample(self, obs: Any, n: int) -> Tensor:
-        return self._take(n)
-
-
 @dataclass
 class _Slot:
     index: int
     env: LiberoSpatialEnv | None = None
     policy: EpisodePolicy | None = None
     episode: Episode | None = None
-    executor: Any = None
-    source: _SlotSource = field(default_factory=_SlotSource)
+    driver: ChunkDriver | None = None
+    weak_model: Any = None  # BID's weak model (forward contrast), or None
+    rtc_options: dict[str, Any] = field(default_factory=dict)
     generator: torch.Generator | None = None
     obs: dict[str, Any] = field(default_factory=dict)
     record: dict[str, Any] = field(default_factory=dict)
+    done: bool = False
     latencies: list[float] = field(default_factory=list)
     frames: list[np.ndarray] | None = None
     started: float = 0.0
-    action: Tensor | None = None
 
 
-class BatchedRunner:
+class EpisodeLoop:
     """N environment slots of one worker, stepped in lockstep (see the module docstring).
 
     Args:
@@ -274,11 +352,16 @@ class BatchedRunner:
         n: slots (environments) per worker, >= 1.
         shared: ``source.load_shared()`` when already loaded (else loaded on the first episode).
 
-    Use :meth:`run` (an iterable of episodes in, records out in completion order) or :meth:`admit` /
-    :meth:`step` to drive it.
+    Use :meth:`run` (an iterable of episodes in, records out in completion order), :meth:`run_one`, or
+    :meth:`admit` / :meth:`step` to drive it.
+
+    Attributes:
+        loads: how often this loop loaded the policy's model (1 for a whole run, whatever the tasks).
+        call_seconds: wall time spent in policy calls (batched calls, per-row calls and BID's weak samples).
+        calls: policy calls made (a batched call counts once).
     """
 
-    def __init__(self, source: PolicySource, settings: EnvSettings, n: int, shared: Any = _UNLOADED) -> None:
+    def __init__(self, source: PolicySource, settings: EnvSettings, n: int = 1, shared: Any = _UNLOADED) -> None:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"envs per worker must be an int >= 1, got {n!r}")
         self.source = source
@@ -288,14 +371,12 @@ class BatchedRunner:
         self._shared = shared
         self._rows: _Rows | None = None
         self._slots = [_Slot(index=i) for i in range(n)]
-        self._wave: MethodSpec | None = None  # the guided method installed on the model
+        self._wave: MethodSpec | None = None  # the guided arm installed on the model
         self._wave_steps = 0  # control steps since the running rows of the wave started
         self._handle: Any = None
         self._weak: dict[str, Any] = {}
         self.call_seconds = 0.0
-        """Wall time spent in policy calls (batched calls, per-row calls and BID's weak samples), seconds."""
         self.calls = 0
-        """Policy calls made (a batched call counts once)."""
 
     # ------------------------------------------------------------------ setup
     def _ensure_loaded(self) -> None:
@@ -314,14 +395,19 @@ class BatchedRunner:
 
     @property
     def running(self) -> int:
+        """Slots running an episode."""
         return self.n - self.free
 
+    def environment(self, slot: int = 0) -> LiberoSpatialEnv | None:
+        """The environment slot ``slot`` holds (kept between episodes of one task), or ``None``."""
+        return self._slots[slot].env
+
     def accepts(self, episode: Episode) -> bool:
-        """Whether ``episode`` may start now: a free slot, and it belongs to the current wave (guided methods
-        run alone, one method at a time)."""
+        """Whether ``episode`` may start now: a free slot, and it belongs to the current wave (guided arms run
+        alone, one arm at a time)."""
         if not self.free:
             return False
-        guided = episode.method.name in GUIDED_METHODS
+        guided = episode.method.guided
         if self._wave is not None:
             if not (guided and episode.method.label == self._wave.label):
                 return False
@@ -329,31 +415,33 @@ class BatchedRunner:
             return self._handle is None or resets_rows(self._handle) or self._wave_steps == 0
         return not guided or self.running == 0
 
-    def _weak_path(self, spec: MethodSpec) -> str | None:
-        """The weak checkpoint of ``spec`` (``bid`` / ``ag``), by :func:`~eval_libero.methods.weak_checkpoint_for`."""
-        return weak_checkpoint_for(spec, self.source.weak_checkpoint())
-
     def _weak_model(self, path: str) -> Any:
         if path not in self._weak:
-            self._weak[path] = _weak_model(path)
+            self._weak[path] = load_weak_model(path)
         return self._weak[path]
 
     def _set_wave(self, spec: MethodSpec | None) -> None:
         if self._handle is not None:
             self._handle.remove()
             self._handle, self._wave = None, None
+            assert self._rows is not None
+            self._rows.attach(None, self._slots)
         if spec is not None:
             self._ensure_loaded()
+            assert self._rows is not None
             model = self._shared[0] if isinstance(self._shared, tuple) else getattr(self._shared, "model", None)
-            path = self._weak_path(spec) if spec.name == "ag" else None  # raises for ag without one
+            path = weak_checkpoint_for(spec, self.source.weak_checkpoint()) if spec.uses_weak_model else None
             weak = None if path is None else self._weak_model(path)
             config = spec.config(weak_model=weak)
             assert config.guidance is not None
-            if not (self._rows is not None and self._rows.batched) and self.n > 1:
+            if not self._rows.batched and self.n > 1:
                 raise ValueError(
                     f"method {spec.name!r} with several envs per worker needs a LeRobot DiffusionPolicy checkpoint"
                 )
+            if model is None:
+                raise ValueError(f"method {spec.name!r} needs a model to guide; this policy has none")
             self._handle = config.guidance.apply(model)
+            self._rows.attach(self._handle, self._slots)
             self._wave = spec
             self._wave_steps = 0
 
@@ -366,14 +454,17 @@ class BatchedRunner:
         slot.episode = episode
         slot.started = time.perf_counter()
         slot.latencies = []
-        slot.executor = None
-        slot.record = _base_record(episode)
+        slot.driver = None
+        slot.done = False
+        slot.record = base_record(episode)
         slot.frames = [] if self.settings.video_dir is not None else None
         try:
             self._ensure_loaded()
-            if episode.method.name in GUIDED_METHODS and self._wave is None:
+            if episode.method.guided and self._wave is None:
                 self._set_wave(episode.method)
             s = self.settings
+            rows = self._rows
+            assert rows is not None
             if slot.env is None or slot.env.task != episode.task:
                 if slot.env is not None:
                     slot.env.close()
@@ -383,126 +474,115 @@ class BatchedRunner:
                     episode.task, mode, s.image_size, s.max_steps, s.num_wait_steps, convention=s.convention
                 )
                 slot.policy = self.source.bind_shared(slot.env, self._shared)
-            assert slot.env is not None and slot.policy is not None and self._rows is not None
+                rows.bound(slot)
+            assert slot.env is not None and slot.policy is not None
             torch.manual_seed(episode.seed)
             slot.generator = torch.Generator().manual_seed(episode.seed)
-            slot.executor = self._executor(episode.method, slot)
+            self._prepare(episode.method, slot)
             target = None
             if episode.P > 0:
                 target = MovingTarget(episode.P, heading_from_seed(episode.seed), start=s.start, bounds=s.bounds)
             slot.obs = slot.env.reset(episode.init, seed=episode.seed % (2**31), target=target)
-            if not self._rows.batched:
-                slot.policy.reset()  # batched rows: the slot's policy only preprocesses; its row restarts below
-            slot.source.reset()
-            self._rows.start(slot)
+            rows.start(slot)
         except Exception as exc:  # noqa: BLE001 - the episode's failure is data
             self._fail(slot, exc)
 
-    def _executor(self, spec: MethodSpec, slot: _Slot) -> Any:
-        if spec.name == "rtc":
+    def _prepare(self, spec: MethodSpec, slot: _Slot) -> None:
+        """The slot's driver for ``spec`` (its rule, the run's latency) and BID's weak model."""
+        if spec.rtc and self.n > 1:
             raise ValueError("method 'rtc' passes each row's own RTC arguments to its call: run it with "
                              "--envs-per-worker 1")
-        weak = None
-        weak_path = self._weak_path(spec) if spec.name == "bid" else None
-        if weak_path is not None:
-            weak_model = self._weak_model(weak_path)
-            copies = int(spec.params["num_samples"])
-            rows = self._rows
-            assert rows is not None
-            weak = lambda obs: self._timed(slot, lambda: rows.weak(slot, weak_model, copies), join=True)  # noqa: E731
         assert slot.policy is not None
-        # the wave's guidance is installed once, on the model; AC's stats are the slot policy's (stats: checkpoint)
-        config = replace(method_config(spec, slot.policy), guidance=None)
-        executor = config.compose(slot.source, weak=weak).executor
-        if self.settings.realtime is None:
-            return executor
-        # real time: the row runs its queue (or idles) while its call is in flight, and asks only when none is;
-        # a measured latency is the batched call's wall time
-        return realtime_executor(
-            executor,
-            self.settings.realtime,
-            spec.name,
-            measure=lambda: 1000.0 * slot.latencies[-1],
-            prefetch=bool(spec.params.get("prefetch")),
-        )
-
-    def _timed(self, slot: _Slot, fn: Callable[[], Tensor], join: bool = False) -> Tensor:
-        start = time.perf_counter()
-        out = fn()
-        elapsed = time.perf_counter() - start
-        self.call_seconds += elapsed
-        self.calls += 1
-        if join and slot.latencies:
-            slot.latencies[-1] += elapsed  # BID's weak samples belong to the same query
-        else:
-            slot.latencies.append(elapsed)
-        return out
+        slot.driver = arm_driver(spec, slot.policy, self.settings.realtime)
+        slot.rtc_options = spec.rtc_options() if spec.rtc else {}
+        path = weak_checkpoint_for(spec, self.source.weak_checkpoint()) if spec.executor_name == "bid" else None
+        slot.weak_model = None if path is None else self._weak_model(path)
 
     def _fail(self, slot: _Slot, exc: BaseException) -> None:
         slot.record["error"] = f"{type(exc).__name__}: {exc}"
         slot.record["traceback"] = traceback.format_exc(limit=5)
-        slot.action = None
-        slot.record["_done"] = True
+        slot.done = True
 
     def _finish(self, slot: _Slot) -> dict[str, Any]:
         record = slot.record
-        record.pop("_done", None)
         episode = slot.episode
         assert episode is not None
-        close_record(record, episode, slot.executor, self.settings, slot.frames, slot.latencies, slot.started)
+        close_record(record, episode, slot.driver, self.settings, slot.frames, slot.latencies, slot.started)
         if self.n > 1:
             record["envs_per_worker"] = self.n  # batched numbers differ from N = 1 in floating-point rounding
-        slot.episode, slot.executor, slot.record = None, None, {}
+        slot.episode, slot.driver, slot.record, slot.done = None, None, {}, False
         return record
+
+    def _ended(self, slots: Sequence[_Slot]) -> list[dict[str, Any]]:
+        return [self._finish(s) for s in slots if s.episode is not None and s.done]
 
     # ------------------------------------------------------------------ one control step
     def step(self) -> list[dict[str, Any]]:
         """Advance every running slot by one control step; returns the records of the episodes that ended."""
-        done = [self._finish(s) for s in self._slots if s.episode is not None and s.record.get("_done")]
+        done = self._ended(self._slots)
         live = [s for s in self._slots if s.episode is not None]
-        if not live:
-            self._after(done)
-            return done
         rows = self._rows
-        assert rows is not None
+        if live:
+            assert rows is not None
+            done += self._observe(rows, live)
+            live = [s for s in live if s.episode is not None]
+        if live:
+            assert rows is not None
+            self._call(rows, live)
+            for slot in live:
+                if not slot.done:
+                    self._act(slot)
+            done += self._ended(live)
+            self._wave_steps += 1
+        if self.running == 0:
+            self._wave_steps = 0
+            if self._wave is not None:
+                self._set_wave(None)  # the wave drained: the model is plain again
+        return done
+
+    def _observe(self, rows: _Rows, live: list[_Slot]) -> list[dict[str, Any]]:
         for slot in live:
             try:
                 rows.observe(slot)
             except Exception as exc:  # noqa: BLE001 - an observation the model refuses ends that episode
                 self._fail(slot, exc)
-        done += [self._finish(s) for s in live if s.record.get("_done")]
+        done = self._ended(live)
         live = [s for s in live if s.episode is not None]
         if not live:
-            self._after(done)
             return done
         try:
             rows.commit(live)
         except Exception as exc:  # noqa: BLE001 - the batch the model records failed: every running episode ends
             for slot in live:
                 self._fail(slot, exc)
-            done += [self._finish(s) for s in live]
-            self._after(done)
-            return done
+            return done + self._ended(live)
         for slot in live:
             if slot.frames is not None and slot.env is not None:
                 frame = slot.env.video_frame()
                 if frame is not None:
                     slot.frames.append(frame)
+        return done
+
+    def _call(self, rows: _Rows, live: list[_Slot]) -> None:
+        """One call for the rows that want a chunk (or one per row), delivered to their drivers."""
         asking: dict[int, list[_Slot]] = {}
         for slot in live:
+            assert slot.driver is not None
             try:
-                slot.action = slot.executor.step(slot.obs)
-            except NeedChunk as need:
-                asking.setdefault(need.copies, []).append(slot)
-                slot.action = None
+                need = slot.driver.wants()
             except Exception as exc:  # noqa: BLE001
                 self._fail(slot, exc)
+                continue
+            if need is None or bool(need[0]):
+                copies = int(slot.driver.rule.num_samples) if slot.driver.rule.sampled else 0  # type: ignore[attr-defined]
+                asking.setdefault(copies, []).append(slot)
         for copies, group in asking.items():
             calls = [group] if rows.batches(copies) else [[slot] for slot in group]  # one call, or one per row
             for call in calls:
+                request = call[0].driver.request(0) if call[0].driver.rule.requests else {}  # type: ignore[union-attr]
                 start = time.perf_counter()
                 try:
-                    chunks = rows.chunks(call, copies)
+                    chunks = rows.chunks(call, copies, request)
                 except Exception as exc:  # noqa: BLE001 - the call failed for every row in it
                     for slot in call:
                         self._fail(slot, exc)
@@ -512,37 +592,37 @@ class BatchedRunner:
                 self.calls += 1
                 for slot, chunk in zip(call, chunks, strict=True):
                     slot.latencies.append(elapsed)
-                    slot.source.ready[copies] = chunk
-            for slot in group:
-                if slot.record.get("_done"):
-                    continue
-                try:
-                    slot.action = slot.executor.step(slot.obs)
-                except Exception as exc:  # noqa: BLE001
-                    self._fail(slot, exc)
-        for slot in live:
-            if slot.record.get("_done"):
-                continue
-            try:
-                assert slot.env is not None and slot.action is not None
-                result = slot.env.step(slot.action[0].detach().cpu().numpy())
-                slot.obs = result.obs
-                if result.done:
-                    slot.record["success"] = bool(result.success)
-                    slot.record["_done"] = True
-            except Exception as exc:  # noqa: BLE001
-                self._fail(slot, exc)
-        done += [self._finish(s) for s in live if s.record.get("_done")]
-        self._wave_steps += 1
-        self._after(done)
-        return done
+                    self._deliver(rows, slot, chunk, copies)
 
-    def _after(self, done: list[dict[str, Any]]) -> None:
-        if self.running == 0:
-            self._wave_steps = 0
-            if self._wave is not None:
-                self._set_wave(None)  # the wave drained: the model is plain again
+    def _deliver(self, rows: _Rows, slot: _Slot, chunk: Tensor, copies: int) -> None:
+        assert slot.driver is not None
+        try:
+            weak = None
+            if slot.weak_model is not None:  # BID's weak samples belong to the same query as the strong ones
+                start = time.perf_counter()
+                weak = rows.weak(slot, slot.weak_model, copies)
+                elapsed = time.perf_counter() - start
+                self.call_seconds += elapsed
+                self.calls += 1
+                slot.latencies[-1] += elapsed
+            slot.driver.deliver(None if slot.driver.batch_size is None else [0], chunk,
+                                latency_ms=1000.0 * slot.latencies[-1], weak=weak)
+        except Exception as exc:  # noqa: BLE001
+            self._fail(slot, exc)
 
+    def _act(self, slot: _Slot) -> None:
+        assert slot.driver is not None and slot.env is not None
+        try:
+            action = slot.driver.act()
+            result = slot.env.step(action[0].detach().cpu().numpy())
+            slot.obs = result.obs
+            if result.done:
+                slot.record["success"] = bool(result.success)
+                slot.done = True
+        except Exception as exc:  # noqa: BLE001
+            self._fail(slot, exc)
+
+    # ------------------------------------------------------------------ drivers
     def run(self, episodes: Iterable[Episode]) -> Iterator[dict[str, Any]]:
         """Run ``episodes``, taken in order and only when a slot is free (an episode of another wave waits
         until the running wave drains); yields records in completion order."""
@@ -558,9 +638,17 @@ class BatchedRunner:
                 head = next(source, None)
             yield from self.step()
 
+    def run_one(self, episode: Episode) -> dict[str, Any]:
+        """Run one episode to its end (no other episode running); returns its record."""
+        if self.running:
+            raise RuntimeError("run_one needs an idle loop")
+        (record,) = list(self.run([episode]))
+        return record
+
     def close(self) -> None:
         """Remove guidance, close every environment and drop the model."""
-        self._set_wave(None)
+        if self._rows is not None:
+            self._set_wave(None)
         for slot in self._slots:
             if slot.env is not None:
                 slot.env.close()
@@ -569,20 +657,20 @@ class BatchedRunner:
         self._shared = _UNLOADED
 
 
-class SharedBatchedRunner:
-    """A :class:`BatchedRunner` that several threads feed: :meth:`run_episode` (thread-safe) blocks until its
+class SharedEpisodeLoop:
+    """An :class:`EpisodeLoop` that several threads feed: :meth:`run_episode` (thread-safe) blocks until its
     episode's record is ready, while one engine thread steps all slots (a Ray actor with ``max_concurrency = n``
     holds one)."""
 
     def __init__(self, source: PolicySource, settings: EnvSettings, n: int) -> None:
         import threading
 
-        self.runner = BatchedRunner(source, settings, n)
+        self.loop = EpisodeLoop(source, settings, n)
         self._cond = threading.Condition()
         self._pending: deque[Episode] = deque()
         self._results: dict[str, dict[str, Any]] = {}
         self._failure: BaseException | None = None
-        self._thread = threading.Thread(target=self._engine, daemon=True, name="batched-engine")
+        self._thread = threading.Thread(target=self._engine, daemon=True, name="episode-loop")
         self._thread.start()
 
     def run_episode(self, episode: Episode) -> dict[str, Any]:
@@ -592,23 +680,23 @@ class SharedBatchedRunner:
             self._cond.notify_all()
             while episode.key not in self._results:
                 if self._failure is not None:
-                    raise RuntimeError(f"the batched engine stopped: {self._failure}") from self._failure
+                    raise RuntimeError(f"the episode loop stopped: {self._failure}") from self._failure
                 self._cond.wait()
             return self._results.pop(episode.key)
 
     def _engine(self) -> None:
-        runner = self.runner
+        loop = self.loop
         try:
             while True:
                 with self._cond:
-                    while not self._pending and not runner.running:
+                    while not self._pending and not loop.running:
                         self._cond.wait()
-                    while self._pending and runner.accepts(self._pending[0]):
-                        runner.admit(self._pending.popleft())
-                    if self._pending and not runner.running:
-                        runner._set_wave(None)
-                        runner.admit(self._pending.popleft())
-                done = runner.step()
+                    while self._pending and loop.accepts(self._pending[0]):
+                        loop.admit(self._pending.popleft())
+                    if self._pending and not loop.running:
+                        loop._set_wave(None)
+                        loop.admit(self._pending.popleft())
+                done = loop.step()
                 if done:
                     with self._cond:
                         self._results.update((r["key"], r) for r in done)
@@ -619,12 +707,12 @@ class SharedBatchedRunner:
                 self._cond.notify_all()
 
 
-def run_batched(
-    episodes: Sequence[Episode], source: PolicySource, settings: EnvSettings, n: int, shared: Any = _UNLOADED
+def run_loop(
+    episodes: Sequence[Episode], source: PolicySource, settings: EnvSettings, n: int = 1, shared: Any = _UNLOADED
 ) -> Iterator[dict[str, Any]]:
-    """Run ``episodes`` on one :class:`BatchedRunner` of ``n`` slots in this process; yields records."""
-    runner = BatchedRunner(source, settings, n, shared)
+    """Run ``episodes`` on one :class:`EpisodeLoop` of ``n`` slots in this process; yields records."""
+    loop = EpisodeLoop(source, settings, n, shared)
     try:
-        yield from runner.run(batch_order(episodes))
+        yield from loop.run(batch_order(episodes))
     finally:
-        runner.close()
+        loop.close()

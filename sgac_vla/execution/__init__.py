@@ -1,0 +1,55 @@
+"""One execution engine: rules that never call a policy, and one driver that feeds them chunks.
+
+* :mod:`sgac_vla.execution.rules` — OL, CL, EMA, AC, BID and RTC as small rules: when a row wants a chunk
+  (given the expected delay) and how a delivered chunk, aligned to the current step, merges into its plan.
+* :mod:`sgac_vla.execution.driver` — :class:`ChunkDriver`: per-row plans and in-flight calls,
+  ``wants() -> (B,) bool``, ``deliver(rows, chunks, latency_ms)``, ``act() -> (B, D)``; latency 0 is the
+  synchronous case of the same code. :func:`drive_step` is the loop over a callable chunk source.
+* :mod:`sgac_vla.execution.latency` — :class:`Latency` (fixed or measured) and k = ⌈L / Δ⌉.
+
+Everything that runs a policy step by step — :mod:`sgac_vla.executors`' conveniences, :class:`~sgac_vla.Composition`,
+the harness's episode loop, the deploy client's merge — goes through these.
+"""
+
+from sgac_vla.execution.driver import ChunkDriver, IdleRule, StepTrace, drive_step
+from sgac_vla.execution.latency import CONTROL_PERIOD_MS, LATENCY_MODELS, CallRecord, Latency, delay_steps
+from sgac_vla.execution.rules import (
+    DEFAULT_TAU,
+    RULES,
+    ACRule,
+    ActionStats,
+    AdaptiveChunkingRule,
+    BidirectionalRule,
+    ClosedLoopRule,
+    Merge,
+    OpenLoopRule,
+    RowState,
+    RTCRule,
+    Rule,
+    TemporalEnsembleRule,
+)
+
+__all__ = [
+    "CONTROL_PERIOD_MS",
+    "DEFAULT_TAU",
+    "LATENCY_MODELS",
+    "RULES",
+    "ACRule",
+    "ActionStats",
+    "AdaptiveChunkingRule",
+    "BidirectionalRule",
+    "CallRecord",
+    "ChunkDriver",
+    "ClosedLoopRule",
+    "IdleRule",
+    "Latency",
+    "Merge",
+    "OpenLoopRule",
+    "RTCRule",
+    "RowState",
+    "Rule",
+    "StepTrace",
+    "TemporalEnsembleRule",
+    "delay_steps",
+    "drive_step",
+]

@@ -1,0 +1,529 @@
+"""Execution rules: when a row wants a chunk, and how a delivered chunk merges into the row's plan.
+
+A *rule* never calls a policy. It sees one row's state (:class:`RowState`: the plan ``Q`` — ``Q[0]`` is the action
+planned for the current control step — and a few counters) and answers two questions for the
+:class:`~sgac_vla.execution.driver.ChunkDriver`, which holds the rows and calls the rules:
+
+* :meth:`Rule.wants`: does the row want a new chunk now, given the delay ``k̂`` the next call is expected to have?
+* :meth:`Rule.merge`: a chunk arrived for the row, already *aligned* to the current step (its stale actions
+  dropped: ``C'[0]`` is planned for the current step); what is the row's new plan?
+
+==========  ====================================================================================================
+rule        wants / merge (``C'`` the aligned chunk, ``Q`` the row's plan)
+==========  ====================================================================================================
+``ol``      wants when the plan holds ≤ 0 actions (``prefetch``: ≤ k̂; ``h = 1``: every step); Q ← C'[:h]
+``cl``      ``ol`` with ``h = 1``: every step (under latency the next call starts as the previous one arrives)
+``ema``     every step; Q ← C' with its first min(|Q|, |C'|) actions λ·Q + (1 − λ)·C' (C' alone when Q is empty)
+``ac``      every step; keep when sim(Q[0], C'[0]) passes τ: Q ← Q ⧺ C'[|Q|:], else (or Q empty) Q ← C'
+``bid``     like ``ol``; the N candidates C'ₙ are scored against the previous selection (advanced with time)
+            by backward coherence and forward contrast, Q ← selection[:h]
+``rtc``     after ``h`` actions of the current chunk; Q ← C' (the policy inpainted C'[:k] onto what ran meanwhile)
+==========  ====================================================================================================
+
+With latency 0 (every chunk merged at the step it was asked for) the rules are the paper's executors: OL executes
+``h`` actions per chunk, EMA blends the H − 1 overlapping actions, AC compares the queue head with the new head and
+appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their fields are the executor's parameters, and
+each default is written once, here.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar, Literal
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "DEFAULT_TAU",
+    "METRICS",
+    "RULES",
+    "ACRule",
+    "ActionStats",
+    "AdaptiveChunkingRule",
+    "BidirectionalRule",
+    "ClosedLoopRule",
+    "Merge",
+    "Metric",
+    "OpenLoopRule",
+    "RTCRule",
+    "RowState",
+    "Rule",
+    "TemporalEnsembleRule",
+]
+
+DEFAULT_TAU: float = 0.97
+"""AC's cosine threshold in the paper's closed-loop setting (0.99 in its open-loop setting); the one place it is
+written."""
+
+Metric = Literal["cos", "l1", "l2"]
+METRICS: tuple[str, ...] = ("cos", "l1", "l2")
+
+
+@dataclass
+class RowState:
+    """One row's execution state (owned by the driver; rules read and write it in :meth:`Rule.merge`).
+
+    Attributes:
+        plan: ``(T, D)`` actions planned from the current step on (``plan[0]`` runs now); ``None``: none yet.
+        selection: BID's last selection, advanced with time (its prior for the next one), ``(T', D)``.
+        fresh: no chunk merged since the row's reset (the next merge starts the episode's plan).
+        executed: actions run from the current chunk (RTC's schedule).
+    """
+
+    plan: Tensor | None = None
+    selection: Tensor | None = None
+    fresh: bool = True
+    executed: int = 0
+
+    @property
+    def left(self) -> int:
+        """Actions still planned (0 for a fresh row)."""
+        return 0 if self.fresh or self.plan is None else int(self.plan.shape[0])
+
+
+@dataclass(frozen=True)
+class Merge:
+    """What a merge did: the row replaced its plan (``replanned``) and AC's similarity (NaN where not measured)."""
+
+    replanned: bool
+    similarity: float = math.nan
+
+
+def _check_int(name: str, value: Any, low: int = 1) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+    return value
+
+
+def _check_float(name: str, value: Any, low: float, high: float, what: str) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = math.nan
+    if isinstance(value, bool) or not (low <= number <= high):
+        raise ValueError(f"{name} ({what}) must lie in [{low:g}, {high:g}], got {value!r}")
+    return number
+
+
+class Rule(ABC):
+    """Base of the execution rules (see the module docstring).
+
+    Class attributes:
+        name: the registry key (:data:`RULES`), what traces and ``describe()`` report.
+        sampled: chunks are ``(N, H, D)`` candidates per row (BID) instead of one ``(H, D)`` chunk.
+        requests: each call takes keyword arguments from :meth:`request` (RTC), so it serves one row.
+    """
+
+    name: ClassVar[str] = "rule"
+    sampled: ClassVar[bool] = False
+    requests: ClassVar[bool] = False
+
+    def check_horizon(self, horizon: int) -> None:
+        """Raise ``ValueError`` when the parameters do not fit chunks of length H = ``horizon``."""
+
+    def trim(self, chunk: Tensor) -> Tensor:
+        """The part of a delivered chunk ``(..., H, D)`` the rule uses (all of it by default)."""
+        return chunk
+
+    @abstractmethod
+    def wants(self, row: RowState, expected_delay: int) -> bool:
+        """Whether ``row`` asks for a chunk now (no call of its own is in flight); ``expected_delay``: k̂."""
+
+    @abstractmethod
+    def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        """Merge the aligned chunk ``new`` (``(T, D)``; ``(N, T, D)`` candidates when :attr:`sampled`, with
+        ``weak`` ``(M, T, D)`` weak samples or ``None``) into ``row.plan``."""
+
+    def request(self, row: RowState | None, expected_delay: int) -> dict[str, Any]:
+        """Keyword arguments for the row's next policy call (none by default; RTC's delay and leftover)."""
+        return {}
+
+    def params(self) -> dict[str, Any]:
+        """The rule's parameters (its dataclass fields)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}  # type: ignore[arg-type]
+
+    def describe(self) -> dict[str, Any]:
+        """Name and parameters, for result logs."""
+        return {"executor": self.name}
+
+
+@dataclass(frozen=True)
+class OpenLoopRule(Rule):
+    """Open loop: execute ``h`` actions of each chunk, then ask again.
+
+    Attributes:
+        h: actions executed per chunk, ``1 ≤ h ≤ H`` (``H/2``: the paper's OL; ``1``: closed loop).
+        prefetch: ask while the plan still holds the expected delay's worth of actions (``h > 1``), so under
+            latency the chunk arrives as the plan runs out (LeRobot's async client's early request).
+    """
+
+    name: ClassVar[str] = "ol"
+    h: int
+    prefetch: bool = False
+
+    def __post_init__(self) -> None:
+        if isinstance(self.h, bool) or not isinstance(self.h, int) or self.h < 1:
+            raise ValueError(f"h (actions executed per chunk) must be an int >= 1, got {self.h!r}")
+        if not isinstance(self.prefetch, bool):
+            raise ValueError(f"prefetch must be true or false, got {self.prefetch!r}")
+        if self.prefetch and self.h < 2:
+            raise ValueError(f"prefetch asks early while h > 1 actions are planned; it needs h >= 2, got h={self.h}")
+
+    def check_horizon(self, horizon: int) -> None:
+        if self.h > horizon:
+            raise ValueError(f"h={self.h} must lie in [1, H={horizon}]")
+
+    def wants(self, row: RowState, expected_delay: int) -> bool:
+        # h = 1 asks every step (under latency: as the previous call arrives); else when h actions are spent
+        return self.h == 1 or row.left <= (expected_delay if self.prefetch else 0)
+
+    def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        row.plan = new[: self.h]
+        return Merge(replanned=True)
+
+    def describe(self) -> dict[str, Any]:
+        return {"executor": self.name, "h": self.h}
+
+
+@dataclass(frozen=True)
+class ClosedLoopRule(Rule):
+    """Closed loop: a new chunk every step, its first action executed (:class:`OpenLoopRule` with ``h = 1``)."""
+
+    name: ClassVar[str] = "cl"
+
+    def wants(self, row: RowState, expected_delay: int) -> bool:
+        return True  # one action per chunk: under latency the next call starts as the previous one arrives
+
+    def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        row.plan = new[:1]
+        return Merge(replanned=True)
+
+
+@dataclass(frozen=True)
+class TemporalEnsembleRule(Rule):
+    """EMA temporal ensembling: Q ← λ·Q + (1 − λ)·C' on the overlap, C' beyond it.
+
+    Attributes:
+        lam: λ ∈ [0, 1], the weight of the old plan (0.5 in the paper; 0: closed loop).
+    """
+
+    name: ClassVar[str] = "ema"
+    lam: float = 0.5
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lam", _check_float("lam", self.lam, 0.0, 1.0, "EMA weight of the old plan"))
+
+    def wants(self, row: RowState, expected_delay: int) -> bool:
+        return True
+
+    def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        plan = row.plan
+        if row.fresh or plan is None or plan.shape[0] == 0:
+            row.plan = new.clone()
+            return Merge(replanned=True)
+        overlap = min(plan.shape[0], new.shape[0])
+        merged = new.clone()
+        merged[:overlap] = self.lam * plan[:overlap] + (1 - self.lam) * new[:overlap]
+        row.plan = merged
+        return Merge(replanned=False)
+
+    def describe(self) -> dict[str, Any]:
+        return {"executor": self.name, "lam": self.lam}
+
+
+@dataclass(frozen=True)
+class ActionStats:
+    """Per-dimension statistics for comparing actions in a normalised space.
+
+    Either ``mean`` and ``std`` (z-score) or ``min`` and ``max`` (scaled to [−1, 1]); tensors of shape ``(D,)``.
+    """
+
+    mean: Tensor | None = None
+    std: Tensor | None = None
+    min: Tensor | None = None
+    max: Tensor | None = None
+
+    def __post_init__(self) -> None:
+        zscore = self.mean is not None and self.std is not None
+        minmax = self.min is not None and self.max is not None
+        if zscore == minmax:
+            raise ValueError("ActionStats needs exactly one of (mean, std) or (min, max)")
+
+    @classmethod
+    def from_mapping(cls, stats: Mapping[str, Any]) -> ActionStats:
+        """From a LeRobot-style stats dict (``{"mean": ..., "std": ...}`` or ``{"min": ..., "max": ...}``)."""
+        get = {k: torch.as_tensor(stats[k], dtype=torch.float32) for k in ("mean", "std", "min", "max") if k in stats}
+        if "mean" in get and "std" in get:
+            return cls(mean=get["mean"], std=get["std"])
+        return cls(min=get.get("min"), max=get.get("max"))
+
+    def normalize(self, actions: Tensor) -> Tensor:
+        """Map ``(..., D)`` actions into the normalised space."""
+        if self.mean is not None and self.std is not None:
+            mean, std = self.mean.to(actions), self.std.to(actions)
+            return (actions - mean) / std.clamp_min(1e-8)
+        assert self.min is not None and self.max is not None
+        lo, hi = self.min.to(actions), self.max.to(actions)
+        return 2 * (actions - lo) / (hi - lo).clamp_min(1e-8) - 1
+
+
+@dataclass(frozen=True)
+class ACRule:
+    """AC's keep-or-replace comparison of two actions.
+
+    With q the planned action and n the new chunk's action for the same control step, both ``(B, D)``:
+    ``cos`` keeps where cos(q, n) ≥ τ; ``l1`` / ``l2`` keep where the mean absolute / Euclidean distance ≤ τ.
+
+    Attributes:
+        tau: τ; for ``cos`` in [−1, 1] or ±inf (``inf``: never keep, i.e. closed loop), for a distance ≥ 0.
+        metric: ``"cos"``, ``"l1"`` or ``"l2"``.
+        stats: compare in a normalised action space (:class:`ActionStats` or a stats mapping) instead of raw.
+    """
+
+    tau: float = DEFAULT_TAU
+    metric: Metric = "cos"
+    stats: ActionStats | Mapping[str, Any] | None = None
+
+    def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise ValueError(f"metric must be 'cos', 'l1' or 'l2', got {self.metric!r}")
+        tau = self.tau
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or math.isnan(tau):
+            raise ValueError(f"tau must be a number, got {tau!r}")
+        if self.metric == "cos" and not (-1.0 <= tau <= 1.0 or math.isinf(tau)):
+            raise ValueError(f"tau for cosine similarity must lie in [-1, 1] (or be ±inf), got {tau!r}")
+        if self.metric != "cos" and tau < 0:
+            raise ValueError(f"tau for the {self.metric} distance must be >= 0, got {tau!r}")
+        object.__setattr__(self, "tau", float(tau))
+        if isinstance(self.stats, Mapping):
+            object.__setattr__(self, "stats", ActionStats.from_mapping(self.stats))
+
+    def similarity(self, a: Tensor, b: Tensor) -> Tensor:
+        """Similarity (``cos``) or distance (``l1``/``l2``) between actions ``(B, D)`` and ``(B, D)`` → ``(B,)``."""
+        if isinstance(self.stats, ActionStats):
+            a, b = self.stats.normalize(a), self.stats.normalize(b)
+        if self.metric == "cos":
+            return torch.nn.functional.cosine_similarity(a, b, dim=-1, eps=1e-8)
+        if self.metric == "l1":
+            return (a - b).abs().mean(dim=-1)
+        return torch.linalg.vector_norm(a - b, dim=-1)
+
+    def keep(self, similarity: Tensor) -> Tensor:
+        """Where the plan is kept, given :meth:`similarity`'s values (same shape, bool)."""
+        return similarity >= self.tau if self.metric == "cos" else similarity <= self.tau
+
+
+@dataclass(frozen=True)
+class AdaptiveChunkingRule(Rule):
+    """Adaptive chunking: a new chunk every step; keep the plan while its head agrees with the new head.
+
+    Attributes:
+        tau, metric, stats: the comparison (:class:`ACRule`).
+        chunk: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
+            ``None``: all H.
+    """
+
+    name: ClassVar[str] = "ac"
+    tau: float = DEFAULT_TAU
+    metric: Metric = "cos"
+    stats: ActionStats | Mapping[str, Any] | None = None
+    chunk: int | None = None
+
+    def __post_init__(self) -> None:
+        compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats)
+        object.__setattr__(self, "tau", compare.tau)
+        object.__setattr__(self, "stats", compare.stats)
+        object.__setattr__(self, "_compare", compare)
+        chunk = self.chunk
+        if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+            raise ValueError(f"chunk (actions of each chunk AC uses) must be an int >= 1 or None, got {chunk!r}")
+
+    @property
+    def compare(self) -> ACRule:
+        """The keep-or-replace comparison."""
+        return self._compare  # type: ignore[attr-defined]
+
+    def check_horizon(self, horizon: int) -> None:
+        if self.chunk is not None and self.chunk > horizon:
+            raise ValueError(f"chunk={self.chunk} must lie in [1, H={horizon}]")
+
+    def trim(self, chunk: Tensor) -> Tensor:
+        if self.chunk is None or chunk.dim() < 2:
+            return chunk
+        if chunk.shape[-2] < self.chunk:
+            raise ValueError(f"ac: chunk={self.chunk} must lie in [1, H={chunk.shape[-2]}] (the policy's chunk length)")
+        return chunk[..., : self.chunk, :]
+
+    def wants(self, row: RowState, expected_delay: int) -> bool:
+        return True
+
+    def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        plan = row.plan
+        if row.fresh or plan is None or plan.shape[0] == 0:
+            row.plan = new
+            return Merge(replanned=True)
+        sim = self.compare.similarity(plan[:1], new[:1]).float().cpu()
+        if bool(self.compare.keep(sim)[0]):
+            row.plan = torch.cat([plan, new[plan.shape[0] :]], dim=0)
+            return Merge(replanned=False, similarity=float(sim[0]))
+        row.plan = new
+        return Merge(replanned=True, similarity=float(sim[0]))
+
+    def describe(self) -> dict[str, Any]:
+        out = {"executor": self.name, "tau": self.tau, "metric": self.metric, "normalized": self.stats is not None}
+        return out if self.chunk is None else {**out, "chunk": self.chunk}
+
+
+def _pairwise_chunk_distance(a: Tensor, b: Tensor) -> Tensor:
+    """Mean over time of the L2 distance over action dims: (B, N, T, D) × (B, M, T, D) → (B, N, M)."""
+    diff = a.unsqueeze(2) - b.unsqueeze(1)  # (B, N, M, T, D)
+    return torch.linalg.vector_norm(diff, dim=-1).mean(dim=-1)
+
+
+@dataclass(frozen=True)
+class BidirectionalRule(Rule):
+    """BID (Liu et al.): choose one of ``N`` sampled chunks, then execute ``h`` of its actions like OL.
+
+    At each choice, with candidates C (N, T, D) and the previous selection advanced to the current step (its
+    prior, the actions of it not yet executed):
+
+    1. *backward coherence*: d_b(n) = Σ_i ω_i‖C_n[i] − prior[i]‖ over the overlap, ω_i = βⁱ / Σβⁱ; keep the
+       ``N // num_modes`` candidates with the smallest d_b (all of them when there is no prior yet);
+    2. *forward contrast*: d_pos(n) = mean distance of C_n to its ``N // 2`` nearest other strong samples;
+       with weak samples, d_neg(n) = mean distance to its ``M // 2`` nearest weak samples (else 0);
+    3. pick the kept candidate with the smallest d_b + d_pos − d_neg (chunk distance: L2 over D, mean over time).
+
+    Attributes:
+        h: actions executed per selection (8 for H = 16 in the paper).
+        num_samples: N per row (15 in the paper).
+        num_modes: candidates kept after backward coherence: ``N // num_modes`` (3).
+        beta: decay β of the coherence weights (0.99).
+        prefetch: as :class:`OpenLoopRule`'s.
+    """
+
+    name: ClassVar[str] = "bid"
+    sampled: ClassVar[bool] = True
+    h: int = 8
+    num_samples: int = 15
+    num_modes: int = 3
+    beta: float = 0.99
+    prefetch: bool = False
+
+    def __post_init__(self) -> None:
+        OpenLoopRule(h=self.h, prefetch=self.prefetch)  # the same checks of h and prefetch
+        _check_int("num_samples", self.num_samples)
+        if isinstance(self.num_modes, bool) or not isinstance(self.num_modes, int) or not (
+            1 <= self.num_modes <= self.num_samples
+        ):
+            raise ValueError(f"num_modes must be an int in [1, num_samples={self.num_samples}], got {self.num_modes!r}")
+        if isinstance(self.beta, bool) or not (0.0 < float(self.beta) <= 1.0):
+            raise ValueError(f"beta must lie in (0, 1], got {self.beta!r}")
+        object.__setattr__(self, "beta", float(self.beta))
+
+    def check_horizon(self, horizon: int) -> None:
+        if self.h > horizon:
+            raise ValueError(f"h={self.h} must lie in [1, H={horizon}]")
+
+    def wants(self, row: RowState, expected_delay: int) -> bool:
+        return self.h == 1 or row.left <= (expected_delay if self.prefetch else 0)
+
+    def select(self, candidates: Tensor, prior: Tensor | None, weak: Tensor | None = None) -> Tensor:
+        """Indices ``(B,)`` of the chosen candidates.
+
+        Args:
+            candidates: (B, N, T, D) strong samples.
+            prior: (B, T', D) the previous selection's actions aligned with candidates[:, :, :T'], or ``None``.
+            weak: (B, M, T, D) weak samples, or ``None``.
+        """
+        batch, n = candidates.shape[:2]
+        score = torch.zeros(batch, n, dtype=candidates.dtype, device=candidates.device)
+        if prior is not None and prior.shape[1] > 0:
+            overlap = prior.shape[1]
+            weights = self.beta ** torch.arange(overlap, dtype=candidates.dtype, device=candidates.device)
+            weights = weights / weights.sum()
+            dist = torch.linalg.vector_norm(candidates[:, :, :overlap] - prior.unsqueeze(1), dim=-1)  # (B, N, T')
+            coherence = (dist * weights).sum(dim=-1)  # (B, N)
+            keep = max(1, n // self.num_modes)
+            kept = torch.topk(coherence, keep, dim=1, largest=False).indices
+            mask = torch.ones_like(coherence, dtype=torch.bool).scatter_(1, kept, False)
+            score = coherence.masked_fill(mask, math.inf)
+        if n > 1:
+            pos = _pairwise_chunk_distance(candidates, candidates)  # (B, N, N)
+            pos = pos + torch.diag_embed(torch.full((batch, n), math.inf, dtype=pos.dtype, device=pos.device))
+            k = max(1, n // 2)
+            score = score + torch.topk(pos, min(k, n - 1), dim=-1, largest=False).values.mean(dim=-1)
+        if weak is not None:
+            neg = _pairwise_chunk_distance(candidates, weak)  # (B, N, M)
+            k = max(1, weak.shape[1] // 2)
+            score = score - torch.topk(neg, k, dim=-1, largest=False).values.mean(dim=-1)
+        return torch.argmin(score, dim=1)
+
+    def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        if new.shape[0] != self.num_samples:
+            raise ValueError(f"bid: the policy returned {new.shape[0]} samples per row, expected {self.num_samples}")
+        prior = None if row.fresh else row.selection
+        if prior is not None:
+            prior = prior[: new.shape[1]]
+        use_prior = prior is not None and prior.shape[0] > 0
+        idx = self.select(new[None], prior[None] if use_prior else None, None if weak is None else weak[None])  # type: ignore[index]
+        chosen = new[int(idx[0])]
+        row.selection = chosen
+        row.plan = chosen[: self.h]
+        return Merge(replanned=True)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "executor": self.name,
+            "h": self.h,
+            "num_samples": self.num_samples,
+            "num_modes": self.num_modes,
+            "beta": self.beta,
+        }
+
+
+@dataclass(frozen=True)
+class RTCRule(Rule):
+    """Real-time chunking (Black et al. 2025, LeRobot's RTC for π0 / π0.5 / SmolVLA): the next call starts once
+    ``h`` actions of the current chunk ran, while the chunk keeps running; the call gets ``inference_delay`` = k̂
+    and ``prev_chunk_left_over`` = the row's remaining plan ``(1, T, D)`` (``None`` before its first chunk), so
+    the policy inpaints the new chunk's first k actions onto what runs meanwhile; on arrival Q ← C'.
+
+    Attributes:
+        h: actions of a chunk run before the next call starts.
+    """
+
+    name: ClassVar[str] = "rtc"
+    requests: ClassVar[bool] = True
+    h: int = 8
+
+    def __post_init__(self) -> None:
+        _check_int("h (actions executed per chunk)", self.h)
+
+    def check_horizon(self, horizon: int) -> None:
+        if self.h > horizon:
+            raise ValueError(f"h={self.h} must lie in [1, H={horizon}]")
+
+    def wants(self, row: RowState, expected_delay: int) -> bool:
+        return row.left == 0 or row.executed >= self.h
+
+    def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        row.plan, row.executed = new, 0
+        return Merge(replanned=True)
+
+    def request(self, row: RowState | None, expected_delay: int) -> dict[str, Any]:
+        left = None if row is None or row.left == 0 else row.plan
+        return {"inference_delay": expected_delay, "prev_chunk_left_over": None if left is None else left[None]}
+
+    def describe(self) -> dict[str, Any]:
+        return {"executor": self.name, "h": self.h}
+
+
+RULES: dict[str, type[Rule]] = {
+    cls.name: cls
+    for cls in (OpenLoopRule, ClosedLoopRule, TemporalEnsembleRule, AdaptiveChunkingRule, BidirectionalRule, RTCRule)
+}
+"""Rules by name; a rule's fields are its executor's parameters (with their defaults)."""
