@@ -23,6 +23,7 @@ import fcntl
 import json
 import os
 import socket
+import stat
 import sys
 import tempfile
 import time
@@ -48,12 +49,24 @@ class OutputLockedError(ValueError):
         self.holder = holder
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()
+
+
 def write_atomic(path: str | os.PathLike[str], text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically: a unique temporary file in the same folder, flushed and
-    fsynced, then ``os.replace``; the temporary file is removed on any failure. Returns the path."""
+    fsynced, then ``os.replace``; the temporary file is removed on any failure. The file keeps its permissions
+    (a new one gets the usual ``0o666`` less the umask, not ``mkstemp``'s ``0o600``). Returns the path."""
     target = Path(path)
+    mode = stat.S_IMODE(target.stat().st_mode) if target.exists() else 0o666 & ~_UMASK
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, mode)
         with os.fdopen(fd, "w", encoding="utf-8") as stream:
             stream.write(text)
             stream.flush()

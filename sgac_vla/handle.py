@@ -12,6 +12,7 @@ import weakref
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any
+from weakref import WeakSet
 
 from sgac_vla.guidance import check_weight
 from sgac_vla.patching import PatchSet
@@ -60,6 +61,41 @@ def guidance_of(model: Any) -> GuidanceHandle | None:
     return handle if handle is not None and handle.active else None
 
 
+_LIVE: WeakSet[GuidanceHandle] = WeakSet()
+"""Every live handle (added by :meth:`GuidanceHandle.claim`, dropped on remove): what :func:`overlapping_guidance`
+walks."""
+
+
+def _submodules(model: Any) -> list[tuple[str, Any]]:
+    """``(path, module)`` of every module inside ``model`` (itself excluded); none for a non-``nn.Module``."""
+    import torch
+
+    if not isinstance(model, torch.nn.Module):
+        return []
+    return [(name, module) for name, module in model.named_modules() if module is not model]
+
+
+def overlapping_guidance(model: Any) -> str | None:
+    """Why guiding ``model`` would conflict with a live handle on a model that contains it or that it contains
+    (e.g. velocity guidance on a π0 and activation steering on its inner language model: the steered activations
+    would feed both halves of the velocity guidance, and removing one handle would not restore the model), or
+    ``None`` when there is no such handle. A handle on ``model`` itself is :func:`guidance_of`'s case."""
+    for handle in list(_LIVE):
+        other = handle.model
+        if not handle.active or other is model:
+            continue
+        inside = next((name for name, module in _submodules(other) if module is model), None)
+        if inside is not None:
+            return (
+                f"{type(model).__name__} is part of {type(other).__name__} (its {inside!r}), which {handle!r} "
+                "already guides"
+            )
+        contained = next((name for name, module in _submodules(model) if module is other), None)
+        if contained is not None:
+            return f"its submodule {contained!r} ({type(other).__name__}) is already guided by {handle!r}"
+    return None
+
+
 class GuidanceHandle:
     """Base class of adapter handles.
 
@@ -104,13 +140,22 @@ class GuidanceHandle:
 
         Raises:
             ValueError: ``model`` is already guided by a live handle (stacking two would guide the negative
-                half again, or steer already-steered activations); ``remove()`` that handle first.
+                half again, or steer already-steered activations), or a module inside it or a model containing
+                it is (:func:`overlapping_guidance`); ``remove()`` that handle first.
         """
         existing = guidance_of(model)
         if existing is not None:
             raise ValueError(
                 f"{type(model).__name__} is already guided by {existing!r}; call remove() on that handle first"
             )
+        conflict = overlapping_guidance(model)
+        if conflict is not None:
+            raise ValueError(
+                f"cannot guide {type(model).__name__}: {conflict}; one model takes one guidance at a time "
+                "(two would guide each other's outputs), so remove() that handle first"
+            )
+        _LIVE.add(self)
+        self.patches.on_restore("live handles", lambda: _LIVE.discard(self))
         _GUIDED[model] = self
         ref = weakref.ref(model)
 

@@ -110,3 +110,16 @@ def test_simultaneous_setup_writes_never_share_a_temporary_file(tmp_path: Path) 
     assert errors == []
     assert json.loads((tmp_path / SETUP_FILE).read_text())["policy"] == {"p": 1}
     assert [p.name for p in tmp_path.iterdir()] == [SETUP_FILE]
+
+
+def test_write_atomic_keeps_the_usual_permissions(tmp_path: Path) -> None:
+    import stat
+
+    target = tmp_path / "setup.json"
+    write_atomic(target, "{}\n")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(target.stat().st_mode) == 0o666 & ~mask  # not mkstemp's 0o600
+    target.chmod(0o640)
+    write_atomic(target, "{}\n")
+    assert stat.S_IMODE(target.stat().st_mode) == 0o640

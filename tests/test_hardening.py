@@ -218,3 +218,26 @@ def test_a_handle_takes_a_numpy_or_tensor_weight() -> None:
         handle.w = torch.tensor(2.0)
         assert handle.w == 2.0
 
+
+
+# ---------------------------------------------------------------------------------------------- 5. conflicting guidance
+def test_velocity_guidance_and_steering_of_the_inner_language_model_are_refused_together() -> None:
+    from sgac_vla import apply_self_guidance
+    from sgac_vla.testing.lerobot_policies import make_tiny_pi0
+
+    policy = make_tiny_pi0()
+    language_model = policy.model.paligemma_with_expert.paligemma.model.language_model
+    velocity = apply_self_guidance(policy, w=1.0)
+    with pytest.raises(ValueError, match=r"cannot guide PiGemmaModel: PiGemmaModel is part of PI0Policy \(its "
+                                         r"'model\.paligemma_with_expert\.paligemma\.model\.language_model'\), "
+                                         r"which VelocityGuidanceHandle"):
+        apply_self_guidance(language_model, w=1.0, layers=[-1], method="activation")
+    assert not any(m._forward_hooks for m in language_model.modules())  # the refused steering left no hook
+    velocity.remove()
+    steering = apply_self_guidance(language_model, w=1.0, layers=[-1], method="activation")
+    with pytest.raises(ValueError, match=r"cannot guide PI0Policy: its submodule "
+                                         r"'model\.paligemma_with_expert\.paligemma\.model\.language_model' "
+                                         r"\(PiGemmaModel\) is already guided by ActivationSteeringHandle"):
+        apply_self_guidance(policy, w=1.0)
+    steering.remove()
+    apply_self_guidance(policy, w=1.0).remove()  # one at a time is fine
