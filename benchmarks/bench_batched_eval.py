@@ -1,12 +1,12 @@
 """Batched evaluation: episodes per hour of one worker at N environments in lockstep, side by side.
 
 For each method (default ``cl``, ``sg+ac``, ``bid``) and each N (default 1, 4, 8) one
-:class:`eval_libero.batched.BatchedRunner` of N slots in this process runs the *same* episodes (tasks × init
+:class:`eval_libero.loop.EpisodeLoop` of N slots in this process runs the *same* episodes (tasks × init
 states × P, seed 7) with the built-in policy (the shipped LeRobot DiffusionPolicy), and the table reports wall
 time, episodes per hour, the speed-up against N = 1, the share of the wall time spent in policy calls, and the
 success rate with its 95 % Wilson interval (same episodes, so the rates of two N should lie within each other's
-intervals: records depend on N only through floating-point batching). N = 1 runs the same records as the
-unbatched runner. Target (issue 13): ≥ 1.8× episodes per hour for ``sg+ac`` at the best N.
+intervals: records depend on N only through floating-point batching). N = 1 is the loop every backend runs.
+Target (issue 13): ≥ 1.8× episodes per hour for ``sg+ac`` at the best N.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_batched_eval.py --episodes 4 --max-steps 100
 
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from eval_libero.batched import BatchedRunner, batch_order
+from eval_libero.loop import EpisodeLoop, batch_order
 from eval_libero.methods import method_spec
 from eval_libero.planning import EnvSettings, plan_episodes
 from eval_libero.policies import default_policy_source
@@ -32,7 +32,7 @@ from eval_libero.summary import wilson_interval
 def run(method: str, n: int, args: argparse.Namespace, source, shared) -> dict:  # noqa: ANN001
     """One method at N slots over the benchmark's episodes; returns timings and outcomes."""
     episodes = plan_episodes([method_spec(method)], args.P, args.tasks, args.episodes, [7], args.first_init)
-    runner = BatchedRunner(source, EnvSettings(max_steps=args.max_steps), n, shared=shared)
+    runner = EpisodeLoop(source, EnvSettings(max_steps=args.max_steps), n, shared=shared)
     start = time.perf_counter()
     try:
         records = list(runner.run(batch_order(episodes)))

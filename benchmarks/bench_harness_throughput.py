@@ -2,7 +2,7 @@
 
 Both sides run the same task and init state for ``--steps`` control steps after LIBERO's reset, init state and 10
 wait steps. *raw*: ``ControlEnv.step`` with a constant no-op action in a bare loop. *harness*: one
-:func:`eval_libero.runner.run_episode` with the constant-action plugin policy through the closed-loop executor
+:meth:`eval_libero.loop.EpisodeLoop.run_one` with the constant-action plugin policy through the closed-loop executor
 (observation building, policy call and latency timing, executor, success check, record), at P = 0 and at
 P = 3 cm/s (moving plate). Repeats alternate raw and harness to share CPU conditions; the best (fastest)
 repeat of each is compared, which is robust to other processes stealing the CPU. Target: harness ≥ 90 % of the
@@ -22,9 +22,10 @@ from pathlib import Path
 import torch
 
 from eval_libero.env import NOOP_ACTION, NUM_WAIT_STEPS
+from eval_libero.loop import EpisodeLoop
 from eval_libero.methods import method_spec
 from eval_libero.policies import PluginSource
-from eval_libero.runner import EnvSettings, Episode, Workspace, run_episode
+from eval_libero.runner import EnvSettings, Episode
 
 
 def make_raw_env(task: int):  # noqa: ANN201 - LIBERO's ControlEnv
@@ -54,11 +55,11 @@ def raw_rate(env, task: int, init: int, steps: int) -> float:  # noqa: ANN001
     return steps / (time.perf_counter() - start)
 
 
-def harness_rate(workspace: Workspace, task: int, init: int, level: float) -> float:
-    """Steps per second of one harness episode (a constant policy never succeeds: it runs max_steps)."""
+def harness_rate(loop: EpisodeLoop, task: int, init: int, level: float) -> float:
+    """Steps per second of one harness episode (a constant policy never succeeds: it runs max_steps). The loop
+    keeps the task's environment between episodes, so only the first repeat builds it (the best repeat counts)."""
     episode = Episode(method=method_spec("cl"), P=level, task=task, init=init, seed=0)
-    workspace.get(episode)  # build the env outside the timed region, as the raw side builds its own
-    record = run_episode(episode, workspace)
+    record = loop.run_one(episode)
     if record["error"] is not None:
         raise RuntimeError(record["error"])
     return record["steps"] / record["wall_s"]
@@ -73,14 +74,14 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     source = PluginSource("eval_libero.constant_policy", "make_policy")
-    workspace = Workspace(source, EnvSettings(max_steps=args.steps))
+    loop = EpisodeLoop(source, EnvSettings(max_steps=args.steps))
     raw_env = make_raw_env(args.task)
     raw, static, moving = [], [], []
     for rep in range(args.repeats):
         raw.append(raw_rate(raw_env, args.task, rep, args.steps))
-        static.append(harness_rate(workspace, args.task, rep, 0.0))
-        moving.append(harness_rate(workspace, args.task, rep, 3.0))
-    workspace.close()
+        static.append(harness_rate(loop, args.task, rep, 0.0))
+        moving.append(harness_rate(loop, args.task, rep, 3.0))
+    loop.close()
     raw_env.close()
     result = {
         "task": args.task,
