@@ -289,8 +289,9 @@ class SGACConfig:
         if self.guidance is not None and model is None:
             raise ValueError("a guided configuration needs the model to guide (model=None)")
         runtime: dict[str, Any] = {"latency": latency, "idle": idle}
-        if self.executor.name == "bid":
-            num_samples = int(self.executor.resolved()["num_samples"])
+        rule = self.executor.rule()
+        if rule.sampled:  # BID's candidates, AC's confirming samples: n per row from one call
+            num_samples = int(rule.num_samples)  # type: ignore[attr-defined]
             if weak is not None:
                 runtime["weak"] = weak
             executor = self.executor.build(lambda obs: source.sample(obs, num_samples), **runtime)

@@ -262,6 +262,10 @@ class AdaptiveChunking(ChunkExecutor):
         chunk: use only the first ``chunk`` actions of every predicted chunk (e.g. the ``n_action_steps`` a
             policy was trained to execute), so H = ``chunk``; ``None``: all H. A policy returning fewer actions is
             an error.
+        center, window, gripper, keep, confirm: the rule's options
+            (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`: scale without offset, compare k actions, the
+            gripper from the newest chunk, a keep retains m actions, n confirming samples — ``policy`` then
+            returns ``(B, n, H, D)``); at their defaults the paper's AC.
     """
 
     def __init__(
@@ -272,9 +276,18 @@ class AdaptiveChunking(ChunkExecutor):
         stats: ActionStats | Mapping[str, Any] | None = None,
         chunk: int | None = None,
         horizon: int | None = None,
+        *,
+        center: bool = AdaptiveChunkingRule.center,
+        window: int = AdaptiveChunkingRule.window,
+        gripper: int | None = None,
+        keep: int | None = None,
+        confirm: int = AdaptiveChunkingRule.confirm,
         **runtime: Any,
     ) -> None:
-        rule = AdaptiveChunkingRule(tau=tau, metric=metric, stats=stats, chunk=chunk)
+        rule = AdaptiveChunkingRule(
+            tau=tau, metric=metric, stats=stats, chunk=chunk, center=center, window=window, gripper=gripper,
+            keep=keep, confirm=confirm,
+        )
         if chunk is not None and horizon is not None:
             rule.check_horizon(horizon)
             horizon = chunk

@@ -55,12 +55,15 @@ class StepTrace:
         queried: the row merged a fresh chunk this step.
         replanned: the row's plan was replaced by a new one this step.
         similarity: AC's similarity (or distance) between plan head and new head; NaN where not measured.
+        age: the executed action's age: control steps since the observation it was predicted from (0: predicted
+            from this step's observation; NaN: the idle action). ``None`` in traces made without ages.
     """
 
     step: int
     queried: Tensor
     replanned: Tensor
     similarity: Tensor
+    age: Tensor | None = None
 
 
 @dataclass
@@ -300,8 +303,13 @@ class ChunkDriver:
         k = pending.k
         new = pending.chunk[..., k:, :]
         weak = None if pending.weak is None else pending.weak[..., k:, :]
-        merge = self.rule.merge(row.state, new, weak)
-        row.state.fresh = False
+        state = row.state
+        born = state.born if not state.fresh else []
+        merge = self.rule.merge(state, new, weak)
+        state.fresh = False
+        planned = 0 if state.plan is None else int(state.plan.shape[0])
+        kept = min(merge.kept, len(born), planned)
+        state.born = born[:kept] + [pending.arrive - k] * (planned - kept)  # new actions: the call's observation
         return merge
 
     def act(self) -> Tensor:
@@ -313,7 +321,8 @@ class ChunkDriver:
         self._arrive()
         if self._rows is None:
             raise RuntimeError(f"{self.rule.name}: act() before any chunk was delivered")
-        actions = [self._pop(row) for row in self._rows]
+        popped = [self._pop(row) for row in self._rows]
+        actions = [action for action, _ in popped]
         batch = range(len(self._rows))
         merges = self._merges
         self.trace.append(
@@ -322,21 +331,24 @@ class ChunkDriver:
                 queried=torch.tensor([r in merges for r in batch], dtype=torch.bool),
                 replanned=torch.tensor([r in merges and merges[r].replanned for r in batch], dtype=torch.bool),
                 similarity=torch.tensor([merges[r].similarity if r in merges else math.nan for r in batch]),
+                age=torch.tensor([math.nan if born is None else float(self._step - born) for _, born in popped]),
             )
         )
         self._step += 1
         return torch.stack(actions, dim=0)
 
-    def _pop(self, row: _Row) -> Tensor:
+    def _pop(self, row: _Row) -> tuple[Tensor, int | None]:
+        """The row's action for this step and the step it was predicted at (``None``: the idle action)."""
         state = row.state
         if state.selection is not None:
             state.selection = state.selection[1:]
         if state.plan is not None and state.plan.shape[0] > 0:
             action = state.plan[0]
             state.plan = state.plan[1:]
+            born = state.born.pop(0) if state.born else None
             state.executed += 1
             row.last = action
-            return action
+            return action, born
         row.idle_steps += 1
         if self.idle is not None:
             action = self.idle(row.last)
@@ -346,7 +358,7 @@ class ChunkDriver:
             assert self._like is not None
             action = torch.zeros_like(self._like)
         row.last = action
-        return action
+        return action, None
 
 
 ChunkFn = Callable[..., Tensor]

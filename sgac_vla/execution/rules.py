@@ -28,10 +28,11 @@ each default is written once, here.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Literal
 
 import torch
@@ -72,12 +73,14 @@ class RowState:
         selection: BID's last selection, advanced with time (its prior for the next one), ``(T', D)``.
         fresh: no chunk merged since the row's reset (the next merge starts the episode's plan).
         executed: actions run from the current chunk (RTC's schedule).
+        born: per planned action, the control step of the observation it was predicted from (kept by the driver).
     """
 
     plan: Tensor | None = None
     selection: Tensor | None = None
     fresh: bool = True
     executed: int = 0
+    born: list[int] = field(default_factory=list)
 
     @property
     def left(self) -> int:
@@ -87,10 +90,19 @@ class RowState:
 
 @dataclass(frozen=True)
 class Merge:
-    """What a merge did: the row replaced its plan (``replanned``) and AC's similarity (NaN where not measured)."""
+    """What a merge did.
+
+    Attributes:
+        replanned: the row replaced its plan.
+        similarity: AC's similarity (or distance) of the plan and the new chunk; NaN where not measured.
+        kept: the merged plan's first ``kept`` actions are the old plan's (same positions); the rest are the new
+            chunk's. The driver dates each planned action by it (an action's *age* when it runs: control steps
+            since the observation it was predicted from).
+    """
 
     replanned: bool
     similarity: float = math.nan
+    kept: int = 0
 
 
 def _check_int(name: str, value: Any, low: int = 1) -> int:
@@ -261,13 +273,16 @@ class ActionStats:
             return cls(mean=get["mean"], std=get["std"])
         return cls(min=get.get("min"), max=get.get("max"))
 
-    def normalize(self, actions: Tensor) -> Tensor:
-        """Map ``(..., D)`` actions into the normalised space."""
+    def normalize(self, actions: Tensor, center: bool = True) -> Tensor:
+        """Map ``(..., D)`` actions into the normalised space; ``center=False`` only divides by the per-dimension
+        scale (σ, or half the range), so zero motion stays zero and no offset enters a cosine."""
         if self.mean is not None and self.std is not None:
             mean, std = self.mean.to(actions), self.std.to(actions)
-            return (actions - mean) / std.clamp_min(1e-8)
+            return ((actions - mean) if center else actions) / std.clamp_min(1e-8)
         assert self.min is not None and self.max is not None
         lo, hi = self.min.to(actions), self.max.to(actions)
+        if not center:
+            return 2 * actions / (hi - lo).clamp_min(1e-8)
         return 2 * (actions - lo) / (hi - lo).clamp_min(1e-8) - 1
 
 
@@ -287,8 +302,11 @@ class ACRule:
     tau: float = DEFAULT_TAU
     metric: Metric = "cos"
     stats: ActionStats | Mapping[str, Any] | None = None
+    center: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.center, bool):
+            raise ValueError(f"center must be true or false, got {self.center!r}")
         if self.metric not in METRICS:
             raise ValueError(f"metric must be 'cos', 'l1' or 'l2', got {self.metric!r}")
         tau = self.tau
@@ -305,7 +323,7 @@ class ACRule:
     def similarity(self, a: Tensor, b: Tensor) -> Tensor:
         """Similarity (``cos``) or distance (``l1``/``l2``) between actions ``(B, D)`` and ``(B, D)`` → ``(B,)``."""
         if isinstance(self.stats, ActionStats):
-            a, b = self.stats.normalize(a), self.stats.normalize(b)
+            a, b = self.stats.normalize(a, self.center), self.stats.normalize(b, self.center)
         if self.metric == "cos":
             return torch.nn.functional.cosine_similarity(a, b, dim=-1, eps=1e-8)
         if self.metric == "l1":
@@ -319,12 +337,29 @@ class ACRule:
 
 @dataclass(frozen=True)
 class AdaptiveChunkingRule(Rule):
-    """Adaptive chunking: a new chunk every step; keep the plan while its head agrees with the new head.
+    """Adaptive chunking: a new chunk every step; keep the plan while it agrees with the new chunk.
+
+    The paper's rule (every option at its default): keep when sim(Q[0], C'[0]) passes τ, appending C'[|Q|:]
+    (the new chunk's far end); otherwise, or with no plan, Q ← C'. The options change what is compared and what
+    a keep retains; each reduces to the paper's rule at its default, and ``tau=math.inf`` is closed loop whatever
+    they are:
+
+    * ``window = k``: compare the next k actions, sim = mean over i < k of sim(Q[i], C'[i]) (k is cut to the
+      shorter of the two);
+    * ``gripper = g``: compare the other dimensions only; the gripper command (dimension g) always comes from the
+      newest chunk over the whole plan, so it reacts every step and never replans the arm;
+    * ``stats`` with ``center=False``: compare actions divided by the per-dimension scale, without the offset;
+    * ``keep = m``: a keep retains only the plan's next m actions, the rest comes from the new chunk
+      (Q ← Q[:m] ⧺ C'[m:]), so an executed action is at most m steps old (``m = 0``: closed loop);
+    * ``confirm = n``: n samples per step (one batched call); keep when any of them agrees with the plan (the
+      nearest agreeing one supplies what the keep appends), else replace the plan by the sample nearest to it —
+      a sample that merely disagrees by noise no longer replaces the plan with an outlier.
 
     Attributes:
-        tau, metric, stats: the comparison (:class:`ACRule`).
+        tau, metric, stats, center: the comparison (:class:`ACRule`).
         chunk: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
             ``None``: all H.
+        window, gripper, keep, confirm: see above (``None`` / 1: the paper's rule).
     """
 
     name: ClassVar[str] = "ac"
@@ -332,20 +367,37 @@ class AdaptiveChunkingRule(Rule):
     metric: Metric = "cos"
     stats: ActionStats | Mapping[str, Any] | None = None
     chunk: int | None = None
+    center: bool = True
+    window: int = 1
+    gripper: int | None = None
+    keep: int | None = None
+    confirm: int = 1
 
     def __post_init__(self) -> None:
-        compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats)
+        compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats, center=self.center)
         object.__setattr__(self, "tau", compare.tau)
         object.__setattr__(self, "stats", compare.stats)
         object.__setattr__(self, "_compare", compare)
         chunk = self.chunk
         if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
             raise ValueError(f"chunk (actions of each chunk AC uses) must be an int >= 1 or None, got {chunk!r}")
+        _check_int("window (actions AC compares)", self.window)
+        if self.gripper is not None:
+            _check_int("gripper (index of the gripper dimension)", self.gripper, 0)
+        if self.keep is not None:
+            _check_int("keep (planned actions a keep retains)", self.keep, 0)
+        _check_int("confirm (samples per step)", self.confirm)
+        object.__setattr__(self, "sampled", self.confirm > 1)  # several samples per row: (N, H, D) candidates
 
     @property
     def compare(self) -> ACRule:
         """The keep-or-replace comparison."""
         return self._compare  # type: ignore[attr-defined]
+
+    @property
+    def num_samples(self) -> int:
+        """Samples per step (``confirm``)."""
+        return self.confirm
 
     def check_horizon(self, horizon: int) -> None:
         if self.chunk is not None and self.chunk > horizon:
@@ -361,21 +413,79 @@ class AdaptiveChunkingRule(Rule):
     def wants(self, row: RowState, expected_delay: int) -> bool:
         return True
 
+    def _arm(self, actions: Tensor) -> Tensor:
+        if self.gripper is None:
+            return actions
+        dims = [d for d in range(actions.shape[-1]) if d != self.gripper]
+        return actions[..., dims]
+
+    def similarity(self, plan: Tensor, new: Tensor) -> Tensor:
+        """The rule's similarity (or distance) of a plan ``(T, D)`` and a chunk ``(T', D)``, shape ``(1,)``: the
+        mean over the first ``window`` shared steps, on the compared dimensions."""
+        k = min(self.window, plan.shape[0], new.shape[0])
+        sims = self.compare.similarity(self._arm(plan[:k]), self._arm(new[:k])).float().cpu()
+        return sims[:1] if k == 1 else sims.mean(dim=0, keepdim=True)
+
+    def calibrated(self, first: Tensor, second: Tensor, quantile: float = 0.05) -> AdaptiveChunkingRule:
+        """This rule with τ set from the policy's own sampling noise.
+
+        ``first`` and ``second`` are two chunks sampled at each of ``B`` observations, ``(B, H, D)`` each; τ becomes
+        the ``quantile`` of their similarities (the 1 − ``quantile`` quantile of their distances for ``l1`` /
+        ``l2``), so two samples of the same observation — a static phase — replan with probability ≈ ``quantile``.
+        """
+        if first.shape != second.shape or first.dim() != 3:
+            raise ValueError(f"calibration needs two (B, H, D) sample sets of one shape, got {tuple(first.shape)} "
+                             f"and {tuple(second.shape)}")
+        if not 0.0 < float(quantile) < 1.0:
+            raise ValueError(f"quantile must lie in (0, 1), got {quantile!r}")
+        sims = torch.cat([self.similarity(a, b) for a, b in zip(self.trim(first), self.trim(second), strict=True)])
+        q = float(quantile) if self.metric == "cos" else 1.0 - float(quantile)
+        tau = float(torch.quantile(sims.double(), q))
+        return dataclasses.replace(self, tau=min(max(tau, -1.0), 1.0) if self.metric == "cos" else max(tau, 0.0))
+
+    def _keep(self, plan: Tensor, new: Tensor) -> tuple[Tensor, int]:
+        """Q[:m] ⧺ C'[m:] and m (``keep=None``: m = |Q|, the paper's append)."""
+        m = plan.shape[0] if self.keep is None else min(self.keep, plan.shape[0])
+        return torch.cat([plan[:m], new[m:]], dim=0), m
+
+    def _gripper_from(self, merged: Tensor, new: Tensor) -> Tensor:
+        if self.gripper is None:
+            return merged
+        n = min(merged.shape[0], new.shape[0])
+        merged = merged.clone()
+        merged[:n, self.gripper] = new[:n, self.gripper]
+        return merged
+
     def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        candidates = new if self.sampled else new[None]  # (n, T, D)
         plan = row.plan
         if row.fresh or plan is None or plan.shape[0] == 0:
-            row.plan = new
+            row.plan = candidates[0]
             return Merge(replanned=True)
-        sim = self.compare.similarity(plan[:1], new[:1]).float().cpu()
-        if bool(self.compare.keep(sim)[0]):
-            row.plan = torch.cat([plan, new[plan.shape[0] :]], dim=0)
-            return Merge(replanned=False, similarity=float(sim[0]))
-        row.plan = new
-        return Merge(replanned=True, similarity=float(sim[0]))
+        sims = torch.cat([self.similarity(plan, c) for c in candidates])  # (n,)
+        keeps = self.compare.keep(sims)
+        nearest = int(torch.argmax(sims) if self.metric == "cos" else torch.argmin(sims))
+        if not self.sampled and self.keep is None and self.gripper is None:  # the paper's rule, exactly
+            if bool(keeps[0]):
+                row.plan = torch.cat([plan, new[plan.shape[0] :]], dim=0)
+                return Merge(replanned=False, similarity=float(sims[0]), kept=plan.shape[0])
+            row.plan = new
+            return Merge(replanned=True, similarity=float(sims[0]))
+        chosen = candidates[nearest]  # the agreeing sample nearest the plan, or (none agrees) the nearest one
+        if bool(keeps.any()):
+            merged, m = self._keep(plan, chosen)
+            row.plan = self._gripper_from(merged, chosen)  # the arm's kept actions keep their age
+            return Merge(replanned=False, similarity=float(sims[nearest]), kept=m)
+        row.plan = chosen
+        return Merge(replanned=True, similarity=float(sims[nearest]))
 
     def describe(self) -> dict[str, Any]:
-        out = {"executor": self.name, "tau": self.tau, "metric": self.metric, "normalized": self.stats is not None}
-        return out if self.chunk is None else {**out, "chunk": self.chunk}
+        out: dict[str, Any] = {"executor": self.name, "tau": self.tau, "metric": self.metric,
+                               "normalized": self.stats is not None}
+        if self.chunk is not None:
+            out["chunk"] = self.chunk
+        defaults = {"center": True, "window": 1, "gripper": None, "keep": None, "confirm": 1}
+        return {**out, **{k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v}}
 
 
 def _pairwise_chunk_distance(a: Tensor, b: Tensor) -> Tensor:

@@ -1,0 +1,186 @@
+"""sgac_vla.execution: the driver fed from outside, executed actions' ages, and AC's options from their definitions.
+
+Every option of :class:`~sgac_vla.execution.rules.AdaptiveChunkingRule` is checked against its stated definition and
+against the settings that reduce it to the paper's AC, to closed loop and to open loop.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from sgac_vla import AdaptiveChunking, ClosedLoop, OpenLoop
+from sgac_vla.execution import AdaptiveChunkingRule, ChunkDriver, Latency, OpenLoopRule, RowState
+from sgac_vla.executors import ActionStats, make_executor
+
+H, D = 8, 4
+
+
+class Chunks:
+    """Seeded chunks (B, H, D) near a per-row base (``noise`` small: plans agree, AC keeps), or (B, N, H, D)."""
+
+    def __init__(self, b: int = 1, seed: int = 0, noise: float = 0.05, n: int | None = None) -> None:
+        self.gen = torch.Generator().manual_seed(seed)
+        self.shape = (b, H, D) if n is None else (b, n, H, D)
+        self.base = torch.randn((b, 1, D), generator=self.gen)
+        if n is not None:
+            self.base = self.base.unsqueeze(1)
+        self.noise = noise
+        self.calls: list[torch.Tensor] = []
+
+    def __call__(self, obs: object) -> torch.Tensor:
+        chunk = self.base + self.noise * torch.randn(self.shape, generator=self.gen)
+        self.calls.append(chunk)
+        return chunk
+
+
+def _actions(executor, steps: int = 30) -> list[torch.Tensor]:
+    return [executor.step(t) for t in range(steps)]
+
+
+def test_the_driver_is_fed_from_outside_and_never_calls_a_policy() -> None:
+    driver = ChunkDriver(OpenLoopRule(h=3))
+    assert driver.wants() is None  # before the first chunk: every row, batch size unknown
+    with pytest.raises(RuntimeError, match="before any chunk"):
+        driver.act()
+    chunk = torch.arange(2 * H * D, dtype=torch.float32).view(2, H, D)
+    driver.deliver(None, chunk)
+    assert torch.equal(driver.act(), chunk[:, 0])
+    assert driver.wants().tolist() == [False, False]
+    driver.reset(rows=[1])
+    assert driver.wants().tolist() == [False, True]  # the reset row asks; the other runs its plan
+    driver.deliver([1], chunk[:1] + 100)
+    assert torch.equal(driver.act(), torch.stack([chunk[0, 1], chunk[0, 0] + 100]))
+    with pytest.raises(ValueError, match="2 chunks delivered for 1 rows"):
+        driver.deliver([0], chunk)
+
+
+def test_ages_count_steps_since_the_observation_an_action_came_from() -> None:
+    ol = OpenLoop(Chunks(), h=4)
+    _actions(ol, 12)
+    assert [float(t.age[0]) for t in ol.trace] == [0, 1, 2, 3] * 3
+    cl = ClosedLoop(Chunks())
+    _actions(cl, 5)
+    assert all(float(t.age[0]) == 0 for t in cl.trace)
+    ac = AdaptiveChunking(Chunks(noise=0.0), tau=0.9)  # identical chunks: AC keeps its first plan
+    _actions(ac, 10)
+    # the queue holds H actions; each keep appends the new chunk's far end, which runs H − 1 steps later
+    assert [float(t.age[0]) for t in ac.trace] == [*range(H), H - 1, H - 1]
+    # under latency a chunk's first action runs k steps after its observation; the idle action has no age
+    late = OpenLoop(Chunks(), h=4, latency=Latency(100))
+    _actions(late, 8)
+    ages = [float(t.age[0]) for t in late.trace]
+    assert math.isnan(ages[0]) and math.isnan(ages[1]) and ages[2:6] == [2, 3, 4, 5]
+
+
+def test_keep_m_bounds_the_executed_actions_age_and_keep_0_is_closed_loop() -> None:
+    paper = AdaptiveChunking(Chunks(noise=0.01), tau=0.5)
+    _actions(paper)
+    assert max(float(t.age[0]) for t in paper.trace) > 3  # the paper's keep runs actions predicted long ago
+    for m in (1, 3):
+        bounded = AdaptiveChunking(Chunks(noise=0.01), tau=0.5, keep=m)
+        _actions(bounded)
+        ages = [float(t.age[0]) for t in bounded.trace]
+        assert max(ages) == m and not any(bool(t.replanned[0]) for t in bounded.trace[1:])
+    cl, zero = ClosedLoop(Chunks(b=2, seed=3)), AdaptiveChunking(Chunks(b=2, seed=3), tau=0.5, keep=0)
+    assert all(torch.equal(a, b) for a, b in zip(_actions(cl), _actions(zero), strict=True))
+
+
+@pytest.mark.parametrize("options", [{}, {"window": 3}, {"gripper": D - 1}, {"keep": 2}, {"confirm": 2}])
+def test_tau_inf_is_closed_loop_whatever_the_options(options: dict) -> None:
+    n = options.get("confirm")
+    policy = Chunks(b=2, seed=5, n=n) if n else Chunks(b=2, seed=5)
+    ac = AdaptiveChunking(policy, tau=math.inf, **options)
+    actions = _actions(ac, 12)
+    for t, (action, chunk) in enumerate(zip(actions, policy.calls, strict=True)):
+        if n:  # replaced every step by the sample nearest the plan: one of this step's samples
+            assert any(torch.equal(action[r], chunk[r, i, 0]) for r in range(2) for i in range(n))
+        else:
+            assert torch.equal(action, chunk[:, 0]), t
+
+
+def test_the_paper_rule_and_its_options_at_their_defaults_are_bit_identical() -> None:
+    plain = AdaptiveChunking(Chunks(b=3, seed=9, noise=0.3), tau=0.97)
+    explicit = make_executor("ac", Chunks(b=3, seed=9, noise=0.3), tau=0.97, window=1, gripper=None, keep=None,
+                             confirm=1, center=True)
+    assert all(torch.equal(a, b) for a, b in zip(_actions(plain), _actions(explicit), strict=True))
+
+
+def test_window_compares_the_mean_similarity_of_the_next_k_actions() -> None:
+    rule = AdaptiveChunkingRule(tau=0.5, window=3)
+    plan = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [5.0, 5.0]])
+    new = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 1.0], [-5.0, 5.0]])
+    cos = torch.nn.functional.cosine_similarity(plan[:3], new[:3], dim=-1)
+    assert float(rule.similarity(plan, new)[0]) == pytest.approx(float(cos.mean()))
+    assert float(rule.similarity(plan[:2], new)[0]) == pytest.approx(float(cos[:2].mean()))  # cut to the shorter
+
+
+def test_gripper_is_decided_by_the_newest_chunk_and_never_replans_the_arm() -> None:
+    g = D - 1
+    base = torch.tensor([1.0, 0.5, -0.2, 1.0])
+    calls = []
+
+    def policy(obs: int) -> torch.Tensor:
+        chunk = base.expand(1, H, D).clone()
+        chunk[..., g] = 1.0 if obs % 2 == 0 else -1.0  # the gripper command flips every step
+        calls.append(chunk)
+        return chunk
+
+    ac = AdaptiveChunking(policy, tau=0.99, gripper=g)
+    actions = _actions(ac, 6)
+    assert [float(a[0, g]) for a in actions] == [1.0, -1.0, 1.0, -1.0, 1.0, -1.0]  # always the newest command
+    assert [bool(t.replanned[0]) for t in ac.trace] == [True] + [False] * 5  # the arm never replans for it
+    paper = AdaptiveChunking(policy, tau=0.99)
+    _actions(paper, 6)
+    assert all(bool(t.replanned[0]) for t in paper.trace)  # the raw cosine replans on every gripper flip
+
+
+def test_center_false_compares_actions_divided_by_the_scale_without_the_offset() -> None:
+    stats = ActionStats(min=torch.tensor([-1.0, 0.0]), max=torch.tensor([1.0, 4.0]))
+    a, b = torch.tensor([[0.5, 1.0]]), torch.tensor([[0.4, 2.0]])
+    scaled = AdaptiveChunkingRule(stats=stats, center=False).similarity(a, b)
+    scale = torch.tensor([1.0, 2.0])  # half the range
+    assert float(scaled[0]) == pytest.approx(float(torch.nn.functional.cosine_similarity(a / scale, b / scale)))
+    centred = AdaptiveChunkingRule(stats=stats).similarity(a, b)
+    lo = torch.tensor([-1.0, 0.0])
+    expect = torch.nn.functional.cosine_similarity(2 * (a - lo) / (2 * scale) - 1, 2 * (b - lo) / (2 * scale) - 1)
+    assert float(centred[0]) == pytest.approx(float(expect))
+
+
+def test_confirm_keeps_when_any_sample_agrees_and_else_takes_the_sample_nearest_the_plan() -> None:
+    rule = AdaptiveChunkingRule(tau=0.9, confirm=2)
+    plan = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
+    agree, outlier = torch.tensor([[1.0, 0.1]] * 4), torch.tensor([[-1.0, 0.0]] * 4)
+    row = RowState(plan=plan.clone(), fresh=False)
+    merge = rule.merge(row, torch.stack([outlier, agree]))
+    assert not merge.replanned and torch.equal(row.plan, torch.cat([plan, agree[3:]]))  # appended from the agreeing one
+    near, far = torch.tensor([[0.0, 1.0]] * 4), torch.tensor([[-1.0, 0.0]] * 4)
+    row = RowState(plan=plan.clone(), fresh=False)
+    merge = rule.merge(row, torch.stack([far, near]))
+    assert merge.replanned and torch.equal(row.plan, near)  # none agrees: the sample nearest the plan
+    one = AdaptiveChunkingRule(tau=0.9)
+    assert one.sampled is False and rule.sampled is True and rule.num_samples == 2
+
+
+def test_a_calibrated_tau_replans_two_samples_of_one_observation_at_the_given_rate() -> None:
+    gen = torch.Generator().manual_seed(0)
+    base = torch.randn(400, 1, D, generator=gen)
+    first = base + 0.3 * torch.randn(400, H, D, generator=gen)
+    second = base + 0.3 * torch.randn(400, H, D, generator=gen)
+    rule = AdaptiveChunkingRule().calibrated(first, second, quantile=0.1)
+    sims = torch.nn.functional.cosine_similarity(first[:, 0], second[:, 0], dim=-1)
+    assert float((sims < rule.tau).float().mean()) == pytest.approx(0.1, abs=0.01)
+    with pytest.raises(ValueError, match="quantile"):
+        AdaptiveChunkingRule().calibrated(first, second, quantile=1.0)
+
+
+@pytest.mark.parametrize(
+    ("options", "match"),
+    [({"window": 0}, "window"), ({"keep": -1}, "keep"), ({"confirm": 0}, "confirm"), ({"gripper": 1.5}, "gripper"),
+     ({"center": "yes"}, "center")],
+)
+def test_bad_ac_options_are_refused_naming_them(options: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        AdaptiveChunkingRule(**options)
