@@ -50,7 +50,7 @@ from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
 from eval_libero.realtime import realtime_fields
 from eval_libero.video import video_name, write_video
-from sgac_vla.execution import AdaptiveChunkingRule, ChunkDriver
+from sgac_vla.execution import ChunkDriver
 
 __all__ = [
     "EpisodeLoop",
@@ -61,6 +61,8 @@ __all__ = [
     "error_record",
     "latency_percentiles",
     "run_loop",
+    "trace_fields",
+    "world_state",
 ]
 
 _UNLOADED = object()
@@ -112,6 +114,49 @@ def error_record(episode: Episode, error: str) -> dict[str, Any]:
     return record
 
 
+TRACE_DIGITS = 3
+"""Decimals of the similarities in a record's trace."""
+
+
+def world_state(env: LiberoSpatialEnv, action: Tensor) -> tuple[int, int, int]:
+    """What a trace keeps of one step besides the executor's own: the executed gripper command's sign (±1, 0), the
+    hand–bowl and bowl–plate distances in mm (the task's goal is the black bowl on the plate)."""
+    raw = env.raw_obs
+    hand, bowl, plate = raw["robot0_eef_pos"], raw["akita_black_bowl_1_pos"], raw["plate_1_pos"]
+    gripper = float(action[-1])
+    sign = 1 if gripper > 0 else -1 if gripper < 0 else 0
+    return sign, round(1000 * float(np.linalg.norm(hand - bowl))), round(1000 * float(np.linalg.norm(bowl - plate)))
+
+
+def trace_fields(trace: Sequence[Any], world: Sequence[tuple[int, int, int]] = ()) -> dict[str, Any]:
+    """A record's compact per-step ``trace`` and its per-episode summaries, from the driver's trace (one row) and
+    the per-step :func:`world_state` (observed before each action ran).
+
+    ``trace``: ``replanned`` (bools), ``similarity`` (AC's, rounded; ``None`` where not measured), ``age`` (the
+    executed action's age in control steps, ``None`` for the idle action), and when the world was recorded
+    ``gripper`` (±1), ``hand_bowl_mm`` and ``bowl_plate_mm``. Summaries: ``replan_rate`` (replans per step),
+    ``age_mean`` and ``age_max`` (over the steps that ran a planned action; ``None`` without one).
+    """
+    sims = [float(t.similarity[0]) for t in trace]
+    ages = [None if t.age is None or math.isnan(float(t.age[0])) else int(t.age[0]) for t in trace]
+    out: dict[str, Any] = {
+        "replanned": [bool(t.replanned[0]) for t in trace],
+        "similarity": [None if math.isnan(v) else round(v, TRACE_DIGITS) for v in sims],
+        "age": ages,
+    }
+    if world:
+        out["gripper"] = [w[0] for w in world]
+        out["hand_bowl_mm"] = [w[1] for w in world]
+        out["bowl_plate_mm"] = [w[2] for w in world]
+    known = [a for a in ages if a is not None]
+    return {
+        "trace": out,
+        "replan_rate": round(sum(out["replanned"]) / len(trace), 4) if trace else 0.0,
+        "age_mean": round(sum(known) / len(known), 3) if known else None,
+        "age_max": max(known) if known else None,
+    }
+
+
 def close_record(
     record: dict[str, Any],
     episode: Episode,
@@ -120,24 +165,20 @@ def close_record(
     frames: list[np.ndarray] | None,
     latencies: Sequence[float],
     start: float,
+    world: Sequence[tuple[int, int, int]] = (),
 ) -> None:
     """Fill in what an episode's driver, video and timing give its record.
 
     ``driver``: the episode's driver (``None`` when the episode failed before building it); ``frames``: the video
     frames (written to ``settings.video_dir``); ``latencies``: model-call wall times in seconds; ``start``: the
-    episode's ``time.perf_counter()`` start.
+    episode's ``time.perf_counter()`` start; ``world``: per step, :func:`world_state` (for the trace).
     """
     if driver is not None:
         trace = driver.trace
         record["steps"] = len(trace)
         record["model_calls"] = driver.num_queries
         record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
-        if isinstance(driver.rule, AdaptiveChunkingRule):
-            sims = [float(t.similarity[0]) for t in trace]
-            record["trace"] = {
-                "replanned": [bool(t.replanned[0]) for t in trace],
-                "similarity": [None if math.isnan(v) else v for v in sims],
-            }
+        record.update(trace_fields(trace, world))
         if settings.realtime is not None:
             record.update(realtime_fields(driver, settings.realtime, episode.method.name))
     if frames:
@@ -340,6 +381,7 @@ class _Slot:
     done: bool = False
     latencies: list[float] = field(default_factory=list)
     frames: list[np.ndarray] | None = None
+    world: list[tuple[int, int, int]] = field(default_factory=list)
     started: float = 0.0
 
 
@@ -454,6 +496,7 @@ class EpisodeLoop:
         slot.episode = episode
         slot.started = time.perf_counter()
         slot.latencies = []
+        slot.world = []
         slot.driver = None
         slot.done = False
         slot.record = base_record(episode)
@@ -507,7 +550,7 @@ class EpisodeLoop:
         record = slot.record
         episode = slot.episode
         assert episode is not None
-        close_record(record, episode, slot.driver, self.settings, slot.frames, slot.latencies, slot.started)
+        close_record(record, episode, slot.driver, self.settings, slot.frames, slot.latencies, slot.started, slot.world)
         if self.n > 1:
             record["envs_per_worker"] = self.n  # batched numbers differ from N = 1 in floating-point rounding
         slot.episode, slot.driver, slot.record, slot.done = None, None, {}, False
@@ -614,6 +657,7 @@ class EpisodeLoop:
         assert slot.driver is not None and slot.env is not None
         try:
             action = slot.driver.act()
+            slot.world.append(world_state(slot.env, action[0]))
             result = slot.env.step(action[0].detach().cpu().numpy())
             slot.obs = result.obs
             if result.done:
