@@ -1,7 +1,7 @@
 """Batched evaluation: episodes per hour of one worker at N environments in lockstep, side by side.
 
 For each method (default ``cl``, ``sg+ac``, ``bid``) and each N (default 1, 4, 8) one
-:class:`eval_libero.loop.EpisodeLoop` of N slots in this process runs the *same* episodes (tasks × init
+:class:`eval_libero.run.loop.EpisodeLoop` of N slots in this process runs the *same* episodes (tasks × init
 states × P, seed 7) with the built-in policy (the shipped LeRobot DiffusionPolicy), and the table reports wall
 time, episodes per hour, the speed-up against N = 1, the share of the wall time spent in policy calls, and the
 success rate with its 95 % Wilson interval (same episodes, so the rates of two N should lie within each other's
@@ -22,11 +22,11 @@ from pathlib import Path
 
 import torch
 
-from eval_libero.loop import EpisodeLoop, batch_order
-from eval_libero.methods import method_spec
-from eval_libero.planning import EnvSettings, plan_episodes
 from eval_libero.policies import default_policy_source
-from eval_libero.summary import wilson_interval
+from eval_libero.reporting.summary import wilson_interval
+from eval_libero.run.arms import method_spec
+from eval_libero.run.loop import EpisodeLoop, batch_order
+from eval_libero.run.planning import EnvSettings, plan_episodes
 
 
 def run(method: str, n: int, args: argparse.Namespace, source, shared) -> dict:  # noqa: ANN001

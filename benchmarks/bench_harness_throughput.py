@@ -2,7 +2,7 @@
 
 Both sides run the same task and init state for ``--steps`` control steps after LIBERO's reset, init state and 10
 wait steps. *raw*: ``ControlEnv.step`` with a constant no-op action in a bare loop. *harness*: one
-:meth:`eval_libero.loop.EpisodeLoop.run_one` with the constant-action plugin policy through the closed-loop executor
+:meth:`eval_libero.run.loop.EpisodeLoop.run_one` with the constant-action plugin policy through the closed-loop executor
 (observation building, policy call and latency timing, executor, success check, record), at P = 0 and at
 P = 3 cm/s (moving plate). Repeats alternate raw and harness to share CPU conditions; the best (fastest)
 repeat of each is compared, which is robust to other processes stealing the CPU. Target: harness ≥ 90 % of the
@@ -21,11 +21,11 @@ from pathlib import Path
 
 import torch
 
-from eval_libero.env import NOOP_ACTION, NUM_WAIT_STEPS
-from eval_libero.loop import EpisodeLoop
-from eval_libero.methods import method_spec
 from eval_libero.policies import PluginSource
-from eval_libero.runner import EnvSettings, Episode
+from eval_libero.run.arms import method_spec
+from eval_libero.run.loop import EpisodeLoop
+from eval_libero.run.runner import EnvSettings, Episode
+from eval_libero.sim.env import NOOP_ACTION, NUM_WAIT_STEPS
 
 
 def make_raw_env(task: int):  # noqa: ANN201 - LIBERO's ControlEnv
@@ -33,7 +33,7 @@ def make_raw_env(task: int):  # noqa: ANN201 - LIBERO's ControlEnv
     from libero.libero import get_libero_path
     from libero.libero.envs.env_wrapper import ControlEnv
 
-    from eval_libero.env import _suite
+    from eval_libero.sim.env import _suite
 
     info = _suite().get_task(task)
     bddl = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)
@@ -42,7 +42,7 @@ def make_raw_env(task: int):  # noqa: ANN201 - LIBERO's ControlEnv
 
 def raw_rate(env, task: int, init: int, steps: int) -> float:  # noqa: ANN001
     """Steps per second of a bare ControlEnv loop (reset, init state and wait steps inside the timed region)."""
-    from eval_libero.env import _init_states
+    from eval_libero.sim.env import _init_states
 
     start = time.perf_counter()
     env.seed(0)

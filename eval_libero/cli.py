@@ -13,8 +13,9 @@ episodes, methods and plate speeds) and prints the success table. Examples::
 All arguments are checked before any episode starts; a bad value exits with status 2 and a message naming it
 (physical settings included: a plate speed the scene's bounds cannot hold, a latency longer than an episode).
 Rerunning with the same ``--out`` resumes: finished episodes (in ``results.jsonl``) are not run again. One run at a
-time per ``--out``: a run holds the folder's lock (:mod:`eval_libero.lock`) from its resume check to its summary,
-and a second run into it exits 2 naming the holder. SIGINT / SIGTERM stop the run cleanly (:mod:`eval_libero.shutdown`):
+time per ``--out``: a run holds the folder's lock (:mod:`eval_libero.run.lock`) from its resume check to its summary,
+and a second run into it exits 2 naming the holder. SIGINT / SIGTERM stop the run cleanly
+(:mod:`eval_libero.run.shutdown`):
 workers stopped, ``summary.md`` written for the recorded episodes, exit status 130 / 143, no traceback.
 Outputs in ``--out``: ``results.jsonl``, ``summary.md``, ``summary_by_task.md``, ``success_vs_P.png``,
 ``ac_trace.png`` (when an AC method ran), ``sweeps.png`` (with ``--sweep``), ``run_config.json`` and, with
@@ -25,7 +26,7 @@ other parameters keep their config values); ``sweeps.png`` draws success against
 
 ``--realtime`` (config ``env.realtime``) keeps the simulator stepping while the policy computes: every call takes
 ``--latency-ms`` of simulated time (or its measured wall time with ``--latency-model measured``); see
-:mod:`eval_libero.realtime`.
+:mod:`eval_libero.run.realtime`.
 """
 
 from __future__ import annotations
@@ -40,14 +41,20 @@ from pathlib import Path
 from typing import Any
 
 from eval_libero.config import QUICK_RUN, load_config
-from eval_libero.env import NUM_TASKS
-from eval_libero.lock import OutputLock, write_atomic
-from eval_libero.methods import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_methods, method_spec
-from eval_libero.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
 from eval_libero.policies import PolicySource, resolve_policy
-from eval_libero.ray_backend import RayOptions, run_episodes_ray
-from eval_libero.realtime import RealtimeSettings, check_realtime
-from eval_libero.records import (
+from eval_libero.reporting.summary import (
+    markdown_table,
+    plot_ac_trace,
+    plot_success_vs_level,
+    plot_sweeps,
+    summarize,
+    task_table,
+)
+from eval_libero.run.arms import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_methods, method_spec
+from eval_libero.run.lock import OutputLock, write_atomic
+from eval_libero.run.ray_backend import RayOptions, run_episodes_ray
+from eval_libero.run.realtime import RealtimeSettings, check_realtime
+from eval_libero.run.records import (
     RESULTS_FILE,
     ResultsFileWarning,
     SetupMismatchError,
@@ -56,16 +63,10 @@ from eval_libero.records import (
     run_setup,
     seed_records,
 )
-from eval_libero.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
-from eval_libero.shutdown import RunInterrupted, exit_code, stop_on_signals
-from eval_libero.summary import (
-    markdown_table,
-    plot_ac_trace,
-    plot_success_vs_level,
-    plot_sweeps,
-    summarize,
-    task_table,
-)
+from eval_libero.run.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
+from eval_libero.run.shutdown import RunInterrupted, exit_code, stop_on_signals
+from eval_libero.sim.env import NUM_TASKS
+from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
 from sgac_vla.execution import Latency
 
 __all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
@@ -340,17 +341,17 @@ def _check_latency_bound(
 def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     """Validate everything and build the run (no episode runs here). Raises ``ValueError`` naming a bad value.
 
-    The returned plan's ``lock`` (:class:`~eval_libero.lock.OutputLock`) holds ``--out`` from before the resume
+    The returned plan's ``lock`` (:class:`~eval_libero.run.lock.OutputLock`) holds ``--out`` from before the resume
     check on (taken before the policy loads when the folder exists already); the caller releases it when the run
     is over (``main`` does). On an error it is released here. A folder another run holds raises
-    :class:`~eval_libero.lock.OutputLockedError` (a ``ValueError``) naming the holder.
+    :class:`~eval_libero.run.lock.OutputLockedError` (a ``ValueError``) naming the holder.
 
     Loads the policy once (a checkpoint that cannot load is refused here, not in every episode) and checks the
     output folder against the run's setup. Returns a dict with ``source``, ``shared`` (the loaded model, see
     :meth:`~eval_libero.policies.PolicySource.load_shared`), ``horizon``, ``methods`` (:class:`MethodSpec` list),
-    ``levels``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``ray`` (:class:`~eval_libero.ray_backend.RayOptions`
-    for ``--backend ray``, else ``None``), ``out``, ``settings``, ``setup``, ``max_attempts``, ``config``,
-    ``sweeps`` and ``lock``.
+    ``levels``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``ray``
+    (:class:`~eval_libero.run.ray_backend.RayOptions` for ``--backend ray``, else ``None``), ``out``, ``settings``,
+    ``setup``, ``max_attempts``, ``config``, ``sweeps`` and ``lock``.
     """
     held: list[OutputLock] = []
     try:

@@ -7,15 +7,15 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
                    checkpoint returns its whole predicted future, not only ``n_action_steps``), ``device``, ``options``
                    (keyword arguments for a ``py:module:factory`` plugin), ``convention`` (the observation
                    layout, ``lowdim`` | ``lerobot`` | ``oft``; ``null``: detected from the checkpoint's input
-                   features, see :mod:`eval_libero.conventions`), ``rename_map`` (environment key → policy key, as
+                   features, see :mod:`eval_libero.sim.conventions`), ``rename_map`` (environment key → policy key, as
                    ``lerobot-eval --rename_map``)
-``methods``        per method name, its parameters (see :data:`eval_libero.methods.DEFAULT_METHOD_PARAMS`)
+``methods``        per method name, its parameters (see :data:`eval_libero.run.arms.DEFAULT_METHOD_PARAMS`)
 ``env``            ``max_steps``, ``num_wait_steps`` (10), ``image_size``; ``null`` max steps / image size take
                    the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px);
                    ``realtime``: ``enabled`` (false), ``latency_ms`` (0), ``model`` (``fixed`` | ``measured``),
                    ``method_latency_ms`` (method → ms), ``idle`` (``still`` | ``repeat``), see
-                   :mod:`eval_libero.realtime`
-``moving_target``  ``levels`` (P in cm/s, at most :func:`~eval_libero.moving_target.max_plate_speed` of the
+                   :mod:`eval_libero.run.realtime`
+``moving_target``  ``levels`` (P in cm/s, at most :func:`~eval_libero.sim.moving_target.max_plate_speed` of the
                    bounds: 600 cm/s by default), ``start`` (``first_step`` | ``grasp``), ``bounds`` (x/y min/max, m)
 ``run``            ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
                    corresponding command-line flags; ``max_attempts`` (attempts in all of an episode that keeps
@@ -37,10 +37,10 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from eval_libero.conventions import CONVENTIONS
-from eval_libero.env import NUM_INIT_STATES, NUM_TASKS
-from eval_libero.methods import DEFAULT_METHOD_PARAMS, METHOD_NAMES
-from eval_libero.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
+from eval_libero.run.arms import DEFAULT_METHOD_PARAMS, METHOD_NAMES
+from eval_libero.sim.conventions import CONVENTIONS
+from eval_libero.sim.env import NUM_INIT_STATES, NUM_TASKS
+from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
 
 __all__ = ["CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "load_config", "merge_config"]
 
@@ -208,7 +208,7 @@ def _get(config: Mapping[str, Any], dotted: str) -> Any:
 
 def check_config(config: Mapping[str, Any], where: str = "config") -> None:
     """Check every value of a merged config (:data:`CHECKS`); raises ``ValueError`` naming ``where``, the key
-    and the value. Method parameters are checked by :func:`eval_libero.methods.method_spec` when a run is built."""
+    and the value. Method parameters are checked by :func:`eval_libero.run.arms.method_spec` when a run is built."""
     for key, check in CHECKS.items():
         value = _get(config, key)
         problem = check(value)

@@ -7,7 +7,7 @@ A source is resolved once per process from the ``--policy`` string and then boun
 =====================  ====================================================================================
 ``default``            the built-in policy: the LeRobot checkpoint under ``eval_libero/assets/default_policy``;
                        while none is shipped, the scripted expert (a notice is printed)
-``scripted``           :class:`~eval_libero.expert.ScriptedExpert`, its action repeated over the chunk
+``scripted``           :class:`~eval_libero.sim.expert.ScriptedExpert`, its action repeated over the chunk
 a directory            a LeRobot policy checkpoint (``config.json`` + weights, saved by ``save_pretrained``)
 ``py:module:factory``  a plugin: ``factory(**policy_options)`` returns a chunk policy (see below)
 =====================  ====================================================================================
@@ -18,7 +18,7 @@ conditioned models see every frame even when an executor queries them only every
 returns ``(1, n, H, 7)`` for BID.
 
 A plugin factory returns either a callable ``obs -> (1, H, 7)`` array/tensor (``obs`` is the env's observation
-dict, see :mod:`eval_libero.env`) or an object that also has any of ``reset()``, ``observe(obs)``,
+dict, see :mod:`eval_libero.sim.env`) or an object that also has any of ``reset()``, ``observe(obs)``,
 ``sample(obs, n)``, ``obs_mode`` (``"lowdim"``/``"camera"``), ``model`` (a torch module that
 :func:`sgac_vla.apply_self_guidance` can guide) and ``horizon`` (its chunk length H, so executor parameters are
 checked before the first episode). The factory is called once per worker process, for the whole run.
@@ -38,8 +38,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from eval_libero.conventions import Convention, check_convention, check_features, detect_convention
-from eval_libero.env import ACTION_DIM, LiberoSpatialEnv, ObsMode
+from eval_libero.sim.conventions import Convention, check_convention, check_features, detect_convention
+from eval_libero.sim.env import ACTION_DIM, LiberoSpatialEnv, ObsMode
 from sgac_vla.executors import ActionStats
 
 __all__ = [
@@ -133,7 +133,7 @@ class PolicySource(ABC):
 
     obs_mode: ObsMode = "lowdim"
     convention: Convention = "lowdim"
-    """The observation layout the policy reads (:mod:`eval_libero.conventions`)."""
+    """The observation layout the policy reads (:mod:`eval_libero.sim.conventions`)."""
 
     @abstractmethod
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
@@ -212,7 +212,7 @@ def files_sha256(folder: str | Path, patterns: tuple[str, ...] = _CHECKPOINT_FIL
 # ---------------------------------------------------------------------------------------------- scripted
 class _ScriptedPolicy(EpisodePolicy):
     def __init__(self, env: LiberoSpatialEnv, horizon: int) -> None:
-        from eval_libero.expert import ScriptedExpert
+        from eval_libero.sim.expert import ScriptedExpert
 
         self.expert = ScriptedExpert(env)
         self.horizon = horizon
@@ -273,7 +273,7 @@ class _LeRobotPolicy(EpisodePolicy):
     """A LeRobot checkpoint on env observations, through the chunk source :class:`SGACPolicy` uses.
 
     ``observe`` preprocesses the env observation into a LeRobot batch and hands it to
-    :class:`~sgac_vla.diffusion.source.LeRobotChunks`, which records it for a live guidance (so the SG past
+    :class:`~sgac_vla.denoising.source.LeRobotChunks`, which records it for a live guidance (so the SG past
     window carries it too) and queues it into a DiffusionPolicy's own observation window; chunks are
     postprocessed to env units (float32), so executors compare and blend actions in the env's action space.
 
@@ -290,7 +290,7 @@ class _LeRobotPolicy(EpisodePolicy):
         postprocess: Callable[..., Any],
         convention: Convention = "lowdim",
     ) -> None:
-        from sgac_vla.diffusion.source import LeRobotChunks
+        from sgac_vla.denoising.source import LeRobotChunks
 
         self.model = policy
         self.action_stats = action_stats_of(postprocess)
@@ -395,7 +395,7 @@ class LeRobotSource(PolicySource):
     The observation ``convention`` is detected from the checkpoint's input features (after ``rename_map``:
     environment key → policy key, applied by the checkpoint's own rename step as ``lerobot-eval --rename_map``
     does) unless given; a checkpoint whose features the convention does not provide is refused here, before any
-    episode (:func:`~eval_libero.conventions.check_features`).
+    episode (:func:`~eval_libero.sim.conventions.check_features`).
 
     ``full_chunk`` (default): a DiffusionPolicy returns its whole predicted future, ``horizon − n_obs_steps + 1``
     actions (15 for H = 16, two observations), instead of the ``n_action_steps`` it was trained to execute. The

@@ -8,9 +8,9 @@
 #
 # The commands are the study plan's own (STUDY/study.json "commands": the L = 0 check on task 0, then one sgac-eval
 # run per latency L > 0; the default STUDY is docs/results/realtime). The L = 0 arms are the main table's P = 1
-# records (`python -m eval_libero.report run main`); TASKS / FIRST_INIT / EPISODES / MAX_STEPS shrink them for a check, WORKERS sets
+# records (`python -m eval_libero.reporting.report run main`); TASKS / FIRST_INIT / EPISODES / MAX_STEPS shrink them for a check, WORKERS sets
 # --workers (default 2). After every run the records are exported (trimmed) into STUDY/results.jsonl with
-# `python -m eval_libero.report export`, so the study file grows as the runs finish; `python -m eval_libero.report`
+# `python -m eval_libero.reporting.report export`, so the study file grows as the runs finish; `python -m eval_libero.reporting.report`
 # then renders docs/RESULTS.md from it. Each run is seeded with STUDY/results.jsonl (`sgac-eval --resume-from`), so
 # on a fresh clone, where runs/ is empty, the committed episodes are not run again; an export never drops one.
 set -euo pipefail
@@ -56,6 +56,6 @@ for line in "${RUN_ARGS[@]}"; do
         "${seed[@]}"
     outs=()
     for j in $(seq 0 "$k"); do [ -f "$RUNS/$j/results.jsonl" ] && outs+=("$RUNS/$j"); done
-    "$PY" -m eval_libero.report --results "$(dirname "$STUDY")" export "$(basename "$STUDY")" --from "${outs[@]}"
+    "$PY" -m eval_libero.reporting.report --results "$(dirname "$STUDY")" export "$(basename "$STUDY")" --from "${outs[@]}"
     k=$((k + 1))
 done

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Re-run every evaluation of the superseded session-2 page docs/history/RESULTS_v3_session2.md (resumable: rerun to continue).
-# The current page, docs/RESULTS.md, is produced by `python -m eval_libero.report run <study>` for each study in docs/results/.
+# The current page, docs/RESULTS.md, is produced by `python -m eval_libero.reporting.report run <study>` for each study in docs/results/.
 #   [FROM_STEP=N] scripts/reproduce_results.sh [POLICY_DIR] [WEAK_DIR]     (FROM_STEP skips steps 1..N-1)
 # POLICY_DIR defaults to the shipped policy; WEAK_DIR (BID's and AutoGuidance's weak checkpoint) to the early
-# snapshot that `python -m eval_libero.train_default_policy ... --snapshot-every 5000` keeps (docs/default_policy.md).
+# snapshot that `python -m eval_libero.training.train_default_policy ... --snapshot-every 5000` keeps (docs/default_policy.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 POLICY=${1:-eval_libero/assets/default_policy}

@@ -12,7 +12,7 @@ A configuration has two typed parts, validated when built (bad input fails befor
     run.remove()                                 # the model is exactly as before
 
 ``source`` is a :class:`ChunkSource`: it sees every control step's observation (``observe``) and returns
-chunks when the executor asks. :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` (deployment, the server)
+chunks when the executor asks. :class:`~sgac_vla.denoising.sgac_policy.SGACPolicy` (deployment, the server)
 and the harness's LeRobot policies use the same LeRobot source, so the past a guided chunk sees is the
 observation Δt control steps back in all three.
 
@@ -37,7 +37,7 @@ from sgac_vla.execution.driver import ChunkDriver, IdleRule
 from sgac_vla.execution.latency import Latency
 from sgac_vla.execution.rules import Rule
 from sgac_vla.executors import EXECUTORS, ChunkExecutor, executor_defaults, make_executor, make_rule
-from sgac_vla.guidance import DEFAULT_W, NEGATIVES, NegativeBranch, check_weight
+from sgac_vla.guidance import DEFAULT_W, NEGATIVES, NegativeBranch, check_weight, is_weight
 from sgac_vla.handle import GuidanceHandle
 
 __all__ = [
@@ -111,7 +111,7 @@ class GuidanceConfig:
 
     def __post_init__(self) -> None:
         w = self.w
-        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+        if not is_weight(w):
             raise SettingError(f"<w> (guidance weight) must be a finite number >= 0, got {w!r}")
         object.__setattr__(self, "w", check_weight(w))
         if self.kind not in _kinds():

@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from eval_libero.cli import main
-from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
-from eval_libero.methods import build_method, method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource, action_stats_of
-from eval_libero.runner import RESULTS_FILE, EnvSettings, plan_episodes, read_results, run_episodes
+from eval_libero.run.arms import build_method, method_spec
+from eval_libero.run.runner import RESULTS_FILE, EnvSettings, plan_episodes, read_results, run_episodes
+from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 ACTION_MIN = -torch.arange(1.0, ACTION_DIM + 1)  # -1 ... -7
 ACTION_MAX = torch.arange(2.0, ACTION_DIM + 2)  # 2 ... 8
@@ -151,8 +151,8 @@ def test_chunk_8_makes_ac_see_the_first_8_actions_of_each_chunk(checkpoint: Path
 @pytest.mark.slow
 def test_serial_and_batched_runs_honour_stats_and_chunk(checkpoint: Path, tmp_path: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
-    import eval_libero.loop as loop
-    from eval_libero.loop import run_loop
+    import eval_libero.run.loop as loop
+    from eval_libero.run.loop import run_loop
 
     built: list[Any] = []
     original = loop.arm_driver
@@ -171,7 +171,7 @@ def test_serial_and_batched_runs_honour_stats_and_chunk(checkpoint: Path, tmp_pa
 
 
 def test_a_sweep_over_stats_groups_the_default_records_apart_and_plots_them(tmp_path: Path) -> None:
-    from eval_libero.summary import plot_sweeps, sweep_points
+    from eval_libero.reporting.summary import plot_sweeps, sweep_points
 
     records = [
         {"key": str(i), "method": "ac", "params": params, "P": 1.0, "success": ok, "error": None}

@@ -11,12 +11,12 @@ from typing import Any
 
 import pytest
 
-from eval_libero.env import LiberoSpatialEnv
-from eval_libero.loop import EpisodeLoop, batch_order, run_loop
-from eval_libero.methods import method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource
-from eval_libero.records import RESULTS_FILE, read_results
-from eval_libero.runner import EnvSettings, plan_episodes, run_episodes
+from eval_libero.run.arms import method_spec
+from eval_libero.run.loop import EpisodeLoop, batch_order, run_loop
+from eval_libero.run.records import RESULTS_FILE, read_results
+from eval_libero.run.runner import EnvSettings, plan_episodes, run_episodes
+from eval_libero.sim.env import LiberoSpatialEnv
 
 _VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup", "attempt")
 
@@ -159,7 +159,7 @@ def test_guided_rows_refill_one_at_a_time_and_give_the_records_of_synchronous_wa
 ) -> None:
     """sg+ac at N = 4 with episodes ending at steps 3 and 8: a handle with reset(rows=...) refills a freed row at
     once (its next episode starts while the other rows run) and gives the records of the wave-based run."""
-    import eval_libero.loop as batched
+    import eval_libero.run.loop as batched
 
     _end_task_1_early(monkeypatch)
     source = LeRobotSource(str(checkpoint), device="cpu")

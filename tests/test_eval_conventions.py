@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from eval_libero.conventions import (
+from eval_libero.sim.conventions import (
     CONVENTION_DEFAULTS,
     check_features,
     detect_convention,
@@ -65,7 +65,7 @@ def _lerobot_vector_env(task: int, init: int, size: int, wait: int):
     import gymnasium as gym
     from lerobot.envs.libero import LiberoEnv
 
-    from eval_libero.env import _suite
+    from eval_libero.sim.env import _suite
 
     def make() -> LiberoEnv:
         env = LiberoEnv(
@@ -103,7 +103,7 @@ def _assert_same(ours: dict, theirs: dict) -> None:
 
 @pytest.mark.slow
 def test_lerobot_convention_is_lerobots_env_plus_processor() -> None:
-    from eval_libero.env import LiberoSpatialEnv
+    from eval_libero.sim.env import LiberoSpatialEnv
 
     size, wait, init, seed = 48, 2, 3, 11
     vec = _lerobot_vector_env(0, init, size, wait)
@@ -131,7 +131,7 @@ def test_lerobot_convention_is_lerobots_env_plus_processor() -> None:
 
 @pytest.mark.slow
 def test_oft_convention_is_ofts_prepare_observation() -> None:
-    from eval_libero.env import LiberoSpatialEnv
+    from eval_libero.sim.env import LiberoSpatialEnv
 
     env = LiberoSpatialEnv(0, "camera", image_size=32, num_wait_steps=1, convention="oft")
     try:
@@ -159,7 +159,7 @@ def test_oft_convention_is_ofts_prepare_observation() -> None:
 
 
 def test_conventions_that_render_need_camera_mode() -> None:
-    from eval_libero.env import LiberoSpatialEnv
+    from eval_libero.sim.env import LiberoSpatialEnv
 
     with pytest.raises(ValueError, match="'lerobot' observation convention renders both cameras"):
         LiberoSpatialEnv(0, "lowdim", convention="lerobot")
@@ -199,7 +199,7 @@ def test_a_renamed_checkpoint_reads_lerobots_keys_through_its_rename_step(tmp_pa
     assert tuple(policy(obs).shape) == (1, 10, 7)
 
     # self-guidance on the same policy: the recorded past (s_{t-1}) carries the tokens too
-    from eval_libero.methods import build_method, method_spec
+    from eval_libero.run.arms import build_method, method_spec
 
     run = build_method(method_spec("sg"), policy)
     try:
@@ -214,7 +214,7 @@ def test_a_renamed_checkpoint_reads_lerobots_keys_through_its_rename_step(tmp_pa
 
 
 def test_activation_kind_is_a_method_parameter_and_default_labels_do_not_change() -> None:
-    from eval_libero.methods import method_spec
+    from eval_libero.run.arms import method_spec
 
     plain = method_spec("sg")
     assert plain.params["kind"] == "auto" and plain.params["layers"] is None
@@ -270,7 +270,7 @@ make_oft_probe.convention = "oft"  # type: ignore[attr-defined]
 @pytest.mark.slow
 def test_a_plugin_declaring_oft_gets_ofts_inputs_through_sgac_eval(tmp_path) -> None:
     from eval_libero.cli import main
-    from eval_libero.runner import RESULTS_FILE, read_results
+    from eval_libero.run.runner import RESULTS_FILE, read_results
 
     SEEN_BY_THE_OFT_PROBE.clear()
     config = tmp_path / "oft.yaml"

@@ -1,6 +1,6 @@
 """The shipped default policy (``eval_libero/assets/default_policy``): intact, loads offline, and acts.
 
-The checkpoint is LeRobot's ``DiffusionPolicy`` trained by :mod:`eval_libero.train_default_policy` on the
+The checkpoint is LeRobot's ``DiffusionPolicy`` trained by :mod:`eval_libero.training.train_default_policy` on the
 scripted-expert demos (see ``docs/default_policy.md``). The checksum pins the exact weights the measured
 results in ``docs/RESULTS.md`` came from.
 """
@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import torch
 
-from eval_libero.env import ACTION_DIM, LiberoSpatialEnv
 from eval_libero.policies import DEFAULT_POLICY_DIR, LeRobotSource, resolve_policy
+from eval_libero.sim.env import ACTION_DIM, LiberoSpatialEnv
 
 WEIGHTS_SHA256 = "54457c56eb76ab1b7007d6732e3cb276875fbaee4842e9ef4a0a5a376b8bc54c"
 WEAK_WEIGHTS_SHA256 = "6f36e4eed6ac49028aa8671f1b376a464f10e2a238f9f9d941d022f9b4e72a4e"
@@ -66,7 +66,7 @@ def test_default_policy_loads_offline_and_moves_the_hand_towards_the_bowl(monkey
 
 
 def test_demo_windows_clamp_to_the_episode_and_flag_padding() -> None:
-    from eval_libero.train_default_policy import DemoWindows
+    from eval_libero.training.train_default_policy import DemoWindows
 
     # two episodes of 3 frames each; value = frame index
     column = torch.arange(6, dtype=torch.float32).unsqueeze(1)
@@ -81,7 +81,7 @@ def test_demo_windows_clamp_to_the_episode_and_flag_padding() -> None:
 
 
 def test_split_tasks_deals_round_robin_and_rejects_bad_worker_counts() -> None:
-    from eval_libero.generate_demos import split_tasks
+    from eval_libero.training.generate_demos import split_tasks
 
     assert split_tasks([0, 1, 2, 3, 4], 2) == [[0, 2, 4], [1, 3]]
     assert split_tasks([7], 4) == [[7]]
@@ -90,7 +90,7 @@ def test_split_tasks_deals_round_robin_and_rejects_bad_worker_counts() -> None:
 
 
 def test_weight_average_tracks_with_warm_up_and_swaps_back_exactly() -> None:
-    from eval_libero.train_default_policy import WeightAverage
+    from eval_libero.training.train_default_policy import WeightAverage
 
     module = torch.nn.Linear(2, 1)
     with torch.no_grad():
@@ -122,14 +122,14 @@ def test_weight_average_tracks_with_warm_up_and_swaps_back_exactly() -> None:
     ],
 )
 def test_train_settings_name_the_bad_value(field: str, value: object, message: str) -> None:
-    from eval_libero.train_default_policy import TrainSettings
+    from eval_libero.training.train_default_policy import TrainSettings
 
     with pytest.raises(ValueError, match=message):
         TrainSettings(**{field: value})  # type: ignore[arg-type]
 
 
 def test_demo_generation_rejects_init_ranges_past_the_fifty_init_states(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from eval_libero.generate_demos import generate_demos
+    from eval_libero.training.generate_demos import generate_demos
 
     with pytest.raises(ValueError, match="first_init must be an int in \\[0, 15\\] for per_task 35: 20"):
         generate_demos(tmp_path / "demos", per_task=35, first_init=20)

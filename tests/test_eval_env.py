@@ -8,15 +8,15 @@ import os
 import numpy as np
 import pytest
 
-from eval_libero.env import (
+from eval_libero.sim.env import (
     ENV_STATE_DIM,
     NOOP_ACTION,
     STATE_DIM,
     LiberoSpatialEnv,
     check_task,
 )
-from eval_libero.libero_config import prepare_libero
-from eval_libero.moving_target import CONTROL_PERIOD_S, Bounds, MovingTarget, heading_from_seed
+from eval_libero.sim.libero_config import prepare_libero
+from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, MovingTarget, heading_from_seed
 
 
 @pytest.fixture(scope="module")

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from eval_libero.env import LiberoSpatialEnv
-from eval_libero.expert import ScriptedExpert
-from eval_libero.moving_target import MovingTarget
+from eval_libero.sim.env import LiberoSpatialEnv
+from eval_libero.sim.expert import ScriptedExpert
+from eval_libero.sim.moving_target import MovingTarget
 
 
 def _solve(task: int, init: int, target: MovingTarget | None) -> tuple[bool, int]:
@@ -49,7 +49,7 @@ def test_expert_actions_are_bounded_and_phases_start_at_approach() -> None:
 def test_expert_solves_a_static_episode_and_the_recorder_writes_a_lerobot_dataset(tmp_path: Path) -> None:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from eval_libero.recorder import record_demos
+    from eval_libero.training.recorder import record_demos
 
     summary = record_demos(tmp_path / "demos", tasks=[0], episodes=1)
     assert summary.kept == 1, "the recorder keeps successful episodes only: the expert must solve this one"
@@ -64,7 +64,7 @@ def test_expert_solves_a_static_episode_and_the_recorder_writes_a_lerobot_datase
 
     # the training command runs on it: EMA weights saved, a snapshot kept, and the checkpoint loads and acts
     from eval_libero.policies import LeRobotSource
-    from eval_libero.train_default_policy import TrainSettings, train_default_policy
+    from eval_libero.training.train_default_policy import TrainSettings, train_default_policy
 
     settings = TrainSettings(
         steps=4, batch_size=4, warmup_steps=0, threads=1, device="cpu", log_every=2, save_every=4, snapshot_every=2
@@ -98,8 +98,8 @@ def test_expert_solves_a_static_episode_and_the_recorder_writes_a_lerobot_datase
 
 @pytest.mark.slow
 def test_sampled_placements_are_seeded_and_differ_from_the_fixed_init_states(tmp_path: Path) -> None:
-    from eval_libero.env import LiberoSpatialEnv
-    from eval_libero.recorder import record_demos
+    from eval_libero.sim.env import LiberoSpatialEnv
+    from eval_libero.training.recorder import record_demos
 
     env = LiberoSpatialEnv(0)
     try:

@@ -24,9 +24,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from eval_libero.cli import main
-from eval_libero.methods import method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource
-from eval_libero.records import (
+from eval_libero.run.arms import method_spec
+from eval_libero.run.records import (
     RESULTS_FILE,
     SETUP_FILE,
     ResultsFileWarning,
@@ -35,7 +35,7 @@ from eval_libero.records import (
     record_episodes,
     run_setup,
 )
-from eval_libero.runner import EnvSettings, Episode, plan_episodes
+from eval_libero.run.runner import EnvSettings, Episode, plan_episodes
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent
@@ -284,7 +284,7 @@ def test_the_policy_is_loaded_once_for_a_run_over_several_tasks(tmp_path: Path) 
 
 
 def test_an_episode_loop_loads_a_checkpoint_policy_once_over_tasks(monkeypatch: pytest.MonkeyPatch) -> None:
-    from eval_libero.loop import EpisodeLoop
+    from eval_libero.run.loop import EpisodeLoop
 
     calls = []
     source = ScriptedSource()
@@ -367,7 +367,7 @@ def test_a_fresh_folder_resumes_from_the_committed_trimmed_records_and_runs_only
     """``--resume-from``: a fresh clone has the study's committed records but no run folder; the episodes those
     records hold are seeded, not run again (a trimmed record has no ``wall_s``), records of another setup are
     ignored, and the rest runs."""
-    from eval_libero.report import export_records
+    from eval_libero.reporting.report import export_records
 
     argv = ["--policy", "scripted", "--methods", "cl", "--tasks", "0", "--P", "0", "--seeds", "1"]
     assert _run(tmp_path, *argv, "--episodes", "2") == 0

@@ -40,8 +40,8 @@ def test_the_plugin_env_moves_the_plate_as_the_harness_does() -> None:
     from lerobot_env_sgac_libero import MovingLiberoEnvConfig
     from lerobot_env_sgac_libero.env import MovingTargetLiberoEnv
 
-    from eval_libero.env import LiberoSpatialEnv
-    from eval_libero.moving_target import MovingTarget, heading_from_seed
+    from eval_libero.sim.env import LiberoSpatialEnv
+    from eval_libero.sim.moving_target import MovingTarget, heading_from_seed
 
     register_third_party_plugins()
     config = MovingLiberoEnvConfig(P=5.0, task_ids=[0], observation_height=32, observation_width=32)
@@ -73,7 +73,7 @@ def test_the_plugin_env_moves_the_plate_as_the_harness_does() -> None:
 def test_lerobot_eval_runs_a_tiny_pi0_on_the_moving_plate(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from lerobot.scripts import lerobot_eval
 
-    from eval_libero.moving_target import MovingTarget
+    from eval_libero.sim.moving_target import MovingTarget
 
     cache = write_hub_cache(tmp_path / "hub")
     checkpoint = build_libero_checkpoint("pi0", tmp_path / "pi0", cache)

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from eval_libero.cli import main
-from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
-from eval_libero.runner import RESULTS_FILE, read_results
+from eval_libero.run.runner import RESULTS_FILE, read_results
+from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +57,8 @@ def test_checkpoint_policy_runs_plain_and_self_guided(checkpoint: Path, tmp_path
 def test_bid_and_autoguidance_use_a_weak_checkpoint(checkpoint: Path, tmp_path: Path) -> None:
     import numpy as np
 
-    from eval_libero.methods import build_method, method_spec
     from eval_libero.policies import LeRobotSource
+    from eval_libero.run.arms import build_method, method_spec
 
     policy = LeRobotSource(str(checkpoint), device="cpu").bind(None)  # type: ignore[arg-type]
     obs = {
@@ -92,7 +92,7 @@ def test_bid_and_autoguidance_use_a_weak_checkpoint(checkpoint: Path, tmp_path: 
 
 
 def test_a_weak_checkpoint_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:
-    from eval_libero.methods import method_spec
+    from eval_libero.run.arms import method_spec
 
     with pytest.raises(ValueError, match="methods.bid.weak_checkpoint '/no/such/dir' is not a LeRobot checkpoint"):
         method_spec("bid", {"weak_checkpoint": "/no/such/dir"})
@@ -135,7 +135,7 @@ def test_batched_workers_use_the_shipped_weak_model_for_bid_and_ag(
     """--envs-per-worker N > 1 resolves the weak checkpoint as the serial runner does (param, else ``weak/``)."""
     import shutil
 
-    from eval_libero import loop as batched
+    from eval_libero.run import loop as batched
 
     shipped = tmp_path / "shipped"
     shutil.copytree(checkpoint, shipped)

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from eval_libero import cli
-from eval_libero.lock import LOCK_FILE, OutputLock, OutputLockedError, write_atomic
-from eval_libero.records import SETUP_FILE, check_resume
+from eval_libero.run.lock import LOCK_FILE, OutputLock, OutputLockedError, write_atomic
+from eval_libero.run.records import SETUP_FILE, check_resume
 
 _ARGS = ["--policy", "scripted", "--methods", "cl", "--P", "0", "--tasks", "0", "--episodes", "1", "--no-progress"]
 

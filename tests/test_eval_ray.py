@@ -25,10 +25,9 @@ import pytest
 from torch import Tensor
 
 from eval_libero.cli import main
-from eval_libero.env import LiberoSpatialEnv
-from eval_libero.methods import method_spec
 from eval_libero.policies import EpisodePolicy, ScriptedSource
-from eval_libero.ray_backend import (
+from eval_libero.run.arms import method_spec
+from eval_libero.run.ray_backend import (
     RayOptions,
     RaySweepStats,
     lost_record,
@@ -36,13 +35,14 @@ from eval_libero.ray_backend import (
     run_episodes_ray,
     schedule_on_ray,
 )
-from eval_libero.runner import (
+from eval_libero.run.runner import (
     RESULTS_FILE,
     EnvSettings,
     plan_episodes,
     read_results,
     run_episodes,
 )
+from eval_libero.sim.env import LiberoSpatialEnv
 
 _WAIT_FOR_KILL_S = 300.0  # a deadline, not a sleep: Ray start-up on a loaded 2-core box took over 60 s
 _VOLATILE_FIELDS = ("wall_s", "latency_p50_ms", "latency_p95_ms", "setup", "attempt")
@@ -224,8 +224,8 @@ def test_options_name_the_bad_value(kwargs: dict[str, Any], named: str) -> None:
 _WITHOUT_RAY = """
 import sys
 sys.modules["ray"] = None  # any `import ray` now raises ImportError
-import sgac_vla, eval_libero.cli, eval_libero.runner, eval_libero.ray_backend
-from eval_libero.ray_backend import RayOptions, ray_session
+import sgac_vla, eval_libero.cli, eval_libero.run.runner, eval_libero.run.ray_backend
+from eval_libero.run.ray_backend import RayOptions, ray_session
 try:
     with ray_session(RayOptions()):
         pass
@@ -241,7 +241,7 @@ def test_core_and_local_backend_import_without_ray() -> None:
 
 
 def test_local_backend_does_not_import_ray() -> None:
-    code = "import sys, eval_libero.cli, eval_libero.ray_backend; print('ray' in sys.modules)"
+    code = "import sys, eval_libero.cli, eval_libero.run.ray_backend; print('ray' in sys.modules)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "False"

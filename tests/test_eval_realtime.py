@@ -1,4 +1,4 @@
-"""``sgac-eval --realtime``: the simulator keeps stepping while the policy computes (eval_libero.realtime)."""
+"""``sgac-eval --realtime``: the simulator keeps stepping while the policy computes (eval_libero.run.realtime)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from eval_libero.cli import main
-from eval_libero.loop import EpisodeLoop, run_loop
-from eval_libero.methods import method_spec
-from eval_libero.moving_target import CONTROL_PERIOD_S
-from eval_libero.planning import EnvSettings, plan_episodes
 from eval_libero.policies import ScriptedSource
-from eval_libero.realtime import RealtimeSettings, check_realtime, idle_rule
-from eval_libero.records import RESULTS_FILE, read_results
+from eval_libero.run.arms import method_spec
+from eval_libero.run.loop import EpisodeLoop, run_loop
+from eval_libero.run.planning import EnvSettings, plan_episodes
+from eval_libero.run.realtime import RealtimeSettings, check_realtime, idle_rule
+from eval_libero.run.records import RESULTS_FILE, read_results
+from eval_libero.sim.moving_target import CONTROL_PERIOD_S
 
 STEPS = 24
 _OUTCOME = ("key", "success", "steps", "model_calls", "replans", "error", "trace")
@@ -160,8 +160,8 @@ def test_rtc_runs_a_lerobot_pi0_checkpoint_in_real_time(tmp_path: Path) -> None:
     assert records["rtc"]["realtime"]["idle_steps"] == 2
     assert records["rtc"]["model_calls"] == records["ol"]["model_calls"] == 2  # at 0 and 7 (RTC: leftover 7-9)
     # the policy's RTC call inpaints: the new chunk's first k actions follow the leftover it was given (env units)
-    from eval_libero.env import LiberoSpatialEnv
     from eval_libero.policies import LeRobotSource
+    from eval_libero.sim.env import LiberoSpatialEnv
 
     with offline_hub_cache(cache), loading("pi0"):
         source = LeRobotSource(str(checkpoint))
@@ -198,8 +198,8 @@ def test_batched_rows_in_real_time_give_the_unbatched_records() -> None:
 
 @pytest.mark.slow
 def test_the_ray_backend_runs_real_time_episodes_like_the_local_one(tmp_path: Path) -> None:
-    from eval_libero.ray_backend import RayOptions, ray_session, run_episodes_ray
-    from eval_libero.runner import run_episodes
+    from eval_libero.run.ray_backend import RayOptions, ray_session, run_episodes_ray
+    from eval_libero.run.runner import run_episodes
 
     rt = RealtimeSettings(latency_ms=100.0)
     settings = EnvSettings(max_steps=STEPS, realtime=rt)
@@ -232,8 +232,8 @@ def test_batched_diffusion_rows_in_real_time(tmp_path: Path) -> None:
     """A LeRobot DiffusionPolicy, 3 rows per batched call: in real time each row asks only when its call is done."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
-    from eval_libero.runner import run_episodes
+    from eval_libero.run.runner import run_episodes
+    from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
     from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
 
     policy = make_tiny_diffusion(

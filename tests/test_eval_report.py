@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from eval_libero import report
-from eval_libero.stats import mcnemar_exact_p, newcombe_paired_interval, paired_comparison
+from eval_libero.reporting import report
+from eval_libero.reporting.stats import mcnemar_exact_p, newcombe_paired_interval, paired_comparison
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -210,7 +210,7 @@ def test_committed_results_page_is_generated_from_the_committed_records() -> Non
     expected = report.render_page(studies, REPO / "docs", plots=False)
     current = (REPO / "docs" / "RESULTS.md").read_text(encoding="utf-8")
     assert current == expected, (
-        "docs/RESULTS.md is out of date with docs/results/: run `python -m eval_libero.report`"
+        "docs/RESULTS.md is out of date with docs/results/: run `python -m eval_libero.reporting.report`"
     )
 
 

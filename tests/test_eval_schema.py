@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval_libero import report
-from eval_libero.records import ResultsFileWarning, ResultsWriter, read_results
-from eval_libero.schema import RecordError, check_record, record_problem
+from eval_libero.reporting import report
+from eval_libero.run.records import ResultsFileWarning, ResultsWriter, read_results
+from eval_libero.run.schema import RecordError, check_record, record_problem
 
 REPO = Path(__file__).resolve().parents[1]
 

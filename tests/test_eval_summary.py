@@ -7,10 +7,10 @@ import math
 
 import pytest
 
-from eval_libero.methods import check_methods, method_spec
 from eval_libero.policies import ScriptedSource, resolve_policy
-from eval_libero.runner import episode_key, episode_seed, plan_episodes
-from eval_libero.summary import markdown_table, summarize, sweep_points, task_table, wilson_interval
+from eval_libero.reporting.summary import markdown_table, summarize, sweep_points, task_table, wilson_interval
+from eval_libero.run.arms import check_methods, method_spec
+from eval_libero.run.runner import episode_key, episode_seed, plan_episodes
 
 
 def test_wilson_interval_matches_known_values() -> None:
@@ -109,7 +109,7 @@ def test_episode_identity_and_seeds_do_not_depend_on_order() -> None:
 
 
 def test_wilson_bounds_at_zero_and_all_successes_are_exact_and_plot(tmp_path) -> None:
-    from eval_libero.summary import plot_success_vs_level
+    from eval_libero.reporting.summary import plot_success_vs_level
 
     assert wilson_interval(0, 3)[0] == 0.0 and wilson_interval(3, 3)[1] == 1.0  # rounding once gave 5.6e-17
     cells = summarize([_record("cl", 0, False) for _ in range(3)] + [_record("cl", 2, True) for _ in range(3)])

@@ -16,8 +16,8 @@ import pytest
 import torch
 
 from eval_libero import cli
-from eval_libero.lock import OutputLock
-from eval_libero.records import RESULTS_FILE, read_results, record_episodes
+from eval_libero.run.lock import OutputLock
+from eval_libero.run.records import RESULTS_FILE, read_results, record_episodes
 
 REPO = Path(__file__).resolve().parents[1]
 _ARGS = ["--policy", "scripted", "--methods", "cl", "--tasks", "0", "--episodes", "1", "--no-progress"]
@@ -61,7 +61,7 @@ def test_the_fastest_speed_the_scene_holds_is_accepted(tmp_path: Path) -> None:
 
 
 def test_a_moving_target_faster_than_its_bounds_is_refused() -> None:
-    from eval_libero.moving_target import Bounds, MovingTarget, max_plate_speed
+    from eval_libero.sim.moving_target import Bounds, MovingTarget, max_plate_speed
 
     assert max_plate_speed(Bounds()) == pytest.approx(600.0)
     MovingTarget(600.0, 0.0)

@@ -5,7 +5,7 @@ loop and streams observations; the ``policy_server`` answers each observation wi
 (``policy.predict_action_chunk``), which the client merges into its action queue.
 
 * :class:`SGACPolicyServer` wraps the policy the client asks for in
-  :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` (guidance in place), so every chunk is guided. **The
+  :class:`~sgac_vla.denoising.sgac_policy.SGACPolicy` (guidance in place), so every chunk is guided. **The
   past is kept per client**: observations are tagged with the gRPC peer that sent them; the guidance history
   belongs to one client at a time and is reset when a client calls ``Ready`` (a new episode) or when a chunk
   is requested for a different client than the previous one, so one arm's past never guides another arm's
@@ -52,6 +52,7 @@ from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.async_inference.robot_client import RobotClient
 
 from sgac_vla.composition import SGACConfig
+from sgac_vla.denoising.sgac_policy import SGACPolicy
 from sgac_vla.deploy.flags import GuidanceFlags
 from sgac_vla.deploy.guidance_trace import chunk_was_guided
 from sgac_vla.deploy.safety import ActionBounds, ActionClamp
@@ -67,7 +68,6 @@ from sgac_vla.deploy.secure import (
 )
 from sgac_vla.deploy.timing import ControlTimer
 from sgac_vla.deploy.wire import WireError, decode
-from sgac_vla.diffusion.sgac_policy import SGACPolicy
 from sgac_vla.execution.rules import DEFAULT_TAU, AdaptiveChunkingRule, Metric, RowState
 
 __all__ = [

@@ -4,8 +4,8 @@ Importing this package needs only torch; the reference VLA (:mod:`sgac_vla.hooks
 transformers and is not imported here.
 """
 
-from sgac_vla.hooks.batching import current_half, split_halves, stack_current_past
 from sgac_vla.hooks.blocks import BLOCK_PATHS, BlockStack, find_blocks, resolve_blocks, select_layers
+from sgac_vla.hooks.current_past import current_half, split_halves, stack_current_past
 from sgac_vla.hooks.positions import TokenPositions
 from sgac_vla.hooks.steering import MODES, ActivationSteeringHandle, apply_activation_steering
 from sgac_vla.hooks.taps import DEFAULT_TAPS, TAP_KINDS, default_tap, install_tap

@@ -9,10 +9,10 @@ Two ways to get the past activation ``T^i(A^i_{t−1})``:
 
 ``mode="batched"`` (the paper's form)
     The caller runs the model on ``2B`` rows stacking the current inputs (rows ``[0, B)``) and the past inputs
-    (rows ``[B, 2B)``; see :func:`sgac_vla.hooks.batching.stack_current_past`). At every chosen block the
+    (rows ``[B, 2B)``; see :func:`sgac_vla.hooks.current_past.stack_current_past`). At every chosen block the
     current rows become ``out_c + w·(out_c − out_p)``; the past rows are left as they are, so they carry the
     plain, unsteered model on the past input through the whole stack. Take the current half of the result
-    with :func:`sgac_vla.hooks.batching.current_half`. Cost: one forward at batch ``2B``.
+    with :func:`sgac_vla.hooks.current_past.current_half`. Cost: one forward at batch ``2B``.
 
 ``mode="cached"`` (the default; batch-1 cost)
     Each call stores the chosen blocks' outputs *before* steering, and the call ``delta_t`` calls later uses
@@ -189,7 +189,7 @@ class ActivationSteeringHandle(GuidanceHandle):
             raise ValueError(
                 f"{self.label(layer)}: batched activation steering needs 2B rows (current rows, then past "
                 f"rows), got an odd batch of {rows} rows; stack inputs with "
-                "sgac_vla.hooks.batching.stack_current_past"
+                "sgac_vla.hooks.current_past.stack_current_past"
             )
         entry = self._open_call(layer, rows)
         if self._w == 0:

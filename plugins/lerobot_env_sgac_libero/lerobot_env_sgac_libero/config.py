@@ -17,7 +17,7 @@ ENV_TYPE = "libero_moving"
 @dataclass
 class MovingLiberoEnvConfig(LiberoEnv):
     """LeRobot's ``LiberoEnv`` config (cameras, 360 px, 280 steps, the LIBERO processor step) on LIBERO-Spatial,
-    with the plate moving at ``P`` cm/s (``eval_libero.moving_target.MovingTarget``).
+    with the plate moving at ``P`` cm/s (``eval_libero.sim.moving_target.MovingTarget``).
 
     Attributes:
         P: plate speed in cm/s (finite, ≥ 0; 0 is static LIBERO-Spatial). The heading of each episode is drawn
@@ -51,7 +51,7 @@ class MovingLiberoEnvConfig(LiberoEnv):
             raise ValueError("--env.is_libero_plus is not supported by libero_moving")
 
     def bounds(self) -> dict[str, float]:
-        """The plate's rectangle as ``eval_libero.moving_target.Bounds`` fields."""
+        """The plate's rectangle as ``eval_libero.sim.moving_target.Bounds`` fields."""
         return {"x_min": self.x_min, "x_max": self.x_max, "y_min": self.y_min, "y_max": self.y_max}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, Any]]:

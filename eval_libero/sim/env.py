@@ -7,7 +7,7 @@ after loading one (objects settle ~7 cm), at most 220 control steps for libero_s
 (OSC pose deltas in [−1, 1]: xyz, axis-angle rotation, then the gripper: −1 open, +1 close).
 
 The observation dict returned by :meth:`LiberoSpatialEnv.reset` and :meth:`LiberoSpatialEnv.step` follows the
-env's observation ``convention`` (:mod:`eval_libero.conventions`): ``lowdim`` (below, the default), ``lerobot``
+env's observation ``convention`` (:mod:`eval_libero.sim.conventions`): ``lowdim`` (below, the default), ``lerobot``
 (exactly what LeRobot's LIBERO env and processor hand a policy) or ``oft`` (OpenVLA-OFT's inputs). The ``lowdim``
 dict (numpy, unbatched):
 
@@ -33,7 +33,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from eval_libero.conventions import (
+from eval_libero.sim.conventions import (
     CONVENTION_DEFAULTS,
     Convention,
     LeRobotObservation,
@@ -41,8 +41,20 @@ from eval_libero.conventions import (
     lowdim_observation,
     oft_observation,
 )
-from eval_libero.libero_config import prepare_libero
-from eval_libero.moving_target import MovingTarget
+from eval_libero.sim.moving_target import MovingTarget
+from eval_libero.sim.tasks import (
+    ACTION_DIM,
+    ENV_STATE_DIM,
+    MAX_STEPS,
+    NOOP_ACTION,
+    NUM_INIT_STATES,
+    NUM_TASKS,
+    NUM_WAIT_STEPS,
+    OBJECT_NAMES,
+    STATE_DIM,
+    _suite,
+    check_task,
+)
 
 __all__ = [
     "ACTION_DIM",
@@ -62,43 +74,11 @@ __all__ = [
     "task_language",
 ]
 
-NUM_TASKS = 10
-NUM_INIT_STATES = 50
-NUM_WAIT_STEPS = 10
-MAX_STEPS = 220
-ACTION_DIM = 7
-STATE_DIM = 9
-OBJECT_NAMES: tuple[str, ...] = (
-    "akita_black_bowl_1",
-    "akita_black_bowl_2",
-    "cookies_1",
-    "glazed_rim_porcelain_ramekin_1",
-    "plate_1",
-)
-ENV_STATE_DIM = 7 * len(OBJECT_NAMES) + NUM_TASKS
-NOOP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)
-"""The wait-step action: no motion, gripper open."""
-
 ObsMode = Literal["lowdim", "camera"]
 
 
 class SimulationError(RuntimeError):
     """The simulation produced non-finite values (the episode is recorded as a failure)."""
-
-
-def check_task(task: int) -> int:
-    """Validate a LIBERO-Spatial task index (an int in [0, 10))."""
-    if isinstance(task, bool) or not isinstance(task, (int, np.integer)) or not 0 <= int(task) < NUM_TASKS:
-        raise ValueError(f"LIBERO-Spatial task index must be an int in [0, {NUM_TASKS}), got {task!r}")
-    return int(task)
-
-
-@cache
-def _suite() -> Any:
-    prepare_libero()
-    from libero.libero import benchmark
-
-    return benchmark.get_benchmark_dict()["libero_spatial"]()
 
 
 def task_language(task: int) -> str:
@@ -132,7 +112,7 @@ class LiberoSpatialEnv:
         max_steps: control steps per episode after the wait steps; ``None``: the convention's (220 lowdim and
             oft, as OFT's libero_spatial setting; 280 lerobot, as LeRobot's).
         num_wait_steps: no-op steps after loading an init state (not counted in ``max_steps``).
-        convention: the observation layout (:mod:`eval_libero.conventions`).
+        convention: the observation layout (:mod:`eval_libero.sim.conventions`).
 
     Attributes:
         steps: control steps taken in the current episode (wait steps excluded).

@@ -1,15 +1,16 @@
 """The one schema of a ``results.jsonl`` record, shared by every reader and writer.
 
-A record is one JSON object per line (see :mod:`eval_libero.records` for what each field means). This module says
+A record is one JSON object per line (see :mod:`eval_libero.run.records` for what each field means). This module says
 which fields a record must have, which it may have, and the JSON type and range of each; every program that reads
 or writes records checks them here:
 
-* ``sgac-eval`` (:mod:`eval_libero.records`): :class:`~eval_libero.records.ResultsWriter` refuses to write a record
-  the schema rejects (``ValueError`` naming the field); the run-folder reader skips such a line with a
-  :class:`~eval_libero.records.ResultsFileWarning` naming the file and line (a run killed mid-write must resume);
-* ``python -m eval_libero.report export`` refuses a run folder or study file holding one (``file:line: reason``,
-  exit 2), and validates each trimmed record before writing it;
-* the page (``python -m eval_libero.report`` and ``--check``) refuses a committed study file holding one (exit 2).
+* ``sgac-eval`` (:mod:`eval_libero.run.records`): :class:`~eval_libero.run.records.ResultsWriter` refuses to write a
+  record the schema rejects (``ValueError`` naming the field); the run-folder reader skips such a line with a
+  :class:`~eval_libero.run.records.ResultsFileWarning` naming the file and line (a run killed mid-write must resume);
+* ``python -m eval_libero.reporting.report export`` refuses a run folder or study file holding one
+  (``file:line: reason``, exit 2), and validates each trimmed record before writing it;
+* the page (``python -m eval_libero.reporting.report`` and ``--check``) refuses a committed study file holding one
+  (exit 2).
 
 Required fields (a record lacks none of them):
 

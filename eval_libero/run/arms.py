@@ -65,6 +65,8 @@ from pathlib import Path
 from typing import Any
 
 from eval_libero.policies import EpisodePolicy, PolicySource
+from eval_libero.run.names import GUIDED_METHODS, METHOD_NAMES
+from eval_libero.run.realtime import RealtimeSettings, idle_rule
 from sgac_vla import Composition, SGACConfig
 from sgac_vla.execution import ChunkDriver, RTCRule
 from sgac_vla.executors import ActionStats, executor_defaults
@@ -84,8 +86,6 @@ __all__ = [
     "method_spec",
 ]
 
-METHOD_NAMES: tuple[str, ...] = ("ol", "cl", "ema", "bid", "sg", "ac", "sg+ac", "ag", "rtc")
-GUIDED_METHODS = frozenset({"sg", "sg+ac", "ag"})
 _SG_EXECUTORS: tuple[str, ...] = ("ac", "cl", "ema", "ol")
 """Executors a guided method may name (BID samples N chunks per step: it is its own method)."""
 
@@ -330,16 +330,16 @@ def method_config(spec: MethodSpec, policy: EpisodePolicy, weak_model: Any = Non
     return spec.config(weak_model=weak_model, action_stats=stats)
 
 
-def arm_driver(spec: MethodSpec, policy: EpisodePolicy, realtime: Any = None) -> ChunkDriver:
+def arm_driver(
+    spec: MethodSpec, policy: EpisodePolicy, realtime: RealtimeSettings | None = None
+) -> ChunkDriver:
     """The driver that runs ``spec``'s chunks for one environment bound to ``policy``.
 
     Its rule is the arm's executor's (AC compares in ``policy``'s statistics under ``stats: checkpoint``; OL / BID
     ask early under ``prefetch``; ``rtc`` is :class:`~sgac_vla.execution.rules.RTCRule` on OL's ``h``). Calls take
-    ``realtime``'s latency for the arm (a :class:`~eval_libero.realtime.RealtimeSettings`, or ``None``: no time),
+    ``realtime``'s latency for the arm (a :class:`~eval_libero.run.realtime.RealtimeSettings`, or ``None``: no time),
     and a row with an empty plan runs ``realtime``'s idle action.
     """
-    from eval_libero.realtime import RealtimeSettings, idle_rule
-
     config = method_config(spec, policy)
     if spec.rtc:
         rule: Any = RTCRule(h=int(spec.params["h"]))

@@ -20,7 +20,7 @@ episodes of that arm run; episodes of another arm wait until the wave drains. A 
 (``reset(rows=...)``) lets a refilled row restart its own past while the others stay guided; with one that cannot,
 rows of a wave start together (synchronous waves). Several guided rows need a LeRobot DiffusionPolicy checkpoint.
 
-Records (see :mod:`eval_libero.records`): :func:`base_record` fields, completed by :func:`close_record` from the
+Records (see :mod:`eval_libero.run.records`): :func:`base_record` fields, completed by :func:`close_record` from the
 slot's driver (steps, model calls, replans, AC's trace, the real-time fields), its video and its call times. An
 episode never raises: an exception — a policy crash, a diverged simulation — becomes the record's ``error`` and
 ``traceback``. Determinism: the environment is rebuilt from the init state, the plate's heading and torch's RNG
@@ -43,13 +43,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from eval_libero.env import LiberoSpatialEnv
-from eval_libero.methods import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
-from eval_libero.moving_target import MovingTarget, heading_from_seed
-from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
-from eval_libero.realtime import realtime_fields
-from eval_libero.video import video_name, write_video
+from eval_libero.run.arms import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
+from eval_libero.run.planning import EnvSettings, Episode
+from eval_libero.run.realtime import realtime_fields
+from eval_libero.sim.env import LiberoSpatialEnv
+from eval_libero.sim.moving_target import MovingTarget, heading_from_seed
+from eval_libero.sim.video import video_name, write_video
 from sgac_vla.execution import ChunkDriver
 
 __all__ = [
@@ -263,7 +263,7 @@ class _DiffusionRows(_Rows):
     batched = True
 
     def __init__(self, shared: Any, n: int) -> None:
-        from sgac_vla.diffusion.batching import stack_cameras
+        from sgac_vla.denoising.observation_batches import stack_cameras
         from sgac_vla.history import ObservationHistory
 
         super().__init__()
@@ -321,7 +321,7 @@ class _DiffusionRows(_Rows):
         ``copies`` samples) runs the one asking row (``slots`` holds one slot): its shape is fixed by ``copies``,
         so it needs no padding — which would cost N times the samples.
         """
-        from sgac_vla.diffusion.batching import repeat_rows
+        from sgac_vla.denoising.observation_batches import repeat_rows
 
         window = self._history.window()
         rows = list(range(self.n)) if copies == 0 else [s.index for s in slots]

@@ -1,10 +1,10 @@
 """The local backend's workers: this process, or a pool of ``spawn``-ed processes.
 
-Each worker keeps one :class:`~eval_libero.loop.EpisodeLoop` of ``n`` environments for its whole life: the model
-is loaded once. Episodes are handed out in :func:`~eval_libero.loop.batch_order`, a worker taking the next one
+Each worker keeps one :class:`~eval_libero.run.loop.EpisodeLoop` of ``n`` environments for its whole life: the model
+is loaded once. Episodes are handed out in :func:`~eval_libero.run.loop.batch_order`, a worker taking the next one
 whenever a slot is free, and each record reaches the parent (the only writer of ``results.jsonl``) the moment its
 episode ends. A worker whose parent died stops at its next record.
-Workers ignore SIGINT; when the parent stops (an error, SIGINT, SIGTERM: :mod:`eval_libero.shutdown`) it terminates
+Workers ignore SIGINT; when the parent stops (an error, SIGINT, SIGTERM: :mod:`eval_libero.run.shutdown`) it terminates
 them, so none outlives the run.
 """
 
@@ -18,10 +18,10 @@ from typing import Any
 
 import torch
 
-from eval_libero.loop import EpisodeLoop, batch_order, run_loop
-from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource
-from eval_libero.shutdown import ignore_sigint
+from eval_libero.run.loop import EpisodeLoop, batch_order, run_loop
+from eval_libero.run.planning import EnvSettings, Episode
+from eval_libero.run.shutdown import ignore_sigint
 
 __all__ = ["run_parallel", "run_serial"]
 

@@ -15,7 +15,7 @@ feature                            shape         content
 
 Only successful episodes are kept by default (a failed demonstration teaches failure). Run it as a module::
 
-    python -m eval_libero.recorder --root data/libero_spatial_expert --tasks 0 1 --episodes 50 --P 0 2
+    python -m eval_libero.training.recorder --root data/libero_spatial_expert --tasks 0 1 --episodes 50 --P 0 2
 """
 
 from __future__ import annotations
@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, LiberoSpatialEnv, check_task
-from eval_libero.expert import ScriptedExpert
-from eval_libero.moving_target import MovingTarget, heading_from_seed
-from eval_libero.runner import episode_seed
+from eval_libero.run.runner import episode_seed
+from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, LiberoSpatialEnv, check_task
+from eval_libero.sim.expert import ScriptedExpert
+from eval_libero.sim.moving_target import MovingTarget, heading_from_seed
 
 __all__ = ["RecordingSummary", "check_init_range", "dataset_features", "main", "record_demos"]
 
@@ -98,7 +98,7 @@ def record_demos(
         tasks: LIBERO-Spatial task indices.
         episodes: init states per task.
         levels: plate speeds P in cm/s (the plate heading comes from the episode seed).
-        seed: base seed (episode seeds as in :func:`eval_libero.runner.episode_seed`).
+        seed: base seed (episode seeds as in :func:`eval_libero.run.runner.episode_seed`).
         cameras: also store agentview and wrist images (rendering is slow on CPU).
         image_size: camera size in pixels.
         keep_failures: keep episodes the expert failed.
@@ -177,8 +177,10 @@ def _frame(obs: dict[str, Any], action: np.ndarray) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``python -m eval_libero.recorder --root DIR [--tasks ...] [--episodes N] [--P ...]``."""
-    parser = argparse.ArgumentParser(prog="python -m eval_libero.recorder", description=__doc__.splitlines()[0])
+    """Command line: ``python -m eval_libero.training.recorder --root DIR [--tasks ...] [--episodes N] [--P ...]``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m eval_libero.training.recorder", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--root", required=True, help="dataset folder to create")
     parser.add_argument("--tasks", nargs="+", type=int, default=list(range(10)))
     parser.add_argument("--episodes", type=int, default=50, help="init states per task")

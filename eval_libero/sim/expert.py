@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from eval_libero.env import LiberoSpatialEnv
+from eval_libero.sim.env import LiberoSpatialEnv
 
 __all__ = ["ExpertPhase", "GraspCandidate", "ScriptedExpert"]
 

@@ -8,7 +8,7 @@ results file is closed, the output folder's lock is released. ``sgac-eval`` then
 episodes recorded so far, prints one line (no traceback) and exits ``128 + signal``: 130 for SIGINT, 143 for SIGTERM.
 
 Later signals during that cleanup are ignored, so a second Ctrl-C cannot interrupt the pool's termination and
-leave workers behind (SIGKILL still ends everything; the records survive it, see :mod:`eval_libero.records`).
+leave workers behind (SIGKILL still ends everything; the records survive it, see :mod:`eval_libero.run.records`).
 Worker processes ignore SIGINT (:func:`ignore_sigint`): a Ctrl-C reaches the whole process group, and the parent
 alone decides how its workers end.
 """

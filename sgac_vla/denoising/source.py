@@ -1,4 +1,4 @@
-"""The chunk source over a LeRobot policy that :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` and the
+"""The chunk source over a LeRobot policy that :class:`~sgac_vla.denoising.sgac_policy.SGACPolicy` and the
 harness's LeRobot checkpoints share (a :class:`~sgac_vla.composition.ChunkSource`).
 
 Per control step, ``observe(batch)`` gets one observation batch (LeRobot layout, B rows, preprocessed):
@@ -22,8 +22,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from sgac_vla.diffusion.base import LeRobotGuidanceHandle, lerobot_class, supported_names
-from sgac_vla.diffusion.batching import batch_size, repeat_rows, stack_cameras
+from sgac_vla.denoising.base import LeRobotGuidanceHandle, lerobot_class, supported_names
+from sgac_vla.denoising.observation_batches import batch_size, repeat_rows, stack_cameras
 
 __all__ = ["LeRobotChunks"]
 

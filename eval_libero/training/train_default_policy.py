@@ -10,7 +10,7 @@ cosine-with-warm-up scheduler presets -- in the paper's shape: ``n_obs_steps=2``
 The 1-D UNet is small (``down_dims=(32, 64, 128)``, ~1.5 M parameters): one CPU thread trains the shipped
 policy (30 000 steps, batch 64, with an EMA of the weights) in ~45 minutes::
 
-    python -m eval_libero.train_default_policy --dataset runs/demos/libero_spatial_expert \\
+    python -m eval_libero.training.train_default_policy --dataset runs/demos/libero_spatial_expert \\
         --out runs/default_policy --snapshot-every 5000 --time-limit-min 59
 
 ``--out`` receives ``config.json`` + ``model.safetensors`` (``save_pretrained``), the processors with their
@@ -308,8 +308,8 @@ def train_default_policy(
     """Train the default ``DiffusionPolicy`` on the LeRobotDatasets at ``dataset_roots``; write it to ``out``.
 
     Args:
-        dataset_roots: local LeRobotDatasets written by :mod:`eval_libero.generate_demos` (same features); their
-            frames are pooled and their statistics aggregated with LeRobot's ``aggregate_stats``.
+        dataset_roots: local LeRobotDatasets written by :mod:`eval_libero.training.generate_demos` (same features);
+            their frames are pooled and their statistics aggregated with LeRobot's ``aggregate_stats``.
         out: checkpoint folder (created; files in it are overwritten).
         settings: hyper-parameters.
         resume: continue from ``out/training_state.pt`` (written at every save); its settings must equal
@@ -464,13 +464,16 @@ def train_default_policy(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``python -m eval_libero.train_default_policy --dataset DIR --out DIR [options]``."""
+    """Command line: ``python -m eval_libero.training.train_default_policy --dataset DIR --out DIR [options]``."""
     defaults = TrainSettings()
     parser = argparse.ArgumentParser(
-        prog="python -m eval_libero.train_default_policy", description=__doc__.splitlines()[0]
+        prog="python -m eval_libero.training.train_default_policy", description=__doc__.splitlines()[0]
     )
     parser.add_argument(
-        "--dataset", required=True, nargs="+", help="LeRobotDataset folder(s) written by eval_libero.generate_demos"
+        "--dataset",
+        required=True,
+        nargs="+",
+        help="LeRobotDataset folder(s) written by eval_libero.training.generate_demos",
     )
     parser.add_argument("--out", required=True, help="checkpoint folder to write")
     parser.add_argument("--steps", type=int, default=defaults.steps)

@@ -14,7 +14,7 @@ replans, wall_s, latency_p50_ms, latency_p95_ms, error`` (``null`` or the except
 error), ``trace`` (AC methods: per-step ``replanned``, ``similarity``), ``video`` (with ``--video``), and, written
 by :func:`record_episodes`: ``setup`` (the id of the run setup), ``attempt`` (1, 2, …) and, on a retry,
 ``previous_errors``. Records written before ``setup``/``attempt`` existed still load. The fields' types and
-ranges are :mod:`eval_libero.schema`'s (``success`` a JSON boolean, counts integers >= 0, ...): the writer
+ranges are :mod:`eval_libero.run.schema`'s (``success`` a JSON boolean, counts integers >= 0, ...): the writer
 refuses a record it rejects, the reader skips one with a warning naming the file and line.
 
 Setup. Everything that changes an episode's outcome and is not in its key — the policy's identity (for a
@@ -46,11 +46,11 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.lock import write_atomic
-from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource, files_sha256
-from eval_libero.progress import Progress
-from eval_libero.schema import check_record, record_problem
+from eval_libero.run.lock import write_atomic
+from eval_libero.run.planning import EnvSettings, Episode
+from eval_libero.run.progress import Progress
+from eval_libero.run.schema import check_record, record_problem
 
 __all__ = [
     "MAX_ATTEMPTS",
@@ -95,7 +95,7 @@ def _parse(line: bytes) -> tuple[dict[str, Any] | None, str]:
         return None, "not UTF-8"
     except (ValueError, RecursionError):
         return None, "not a complete JSON value" + (" (NUL bytes)" if b"\x00" in line else "")
-    problem = record_problem(value)  # the one record schema (eval_libero.schema)
+    problem = record_problem(value)  # the one record schema (eval_libero.run.schema)
     if problem is not None:
         return None, problem
     return value, ""
@@ -177,8 +177,8 @@ class ResultsWriter:
         self._stream = Path(path).open("ab")  # noqa: SIM115 - closed by close()
 
     def write(self, record: Mapping[str, Any]) -> None:
-        """Append ``record`` as one line; a record the schema (:mod:`eval_libero.schema`) rejects once written as
-        JSON raises :class:`~eval_libero.schema.RecordError` naming the field, and nothing is written."""
+        """Append ``record`` as one line; a record the schema (:mod:`eval_libero.run.schema`) rejects once written as
+        JSON raises :class:`~eval_libero.run.schema.RecordError` naming the field, and nothing is written."""
         line = json.dumps(record, allow_nan=False, default=_json_default) + "\n"
         check_record(json.loads(line), path=str(self.path))
         self._stream.write(line.encode())
@@ -243,7 +243,7 @@ def check_resume(out_dir: str | os.PathLike[str], setup: Mapping[str, Any]) -> N
 
     Raises :class:`SetupMismatchError` naming each differing field (recorded -> now). On success ``setup.json``
     holds the setup (the union of the weak checkpoints seen), written atomically (unique temporary file and
-    ``os.replace``). Check-then-write is safe only under the folder's lock (:class:`eval_libero.lock.OutputLock`),
+    ``os.replace``). Check-then-write is safe only under the folder's lock (:class:`eval_libero.run.lock.OutputLock`),
     which ``sgac-eval`` holds around this call and the whole run.
     """
     folder = Path(out_dir)

@@ -3,14 +3,14 @@
 :func:`run_episodes` is the local backend's entry point; the jobs it composes live in their own modules:
 
 ==========================  =====================================================================================
-:mod:`eval_libero.planning`   the plan: :class:`EnvSettings`, :class:`Episode`, keys, seeds, deduplicated plans
-:mod:`eval_libero.loop`       the episode loop: N ≥ 1 environments per worker in lockstep, the model loaded once,
+:mod:`eval_libero.run.planning`   the plan: :class:`EnvSettings`, :class:`Episode`, keys, seeds, deduplicated plans
+:mod:`eval_libero.run.loop`       the episode loop: N ≥ 1 environments per worker in lockstep, the model loaded once,
                               one policy call per step for the rows that ask
-:mod:`eval_libero.video`      episode videos
-:mod:`eval_libero.records`    ``results.jsonl``: robust reading, the fsynced writer, the run setup, resume and
+:mod:`eval_libero.sim.video`      episode videos
+:mod:`eval_libero.run.records`    ``results.jsonl``: robust reading, the fsynced writer, the run setup, resume and
                               error retries (:func:`record_episodes`, shared by every backend)
-:mod:`eval_libero.pool`       this process or a pool of spawned worker processes
-:mod:`eval_libero.progress`   the progress bar
+:mod:`eval_libero.run.pool`       this process or a pool of spawned worker processes
+:mod:`eval_libero.run.progress`   the progress bar
 ==========================  =====================================================================================
 
 Guarantees: a run killed at any instant — SIGKILL included — and rerun with the same output folder ends with one
@@ -24,11 +24,11 @@ import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
-from eval_libero.loop import error_record, latency_percentiles
-from eval_libero.planning import EnvSettings, Episode, episode_key, episode_seed, plan_episodes, settings_dict
 from eval_libero.policies import PolicySource
-from eval_libero.pool import run_parallel, run_serial
-from eval_libero.records import (
+from eval_libero.run.loop import error_record, latency_percentiles
+from eval_libero.run.planning import EnvSettings, Episode, episode_key, episode_seed, plan_episodes, settings_dict
+from eval_libero.run.pool import run_parallel, run_serial
+from eval_libero.run.records import (
     MAX_ATTEMPTS,
     RESULTS_FILE,
     SETUP_FILE,
@@ -40,7 +40,7 @@ from eval_libero.records import (
     repair_tail,
     run_setup,
 )
-from eval_libero.video import video_name, write_video
+from eval_libero.sim.video import video_name, write_video
 
 __all__ = [
     "MAX_ATTEMPTS",
@@ -98,7 +98,7 @@ def run_episodes(
         shared: ``source.load_shared()`` when the caller loaded it already (used when this process runs the
             episodes, ``workers == 1``; worker processes load their own).
         envs_per_worker: environments each worker steps in lockstep, with one batched policy call per step
-            (:mod:`eval_libero.loop`); ``1``: one environment.
+            (:mod:`eval_libero.run.loop`); ``1``: one environment.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an int >= 1, got {workers!r}")

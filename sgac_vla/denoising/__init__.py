@@ -25,19 +25,19 @@ __all__ = [
 ]
 
 _WHERE = {
-    "apply_velocity_guidance": "sgac_vla.diffusion.velocity",
-    "VelocityGuidanceHandle": "sgac_vla.diffusion.velocity",
-    "apply_epsilon_guidance": "sgac_vla.diffusion.epsilon",
-    "EpsilonGuidanceHandle": "sgac_vla.diffusion.epsilon",
-    "SGACPolicy": "sgac_vla.diffusion.sgac_policy",
-    "LeRobotChunks": "sgac_vla.diffusion.source",
+    "apply_velocity_guidance": "sgac_vla.denoising.velocity",
+    "VelocityGuidanceHandle": "sgac_vla.denoising.velocity",
+    "apply_epsilon_guidance": "sgac_vla.denoising.epsilon",
+    "EpsilonGuidanceHandle": "sgac_vla.denoising.epsilon",
+    "SGACPolicy": "sgac_vla.denoising.sgac_policy",
+    "LeRobotChunks": "sgac_vla.denoising.source",
 }
 
 
 def __getattr__(name: str) -> Any:
     if name in _WHERE:
         return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'sgac_vla.diffusion' has no attribute {name!r}")
+    raise AttributeError(f"module 'sgac_vla.denoising' has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:

@@ -2,7 +2,7 @@
 
 A LIBERO checkpoint was trained on one exact observation layout; evaluating it on another (other keys, another
 state composition, unrotated images) measures the harness, not the policy. :class:`LiberoSpatialEnv
-<eval_libero.env.LiberoSpatialEnv>` therefore builds its observations in one of three conventions:
+<eval_libero.sim.env.LiberoSpatialEnv>` therefore builds its observations in one of three conventions:
 
 ============  =====================================================================================================
 convention    observation (per control step)
@@ -40,6 +40,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+
+from eval_libero.sim.tasks import NUM_TASKS, _suite
 
 __all__ = [
     "CONVENTIONS",
@@ -186,8 +188,6 @@ def lowdim_observation(
     raw: Mapping[str, Any], language: str, task: int, object_names: tuple[str, ...], camera: bool
 ) -> dict[str, Any]:
     """The ``lowdim`` convention (see the module table) from LIBERO's raw observation dict."""
-    from eval_libero.env import NUM_TASKS
-
     state = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
     objects = [np.concatenate([raw[f"{n}_pos"], raw[f"{n}_quat"]]) for n in object_names]
     one_hot = np.zeros(NUM_TASKS, dtype=np.float32)
@@ -240,8 +240,6 @@ class LeRobotObservation:
     def __init__(self, task: int, control_env: Any, image_size: int) -> None:
         from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
         from lerobot.envs.libero import LiberoEnv
-
-        from eval_libero.env import _suite
 
         self._env = LiberoEnv(
             task_suite=_suite(),

@@ -1,10 +1,10 @@
 """One command that writes the scripted-expert training set for the built-in policy (all 10 tasks, P = 0).
 
 The tasks are split over ``--workers`` processes; each records its share with
-:func:`eval_libero.recorder.record_demos` into its own LeRobotDataset, and the shares are then merged with
+:func:`eval_libero.training.recorder.record_demos` into its own LeRobotDataset, and the shares are then merged with
 LeRobot's ``aggregate_datasets`` into the single dataset at ``--out`` (the shares are deleted afterwards)::
 
-    python -m eval_libero.generate_demos --out runs/demos/libero_spatial_expert --per-task 40 --workers 2
+    python -m eval_libero.training.generate_demos --out runs/demos/libero_spatial_expert --per-task 40 --workers 2
 
 Only successful expert episodes are kept, so a task can contribute fewer than ``--per-task`` episodes; the
 printed summary says how many were kept and attempted.
@@ -20,8 +20,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from eval_libero.env import check_task
-from eval_libero.recorder import RecordingSummary, check_init_range, record_demos
+from eval_libero.sim.env import check_task
+from eval_libero.training.recorder import RecordingSummary, check_init_range, record_demos
 
 __all__ = ["generate_demos", "main", "split_tasks"]
 
@@ -69,7 +69,7 @@ def generate_demos(
         per_task: init states per task, in [1, 50].
         tasks: LIBERO-Spatial task indices.
         workers: recording processes (each gets a round-robin share of the tasks).
-        seed: base episode seed (as in :func:`eval_libero.runner.episode_seed`).
+        seed: base episode seed (as in :func:`eval_libero.run.runner.episode_seed`).
         first_init: first init state (``first_init + per_task`` must not exceed 50); with ``sampled``, the first
             sampled placement index.
         sampled: sample object placements (seeded) instead of LIBERO's fixed init states, which then all stay held
@@ -121,8 +121,10 @@ def _merge(roots: list[Path], out: Path) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``python -m eval_libero.generate_demos --out DIR --per-task N [--workers K]``."""
-    parser = argparse.ArgumentParser(prog="python -m eval_libero.generate_demos", description=__doc__.splitlines()[0])
+    """Command line: ``python -m eval_libero.training.generate_demos --out DIR --per-task N [--workers K]``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m eval_libero.training.generate_demos", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--out", required=True, help="dataset folder to create")
     parser.add_argument("--per-task", type=int, default=50, help="init states per task (1-50)")
     parser.add_argument("--tasks", nargs="+", type=int, default=list(range(10)))

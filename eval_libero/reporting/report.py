@@ -19,15 +19,15 @@ A *study* is a folder ``docs/results/<name>/`` with
   reproduces the paused harness;
 * ``results.jsonl`` — the records, trimmed to the fields a page needs (:data:`KEPT_FIELDS`).
 
-``python -m eval_libero.report`` rewrites docs/RESULTS.md (and the plots next to each study's records) from those
-files alone; no number in the page is typed by hand. ``--check`` exits 1 when the committed page differs from what
+``python -m eval_libero.reporting.report`` rewrites docs/RESULTS.md (and the plots next to each study's records) from
+those files alone; no number in the page is typed by hand. ``--check`` exits 1 when the committed page differs from what
 the data gives (a test runs it). ``run STUDY`` runs (or resumes) the study's ``sgac-eval`` commands into
 ``runs/studies/STUDY/<k>`` (seeded with the committed records of the same setup, ``sgac-eval --resume-from``, so a
 fresh clone does not rerun them) and merges their records into the study folder; ``export STUDY --from DIR ...`` only
 merges. A merge never drops a committed record; withdrawing one is an explicit edit of ``results.jsonl``.
 
-Every comparison is paired (same task, init state, seed and P): :mod:`eval_libero.stats`. A cell is *complete* when
-every planned episode has an outcome; the page says which cells are not.
+Every comparison is paired (same task, init state, seed and P): :mod:`eval_libero.reporting.stats`. A cell is
+*complete* when every planned episode has an outcome; the page says which cells are not.
 """
 
 from __future__ import annotations
@@ -43,10 +43,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eval_libero.lock import write_atomic
-from eval_libero.schema import RecordError, check_record
-from eval_libero.stats import PairedComparison, paired_comparison
-from eval_libero.summary import wilson_interval
+from eval_libero.reporting.stats import PairedComparison, paired_comparison
+from eval_libero.reporting.summary import wilson_interval
+from eval_libero.run.lock import write_atomic
+from eval_libero.run.schema import RecordError, check_record
 
 __all__ = ["KEPT_FIELDS", "Study", "export_records", "load_study", "main", "render_page"]
 
@@ -153,9 +153,9 @@ def _identity(record: Mapping[str, Any]) -> str:
 
 def _read_jsonl(path: Path, *, torn_tail: bool = False) -> list[dict[str, Any]]:
     """The records of ``path`` (one per setup and key, the last one winning), each checked against the record
-    schema (:mod:`eval_libero.schema`).
+    schema (:mod:`eval_libero.run.schema`).
 
-    Raises :class:`~eval_libero.schema.RecordError` (a ``ValueError``) naming ``path:line`` for a line that is not
+    Raises :class:`~eval_libero.run.schema.RecordError` (a ``ValueError``) naming ``path:line`` for a line that is not
     JSON, not valid UTF-8 or a record the schema rejects. ``torn_tail``: a last line without its newline that is
     not complete JSON (the record a running ``sgac-eval`` is writing) is skipped instead.
     """
@@ -213,7 +213,7 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
     records is therefore an explicit edit of the file, never a side effect of an export.
 
     Every record read (the study file's and the runs') and written is checked against the record schema
-    (:mod:`eval_libero.schema`): a malformed one raises :class:`~eval_libero.schema.RecordError` naming its file
+    (:mod:`eval_libero.run.schema`): a malformed one raises :class:`~eval_libero.run.schema.RecordError` naming its file
     and line and nothing is written; only a run's torn last line (a record still being written) is skipped. The
     file is replaced atomically.
     """
@@ -307,7 +307,7 @@ def _plan_line(study: Study) -> str:
     return (
         f"Plan: tasks {s['tasks'] if len(s['tasks']) < 10 else 'all 10'}, init states {span}, seeds {s['seeds']}, "
         f"P ∈ {{{', '.join(f'{p:g}' for p in s['P'])}}} cm/s; {study.planned_per_cell} episodes per cell. "
-        f"Reproduce: `python -m eval_libero.report run {study.name}`, which runs "
+        f"Reproduce: `python -m eval_libero.reporting.report run {study.name}`, which runs "
         + "; ".join(f"`sgac-eval {' '.join(args)}`" for args in s["commands"])
         + "."
     )
@@ -549,7 +549,7 @@ def _paper_section(studies: Mapping[str, Study]) -> list[str]:
 
 
 def _plot_table(study: Study, page_dir: Path) -> list[str]:
-    from eval_libero.summary import _pyplot, _save, _success_axes
+    from eval_libero.reporting.summary import _pyplot, _save, _success_axes
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
@@ -591,7 +591,7 @@ def _plot_sweep(study: Study, page_dir: Path, studies: Mapping[str, Study]) -> l
     per group against the numeric param (e.g. success against latency, one line per method). With
     ``reference_lines`` in study.json each panel also draws the study's references (e.g. OL and CL) as dashed lines
     with their Wilson bands, over the same episodes."""
-    from eval_libero.summary import _pyplot, _save, _success_axes
+    from eval_libero.reporting.summary import _pyplot, _save, _success_axes
 
     groups = study.spec.get("groups", [])
     if not groups:
@@ -668,13 +668,16 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
     out = [
         "# Results",
         "",
-        "<!-- Generated by `python -m eval_libero.report` from docs/results/*/results.jsonl; do not edit by hand. -->",
+        "<!-- Generated by `python -m eval_libero.reporting.report` from docs/results/*/results.jsonl; "
+        "do not edit by hand. -->",
         "",
         "Every number below is computed from the committed records under `docs/results/` by "
-        "`python -m eval_libero.report`; `tests/test_eval_report.py` fails when this page and the records disagree. "
+        "`python -m eval_libero.reporting.report`; `tests/test_eval_report.py` fails when this page and the records "
+        "disagree. "
         "Init states 0–9 are the development set (tuning, sweeps, debugging); the studies here report init states "
         "10–19, on which no setting was chosen. Methods run on the same (task, init state, seed, P) episodes and are "
-        "compared pair by pair (`eval_libero/stats.py`: Newcombe's interval of the paired difference, exact McNemar "
+        "compared pair by pair (`eval_libero/reporting/stats.py`: Newcombe's interval of the paired difference, exact "
+        "McNemar "
         "test), next to each method's own Wilson interval. Records that ended in an error are counted apart, never "
         "as failures.",
         "",
@@ -733,8 +736,8 @@ def _run_study(name: str, workers: int | None, results_dir: Path) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m eval_libero.report [--check] | run STUDY [--workers N] | export STUDY --from DIR``."""
-    parser = argparse.ArgumentParser(prog="python -m eval_libero.report", description=__doc__.splitlines()[0])
+    """``python -m eval_libero.reporting.report [--check] | run STUDY [--workers N] | export STUDY --from DIR``."""
+    parser = argparse.ArgumentParser(prog="python -m eval_libero.reporting.report", description=__doc__.splitlines()[0])
     parser.add_argument("--results", default=str(RESULTS_DIR), help="folder of study folders")
     parser.add_argument("--page", default=str(PAGE), help="page to write")
     parser.add_argument("--check", action="store_true", help="exit 1 when the page differs from what the data gives")
@@ -761,7 +764,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.check:
         current = target.read_text(encoding="utf-8") if target.is_file() else ""
         if current != page:
-            print(f"{target} is out of date with {results_dir}: run `python -m eval_libero.report`", file=sys.stderr)
+            command = "python -m eval_libero.reporting.report"
+            print(f"{target} is out of date with {results_dir}: run `{command}`", file=sys.stderr)
             return 1
         return 0
     target.write_text(page, encoding="utf-8")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval_libero.planning import Episode
+from eval_libero.run.planning import Episode
 
 __all__ = ["video_name", "write_video"]
 

@@ -1,14 +1,14 @@
 """Distributed evaluation sweeps on Ray: ``sgac-eval --backend ray``.
 
-The local backend (:func:`eval_libero.runner.run_episodes`) runs episodes in this process or in a pool of
+The local backend (:func:`eval_libero.run.runner.run_episodes`) runs episodes in this process or in a pool of
 ``spawn``-ed processes. This backend only changes *where* episodes run: on Ray actors, each holding its own
-:class:`~eval_libero.loop.SharedEpisodeLoop` (the model loaded once, ``envs_per_worker`` environments in lockstep) for
-its whole life, with its own
+:class:`~eval_libero.run.loop.SharedEpisodeLoop` (the model loaded once, ``envs_per_worker`` environments in
+lockstep) for its whole life, with its own
 resources (``num_cpus_per_worker``, ``num_gpus_per_worker``: a GPU worker gets that share of a GPU through
 ``CUDA_VISIBLE_DEVICES``, and checkpoint policies default to CUDA when one is visible). Everything else is
 the runner's: the episode function, the episode identity and seeds, the ``results.jsonl`` writer (one
 complete line per episode, flushed and fsynced by the driver alone), the setup check, resume and error retries
-(:func:`eval_libero.records.record_episodes`), and the records' fields — so
+(:func:`eval_libero.run.records.record_episodes`), and the records' fields — so
 per-episode results do not depend on the backend, the worker count or which actor ran which episode.
 
 Worker deaths. An actor whose process dies mid-episode (killed, segfault, out of memory, its node lost)
@@ -41,10 +41,10 @@ from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-from eval_libero.loop import SharedEpisodeLoop, batch_order, error_record
-from eval_libero.planning import EnvSettings, Episode
 from eval_libero.policies import PolicySource
-from eval_libero.records import MAX_ATTEMPTS, record_episodes, run_setup
+from eval_libero.run.loop import SharedEpisodeLoop, batch_order, error_record
+from eval_libero.run.planning import EnvSettings, Episode
+from eval_libero.run.records import MAX_ATTEMPTS, record_episodes, run_setup
 
 __all__ = [
     "RayOptions",
@@ -262,7 +262,7 @@ def schedule_on_ray[ItemT, StateT, ResultT](
 
     Each actor calls ``make_state()`` once and then ``run_item(state, item)`` for the items given to it, up to
     ``concurrency`` at a time (on that many threads of the actor: ``run_item`` must then be thread-safe, as a
-    :class:`~eval_libero.loop.SharedEpisodeLoop` is). ``make_state`` and ``run_item`` must be picklable
+    :class:`~eval_libero.run.loop.SharedEpisodeLoop` is). ``make_state`` and ``run_item`` must be picklable
     (module-level functions, ``functools.partial``). The actors are killed when the generator finishes or is
     closed. When an actor dies, every item it was running goes back to the queue (one death counted).
 
@@ -397,14 +397,14 @@ def run_episodes_ray(
     setup: Mapping[str, Any] | None = None,
     envs_per_worker: int = 1,
 ) -> list[dict[str, Any]]:
-    """:func:`eval_libero.runner.run_episodes` with the episodes run on Ray actors.
+    """:func:`eval_libero.run.runner.run_episodes` with the episodes run on Ray actors.
 
     Same contract: episodes already in ``out_dir/results.jsonl`` are skipped, each new record is appended (one
     complete, fsynced line) as it arrives, and every record of the requested episodes is returned, in their
     order.
 
     Args:
-        episodes: from :func:`eval_libero.runner.plan_episodes`.
+        episodes: from :func:`eval_libero.run.runner.plan_episodes`.
         source: the resolved ``--policy`` (pickled to the actors, which bind it to their own environments).
         out_dir: output folder (created).
         settings: environment/perturbation settings.
@@ -413,10 +413,10 @@ def run_episodes_ray(
         on_record: called with each new record after it is written.
         stats: filled in with the workers' pids, deaths and retries.
         max_attempts: attempts in all (over resumes) of an episode that keeps ending in an error.
-        setup: the run's setup (default: :func:`eval_libero.records.run_setup`); see
-            :func:`eval_libero.records.check_resume`.
+        setup: the run's setup (default: :func:`eval_libero.run.records.run_setup`); see
+            :func:`eval_libero.run.records.check_resume`.
         envs_per_worker: environments each actor steps in lockstep (a
-            :class:`~eval_libero.loop.SharedEpisodeLoop`, ``envs_per_worker`` episodes in flight per actor).
+            :class:`~eval_libero.run.loop.SharedEpisodeLoop`, ``envs_per_worker`` episodes in flight per actor).
     """
     settings = settings or EnvSettings()
     setup = setup if setup is not None else run_setup(source, settings, episodes, envs_per_worker)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from eval_libero.summary import wilson_interval
+from eval_libero.reporting.summary import wilson_interval
 
 __all__ = ["PairedComparison", "mcnemar_exact_p", "newcombe_paired_interval", "paired_comparison"]
 

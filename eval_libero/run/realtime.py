@@ -35,7 +35,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from eval_libero.env import NOOP_ACTION
+from eval_libero.run.names import METHOD_NAMES
+from eval_libero.sim.env import NOOP_ACTION
 from sgac_vla.execution import LATENCY_MODELS, ChunkDriver, IdleRule, Latency, delay_steps
 
 __all__ = [
@@ -68,8 +69,6 @@ class RealtimeSettings:
     idle: IdleName = "still"
 
     def __post_init__(self) -> None:
-        from eval_libero.methods import METHOD_NAMES
-
         if self.model not in LATENCY_MODELS:
             raise ValueError(f"realtime model must be 'fixed' or 'measured', got {self.model!r}")
         Latency(self.latency_ms)  # raises naming the value

@@ -12,7 +12,7 @@ the worker count.
 :class:`EnvSettings` holds the environment and perturbation settings every episode of a run shares; they are
 validated on construction (a bad value raises ``ValueError`` naming the setting), so no episode starts with them.
 What else decides an episode's outcome (the policy's identity, e.g. its weights) is gathered with these settings
-into the run's *setup* by :func:`eval_libero.records.run_setup`.
+into the run's *setup* by :func:`eval_libero.run.records.run_setup`.
 """
 
 from __future__ import annotations
@@ -25,11 +25,11 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.conventions import CONVENTION_DEFAULTS, Convention, check_convention
-from eval_libero.env import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
-from eval_libero.methods import MethodSpec
-from eval_libero.moving_target import Bounds, StartRule
-from eval_libero.realtime import RealtimeSettings
+from eval_libero.run.arms import MethodSpec
+from eval_libero.run.realtime import RealtimeSettings
+from eval_libero.sim.conventions import CONVENTION_DEFAULTS, Convention, check_convention
+from eval_libero.sim.env import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
+from eval_libero.sim.moving_target import Bounds, StartRule
 
 __all__ = [
     "EnvSettings",
@@ -58,12 +58,12 @@ class EnvSettings:
         num_wait_steps: no-op steps after loading an init state (>= 0).
         image_size: camera height = width, pixels (>= 8; camera policies and videos); ``None`` on construction:
             the convention's (128 lowdim, 360 lerobot, 256 oft).
-        convention: the observation layout policies get (:mod:`eval_libero.conventions`).
+        convention: the observation layout policies get (:mod:`eval_libero.sim.conventions`).
         start: when the plate starts moving, ``"first_step"`` or ``"grasp"``.
         bounds: the rectangle the plate centre stays in (world frame, m).
         video_dir: write an MP4 of the agentview camera per episode here (renders cameras even for low-dim
             policies). Not part of the run's setup: it does not change an episode's outcome.
-        realtime: the real-time mode's settings (:mod:`eval_libero.realtime`), ``None``: the world pauses while
+        realtime: the real-time mode's settings (:mod:`eval_libero.run.realtime`), ``None``: the world pauses while
             the policy computes (today's harness).
     """
 
@@ -117,7 +117,7 @@ def _plain(value: Any) -> Any:
 @dataclass(frozen=True)
 class Episode:
     """One episode to run: its identity fields (``realtime``: its method's real-time tag,
-    :meth:`~eval_libero.realtime.RealtimeSettings.tag`, or ``None`` when the world pauses for the policy)."""
+    :meth:`~eval_libero.run.realtime.RealtimeSettings.tag`, or ``None`` when the world pauses for the policy)."""
 
     method: MethodSpec
     P: float
