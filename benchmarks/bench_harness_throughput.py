@@ -25,7 +25,7 @@ from eval_libero.policies import PluginSource
 from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop
 from eval_libero.run.runner import EnvSettings, Episode
-from eval_libero.sim.env import NOOP_ACTION, NUM_WAIT_STEPS
+from eval_libero.sim.tasks import NOOP_ACTION, NUM_WAIT_STEPS
 
 
 def make_raw_env(task: int):  # noqa: ANN201 - LIBERO's ControlEnv
@@ -33,7 +33,7 @@ def make_raw_env(task: int):  # noqa: ANN201 - LIBERO's ControlEnv
     from libero.libero import get_libero_path
     from libero.libero.envs.env_wrapper import ControlEnv
 
-    from eval_libero.sim.env import _suite
+    from eval_libero.sim.tasks import _suite
 
     info = _suite().get_task(task)
     bddl = os.path.join(get_libero_path("bddl_files"), info.problem_folder, info.bddl_file)

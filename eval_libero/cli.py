@@ -65,8 +65,8 @@ from eval_libero.run.records import (
 )
 from eval_libero.run.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
 from eval_libero.run.shutdown import RunInterrupted, exit_code, stop_on_signals
-from eval_libero.sim.env import NUM_TASKS
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
+from eval_libero.sim.tasks import NUM_TASKS
 from sgac_vla.execution import Latency
 
 __all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]

@@ -39,8 +39,8 @@ from typing import Any
 
 from eval_libero.run.arms import DEFAULT_METHOD_PARAMS, METHOD_NAMES
 from eval_libero.sim.conventions import CONVENTIONS
-from eval_libero.sim.env import NUM_INIT_STATES, NUM_TASKS
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
+from eval_libero.sim.tasks import NUM_INIT_STATES, NUM_TASKS
 
 __all__ = ["CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "load_config", "merge_config"]
 

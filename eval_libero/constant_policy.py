@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from eval_libero.sim.env import ACTION_DIM, NOOP_ACTION
+from eval_libero.sim.tasks import ACTION_DIM, NOOP_ACTION
 
 __all__ = ["ConstantPolicy", "make_policy"]
 

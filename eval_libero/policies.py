@@ -39,7 +39,8 @@ import torch
 from torch import Tensor
 
 from eval_libero.sim.conventions import Convention, check_convention, check_features, detect_convention
-from eval_libero.sim.env import ACTION_DIM, LiberoSpatialEnv, ObsMode
+from eval_libero.sim.env import LiberoSpatialEnv, ObsMode
+from eval_libero.sim.tasks import ACTION_DIM
 from sgac_vla.executors import ActionStats
 
 __all__ = [

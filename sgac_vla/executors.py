@@ -34,23 +34,10 @@ from typing import Any
 
 from torch import Tensor
 
+from sgac_vla.execution import rules
 from sgac_vla.execution.driver import ChunkDriver, IdleRule, StepTrace, drive_step
 from sgac_vla.execution.latency import Latency
-from sgac_vla.execution.rules import (
-    DEFAULT_TAU,
-    METRICS,
-    RULES,
-    ACRule,
-    ActionStats,
-    AdaptiveChunkingRule,
-    BidirectionalRule,
-    ClosedLoopRule,
-    Metric,
-    OpenLoopRule,
-    RTCRule,
-    Rule,
-    TemporalEnsembleRule,
-)
+from sgac_vla.execution.rules import DEFAULT_TAU, METRICS, ACRule, ActionStats, Metric, Rule
 
 __all__ = [
     "ChunkPolicy",
@@ -205,7 +192,7 @@ class OpenLoop(ChunkExecutor):
     """
 
     def __init__(self, policy: ChunkPolicy, h: int, horizon: int | None = None, **runtime: Any) -> None:
-        super().__init__(policy, OpenLoopRule(h=h), horizon, **runtime)
+        super().__init__(policy, rules.OpenLoopRule(h=h), horizon, **runtime)
 
     @property
     def h(self) -> int:
@@ -219,7 +206,7 @@ class ClosedLoop(ChunkExecutor):
     h = 1
 
     def __init__(self, policy: ChunkPolicy, horizon: int | None = None, **runtime: Any) -> None:
-        super().__init__(policy, ClosedLoopRule(), horizon, **runtime)
+        super().__init__(policy, rules.ClosedLoopRule(), horizon, **runtime)
 
 
 class TemporalEnsemble(ChunkExecutor):
@@ -234,9 +221,13 @@ class TemporalEnsemble(ChunkExecutor):
     """
 
     def __init__(
-        self, policy: ChunkPolicy, lam: float = TemporalEnsembleRule.lam, horizon: int | None = None, **runtime: Any
+        self,
+        policy: ChunkPolicy,
+        lam: float = rules.TemporalEnsembleRule.lam,
+        horizon: int | None = None,
+        **runtime: Any,
     ) -> None:
-        super().__init__(policy, TemporalEnsembleRule(lam=lam), horizon, **runtime)
+        super().__init__(policy, rules.TemporalEnsembleRule(lam=lam), horizon, **runtime)
 
     @property
     def lam(self) -> float:
@@ -272,19 +263,19 @@ class AdaptiveChunking(ChunkExecutor):
         self,
         policy: ChunkPolicy,
         tau: float = DEFAULT_TAU,
-        metric: Metric = AdaptiveChunkingRule.metric,
+        metric: Metric = rules.AdaptiveChunkingRule.metric,
         stats: ActionStats | Mapping[str, Any] | None = None,
         chunk: int | None = None,
         horizon: int | None = None,
         *,
-        center: bool = AdaptiveChunkingRule.center,
-        window: int = AdaptiveChunkingRule.window,
+        center: bool = rules.AdaptiveChunkingRule.center,
+        window: int = rules.AdaptiveChunkingRule.window,
         gripper: int | None = None,
         keep: int | None = None,
-        confirm: int = AdaptiveChunkingRule.confirm,
+        confirm: int = rules.AdaptiveChunkingRule.confirm,
         **runtime: Any,
     ) -> None:
-        rule = AdaptiveChunkingRule(
+        rule = rules.AdaptiveChunkingRule(
             tau=tau, metric=metric, stats=stats, chunk=chunk, center=center, window=window, gripper=gripper,
             keep=keep, confirm=confirm,
         )
@@ -334,15 +325,15 @@ class BidirectionalDecoding(ChunkExecutor):
     def __init__(
         self,
         policy: ChunkPolicy,
-        h: int = BidirectionalRule.h,
-        num_samples: int = BidirectionalRule.num_samples,
-        num_modes: int = BidirectionalRule.num_modes,
-        beta: float = BidirectionalRule.beta,
+        h: int = rules.BidirectionalRule.h,
+        num_samples: int = rules.BidirectionalRule.num_samples,
+        num_modes: int = rules.BidirectionalRule.num_modes,
+        beta: float = rules.BidirectionalRule.beta,
         weak: ChunkPolicy | None = None,
         horizon: int | None = None,
         **runtime: Any,
     ) -> None:
-        rule = BidirectionalRule(h=h, num_samples=num_samples, num_modes=num_modes, beta=beta)
+        rule = rules.BidirectionalRule(h=h, num_samples=num_samples, num_modes=num_modes, beta=beta)
         super().__init__(policy, rule, horizon, weak=weak, **runtime)
 
     def __getattr__(self, name: str) -> Any:
@@ -386,11 +377,11 @@ class RealtimeExecutor(ChunkExecutor):
             raise TypeError(f"latency must be a Latency, got {type(latency).__name__}")
         rule = executor.rule
         if rtc:
-            if not isinstance(rule, OpenLoopRule):
+            if not isinstance(rule, rules.OpenLoopRule):
                 raise TypeError(f"rtc=True runs an OpenLoop(h) executor's chunks, got {type(executor).__name__}")
-            rule = RTCRule(h=rule.h)
+            rule = rules.RTCRule(h=rule.h)
         if prefetch:
-            if rtc or not isinstance(rule, (OpenLoopRule, BidirectionalRule)) or rule.h < 2:
+            if rtc or not isinstance(rule, (rules.OpenLoopRule, rules.BidirectionalRule)) or rule.h < 2:
                 h = getattr(rule, "h", None)
                 what = "rtc" if rtc else type(executor).__name__ + ("" if h is None else f"(h={h})")
                 raise TypeError(
@@ -426,7 +417,7 @@ def executor_defaults(name: str) -> dict[str, Any]:
     if name not in EXECUTORS:
         raise ValueError(f"unknown executor {name!r}; registered: {sorted(EXECUTORS)}")
     out: dict[str, Any] = {}
-    for f in dataclasses.fields(RULES[name]):  # type: ignore[arg-type]
+    for f in dataclasses.fields(rules.RULES[name]):  # type: ignore[arg-type]
         if f.name == "prefetch":
             continue
         out[f.name] = inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
@@ -439,16 +430,16 @@ def make_rule(name: str, **params: Any) -> Rule:
     Raises:
         ValueError: unknown ``name``, a parameter it does not take, a missing required one, or a bad value.
     """
-    if name not in RULES:
-        raise ValueError(f"unknown executor {name!r}; registered: {sorted(RULES)}")
-    known = {f.name: f for f in dataclasses.fields(RULES[name])}  # type: ignore[arg-type]
+    if name not in rules.RULES:
+        raise ValueError(f"unknown executor {name!r}; registered: {sorted(rules.RULES)}")
+    known = {f.name: f for f in dataclasses.fields(rules.RULES[name])}  # type: ignore[arg-type]
     unknown = sorted(set(params) - set(known))
     if unknown:
         raise ValueError(f"executor {name!r} has no parameter {unknown}; its parameters: {sorted(known)}")
     missing = sorted(k for k, f in known.items() if f.default is dataclasses.MISSING and k not in params)
     if missing:
         raise ValueError(f"executor {name!r} needs {missing}")
-    return RULES[name](**params)
+    return rules.RULES[name](**params)
 
 
 _RUNTIME_PARAMS = ("horizon", "weak", "latency", "idle", "measure")

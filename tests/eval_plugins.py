@@ -44,7 +44,7 @@ def save_tiny_lowdim_checkpoint(folder: Path) -> Path:
     import torch
     from lerobot.policies.factory import make_pre_post_processors
 
-    from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+    from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
     from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
 
     policy = make_tiny_diffusion(state_dim=STATE_DIM, env_state_dim=ENV_STATE_DIM, action_dim=ACTION_DIM,

@@ -17,7 +17,7 @@ from eval_libero.cli import main
 from eval_libero.policies import LeRobotSource, ScriptedSource, action_stats_of
 from eval_libero.run.arms import build_method, method_spec
 from eval_libero.run.runner import RESULTS_FILE, EnvSettings, plan_episodes, read_results, run_episodes
-from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 ACTION_MIN = -torch.arange(1.0, ACTION_DIM + 1)  # -1 ... -7
 ACTION_MAX = torch.arange(2.0, ACTION_DIM + 2)  # 2 ... 8

@@ -65,7 +65,7 @@ def _lerobot_vector_env(task: int, init: int, size: int, wait: int):
     import gymnasium as gym
     from lerobot.envs.libero import LiberoEnv
 
-    from eval_libero.sim.env import _suite
+    from eval_libero.sim.tasks import _suite
 
     def make() -> LiberoEnv:
         env = LiberoEnv(

@@ -15,7 +15,8 @@ import pytest
 import torch
 
 from eval_libero.policies import DEFAULT_POLICY_DIR, LeRobotSource, resolve_policy
-from eval_libero.sim.env import ACTION_DIM, LiberoSpatialEnv
+from eval_libero.sim.env import LiberoSpatialEnv
+from eval_libero.sim.tasks import ACTION_DIM
 
 WEIGHTS_SHA256 = "54457c56eb76ab1b7007d6732e3cb276875fbaee4842e9ef4a0a5a376b8bc54c"
 WEAK_WEIGHTS_SHA256 = "6f36e4eed6ac49028aa8671f1b376a464f10e2a238f9f9d941d022f9b4e72a4e"

@@ -8,15 +8,10 @@ import os
 import numpy as np
 import pytest
 
-from eval_libero.sim.env import (
-    ENV_STATE_DIM,
-    NOOP_ACTION,
-    STATE_DIM,
-    LiberoSpatialEnv,
-    check_task,
-)
+from eval_libero.sim.env import LiberoSpatialEnv
 from eval_libero.sim.libero_config import prepare_libero
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, MovingTarget, heading_from_seed
+from eval_libero.sim.tasks import ENV_STATE_DIM, NOOP_ACTION, STATE_DIM, check_task
 
 
 @pytest.fixture(scope="module")

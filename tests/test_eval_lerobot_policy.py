@@ -9,7 +9,7 @@ import torch
 
 from eval_libero.cli import main
 from eval_libero.run.runner import RESULTS_FILE, read_results
-from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 
 @pytest.fixture(scope="module")

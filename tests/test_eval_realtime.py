@@ -233,7 +233,7 @@ def test_batched_diffusion_rows_in_real_time(tmp_path: Path) -> None:
     from lerobot.policies.factory import make_pre_post_processors
 
     from eval_libero.run.runner import run_episodes
-    from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
+    from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
     from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
 
     policy = make_tiny_diffusion(

@@ -28,8 +28,8 @@ import numpy as np
 from eval_libero.run.arms import MethodSpec
 from eval_libero.run.realtime import RealtimeSettings
 from eval_libero.sim.conventions import CONVENTION_DEFAULTS, Convention, check_convention
-from eval_libero.sim.env import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
 from eval_libero.sim.moving_target import Bounds, StartRule
+from eval_libero.sim.tasks import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
 
 __all__ = [
     "EnvSettings",

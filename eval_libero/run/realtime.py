@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 
 from eval_libero.run.names import METHOD_NAMES
-from eval_libero.sim.env import NOOP_ACTION
+from eval_libero.sim.tasks import NOOP_ACTION
 from sgac_vla.execution import LATENCY_MODELS, ChunkDriver, IdleRule, Latency, delay_steps
 
 __all__ = [

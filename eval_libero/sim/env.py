@@ -44,33 +44,18 @@ from eval_libero.sim.conventions import (
 from eval_libero.sim.moving_target import MovingTarget
 from eval_libero.sim.tasks import (
     ACTION_DIM,
-    ENV_STATE_DIM,
-    MAX_STEPS,
     NOOP_ACTION,
-    NUM_INIT_STATES,
-    NUM_TASKS,
     NUM_WAIT_STEPS,
     OBJECT_NAMES,
-    STATE_DIM,
     _suite,
     check_task,
 )
 
 __all__ = [
-    "ACTION_DIM",
-    "ENV_STATE_DIM",
-    "MAX_STEPS",
-    "NOOP_ACTION",
-    "NUM_INIT_STATES",
-    "NUM_TASKS",
-    "NUM_WAIT_STEPS",
-    "OBJECT_NAMES",
-    "STATE_DIM",
     "LiberoSpatialEnv",
     "ObsMode",
     "SimulationError",
     "StepResult",
-    "check_task",
     "task_language",
 ]
 

@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from eval_libero.sim.env import check_task
+from eval_libero.sim.tasks import check_task
 from eval_libero.training.recorder import RecordingSummary, check_init_range, record_demos
 
 __all__ = ["generate_demos", "main", "split_tasks"]

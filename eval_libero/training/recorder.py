@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 
 from eval_libero.run.runner import episode_seed
-from eval_libero.sim.env import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, LiberoSpatialEnv, check_task
+from eval_libero.sim.env import LiberoSpatialEnv
 from eval_libero.sim.expert import ScriptedExpert
 from eval_libero.sim.moving_target import MovingTarget, heading_from_seed
+from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, check_task
 
 __all__ = ["RecordingSummary", "check_init_range", "dataset_features", "main", "record_demos"]
 

@@ -24,8 +24,9 @@ prepare_libero()  # LIBERO's config.yaml before lerobot.envs.libero imports libe
 
 from lerobot.envs.libero import LiberoEnv  # noqa: E402
 
-from eval_libero.sim.env import NUM_TASKS, _init_states, _suite  # noqa: E402
+from eval_libero.sim.env import _init_states  # noqa: E402
 from eval_libero.sim.moving_target import Bounds, MovingTarget, StartRule, heading_from_seed  # noqa: E402
+from eval_libero.sim.tasks import NUM_TASKS, _suite  # noqa: E402
 
 __all__ = ["MovingTargetLiberoEnv", "create_moving_libero_envs"]
 
