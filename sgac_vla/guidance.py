@@ -189,15 +189,25 @@ class ModelNegative(NegativeBranch):
 
 @dataclass
 class PastObservation(ObservationNegative):
-    """SG: the negative is the same model on the observation recorded ``delta_t`` steps earlier."""
+    """SG: the negative is the same model on the observation recorded ``delta_t`` steps earlier.
+
+    ``keys`` takes only those observation entries from the past and the others from the present (e.g.
+    ``("observation.environment_state",)``: the world is Δt steps back, the robot's own state is current, so the
+    guided difference follows the world's motion rather than the robot's); ``None``: the whole observation.
+    """
 
     name: ClassVar[str] = "past"
     uses_past: ClassVar[bool] = True
     delta_t: int = 1
+    keys: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.delta_t, bool) or not isinstance(self.delta_t, int) or self.delta_t < 1:
             raise ValueError(f"delta_t must be an int >= 1, got {self.delta_t!r}")
+        if self.keys is not None:
+            if isinstance(self.keys, str) or not all(isinstance(k, str) for k in self.keys) or not self.keys:
+                raise ValueError(f"keys must be a non-empty list of observation keys, got {self.keys!r}")
+            self.keys = tuple(self.keys)
 
     @property
     def lag(self) -> int:
@@ -206,7 +216,12 @@ class PastObservation(ObservationNegative):
     def condition(self, current: Mapping[str, Any], past: Mapping[str, Any] | None) -> Mapping[str, Any]:
         if past is None:
             raise ValueError("negative='past' needs the recorded past observation")
-        return past
+        if self.keys is None:
+            return past
+        missing = sorted(set(self.keys) - set(current))
+        if missing:
+            raise ValueError(f"negative='past' keys {missing} are not in the observation (it has {sorted(current)})")
+        return {k: (past[k] if k in self.keys else v) for k, v in current.items()}
 
 
 @dataclass

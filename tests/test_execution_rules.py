@@ -184,3 +184,66 @@ def test_a_calibrated_tau_replans_two_samples_of_one_observation_at_the_given_ra
 def test_bad_ac_options_are_refused_naming_them(options: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         AdaptiveChunkingRule(**options)
+
+
+def test_a_world_only_past_takes_the_given_keys_from_the_past_and_the_rest_from_now() -> None:
+    from sgac_vla.guidance import PastObservation, resolve_negative
+
+    now = {"observation.state": torch.ones(2, 3), "observation.environment_state": torch.ones(2, 5)}
+    past = {"observation.state": torch.zeros(2, 3), "observation.environment_state": torch.zeros(2, 5)}
+    world = resolve_negative("past", keys=("observation.environment_state",))
+    mixed = world.condition(now, past)
+    assert torch.equal(mixed["observation.state"], now["observation.state"])  # the robot's state is current
+    assert torch.equal(mixed["observation.environment_state"], past["observation.environment_state"])
+    assert PastObservation().condition(now, past) is past  # the paper's SG: the whole window back
+    with pytest.raises(ValueError, match="not in the observation"):
+        PastObservation(keys=("observation.missing",)).condition(now, past)
+    with pytest.raises(ValueError, match="keys"):
+        PastObservation(keys="observation.state")  # type: ignore[arg-type]
+
+
+def test_harness_arms_take_acs_options_and_a_world_only_negative() -> None:
+    from eval_libero.run.arms import arm_driver, method_spec
+
+    plain = method_spec("sg+ac")
+    assert "window" not in plain.params and "keys" not in plain.params  # at their defaults: today's keys
+    spec = method_spec("sg+ac", {"window": 3, "keep": 4, "gripper": 6, "keys": ["observation.environment_state"]})
+    assert spec.label != plain.label and spec.typed.guidance.options == {"keys": ("observation.environment_state",)}
+
+    class Bound:
+        action_stats = None
+
+    rule = arm_driver(spec, Bound()).rule  # type: ignore[arg-type]
+    assert (rule.window, rule.keep, rule.gripper, rule.confirm) == (3, 4, 6, 1)
+    assert arm_driver(method_spec("ac", {"confirm": 2}), Bound()).rule.sampled  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="methods.sg.keys"):
+        method_spec("sg", {"keys": "observation.state"})
+
+
+def test_world_only_self_guidance_on_a_lerobot_diffusion_policy() -> None:
+    """keys = every observation entry is the paper's SG bit for bit; keys = one entry is a guidance of its own."""
+    from lerobot_fixtures import DP_KINDS, tiny_policy
+
+    from sgac_vla import apply_self_guidance
+    from sgac_vla.testing.lerobot_policies import make_batch
+
+    policy = tiny_policy(DP_KINDS[0])
+    observations = [make_batch(policy, 2, seed=0) for _ in range(9)]  # n_action_steps = 4: guided queries at 4, 8
+    keys = sorted(k for k, v in observations[0].items() if isinstance(v, torch.Tensor))
+    for i, obs in enumerate(observations):  # every entry moves from step to step
+        for key in keys:
+            obs[key] = obs[key] + 0.5 * i
+
+    def actions(**options) -> torch.Tensor:
+        policy.reset()
+        out = []
+        with apply_self_guidance(policy, w=2.0, **options):
+            for i, obs in enumerate(observations):
+                torch.manual_seed(100 + i)
+                out.append(policy.select_action(dict(obs)))
+        return torch.stack(out)
+
+    full, every = actions(), actions(keys=keys)
+    assert torch.equal(full, every)
+    world = actions(keys=["observation.environment_state"])
+    assert not torch.equal(world, full)  # the robot's own state is not shifted: another guided difference

@@ -70,7 +70,7 @@ from eval_libero.run.realtime import RealtimeSettings, idle_rule
 from sgac_vla import Composition, SGACConfig
 from sgac_vla.execution import ChunkDriver, RTCRule
 from sgac_vla.executors import ActionStats, executor_defaults
-from sgac_vla.guidance import DEFAULT_W, check_weight
+from sgac_vla.guidance import DEFAULT_W, PastObservation, check_weight
 
 __all__ = [
     "DEFAULT_METHOD_PARAMS",
@@ -98,11 +98,16 @@ def _defaults(executor: str, *keys: str) -> dict[str, Any]:
 _GUIDANCE_DEFAULTS: dict[str, Any] = {"w": DEFAULT_W, "delta_t": 1, "negative": "past"}
 _KIND_DEFAULTS: dict[str, Any] = {"kind": "auto", "layers": None}
 """Which self-guidance ``sg`` / ``sg+ac`` run; at these values they are left out of :attr:`MethodSpec.label`."""
-_AC_DEFAULTS: dict[str, Any] = {"stats": "raw", "chunk": None}
+_AC_DEFAULTS: dict[str, Any] = {
+    "stats": "raw", "chunk": None, "window": 1, "gripper": None, "keep": None, "confirm": 1, "center": True,
+}
 """What AC of ``ac`` / ``sg+ac`` compares; at these values they are left out of :attr:`MethodSpec.params`."""
 _PREFETCH_DEFAULT: dict[str, Any] = {"prefetch": False}
 """OL's / BID's real-time request schedule; at ``false`` it is left out of :attr:`MethodSpec.params`."""
-_QUIET_DEFAULTS: dict[str, Any] = {**_AC_DEFAULTS, **_PREFETCH_DEFAULT}
+_WORLD_DEFAULT: dict[str, Any] = {"keys": None}
+"""SG's negative: ``keys: null`` shifts the whole observation window back Δt steps; a list of observation keys
+(e.g. ``[observation.environment_state]``) takes only those from the past (the world moved, the robot did not)."""
+_QUIET_DEFAULTS: dict[str, Any] = {**_AC_DEFAULTS, **_PREFETCH_DEFAULT, **_WORLD_DEFAULT}
 """Parameters added after records existed: at their defaults they stay out of params, labels and episode keys."""
 AC_STATS: tuple[str, ...] = ("raw", "checkpoint")
 OL_DEFAULT_H = 8
@@ -114,8 +119,10 @@ DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "ema": _defaults("ema", "lam"),
     "bid": {**_defaults("bid", "h", "num_samples", "num_modes", "beta"), "weak_checkpoint": None, **_PREFETCH_DEFAULT},
     "ac": {**_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
-    "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, "executor": "cl"},
-    "sg+ac": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
+    "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_WORLD_DEFAULT, "executor": "cl"},
+    "sg+ac": {
+        **_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_WORLD_DEFAULT, **_defaults("ac", "tau", "metric"), **_AC_DEFAULTS,
+    },
     "ag": {"w": DEFAULT_W, "weak_checkpoint": None, "executor": "cl"},
     "rtc": {"h": None, "execution_horizon": 10, "max_guidance_weight": 10.0, "schedule": "linear"},
 }
@@ -200,6 +207,8 @@ class MethodSpec:
         elif self.name in GUIDED_METHODS:
             flat.update(w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
             flat.update(kind=p.get("kind", "auto"), layers=p.get("layers"))
+            if p.get("keys") is not None:
+                flat["options"] = {"keys": tuple(p["keys"])}
         return SGACConfig.from_flat(executor=executor, guided=self.name in GUIDED_METHODS, **flat)
 
 
@@ -225,8 +234,9 @@ def method_spec(
     for key, default in _QUIET_DEFAULTS.items():
         if key in params and params[key] == default and type(params[key]) is type(default):
             del params[key]  # at its default the method is today's: records and keys stay as they were
-    if isinstance(params.get("layers"), (list, tuple)):
-        params["layers"] = list(params["layers"])
+    for key in ("layers", "keys"):
+        if isinstance(params.get(key), (list, tuple)):
+            params[key] = list(params[key])
     spec = MethodSpec(name=name, params=params)
     _validate(spec)
     return spec
@@ -244,6 +254,12 @@ def _validate(spec: MethodSpec) -> None:
         raise ValueError(f"methods.{spec.name}.stats must be one of {', '.join(AC_STATS)}, got {p['stats']!r}")
     if not isinstance(p.get("prefetch", False), bool):
         raise ValueError(f"methods.{spec.name}.prefetch must be true or false, got {p['prefetch']!r}")
+    keys = p.get("keys")
+    if keys is not None:
+        try:
+            PastObservation(delta_t=int(p.get("delta_t") or 1), keys=tuple(keys) if isinstance(keys, list) else keys)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"methods.{spec.name}.keys: {err}") from None
     chunk = p.get("chunk")
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
         raise ValueError(f"methods.{spec.name}.chunk must be an int >= 1 or null, got {chunk!r}")
