@@ -10,11 +10,13 @@ method      what runs (parameters from the config's ``methods:`` section)
 ``bid``     :class:`~sgac_vla.executors.BidirectionalDecoding` ``(h, num_samples, num_modes, beta)``, with
             ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: the one the
             policy ships (``<checkpoint>/weak``, as the built-in policy does), else strong samples only
-``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric, stats, chunk)``
-``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``) with the ``executor``
-            named (``cl``)
-``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``tau``, ``metric``, ``stats``,
-            ``chunk``)
+``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric, stats, chunk)`` and its options
+            ``window``, ``gripper``, ``keep``, ``confirm``, ``center``
+            (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`)
+``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``, ``keys``: the observation
+            entries taken from the past, ``null``: all) with the ``executor`` named (``cl``)
+``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``keys``, ``tau``, ``metric``,
+            ``stats``, ``chunk`` and AC's options)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``; ``null``: the one the
             policy ships) with ``executor``
 ``rtc``     real-time chunking (LeRobot's RTC, π0 / π0.5 / SmolVLA checkpoints): :class:`~sgac_vla.executors.OpenLoop`
@@ -24,12 +26,13 @@ method      what runs (parameters from the config's ``methods:`` section)
             ``--realtime`` with the run's latency, else with k = 0
 ==========  =================================================================================================
 
-Each method is one :class:`sgac_vla.SGACConfig` (:attr:`MethodSpec.config`): the flat parameters above are
-read by :meth:`~sgac_vla.SGACConfig.from_flat`, the same reader ``sgac-rollout`` and the policy server use, and
-:func:`build_method` composes it over the environment's policy (:meth:`~sgac_vla.SGACConfig.compose`), so an
-episode runs through the same :class:`~sgac_vla.Composition` as a deployment. Executor names are the executor
-registry's keys (:data:`sgac_vla.executors.EXECUTORS`); defaults other than the harness's own (OL's
-``h = H/2 = 8``, SG's ``w = 1`` and Δt = 1) are read off the executor classes.
+Each method is one :class:`sgac_vla.SGACConfig` (:attr:`MethodSpec.typed`; :meth:`MethodSpec.config` with the
+runtime objects): the flat parameters above are read by :meth:`~sgac_vla.SGACConfig.from_flat`, the same reader
+``sgac-rollout`` and the policy server use; whether an arm is guided, uses a weak model or runs RTC is read off that
+typed configuration (:attr:`MethodSpec.guided`, :attr:`~MethodSpec.uses_weak_model`, :attr:`~MethodSpec.rtc`),
+and :func:`arm_driver` gives the driver the episode loop runs for it (:mod:`eval_libero.run.loop`). Executor names
+are the executor registry's keys (:data:`sgac_vla.executors.EXECUTORS`); defaults other than the harness's own
+(OL's ``h = H/2 = 8``) are read off the rules (:mod:`sgac_vla.execution.rules`) and :data:`sgac_vla.guidance.DEFAULT_W`.
 
 ``kind`` picks the self-guidance of ``sg`` / ``sg+ac``: ``auto`` (the adapter for the model: velocity guidance for
 π0 / π0.5 / SmolVLA, ε guidance for a DiffusionPolicy) or ``activation`` (OpenVLA-OFT-style steering of the
