@@ -1,6 +1,7 @@
 """Moving-target LIBERO-Spatial evaluation harness and the ``sgac-eval`` command (see docs/eval_libero.md).
 
-Submodules are imported where used (LIBERO, MuJoCo and LeRobot are heavy): ``env`` (the environment),
-``moving_target`` (the perturbation), ``expert`` (the scripted expert), ``recorder`` (demonstrations),
-``policies`` / ``methods`` / ``config`` / ``runner`` / ``summary`` (the evaluation) and ``cli``.
+Submodules are imported where used (LIBERO, MuJoCo and LeRobot are heavy): ``sim`` (the environment, observation
+conventions, the moving plate, the scripted expert), ``policies`` (``--policy`` sources), ``run`` (arms, planning,
+the one episode loop, pool / Ray backends, records), ``reporting`` (summaries, paired statistics, the results
+page), ``training`` (demonstrations and the built-in policy's training), ``config`` and ``cli``.
 """

@@ -1,4 +1,4 @@
-"""Self-guidance for LeRobot's generative policies, and the SGAC policy wrapper.
+"""Self-guidance for LeRobot's denoising policies (diffusion ε and flow-matching velocities), and the SGAC wrapper.
 
 ==================================  =========================================================================
 :func:`apply_velocity_guidance`     π0 / π0.5 / SmolVLA (flow matching): guided velocity at every Euler step
