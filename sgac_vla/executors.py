@@ -336,10 +336,25 @@ class BidirectionalDecoding(ChunkExecutor):
         rule = rules.BidirectionalRule(h=h, num_samples=num_samples, num_modes=num_modes, beta=beta)
         super().__init__(policy, rule, horizon, weak=weak, **runtime)
 
-    def __getattr__(self, name: str) -> Any:
-        if name in ("h", "num_samples", "num_modes", "beta"):
-            return getattr(self.driver.rule, name)
-        raise AttributeError(name)
+    @property
+    def h(self) -> int:
+        """Actions executed per selection."""
+        return self.rule.h  # type: ignore[attr-defined]
+
+    @property
+    def num_samples(self) -> int:
+        """N, the samples per row of each call."""
+        return self.rule.num_samples  # type: ignore[attr-defined]
+
+    @property
+    def num_modes(self) -> int:
+        """Candidates kept after backward coherence: ``N // num_modes``."""
+        return self.rule.num_modes  # type: ignore[attr-defined]
+
+    @property
+    def beta(self) -> float:
+        """β, the decay of the coherence weights."""
+        return self.rule.beta  # type: ignore[attr-defined]
 
     def select(self, candidates: Tensor, prior: Tensor | None, weak: Tensor | None = None) -> Tensor:
         """:meth:`~sgac_vla.execution.rules.BidirectionalRule.select`: indices ``(B,)`` of the chosen candidates."""
