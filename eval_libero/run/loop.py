@@ -118,17 +118,23 @@ TRACE_DIGITS = 3
 """Decimals of the similarities in a record's trace."""
 
 
-def world_state(env: LiberoSpatialEnv, action: Tensor) -> tuple[int, int, int]:
+def world_state(env: LiberoSpatialEnv, action: Tensor) -> tuple[int, int | None, int | None]:
     """What a trace keeps of one step besides the executor's own: the executed gripper command's sign (±1, 0), the
-    hand–bowl and bowl–plate distances in mm (the task's goal is the black bowl on the plate)."""
+    hand–bowl and bowl–plate distances in mm (the task's goal is the black bowl on the plate; ``None`` when the
+    simulator does not report a position)."""
     raw = env.raw_obs
-    hand, bowl, plate = raw["robot0_eef_pos"], raw["akita_black_bowl_1_pos"], raw["plate_1_pos"]
     gripper = float(action[-1])
     sign = 1 if gripper > 0 else -1 if gripper < 0 else 0
-    return sign, round(1000 * float(np.linalg.norm(hand - bowl))), round(1000 * float(np.linalg.norm(bowl - plate)))
+
+    def mm(a: str, b: str) -> int | None:
+        if a not in raw or b not in raw:
+            return None
+        return round(1000 * float(np.linalg.norm(np.asarray(raw[a]) - np.asarray(raw[b]))))
+
+    return sign, mm("robot0_eef_pos", "akita_black_bowl_1_pos"), mm("akita_black_bowl_1_pos", "plate_1_pos")
 
 
-def trace_fields(trace: Sequence[Any], world: Sequence[tuple[int, int, int]] = ()) -> dict[str, Any]:
+def trace_fields(trace: Sequence[Any], world: Sequence[tuple[int, int | None, int | None]] = ()) -> dict[str, Any]:
     """A record's compact per-step ``trace`` and its per-episode summaries, from the driver's trace (one row) and
     the per-step :func:`world_state` (observed before each action ran).
 
@@ -165,7 +171,7 @@ def close_record(
     frames: list[np.ndarray] | None,
     latencies: Sequence[float],
     start: float,
-    world: Sequence[tuple[int, int, int]] = (),
+    world: Sequence[tuple[int, int | None, int | None]] = (),
 ) -> None:
     """Fill in what an episode's driver, video and timing give its record.
 
@@ -381,7 +387,7 @@ class _Slot:
     done: bool = False
     latencies: list[float] = field(default_factory=list)
     frames: list[np.ndarray] | None = None
-    world: list[tuple[int, int, int]] = field(default_factory=list)
+    world: list[tuple[int, int | None, int | None]] = field(default_factory=list)
     started: float = 0.0
 
 

@@ -35,9 +35,9 @@ Optional fields, checked when present: ``error`` (string or null), ``traceback``
 ``latency_p50_ms`` / ``latency_p95_ms`` (number >= 0 or null, ms), ``call_latency_ms`` (list of numbers >= 0,
 ms), ``video`` / ``video_error`` (string), ``envs_per_worker`` (integer >= 1), ``trace`` (object: ``replanned``
 a list of booleans, ``similarity`` a list of numbers or nulls, ``age`` a list of integers >= 0 or nulls, ``gripper``
-a list of -1 / 0 / 1, ``hand_bowl_mm`` / ``bowl_plate_mm`` lists of integers >= 0), ``replan_rate`` (number >= 0),
-``age_mean`` (number >= 0 or null), ``age_max`` (integer >= 0 or null) and ``realtime`` (object: ``model`` and ``idle``
-strings, ``latency_ms`` a number >= 0 or null, ``delay_steps`` an integer >= 0 or null, ``calls``,
+a list of -1 / 0 / 1, ``hand_bowl_mm`` / ``bowl_plate_mm`` lists of integers >= 0 or nulls), ``replan_rate``
+(number >= 0), ``age_mean`` (number >= 0 or null), ``age_max`` (integer >= 0 or null) and ``realtime`` (object:
+``model`` and ``idle`` strings, ``latency_ms`` a number >= 0 or null, ``delay_steps`` an integer >= 0 or null, ``calls``,
 ``max_delay_steps`` and ``idle_steps`` integers >= 0). Other fields are allowed (a newer harness may add some)
 and left unchecked. Integers are JSON integers: ``3.0`` is not an integer, ``true`` is not a number.
 """
@@ -152,8 +152,8 @@ OPTIONAL_FIELDS: dict[str, Check] = {
             "similarity": _list_of(_or_null(_number(-math.inf))),
             "age": _list_of(_or_null(_integer(0))),
             "gripper": _list_of(_integer(-1)),
-            "hand_bowl_mm": _list_of(_integer(0)),
-            "bowl_plate_mm": _list_of(_integer(0)),
+            "hand_bowl_mm": _list_of(_or_null(_integer(0))),
+            "bowl_plate_mm": _list_of(_or_null(_integer(0))),
         }
     ),
     "replan_rate": _number(0.0),
