@@ -37,9 +37,9 @@ ms), ``video`` / ``video_error`` (string), ``envs_per_worker`` (integer >= 1), `
 a list of booleans, ``similarity`` a list of numbers or nulls, ``age`` a list of integers >= 0 or nulls, ``gripper``
 a list of -1 / 0 / 1, ``hand_bowl_mm`` / ``bowl_plate_mm`` lists of integers >= 0 or nulls), ``replan_rate``
 (number >= 0), ``age_mean`` (number >= 0 or null), ``age_max`` (integer >= 0 or null) and ``realtime`` (object:
-``model`` and ``idle`` strings, ``latency_ms`` a number >= 0 or null, ``delay_steps`` an integer >= 0 or null, ``calls``,
-``max_delay_steps`` and ``idle_steps`` integers >= 0). Other fields are allowed (a newer harness may add some)
-and left unchecked. Integers are JSON integers: ``3.0`` is not an integer, ``true`` is not a number.
+``model`` and ``idle`` strings, ``latency_ms`` a number >= 0 or null, ``delay_steps`` an integer >= 0 or null,
+``calls``, ``max_delay_steps`` and ``idle_steps`` integers >= 0). Other fields are allowed (a newer harness may add
+some) and left unchecked. Integers are JSON integers: ``3.0`` is not an integer, ``true`` is not a number.
 """
 
 from __future__ import annotations
