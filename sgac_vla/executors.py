@@ -62,6 +62,11 @@ __all__ = [
 ChunkPolicy = Callable[..., Tensor]
 
 
+def _rule_parameter(name: str, doc: str) -> property:
+    """A read-only executor attribute that is its rule's parameter ``name`` (the rule holds every parameter)."""
+    return property(lambda self: getattr(self.rule, name), doc=doc)
+
+
 class ChunkExecutor:
     """A chunk policy run by a rule's driver (see the module docstring).
 
@@ -194,10 +199,7 @@ class OpenLoop(ChunkExecutor):
     def __init__(self, policy: ChunkPolicy, h: int, horizon: int | None = None, **runtime: Any) -> None:
         super().__init__(policy, rules.OpenLoopRule(h=h), horizon, **runtime)
 
-    @property
-    def h(self) -> int:
-        """Actions executed per chunk."""
-        return self.rule.h  # type: ignore[attr-defined]
+    h = _rule_parameter("h", "Actions executed per chunk.")
 
 
 class ClosedLoop(ChunkExecutor):
@@ -229,10 +231,7 @@ class TemporalEnsemble(ChunkExecutor):
     ) -> None:
         super().__init__(policy, rules.TemporalEnsembleRule(lam=lam), horizon, **runtime)
 
-    @property
-    def lam(self) -> float:
-        """λ, the weight of the old plan."""
-        return self.rule.lam  # type: ignore[attr-defined]
+    lam = _rule_parameter("lam", "λ, the weight of the old plan.")
 
 
 class AdaptiveChunking(ChunkExecutor):
@@ -284,25 +283,10 @@ class AdaptiveChunking(ChunkExecutor):
             horizon = chunk
         super().__init__(policy, rule, horizon, **runtime)
 
-    @property
-    def tau(self) -> float:
-        """The threshold τ."""
-        return self.rule.tau  # type: ignore[attr-defined]
-
-    @property
-    def metric(self) -> Metric:
-        """``"cos"``, ``"l1"`` or ``"l2"``."""
-        return self.rule.metric  # type: ignore[attr-defined]
-
-    @property
-    def stats(self) -> ActionStats | None:
-        """The normalisation the comparison uses, or ``None`` (raw actions)."""
-        return self.rule.stats  # type: ignore[attr-defined,return-value]
-
-    @property
-    def chunk(self) -> int | None:
-        """Actions of each chunk AC uses (``None``: all)."""
-        return self.rule.chunk  # type: ignore[attr-defined]
+    tau = _rule_parameter("tau", "The threshold τ.")
+    metric = _rule_parameter("metric", "``cos``, ``l1`` or ``l2``.")
+    stats = _rule_parameter("stats", "The normalisation the comparison uses, or ``None`` (raw actions).")
+    chunk = _rule_parameter("chunk", "Actions of each chunk AC uses (``None``: all).")
 
     def similarity(self, a: Tensor, b: Tensor) -> Tensor:
         """:meth:`ACRule.similarity`: ``(B, D)`` × ``(B, D)`` → ``(B,)``."""
@@ -336,25 +320,10 @@ class BidirectionalDecoding(ChunkExecutor):
         rule = rules.BidirectionalRule(h=h, num_samples=num_samples, num_modes=num_modes, beta=beta)
         super().__init__(policy, rule, horizon, weak=weak, **runtime)
 
-    @property
-    def h(self) -> int:
-        """Actions executed per selection."""
-        return self.rule.h  # type: ignore[attr-defined]
-
-    @property
-    def num_samples(self) -> int:
-        """N, the samples per row of each call."""
-        return self.rule.num_samples  # type: ignore[attr-defined]
-
-    @property
-    def num_modes(self) -> int:
-        """Candidates kept after backward coherence: ``N // num_modes``."""
-        return self.rule.num_modes  # type: ignore[attr-defined]
-
-    @property
-    def beta(self) -> float:
-        """β, the decay of the coherence weights."""
-        return self.rule.beta  # type: ignore[attr-defined]
+    h = _rule_parameter("h", "Actions executed per selection.")
+    num_samples = _rule_parameter("num_samples", "N, the samples per row of each call.")
+    num_modes = _rule_parameter("num_modes", "Candidates kept after backward coherence: ``N // num_modes``.")
+    beta = _rule_parameter("beta", "β, the decay of the coherence weights.")
 
     def select(self, candidates: Tensor, prior: Tensor | None, weak: Tensor | None = None) -> Tensor:
         """:meth:`~sgac_vla.execution.rules.BidirectionalRule.select`: indices ``(B,)`` of the chosen candidates."""

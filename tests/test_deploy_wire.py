@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import os
 import pickle
-import shutil
 import subprocess
 import threading
 from pathlib import Path
@@ -287,7 +286,6 @@ def test_the_server_flags_parse_and_a_network_host_without_security_refuses_to_s
         SecurityOptions(tls_cert="cert.pem")
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command to make a test certificate")
 def test_tls_and_token_from_the_client_side(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
