@@ -116,3 +116,22 @@ def test_sampled_placements_are_seeded_and_differ_from_the_fixed_init_states(tmp
     assert summary.attempted == 1 and summary.kept == 1
     with pytest.raises(ValueError, match="episodes must be an int >= 1"):
         record_demos(tmp_path / "bad", tasks=[1], episodes=0, sampled=True)
+
+
+def test_sampled_plate_speeds_are_seeded_cover_the_range_and_bad_ranges_are_refused(tmp_path: Path) -> None:
+    from eval_libero.training.generate_demos import main as generate_main
+    from eval_libero.training.recorder import check_speed_range, record_demos, sampled_speed
+
+    speeds = [sampled_speed(seed, (0.0, 2.0)) for seed in range(400)]
+    assert speeds == [sampled_speed(seed, (0.0, 2.0)) for seed in range(400)], "the same seed gives the same speed"
+    assert min(speeds) >= 0.0 and max(speeds) <= 2.0 and min(speeds) < 0.1 and max(speeds) > 1.9
+    assert sampled_speed(3, (1.0, 1.0)) == 1.0
+    for bad in ((2.0, 1.0), (-1.0, 1.0), (0.0, float("nan")), (0.0,), (True, 2.0)):
+        with pytest.raises(ValueError, match="speed_range must be"):
+            check_speed_range(bad)
+    with pytest.raises(ValueError, match="speed_range must be"):  # refused before a dataset folder is created
+        record_demos(tmp_path / "d", tasks=[0], episodes=1, sampled=True, speed_range=(2.0, 1.0))
+    assert not (tmp_path / "d").exists()
+    with pytest.raises(SystemExit):
+        generate_main(["--out", str(tmp_path / "g"), "--per-task", "1", "--sampled", "--speed-range", "3", "1"])
+    assert not (tmp_path / "g").exists()

@@ -17,7 +17,8 @@ A *study* is a folder ``docs/results/<name>/`` with
   "where": {...}}``) compares this study's records selected by ``where`` with the other study's records of the
   same method, params and episode (outcome and step count), e.g. to show that ``--realtime --latency-ms 0``
   reproduces the paused harness;
-* ``results.jsonl`` — the records, trimmed to the fields a page needs (:data:`KEPT_FIELDS`).
+* ``results.jsonl`` — the records, trimmed to the fields a page needs (:data:`KEPT_FIELDS`);
+* ``traces.jsonl.gz`` — their per-step traces, compact (:mod:`eval_libero.reporting.traces`).
 
 ``python -m eval_libero.reporting.report`` rewrites docs/RESULTS.md (and the plots next to each study's records) from
 those files alone; no number in the page is typed by hand. ``--check`` exits 1 when the committed page differs from what
@@ -45,6 +46,7 @@ from typing import Any
 
 from eval_libero.reporting.stats import PairedComparison, paired_comparison
 from eval_libero.reporting.summary import wilson_interval
+from eval_libero.reporting.traces import PHASES, TRACE_FILE, phase_stats, plot_phases, read_traces, write_traces
 from eval_libero.run.lock import write_atomic
 from eval_libero.run.schema import RecordError, check_record
 
@@ -54,9 +56,10 @@ RESULTS_DIR = Path("docs/results")
 PAGE = Path("docs/RESULTS.md")
 KEPT_FIELDS = (
     "key", "method", "params", "P", "task", "init", "seed", "success", "error", "steps", "model_calls", "replans",
-    "attempt", "setup", "realtime",
+    "attempt", "setup", "realtime", "replan_rate", "age_mean", "age_max",
 )
-"""Record fields kept in committed files (traces, tracebacks and videos stay under runs/)."""
+"""Record fields kept in ``results.jsonl`` (the per-step ``trace`` goes to ``traces.jsonl.gz`` beside it,
+:mod:`eval_libero.reporting.traces`; tracebacks and videos stay under runs/)."""
 
 PAPER_TABLE1 = {  # So et al., Table 1 (Push-T, mean ± s.d. over 3 seeds × 100 episodes), quoted for comparison
     "Vanilla": (0.496, 0.322, 0.231, 0.204),
@@ -116,6 +119,8 @@ class Study:
     spec: dict[str, Any]
     arms: list[Arm]
     records: list[dict[str, Any]]
+    traces: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Identity → per-step trace (``traces.jsonl.gz``), for this study's own records."""
 
     @property
     def planned_per_cell(self) -> int:
@@ -200,7 +205,13 @@ def load_study(folder: Path) -> Study:
         hits = [a.label for a in arms if a.matches(r)]
         if len(hits) > 1:
             raise ValueError(f"{folder / 'results.jsonl'}: record {r['key']} matches arms {hits}; list more params")
-    return Study(folder.name, folder, spec, arms, records)
+    traces = read_traces(folder / TRACE_FILE)
+    orphans = sorted(set(traces) - {_identity(r) for r in records})
+    if orphans:
+        raise ValueError(
+            f"{folder / TRACE_FILE}: {len(orphans)} traces have no record in results.jsonl, e.g. {orphans[0]}"
+        )
+    return Study(folder.name, folder, spec, arms, records, traces)
 
 
 def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
@@ -219,16 +230,23 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
     """
     target = study_dir / "results.jsonl"
     latest = {_identity(r): {k: r[k] for k in KEPT_FIELDS if k in r} for r in _read_jsonl(target)}
+    traces = read_traces(study_dir / TRACE_FILE)
     for run_dir in run_dirs:
         source = Path(run_dir) / "results.jsonl"
         if not source.is_file():
             raise ValueError(f"--from: no results.jsonl in {str(run_dir)!r}")
         for record in _read_jsonl(source, torn_tail=True):  # a malformed record refuses the whole export
-            latest[_identity(record)] = {k: record[k] for k in KEPT_FIELDS if k in record}
+            ident = _identity(record)
+            latest[ident] = {k: record[k] for k in KEPT_FIELDS if k in record}
+            if record.get("trace") is not None:
+                traces[ident] = record["trace"]
+            else:  # a rerun without a trace must not keep the old run's trace
+                traces.pop(ident, None)
     for record in latest.values():  # the trimmed records must still be records
         check_record(record, str(target), None)
     lines = [json.dumps(latest[k], sort_keys=True, allow_nan=False) for k in sorted(latest)]
     write_atomic(target, "".join(line + "\n" for line in lines))
+    write_traces(study_dir / TRACE_FILE, {k: v for k, v in traces.items() if k in latest})
     return len(lines)
 
 
@@ -473,6 +491,71 @@ def _sweep_section(studies: Mapping[str, Study], study: Study, plots: list[str])
     return out
 
 
+def _arm_traces(study: Study, label: str, level: float) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The committed traces of an arm's own episodes at ``level`` (imported records have theirs in their study):
+    ``(successes, failures)``."""
+    arm = study.arm(label)
+    wins, losses = [], []
+    for r in study.records:
+        if r.get(_FROM) is None and arm.matches(r) and float(r["P"]) == level and r.get("error") is None:
+            trace = study.traces.get(_identity(r))
+            if trace is not None:
+                (wins if r["success"] else losses).append(trace)
+    return wins, losses
+
+
+def _num(x: float, digits: int = 2) -> str:
+    return "–" if math.isnan(x) else f"{x:.{digits}f}"
+
+
+def _traces_section(study: Study, plots: bool, page_dir: Path) -> list[str]:
+    """Per arm and P with committed traces: replans per step by outcome and by phase, the executed actions' mean
+    age and AC's mean similarity by phase (:mod:`eval_libero.reporting.traces`), and the phase plot."""
+    if not study.traces:
+        return []
+    rows, plotted = [], []
+    for arm in study.arms:
+        for level in (float(p) for p in study.spec["P"]):
+            wins, losses = _arm_traces(study, arm.label, level)
+            if not wins and not losses:
+                continue
+            both = phase_stats([*wins, *losses])
+            rate = [phase_stats(t) for t in (wins, losses)]
+            overall = [sum(st.replans.values()) / max(1, sum(st.steps.values())) if t else math.nan
+                       for st, t in zip(rate, (wins, losses), strict=True)]
+            rows.append(
+                f"| {arm.label} | {level:g} | {len(wins)}/{len(losses)} | {_num(overall[0])} / {_num(overall[1])} | "
+                + " / ".join(_num(both.replan_rate(p)) for p in PHASES) + " | "
+                + " / ".join(_num(both.age(p), 1) for p in PHASES) + " | "
+                + " / ".join(_num(both.similarity(p), 3) for p in PHASES) + " |"
+            )
+            if level == float(study.spec["P"][0]):
+                plotted.append((arm.label, wins, losses))
+    if not rows:
+        return []
+    name = "phases.png"
+    if plots:
+        plot_phases(plotted, study.folder / name, f"{study.name}: replans, age and similarity by phase, "
+                    f"P={float(study.spec['P'][0]):g}")
+    phase_names = " / ".join(PHASES)
+    return [
+        "### Inside the episodes: replans, freshness and similarity by phase",
+        "",
+        "From the committed per-step traces (`traces.jsonl.gz`). Phases: *reach* until the gripper first closes, "
+        "*carry* while the bowl is held more than 8 cm from the plate, *place* after (`eval_libero/reporting/"
+        "traces.py`). A replan with a similarity is the rule rejecting its plan; one without is its schedule. Age: "
+        "control steps between the observation an executed action was predicted from and its execution.",
+        "",
+        f"| arm | P | traced successes/failures | replans per step (success / failure) | replans per step "
+        f"({phase_names}) | age ({phase_names}) | similarity ({phase_names}) |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        f"![{study.name} phases]({os.path.relpath(study.folder / name, page_dir)})",
+        "",
+    ]
+
+
 def _claims_table(main: Study, claims: Sequence[tuple[str, str, str]], levels: Sequence[float]) -> list[str]:
     labels = {a.label for a in main.arms}
     out = ["| claim | " + " | ".join(f"P={p:g}" for p in levels) + " |", "|---|" + "---|" * len(levels)]
@@ -701,6 +784,7 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
                 _plot_sweep(study, page_dir, studies)
             links = [os.path.relpath(study.folder / "sweeps.png", page_dir)] if study.records else []
             out += _sweep_section(studies, study, links)
+        out += _traces_section(study, plots, page_dir)
     out += _paper_section(studies)
     return "\n".join(out).rstrip() + "\n"
 

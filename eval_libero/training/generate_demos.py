@@ -1,10 +1,15 @@
-"""One command that writes the scripted-expert training set for the built-in policy (all 10 tasks, P = 0).
+"""One command that writes the scripted-expert training set for a built-in policy (all 10 tasks).
+
+By default the plate stands still (P = 0, the static built-in policy's data); with ``--speed-range LOW HIGH`` each
+episode's plate moves at a speed drawn from that range (cm/s, seeded per episode) and the expert tracks it (the
+moving built-in policy's data).
 
 The tasks are split over ``--workers`` processes; each records its share with
 :func:`eval_libero.training.recorder.record_demos` into its own LeRobotDataset, and the shares are then merged with
 LeRobot's ``aggregate_datasets`` into the single dataset at ``--out`` (the shares are deleted afterwards)::
 
     python -m eval_libero.training.generate_demos --out runs/demos/libero_spatial_expert --per-task 40 --workers 2
+    python -m eval_libero.training.generate_demos --out runs/demos/moving --per-task 40 --sampled --speed-range 0 2
 
 Only successful expert episodes are kept, so a task can contribute fewer than ``--per-task`` episodes; the
 printed summary says how many were kept and attempted.
@@ -21,7 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from eval_libero.sim.tasks import check_task
-from eval_libero.training.recorder import RecordingSummary, check_init_range, record_demos
+from eval_libero.training.recorder import RecordingSummary, check_init_range, check_speed_range, record_demos
 
 __all__ = ["generate_demos", "main", "split_tasks"]
 
@@ -38,8 +43,8 @@ def split_tasks(tasks: Sequence[int], workers: int) -> list[list[int]]:
     return [group for group in groups if group]
 
 
-def _record_share(args: tuple[str, list[int], int, int, int, bool]) -> RecordingSummary:
-    root, tasks, per_task, seed, first_init, sampled = args
+def _record_share(args: tuple[str, list[int], int, int, int, bool, tuple[float, float] | None]) -> RecordingSummary:
+    root, tasks, per_task, seed, first_init, sampled, speed_range = args
     return record_demos(
         root,
         tasks,
@@ -49,6 +54,7 @@ def _record_share(args: tuple[str, list[int], int, int, int, bool]) -> Recording
         repo_id=f"{REPO_ID}_{Path(root).name}",
         first_init=first_init,
         sampled=sampled,
+        speed_range=speed_range,
     )
 
 
@@ -60,6 +66,7 @@ def generate_demos(
     seed: int = 0,
     first_init: int = 0,
     sampled: bool = False,
+    speed_range: tuple[float, float] | None = None,
 ) -> RecordingSummary:
     """Record ``per_task`` expert episodes (init states ``first_init … first_init+per_task−1``) of each task at
     P = 0 into ``out``.
@@ -74,6 +81,8 @@ def generate_demos(
             sampled placement index.
         sampled: sample object placements (seeded) instead of LIBERO's fixed init states, which then all stay held
             out; ``per_task`` may exceed 50.
+        speed_range: ``(low, high)`` cm/s: each episode's plate moves at a speed drawn from it (seeded per
+            episode); ``None`` records the static scene (P = 0).
 
     Returns:
         the merged dataset's summary (kept/attempted episodes and frames over all shares).
@@ -87,13 +96,16 @@ def generate_demos(
         check_init_range(per_task, first_init, "per_task")
     elif isinstance(per_task, bool) or not isinstance(per_task, int) or per_task < 1 or first_init < 0:
         raise ValueError(f"per_task must be an int >= 1 and first_init >= 0, got {per_task!r}, {first_init!r}")
+    if speed_range is not None:
+        check_speed_range(speed_range)
     groups = split_tasks(list(tasks), workers)
     parts_dir = out.parent / f"{out.name}.parts"
     if parts_dir.exists():
         shutil.rmtree(parts_dir)
     parts_dir.mkdir(parents=True)
     jobs = [
-        (str(parts_dir / f"part-{k}"), group, per_task, seed, first_init, sampled) for k, group in enumerate(groups)
+        (str(parts_dir / f"part-{k}"), group, per_task, seed, first_init, sampled, speed_range)
+        for k, group in enumerate(groups)
     ]
     if len(jobs) == 1:
         summaries = [_record_share(jobs[0])]
@@ -136,11 +148,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="sample seeded object placements instead of LIBERO's 50 fixed init states (which then stay held out)",
     )
+    parser.add_argument(
+        "--speed-range",
+        nargs=2,
+        type=float,
+        metavar=("LOW", "HIGH"),
+        default=None,
+        help="plate speed range in cm/s: each episode's speed is drawn from it (default: static plate, P = 0)",
+    )
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
         summary = generate_demos(
-            args.out, args.per_task, args.tasks, args.workers, args.seed, args.first_init, args.sampled
+            args.out,
+            args.per_task,
+            args.tasks,
+            args.workers,
+            args.seed,
+            args.first_init,
+            args.sampled,
+            None if args.speed_range is None else tuple(args.speed_range),
         )
     except ValueError as exc:
         parser.error(str(exc))

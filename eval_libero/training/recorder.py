@@ -35,7 +35,15 @@ from eval_libero.sim.expert import ScriptedExpert
 from eval_libero.sim.moving_target import MovingTarget, heading_from_seed
 from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM, check_task
 
-__all__ = ["RecordingSummary", "check_init_range", "dataset_features", "main", "record_demos"]
+__all__ = [
+    "RecordingSummary",
+    "check_init_range",
+    "check_speed_range",
+    "dataset_features",
+    "main",
+    "record_demos",
+    "sampled_speed",
+]
 
 FPS = 20
 SAMPLED_BASE = 100_000
@@ -48,6 +56,27 @@ def check_init_range(count: int, first_init: int, count_name: str) -> None:
         raise ValueError(f"{count_name} must be an int in [1, 50], got {count!r}")
     if isinstance(first_init, bool) or not isinstance(first_init, int) or not 0 <= first_init <= 50 - count:
         raise ValueError(f"first_init must be an int in [0, {50 - count}] for {count_name} {count}: {first_init!r}")
+
+
+def check_speed_range(speed_range: Sequence[float]) -> None:
+    """``speed_range`` must be two finite speeds ``0 <= low <= high`` in cm/s; a bad value raises ``ValueError``."""
+    values = tuple(speed_range)
+    if (
+        len(values) != 2
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in values)
+        or not 0 <= values[0] <= values[1]
+    ):
+        raise ValueError(f"speed_range must be (low, high) with 0 <= low <= high cm/s, got {speed_range!r}")
+
+
+def sampled_speed(ep_seed: int, speed_range: Sequence[float]) -> float:
+    """The plate speed (cm/s) of the episode with seed ``ep_seed``: uniform over ``speed_range``, rounded to 0.01.
+
+    Drawn from its own stream (``default_rng([ep_seed, 1])``), so it does not change the placement or the heading
+    that the same seed gives.
+    """
+    low, high = float(speed_range[0]), float(speed_range[1])
+    return round(low + (high - low) * float(np.random.default_rng([ep_seed, 1]).random()), 2)
 
 
 def dataset_features(cameras: bool = False, image_size: int = 128) -> dict[str, dict[str, Any]]:
@@ -86,6 +115,7 @@ def record_demos(
     repo_id: str = "local/libero_spatial_expert",
     first_init: int = 0,
     sampled: bool = False,
+    speed_range: tuple[float, float] | None = None,
 ) -> RecordingSummary:
     """Run the expert over ``tasks`` × init states ``first_init … first_init+episodes−1`` × ``levels``.
 
@@ -108,6 +138,9 @@ def record_demos(
         first_init: first init state recorded (so a second dataset can extend a first one); with ``sampled``,
             the first sampled placement index.
         sampled: sample placements instead of loading LIBERO's fixed init states (``episodes`` is then any int ≥ 1).
+        speed_range: ``(low, high)`` in cm/s: instead of ``levels``, each episode's plate speed is drawn uniformly
+            from it, seeded by the episode seed (:func:`sampled_speed`), so a dataset covers a range of speeds
+            with one episode per placement.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -120,6 +153,8 @@ def record_demos(
             raise ValueError(f"first_init must be an int >= 0, got {first_init!r}")
     else:
         check_init_range(episodes, first_init, "episodes")
+    if speed_range is not None:
+        check_speed_range(speed_range)
     dataset = LeRobotDataset.create(
         repo_id=repo_id,
         fps=FPS,
@@ -136,8 +171,9 @@ def record_demos(
             expert = ScriptedExpert(env)
             try:
                 for init in range(first_init, first_init + episodes):
-                    for level in levels:
-                        ep_seed = episode_seed(seed, task, SAMPLED_BASE + init if sampled else init)
+                    ep_seed = episode_seed(seed, task, SAMPLED_BASE + init if sampled else init)
+                    speeds = levels if speed_range is None else (sampled_speed(ep_seed, speed_range),)
+                    for level in speeds:
                         target = MovingTarget(level, heading_from_seed(ep_seed)) if level > 0 else None
                         obs = env.reset(None if sampled else init, seed=ep_seed % (2**31), target=target)
                         expert.reset()
@@ -194,8 +230,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         summary = record_demos(
-            args.root, args.tasks, args.episodes, args.P, args.seed, args.cameras, args.image_size,
-            args.keep_failures, first_init=args.first_init,
+            args.root,
+            args.tasks,
+            args.episodes,
+            args.P,
+            args.seed,
+            args.cameras,
+            args.image_size,
+            args.keep_failures,
+            first_init=args.first_init,
         )
     except ValueError as exc:
         parser.error(str(exc))

@@ -1,0 +1,3 @@
+# Freshness: a keep retains only the plan's next 4 actions (an executed action is at most 4 steps old).
+methods:
+  ac: {keep: 4}
