@@ -479,6 +479,12 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
             f"{where}: methods.{early[0]}.prefetch = true only changes when a real-time call starts; it needs "
             "--realtime (env.realtime.enabled)"
         )
+    probed = [m.name for m in methods if m.params.get("probe") is not None]
+    if probed and realtime is not None:
+        raise ValueError(
+            f"{where}: methods.{probed[0]}.probe compares a partial sample with the plan at the step it was asked; "
+            "it needs latency 0 (no --realtime)"
+        )
     if realtime is not None:  # batched rows run in real time too (eval_libero.batched wraps each row's executor)
         settings = replace(settings, realtime=realtime)
         try:

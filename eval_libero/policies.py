@@ -191,6 +191,11 @@ class PolicySource(ABC):
         """Whether method ``rtc`` (real-time chunking) can run with this source (LeRobot π0 / π0.5 / SmolVLA)."""
         return False
 
+    @property
+    def has_ddim_sampler(self) -> bool:
+        """Whether AC's ``probe`` can stop this source's sampler early (a LeRobot DiffusionPolicy)."""
+        return False
+
 
 def files_sha256(folder: str | Path, patterns: tuple[str, ...] = _CHECKPOINT_FILES) -> str:
     """SHA-256 over the names and bytes of the files in ``folder`` matching ``patterns`` (sorted by name)."""
@@ -462,6 +467,10 @@ class LeRobotSource(PolicySource):
     @property
     def supports_rtc(self) -> bool:
         return self._config().get("type") in RTC_POLICY_TYPES
+
+    @property
+    def has_ddim_sampler(self) -> bool:
+        return self._config().get("type") == "diffusion"
 
     def load(self) -> tuple[Any, Callable[..., Any], Callable[..., Any]]:
         """The policy (eval mode, on ``device`` or its config's device) and its pre/post-processors."""

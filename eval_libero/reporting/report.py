@@ -57,6 +57,7 @@ PAGE = Path("docs/RESULTS.md")
 KEPT_FIELDS = (
     "key", "method", "params", "P", "task", "init", "seed", "success", "error", "steps", "model_calls", "replans",
     "attempt", "setup", "realtime", "replan_rate", "age_mean", "age_max",
+    "denoiser_evals",
 )
 """Record fields kept in ``results.jsonl`` (the per-step ``trace`` goes to ``traces.jsonl.gz`` beside it,
 :mod:`eval_libero.reporting.traces`; tracebacks and videos stay under runs/)."""
@@ -556,6 +557,41 @@ def _traces_section(study: Study, plots: bool, page_dir: Path) -> list[str]:
     ]
 
 
+def _compute_section(study: Study) -> list[str]:
+    """Per arm and P, the model compute per control step: denoiser evaluations (rows × denoising steps, counted by
+    the harness, ``denoiser_evals``) over control steps, and its ratio to closed loop's (``cl`` of the study)."""
+    levels = [float(p) for p in study.spec["P"]]
+    per: dict[tuple[str, float], tuple[int, int, int]] = {}
+    for arm in study.arms:
+        for level in levels:
+            counted = [
+                r for r in study.records
+                if arm.matches(r) and float(r["P"]) == level and r.get("error") is None and "denoiser_evals" in r
+            ]
+            if counted:
+                evals = sum(int(r["denoiser_evals"]) for r in counted)
+                per[(arm.label, level)] = (len(counted), evals, sum(int(r["steps"]) for r in counted))
+    if not per:
+        return []
+    out = [
+        "### Model compute per control step",
+        "",
+        "Denoiser evaluations (one per row and denoising step; a guided call's current and past rows count twice, "
+        "BID's weak samples count) per control step, over the episodes that counted them; `× CL` is the ratio to "
+        "closed loop's at the same P (10 per step for the built-in policy's DDIM-10).",
+        "",
+        "| arm | P | episodes | evaluations per step | × CL |",
+        "|---|---|---|---|---|",
+    ]
+    labels = {a.label for a in study.arms}
+    for (label, level), (n, evals, steps) in per.items():
+        rate = evals / max(1, steps)
+        ref = per.get(("cl", level)) if "cl" in labels else None
+        ratio = "–" if ref is None else f"{rate / (ref[1] / max(1, ref[2])):.2f}"
+        out.append(f"| {label} | {level:g} | {n} | {rate:.2f} | {ratio} |")
+    return [*out, ""]
+
+
 def _claims_table(main: Study, claims: Sequence[tuple[str, str, str]], levels: Sequence[float]) -> list[str]:
     labels = {a.label for a in main.arms}
     out = ["| claim | " + " | ".join(f"P={p:g}" for p in levels) + " |", "|---|" + "---|" * len(levels)]
@@ -784,6 +820,7 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
                 _plot_sweep(study, page_dir, studies)
             links = [os.path.relpath(study.folder / "sweeps.png", page_dir)] if study.records else []
             out += _sweep_section(studies, study, links)
+        out += _compute_section(study)
         out += _traces_section(study, plots, page_dir)
     out += _paper_section(studies)
     return "\n".join(out).rstrip() + "\n"

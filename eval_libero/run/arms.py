@@ -11,8 +11,9 @@ method      what runs (parameters from the config's ``methods:`` section)
             ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: the one the
             policy ships (``<checkpoint>/weak``, as the built-in policy does), else strong samples only
 ``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric, stats, chunk)`` and its options
-            ``window``, ``gripper``, ``keep``, ``confirm``, ``center``
-            (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`)
+            ``window``, ``gripper``, ``keep``, ``confirm``, ``center``, ``probe`` (a LeRobot DiffusionPolicy's
+            sampler stops after ``probe`` denoising steps when its clean-sample prediction agrees with the plan;
+            ``ac`` only, latency 0) (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`)
 ``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``, ``keys``: the observation
             entries taken from the past, ``null``: all) with the ``executor`` named (``cl``)
 ``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``keys``, ``tau``, ``metric``,
@@ -103,6 +104,7 @@ _KIND_DEFAULTS: dict[str, Any] = {"kind": "auto", "layers": None}
 """Which self-guidance ``sg`` / ``sg+ac`` run; at these values they are left out of :attr:`MethodSpec.label`."""
 _AC_DEFAULTS: dict[str, Any] = {
     "stats": "raw", "chunk": None, "window": 1, "gripper": None, "keep": None, "confirm": 1, "center": True,
+    "probe": None,
 }
 """What AC of ``ac`` / ``sg+ac`` compares; at these values they are left out of :attr:`MethodSpec.params`."""
 _PREFETCH_DEFAULT: dict[str, Any] = {"prefetch": False}
@@ -306,6 +308,13 @@ def check_methods(specs: Sequence[MethodSpec], source: PolicySource) -> None:
             f"methods.{normalized[0]}.stats: checkpoint needs the action normalisation statistics of a LeRobot "
             f"checkpoint (its postprocessor's); policy {source.describe()['policy']!r} has none"
         )
+    probed = [s.name for s in specs if s.params.get("probe") is not None]
+    if probed and probed != ["ac"] * len(probed):
+        raise ValueError(f"methods.{next(n for n in probed if n != 'ac')}.probe: the probe stops an unguided "
+                         "sampler early; the guided sampler (sg+ac) has no early stop yet")
+    if probed and not source.has_ddim_sampler:
+        raise ValueError(f"methods.ac.probe needs a LeRobot DiffusionPolicy checkpoint (its DDIM sampler stops early); "
+                         f"policy {source.describe()['policy']!r} has none")
     guided = [s.name for s in specs if s.name in GUIDED_METHODS]
     if guided and not source.guidable:
         raise ValueError(

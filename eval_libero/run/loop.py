@@ -33,6 +33,7 @@ import inspect
 import math
 import time
 import traceback
+import weakref
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -208,6 +209,8 @@ class _Rows:
 
     def __init__(self) -> None:
         self.guidance: Any = None
+        self.last_evals: float | None = None
+        """Denoiser evaluations of the last call per row it served (``None``: not counted for this policy)."""
 
     def attach(self, handle: Any, slots: Sequence[_Slot]) -> None:
         """The wave's live guidance handle (``None``: no wave), handed to every bound policy."""
@@ -261,6 +264,25 @@ class _Rows:
 def resets_rows(handle: Any) -> bool:
     """Whether a guidance handle can forget the past of some rows only (``reset(rows=...)``)."""
     return "rows" in inspect.signature(handle.reset).parameters
+
+
+_UNET_ROWS: weakref.WeakKeyDictionary[Any, list[int]] = weakref.WeakKeyDictionary()
+
+
+def unet_rows(model: Any) -> int:
+    """Rows ``model.diffusion.unet`` has evaluated so far in this process (denoiser evaluations: one per row and
+    denoising step; a guided call's stacked current/past rows count twice). The harness's own instrumentation: a
+    forward pre-hook, installed on the first call for a model and left on it for the process's life."""
+    unet = model.diffusion.unet
+    counter = _UNET_ROWS.get(unet)
+    if counter is None:
+        counter = _UNET_ROWS[unet] = [0]
+
+        def count(module: Any, args: tuple[Any, ...]) -> None:
+            counter[0] += int(args[0].shape[0]) if args else 0
+
+        unet.register_forward_pre_hook(count)
+    return counter[0]
 
 
 class _DiffusionRows(_Rows):
@@ -318,21 +340,23 @@ class _DiffusionRows(_Rows):
         window = {k: v for k, v in stacked.items() if isinstance(v, Tensor)}
         self._history.push(self._stack_cameras(window, self._cameras))
 
-    def _call(self, model: Any, slots: Sequence[_Slot], copies: int) -> Tensor:
+    def _call(self, model: Any, slots: Sequence[_Slot], copies: int, probe: Any = None) -> Tensor:
         """``(copies · rows, H, D)``, sample-major, for the rows of ``slots``.
 
         A chunk call (``copies == 0``) always runs all N rows (rows that did not ask get zero noise and are
         dropped): a fixed shape keeps each row's numbers independent of how many rows asked, so a record depends on
         its episode and N only; and a guided call needs every row its handle records. A sampling call (BID's
         ``copies`` samples) runs the one asking row (``slots`` holds one slot): its shape is fixed by ``copies``,
-        so it needs no padding — which would cost N times the samples.
+        so it needs no padding — which would cost N times the samples. A probed call (AC's ``probe``) runs its one
+        row alone too: the early stop is that row's. :attr:`last_evals` is then each row's denoiser evaluations.
         """
         from sgac_vla.denoising.observation_batches import repeat_rows
 
         window = self._history.window()
-        rows = list(range(self.n)) if copies == 0 else [s.index for s in slots]
-        if copies > 0 and len(rows) != 1:
-            raise ValueError(f"a sampling call runs one row at a time, got {len(rows)}")
+        alone = copies > 0 or probe is not None
+        rows = [s.index for s in slots] if alone else list(range(self.n))
+        if alone and len(rows) != 1:
+            raise ValueError(f"a sampling or probed call runs one row at a time, got {len(rows)}")
         index = torch.as_tensor(rows)
         inputs = {k: v.index_select(0, index.to(v.device)) for k, v in window.items()}
         if copies > 1:
@@ -344,14 +368,25 @@ class _DiffusionRows(_Rows):
         noise = torch.stack(parts, dim=1).reshape(-1, *shape[1:])  # sample-major: sample k of row b at k·B + b
         noise = noise.to(device=next(model.parameters()).device, dtype=next(model.parameters()).dtype)
         handle = self.guidance if model is self.model else None
+        before = unet_rows(model)
         with torch.no_grad():
-            if handle is not None:
+            if probe is not None:
+                if handle is not None:
+                    raise ValueError("ac's probe is not available with guidance (sg+ac): the guided sampler has no "
+                                     "early stop")
+                from sgac_vla.denoising.probe import probed_generate_actions
+
+                chunk, _ = probed_generate_actions(
+                    model.diffusion, inputs, noise, probe, lambda x: self._post(x).to(torch.float32)
+                )
+            elif handle is not None:
                 with handle.querying():
                     chunk = model.diffusion.generate_actions(inputs, noise=noise)
             else:
                 chunk = model.diffusion.generate_actions(inputs, noise=noise)
+        self.last_evals = (unet_rows(model) - before) / len(rows)  # each row's share: the call ran len(rows) rows
         chunk = self._post(chunk).to(torch.float32)
-        if copies > 0:
+        if alone:
             return chunk
         keep = torch.as_tensor([s.index for s in slots])  # the asking rows only
         return chunk.index_select(0, keep.to(chunk.device))
@@ -360,8 +395,10 @@ class _DiffusionRows(_Rows):
         return copies == 0
 
     def chunks(self, slots: Sequence[_Slot], copies: int, request: dict[str, Any]) -> list[Tensor]:
+        if request and set(request) != {"probe"}:
+            raise ValueError("a DiffusionPolicy's sampler takes no keyword arguments but AC's probe (method 'rtc')")
         if request:
-            raise ValueError("a DiffusionPolicy's sampler takes no keyword arguments (method 'rtc')")
+            return [self._call(self.model, slots, copies, probe=request["probe"])]
         if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
             return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
         chunk = self._call(self.model, slots, copies)
@@ -369,6 +406,12 @@ class _DiffusionRows(_Rows):
 
     def weak(self, slot: _Slot, model: Any, copies: int) -> Tensor:
         return self._call(model, [slot], copies).unsqueeze(0)
+
+
+def _count_evals(slot: _Slot, evals: float | None) -> None:
+    """Add a call's denoiser evaluations (per row) to the slot's record (``denoiser_evals``)."""
+    if evals is not None:
+        slot.record["denoiser_evals"] = slot.record.get("denoiser_evals", 0) + int(round(evals))
 
 
 # ---------------------------------------------------------------------------------------------- slots
@@ -626,7 +669,8 @@ class EpisodeLoop:
                 copies = int(slot.driver.rule.num_samples) if slot.driver.rule.sampled else 0  # type: ignore[attr-defined]
                 asking.setdefault(copies, []).append(slot)
         for copies, group in asking.items():
-            calls = [group] if rows.batches(copies) else [[slot] for slot in group]  # one call, or one per row
+            batched = rows.batches(copies) and not group[0].driver.rule.requests  # type: ignore[union-attr]
+            calls = [group] if batched else [[slot] for slot in group]  # one call, or one per row (with its request)
             for call in calls:
                 request = call[0].driver.request(0) if call[0].driver.rule.requests else {}  # type: ignore[union-attr]
                 start = time.perf_counter()
@@ -641,6 +685,7 @@ class EpisodeLoop:
                 self.calls += 1
                 for slot, chunk in zip(call, chunks, strict=True):
                     slot.latencies.append(elapsed)
+                    _count_evals(slot, rows.last_evals)
                     self._deliver(rows, slot, chunk, copies)
 
     def _deliver(self, rows: _Rows, slot: _Slot, chunk: Tensor, copies: int) -> None:
@@ -650,6 +695,7 @@ class EpisodeLoop:
             if slot.weak_model is not None:  # BID's weak samples belong to the same query as the strong ones
                 start = time.perf_counter()
                 weak = rows.weak(slot, slot.weak_model, copies)
+                _count_evals(slot, rows.last_evals)
                 elapsed = time.perf_counter() - start
                 self.call_seconds += elapsed
                 self.calls += 1

@@ -36,7 +36,8 @@ Optional fields, checked when present: ``error`` (string or null), ``traceback``
 ms), ``video`` / ``video_error`` (string), ``envs_per_worker`` (integer >= 1), ``trace`` (object: ``replanned``
 a list of booleans, ``similarity`` a list of numbers or nulls, ``age`` a list of integers >= 0 or nulls, ``gripper``
 a list of -1 / 0 / 1, ``hand_bowl_mm`` / ``bowl_plate_mm`` lists of integers >= 0 or nulls), ``replan_rate``
-(number >= 0), ``age_mean`` (number >= 0 or null), ``age_max`` (integer >= 0 or null) and ``realtime`` (object:
+(number >= 0), ``denoiser_evals`` (integer >= 0: denoiser evaluations, rows × denoising steps), ``age_mean``
+(number >= 0 or null), ``age_max`` (integer >= 0 or null) and ``realtime`` (object:
 ``model`` and ``idle`` strings, ``latency_ms`` a number >= 0 or null, ``delay_steps`` an integer >= 0 or null,
 ``calls``, ``max_delay_steps`` and ``idle_steps`` integers >= 0). Other fields are allowed (a newer harness may add
 some) and left unchecked. Integers are JSON integers: ``3.0`` is not an integer, ``true`` is not a number.
@@ -157,6 +158,7 @@ OPTIONAL_FIELDS: dict[str, Check] = {
         }
     ),
     "replan_rate": _number(0.0),
+    "denoiser_evals": _integer(0),
     "age_mean": _or_null(_number(0.0)),
     "age_max": _or_null(_integer(0)),
     "realtime": _fields_of(

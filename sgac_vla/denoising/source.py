@@ -89,8 +89,10 @@ class LeRobotChunks:
         Raises:
             ValueError: keyword arguments for a DiffusionPolicy (its sampler takes none).
         """
-        if kwargs and self.is_diffusion:
-            raise ValueError(f"a DiffusionPolicy's sampler takes no keyword arguments, got {sorted(kwargs)}")
+        if kwargs and self.is_diffusion and set(kwargs) != {"probe"}:
+            raise ValueError(f"a DiffusionPolicy's sampler takes only probe=, got {sorted(kwargs)}")
+        if kwargs and not self.is_diffusion and "probe" in kwargs:
+            raise ValueError("probe= (AC's early stop) needs a DiffusionPolicy's DDIM sampler")
         return self._chunks(self.policy, batch, 1, **kwargs)
 
     def sample(self, batch: Mapping[str, Any], n: int) -> Tensor:
@@ -132,6 +134,18 @@ class LeRobotChunks:
         return chunk if self.postprocess is None else self.postprocess(chunk)
 
     def _sample(self, model: Any, inputs: dict[str, Any], **kwargs: Any) -> Tensor:
+        if self.is_diffusion and kwargs.get("probe") is not None:
+            if self._handle() is not None:
+                raise ValueError("probe= (AC's early stop) is not available with guidance yet: the guided sampler "
+                                 "has no early stop")
+            from sgac_vla.denoising.probe import probed_generate_actions
+
+            config = model.config
+            shape = (batch_size(inputs), int(config.horizon), int(config.action_feature.shape[0]))
+            parameter = next(model.parameters())
+            noise = torch.randn(shape, dtype=parameter.dtype, device=parameter.device)  # as conditional_sample draws
+            chunk, _ = probed_generate_actions(model.diffusion, inputs, noise, kwargs["probe"], self.postprocess)
+            return chunk
         if self.is_diffusion:
             return model.diffusion.generate_actions(inputs)
         return model.predict_action_chunk(inputs, **kwargs)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar, Literal
 
@@ -50,6 +50,7 @@ __all__ = [
     "Merge",
     "Metric",
     "OpenLoopRule",
+    "Probe",
     "RTCRule",
     "RowState",
     "Rule",
@@ -86,6 +87,26 @@ class RowState:
     def left(self) -> int:
         """Actions still planned (0 for a fresh row)."""
         return 0 if self.fresh or self.plan is None else int(self.plan.shape[0])
+
+
+@dataclass(frozen=True)
+class Probe:
+    """What a sampler asks after ``steps`` denoising steps.
+
+    Attributes:
+        steps: denoising steps before the question, >= 1.
+        agrees: ``(B, T, D)`` chunk of clean-sample predictions, in the units ``postprocess`` gives (the robot's)
+            and cut like the sampler's output → whether the caller keeps its plan (then the sampler stops).
+    """
+
+    steps: int
+    agrees: Callable[[Tensor], bool]
+
+    def __post_init__(self) -> None:
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
+            raise ValueError(f"probe steps must be an int >= 1, got {self.steps!r}")
+        if not callable(self.agrees):
+            raise ValueError(f"probe agrees must be callable, got {type(self.agrees).__name__}")
 
 
 @dataclass(frozen=True)
@@ -353,13 +374,19 @@ class AdaptiveChunkingRule(Rule):
       (Q ← Q[:m] ⧺ C'[m:]), so an executed action is at most m steps old (``m = 0``: closed loop);
     * ``confirm = n``: n samples per step (one batched call); keep when any of them agrees with the plan (the
       nearest agreeing one supplies what the keep appends), else replace the plan by the sample nearest to it —
-      a sample that merely disagrees by noise no longer replaces the plan with an outlier.
+      a sample that merely disagrees by noise no longer replaces the plan with an outlier;
+    * ``probe = k``: each call asks the sampler to stop after k denoising steps when the clean-sample prediction
+      there agrees with the plan (a :class:`Probe` from :meth:`request`, answered by :meth:`agrees`; the sampler
+      is :func:`sgac_vla.denoising.probe.probed_generate_actions`): a keep then costs k of the K denoiser
+      evaluations and appends that prediction's far end; a disagreement finishes the same sample (K in all) and
+      merges it as above. ``k >= K`` is the rule without a probe. Latency 0 only (the probe compares with the
+      plan at the step it was asked), one sample per step (not with ``confirm``).
 
     Attributes:
         tau, metric, stats, center: the comparison (:class:`ACRule`).
         chunk: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
             ``None``: all H.
-        window, gripper, keep, confirm: see above (``None`` / 1: the paper's rule).
+        window, gripper, keep, confirm, probe: see above (``None`` / 1: the paper's rule).
     """
 
     name: ClassVar[str] = "ac"
@@ -372,6 +399,7 @@ class AdaptiveChunkingRule(Rule):
     gripper: int | None = None
     keep: int | None = None
     confirm: int = 1
+    probe: int | None = None
 
     def __post_init__(self) -> None:
         compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats, center=self.center)
@@ -387,7 +415,13 @@ class AdaptiveChunkingRule(Rule):
         if self.keep is not None:
             _check_int("keep (planned actions a keep retains)", self.keep, 0)
         _check_int("confirm (samples per step)", self.confirm)
+        if self.probe is not None:
+            _check_int("probe (denoising steps before the keep/replace question)", self.probe)
+            if self.confirm > 1:
+                raise ValueError(f"probe={self.probe} takes one sample per step; it cannot be combined with "
+                                 f"confirm={self.confirm}")
         object.__setattr__(self, "sampled", self.confirm > 1)  # several samples per row: (N, H, D) candidates
+        object.__setattr__(self, "requests", self.probe is not None)  # each call carries the row's probe
 
     @property
     def compare(self) -> ACRule:
@@ -443,6 +477,27 @@ class AdaptiveChunkingRule(Rule):
         tau = float(torch.quantile(sims.double(), q))
         return dataclasses.replace(self, tau=min(max(tau, -1.0), 1.0) if self.metric == "cos" else max(tau, 0.0))
 
+    def agrees(self, row: RowState, chunk: Tensor) -> bool:
+        """Whether the rule keeps ``row``'s plan given ``chunk`` (``(T, D)``, or ``(1, T, D)``), aligned to the current
+        step: what a probe asks. A row without a plan never agrees (it needs a full sample)."""
+        plan = row.plan
+        if row.fresh or plan is None or plan.shape[0] == 0:
+            return False
+        new = self.trim(chunk[0] if chunk.dim() == 3 else chunk).to(device=plan.device, dtype=plan.dtype)
+        return bool(self.compare.keep(self.similarity(plan, new))[0])
+
+    def request(self, row: RowState | None, expected_delay: int) -> dict[str, Any]:
+        """With ``probe``: ``{"probe": Probe(probe, agrees)}`` for the row's call (the sampler asks
+        :meth:`agrees` after ``probe`` steps); else nothing."""
+        if self.probe is None:
+            return {}
+        if expected_delay:
+            raise ValueError(f"ac: probe={self.probe} needs latency 0; the next call is expected to take "
+                             f"{expected_delay} control steps")
+        if row is None:  # before the first chunk: nothing to keep
+            return {"probe": Probe(self.probe, lambda chunk: False)}
+        return {"probe": Probe(self.probe, lambda chunk: self.agrees(row, chunk))}
+
     def _keep(self, plan: Tensor, new: Tensor) -> tuple[Tensor, int]:
         """Q[:m] ⧺ C'[m:] and m (``keep=None``: m = |Q|, the paper's append)."""
         m = plan.shape[0] if self.keep is None else min(self.keep, plan.shape[0])
@@ -484,7 +539,7 @@ class AdaptiveChunkingRule(Rule):
                                "normalized": self.stats is not None}
         if self.chunk is not None:
             out["chunk"] = self.chunk
-        defaults = {"center": True, "window": 1, "gripper": None, "keep": None, "confirm": 1}
+        defaults = {"center": True, "window": 1, "gripper": None, "keep": None, "confirm": 1, "probe": None}
         return {**out, **{k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v}}
 
 
