@@ -7,6 +7,7 @@ A source is resolved once per process from the ``--policy`` string and then boun
 =====================  ====================================================================================
 ``default``            the built-in policy: the LeRobot checkpoint under ``eval_libero/assets/default_policy``;
                        while none is shipped, the scripted expert (a notice is printed)
+``moving``             the second built-in policy, trained with a moving plate (``assets/moving_policy``)
 ``scripted``           :class:`~eval_libero.sim.expert.ScriptedExpert`, its action repeated over the chunk
 a directory            a LeRobot policy checkpoint (``config.json`` + weights, saved by ``save_pretrained``)
 ``py:module:factory``  a plugin: ``factory(**policy_options)`` returns a chunk policy (see below)
@@ -45,6 +46,7 @@ from sgac_vla.executors import ActionStats
 
 __all__ = [
     "DEFAULT_POLICY_DIR",
+    "MOVING_POLICY_DIR",
     "CheckpointConfigError",
     "EpisodePolicy",
     "LeRobotSource",
@@ -59,6 +61,9 @@ __all__ = [
 ]
 
 DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_policy"
+MOVING_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "moving_policy"
+"""The second built-in policy (``--policy moving``): the same model, trained on demonstrations recorded while the
+plate moves (docs/default_policy.md)."""
 WEAK_SUBDIR = "weak"
 """Sub-folder of a checkpoint holding its weak model (BID's / AutoGuidance's), when it ships one."""
 RTC_POLICY_TYPES = ("pi0", "pi05", "smolvla")
@@ -699,7 +704,8 @@ def resolve_policy(
     """Turn a ``--policy`` value into a :class:`PolicySource`; raises ``ValueError`` naming a bad value.
 
     Args:
-        spec: ``None``/``"default"``, ``"scripted"``, a checkpoint directory, or ``"py:module:factory"``.
+        spec: ``None``/``"default"``, ``"moving"``, ``"scripted"``, a checkpoint directory, or
+            ``"py:module:factory"``.
         horizon: chunk length H for the scripted expert.
         device: torch device for checkpoint policies (default: CUDA when available).
         options: keyword arguments for a plugin factory.
@@ -718,6 +724,10 @@ def resolve_policy(
         if convention is None and not rename_map:
             return default_policy_source(horizon, device, quiet, num_inference_steps, full_chunk)
         return LeRobotSource(str(DEFAULT_POLICY_DIR), device, num_inference_steps, full_chunk, **checkpoint)
+    if spec == "moving":
+        if not (MOVING_POLICY_DIR / "config.json").is_file():
+            raise ValueError(f"--policy moving: no checkpoint at {MOVING_POLICY_DIR} (this checkout ships none)")
+        return LeRobotSource(str(MOVING_POLICY_DIR), device, num_inference_steps, full_chunk, **checkpoint)
     if (spec == "scripted" or spec.startswith("py:")) and rename_map:
         raise ValueError(f"policy.rename_map applies to LeRobot checkpoints, not --policy {spec!r}")
     if spec == "scripted":
@@ -732,7 +742,7 @@ def resolve_policy(
     path = Path(spec)
     if not path.exists():
         raise ValueError(
-            f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'scripted', a LeRobot "
+            f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'moving', 'scripted', a LeRobot "
             "checkpoint directory or 'py:module:factory')"
         )
     try:

@@ -200,7 +200,10 @@ def test_guided_rows_refill_one_at_a_time_and_give_the_records_of_synchronous_wa
     assert sorted(refilled) == sorted(waves) and len(refilled) == len(episodes)
     for key, record in refilled.items():
         other = waves[key]
-        assert {k: v for k, v in record.items() if k != "trace"} == {k: v for k, v in other.items() if k != "trace"}
+        # denoiser_evals: a call's evaluations are shared equally by its rows, and a guided call with fresh rows
+        # (no past: they run unguided) costs what its mix of rows costs, which differs between refilling and waves
+        same = ("trace", "denoiser_evals")
+        assert {k: v for k, v in record.items() if k not in same} == {k: v for k, v in other.items() if k not in same}
         assert record["trace"]["replanned"] == other["trace"]["replanned"]
         for a, b in zip(record["trace"]["similarity"], other["trace"]["similarity"], strict=True):
             assert (a is None and b is None) or abs(a - b) <= 1e-5, (key, a, b)

@@ -403,3 +403,28 @@ def test_a_fresh_folder_resumes_from_the_committed_trimmed_records_and_runs_only
                    out=tmp_path / "untouched")
     assert "--resume-from: no records file" in err and str(tmp_path / "nope.jsonl") in err
     assert not (tmp_path / "untouched" / SETUP_FILE).exists()
+
+
+def test_2_the_same_checkpoint_in_another_checkout_is_the_same_setup(tmp_path: Path) -> None:
+    import shutil
+
+    from eval_libero.run.records import check_resume, setup_id
+
+    first, second = tmp_path / "a" / "ckpt", tmp_path / "b" / "ckpt"
+    first.mkdir(parents=True)
+    (first / "config.json").write_text("{}")
+    (first / "model.safetensors").write_bytes(b"weights v1")
+    shutil.copytree(first, second)
+    setups = [
+        {"policy": LeRobotSource(str(c), device="cpu").identity(), "env": {"max_steps": 220}, "weak_checkpoints": {}}
+        for c in (first, second)
+    ]
+    assert setups[0]["policy"]["path"] != setups[1]["policy"]["path"]
+    assert setup_id(setups[0]) == setup_id(setups[1]), "a checkpoint's location is not its identity"
+    out = tmp_path / "run"
+    out.mkdir()
+    check_resume(out, setups[0])
+    check_resume(out, setups[1])  # resuming from another checkout is allowed
+    (second / "model.safetensors").write_bytes(b"weights v2")
+    changed = {**setups[1], "policy": LeRobotSource(str(second), device="cpu").identity()}
+    assert setup_id(changed) != setup_id(setups[0])

@@ -187,15 +187,23 @@ def plot_phases(
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13.5, 3.8), dpi=110)
-    width = 0.8 / max(1, len(arms))
+    slots = 2 * max(1, len(arms))  # per phase, each arm's successes then its failures
+    width = 0.8 / slots
     for j, (label, wins, losses) in enumerate(arms):
         for ax, metric in ((axes[0], "replan_rate"), (axes[1], "age")):
-            for traces, hatch, alpha in ((wins, "", 0.9), (losses, "//", 0.45)):
+            for k, (traces, hatch, alpha) in enumerate(((wins, "", 0.9), (losses, "//", 0.45))):
                 stats = phase_stats(traces)
                 values = [getattr(stats, metric)(p) for p in PHASES]
-                xs = [k + (j - (len(arms) - 1) / 2) * width for k in range(len(PHASES))]
-                ax.bar(xs, values, width=width * 0.95, color=f"C{j}", alpha=alpha, hatch=hatch,
-                       label=f"{label} ({'success' if not hatch else 'failure'})")
+                offset = (2 * j + k - (slots - 1) / 2) * width
+                ax.bar(
+                    [x + offset for x in range(len(PHASES))],
+                    values,
+                    width=width * 0.95,
+                    color=f"C{j}",
+                    alpha=alpha,
+                    hatch=hatch,
+                    label=f"{label} ({'success' if not hatch else 'failure'})",
+                )
         stats = phase_stats([*wins, *losses])
         sims = [stats.similarity(p) for p in PHASES]
         if not all(math.isnan(s) for s in sims):

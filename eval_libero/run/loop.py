@@ -409,7 +409,9 @@ class _DiffusionRows(_Rows):
 
 
 def _count_evals(slot: _Slot, evals: float | None) -> None:
-    """Add a call's denoiser evaluations (per row) to the slot's record (``denoiser_evals``)."""
+    """Add a call's denoiser evaluations (per row) to the slot's record (``denoiser_evals``). A batched call's
+    evaluations are shared equally by the N rows it ran: exact per row for an unguided call; for a guided call
+    whose fresh rows (no past yet) run unguided, the split is an average (the total is exact)."""
     if evals is not None:
         slot.record["denoiser_evals"] = slot.record.get("denoiser_evals", 0) + int(round(evals))
 

@@ -210,9 +210,23 @@ def run_setup(
     return setup
 
 
+LOCATION_FIELDS = ("path",)
+"""Policy identity fields that say where a checkpoint lies, not what it is (its files' SHA-256 says that): they stay
+out of :func:`setup_id` and of the resume check, so the same checkpoint in another checkout (a fresh clone, a
+snapshot a long run works from) is the same setup. Records written before this rule carry ids that included the
+path; they still load and pair on the page, but a resume from another location runs their episodes again."""
+
+
+def _located(policy: Any) -> Any:
+    if isinstance(policy, Mapping) and "files_sha256" in policy:  # a checkpoint: its files identify it
+        return {k: v for k, v in policy.items() if k not in LOCATION_FIELDS}
+    return policy
+
+
 def setup_id(setup: Mapping[str, Any]) -> str:
-    """Short stable id of a setup's policy and environment (written into each record as ``setup``)."""
-    core = {"policy": setup["policy"], "env": setup["env"]}
+    """Short stable id of a setup's policy and environment (written into each record as ``setup``); a checkpoint's
+    location (:data:`LOCATION_FIELDS`) is not part of it."""
+    core = {"policy": _located(setup["policy"]), "env": setup["env"]}
     if setup.get("run"):
         core["run"] = setup["run"]
     return hashlib.sha256(json.dumps(core, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -264,7 +278,10 @@ def check_resume(out_dir: str | os.PathLike[str], setup: Mapping[str, Any]) -> N
         history = read_history(results)
     current = setup_id(setup)
     if stored is not None:
-        diffs = _differences(stored, setup, weak_paths=False)
+        diffs = _differences(
+            {**stored, "policy": _located(stored["policy"])}, {**setup, "policy": _located(setup["policy"])},
+            weak_paths=False,
+        )
         if diffs:
             raise SetupMismatchError(
                 f"{folder} holds records of another setup; what differs (recorded -> now): {'; '.join(diffs)}. "
