@@ -22,12 +22,11 @@ import gzip
 import json
 import math
 import os
-import stat
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from eval_libero.run.lock import write_atomic
 from eval_libero.run.schema import OPTIONAL_FIELDS, RecordError
 
 __all__ = [
@@ -93,19 +92,7 @@ def write_traces(path: Path, traces: Mapping[str, Mapping[str, Any]]) -> Path | 
         for ident in sorted(traces)
     ]
     data = gzip.compress("".join(line + "\n" for line in lines).encode("utf-8"), compresslevel=9, mtime=0)
-    mode = stat.S_IMODE(path.stat().st_mode) if path.exists() else 0o644
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "wb") as stream:
-            stream.write(data)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic(path, data)
 
 
 def phases(trace: Mapping[str, Any]) -> list[str]:

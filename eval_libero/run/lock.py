@@ -58,17 +58,18 @@ def _umask() -> int:
 _UMASK = _umask()
 
 
-def write_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically: a unique temporary file in the same folder, flushed and
-    fsynced, then ``os.replace``; the temporary file is removed on any failure. The file keeps its permissions
-    (a new one gets the usual ``0o666`` less the umask, not ``mkstemp``'s ``0o600``). Returns the path."""
+def write_atomic(path: str | os.PathLike[str], text: str | bytes) -> Path:
+    """Write ``text`` (``str``: as UTF-8; ``bytes``: as they are) to ``path`` atomically: a unique temporary file in
+    the same folder, flushed and fsynced, then ``os.replace``; the temporary file is removed on any failure. The
+    file keeps its permissions (a new one gets the usual ``0o666`` less the umask, not ``mkstemp``'s ``0o600``).
+    Returns the path."""
     target = Path(path)
     mode = stat.S_IMODE(target.stat().st_mode) if target.exists() else 0o666 & ~_UMASK
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
         os.fchmod(fd, mode)
-        with os.fdopen(fd, "w", encoding="utf-8") as stream:
-            stream.write(text)
+        with os.fdopen(fd, "wb") as stream:
+            stream.write(text.encode("utf-8") if isinstance(text, str) else text)
             stream.flush()
             os.fsync(stream.fileno())
         os.replace(tmp, target)
