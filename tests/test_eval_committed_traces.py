@@ -76,6 +76,13 @@ def test_export_moves_traces_to_a_deterministic_gzip_and_the_records_keep_their_
     loaded = report.load_study(study)
     assert len(loaded.traces) == 2 and loaded.traces[report._identity(records[0])] == _trace()
 
+    # a run seeded from the committed records (they hold no trace) keeps the committed traces
+    seeded = tmp_path / "seeded"
+    seeded.mkdir()
+    (seeded / "results.jsonl").write_text((study / "results.jsonl").read_text())
+    report.export_records([seeded], study)
+    assert (study / TRACE_FILE).read_bytes() == first
+
     # a rerun of an episode without a trace drops the stale one; the committed record of the other episodes stays
     (run / "results.jsonl").write_text(json.dumps(_record("ac", 0, False, None)) + "\n")
     report.export_records([run], study)

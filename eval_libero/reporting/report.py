@@ -238,11 +238,12 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
             raise ValueError(f"--from: no results.jsonl in {str(run_dir)!r}")
         for record in _read_jsonl(source, torn_tail=True):  # a malformed record refuses the whole export
             ident = _identity(record)
-            latest[ident] = {k: record[k] for k in KEPT_FIELDS if k in record}
+            trimmed = {k: record[k] for k in KEPT_FIELDS if k in record}
             if record.get("trace") is not None:
                 traces[ident] = record["trace"]
-            else:  # a rerun without a trace must not keep the old run's trace
-                traces.pop(ident, None)
+            elif latest.get(ident) != trimmed:  # another run of the episode, without a trace: the old one is stale
+                traces.pop(ident, None)  # (a run seeded from the committed records holds them without traces)
+            latest[ident] = trimmed
     for record in latest.values():  # the trimmed records must still be records
         check_record(record, str(target), None)
     lines = [json.dumps(latest[k], sort_keys=True, allow_nan=False) for k in sorted(latest)]
@@ -293,6 +294,19 @@ def _reference(studies: Mapping[str, Study], study: Study, label: str) -> Study:
     raise ValueError(f"{study.folder / 'study.json'}: reference {label!r} is no arm of it or of its reference_study")
 
 
+def _kb(path: Path) -> float:
+    return path.stat().st_size / 1000 if path.is_file() else 0.0
+
+
+def _sizes(study: Study) -> str:
+    """What the study commits: records, ``results.jsonl`` and ``traces.jsonl.gz`` sizes (kB)."""
+    own = sum(1 for r in study.records if r.get(_FROM) is None)
+    text = f"Committed: {own} records, results.jsonl {_kb(study.folder / 'results.jsonl'):.1f} kB"
+    if study.traces:
+        text += f", {len(study.traces)} traces in {TRACE_FILE} {_kb(study.folder / TRACE_FILE):.1f} kB"
+    return text + "."
+
+
 def _completeness(study: Study) -> list[str]:
     planned = study.planned_per_cell
     partial, empty, complete = [], 0, 0
@@ -312,7 +326,8 @@ def _completeness(study: Study) -> list[str]:
     state = "complete" if complete == cells else "**incomplete**"
     lines = [
         f"- `{study.name}`: {done} of {total} planned episodes have an outcome ({state}); "
-        f"{complete} of {cells} cells complete, {len(partial)} partly run, {empty} not started."
+        f"{complete} of {cells} cells complete, {len(partial)} partly run, {empty} not started. "
+        f"{_sizes(study)}"
     ]
     if partial:
         lines.append(f"  Partly run: {'; '.join(partial)}.")
@@ -807,6 +822,9 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
         out += ["No study has committed records yet.", ""]
     for study in studies.values():
         out += _completeness(study)
+    total = sum(_kb(s.folder / "results.jsonl") + _kb(s.folder / TRACE_FILE) for s in studies.values())
+    if studies:
+        out.append(f"- All committed records and traces: {total / 1000:.2f} MB.")
     out.append("")
     for study in studies.values():
         if study.spec["kind"] == "table":
