@@ -207,3 +207,21 @@ def test_guided_rows_refill_one_at_a_time_and_give_the_records_of_synchronous_wa
         assert record["trace"]["replanned"] == other["trace"]["replanned"]
         for a, b in zip(record["trace"]["similarity"], other["trace"]["similarity"], strict=True):
             assert (a is None and b is None) or abs(a - b) <= 1e-5, (key, a, b)
+
+
+@pytest.mark.slow
+def test_a_probed_ac_row_gets_its_own_probed_call_beside_batched_rows(checkpoint: Path) -> None:
+    """AC with a probe (τ = −1: every probe agrees) and CL in one N = 4 loop: the probed rows stop after one
+    denoising step per keep, the CL rows evaluate every step; each row's compute is in its record."""
+    source = LeRobotSource(str(checkpoint), device="cpu")
+    settings = EnvSettings(max_steps=6)
+    specs = [method_spec("ac", {"tau": -1.0, "probe": 1}), method_spec("cl")]
+    episodes = plan_episodes(specs, [0.0], [0], 2, [7])  # ac, cl, ac, cl: mixed in one wave
+    records = list(run_loop(episodes, source, settings, n=4))
+    assert all(r["error"] is None for r in records), [r.get("traceback") for r in records]
+    steps = source.load()[0].config.num_inference_steps
+    for r in records:
+        if r["method"] == "cl":
+            assert r["denoiser_evals"] == steps * r["steps"]
+        else:  # the first call samples fully (no plan yet); every later one stops after its first step
+            assert r["replans"] == 1 and r["denoiser_evals"] == steps + (r["steps"] - 1)

@@ -659,7 +659,7 @@ class EpisodeLoop:
 
     def _call(self, rows: _Rows, live: list[_Slot]) -> None:
         """One call for the rows that want a chunk (or one per row), delivered to their drivers."""
-        asking: dict[int, list[_Slot]] = {}
+        asking: dict[tuple[int, bool], list[_Slot]] = {}
         for slot in live:
             assert slot.driver is not None
             try:
@@ -669,10 +669,10 @@ class EpisodeLoop:
                 continue
             if need is None or bool(need[0]):
                 copies = int(slot.driver.rule.num_samples) if slot.driver.rule.sampled else 0  # type: ignore[attr-defined]
-                asking.setdefault(copies, []).append(slot)
-        for copies, group in asking.items():
-            batched = rows.batches(copies) and not group[0].driver.rule.requests  # type: ignore[union-attr]
-            calls = [group] if batched else [[slot] for slot in group]  # one call, or one per row (with its request)
+                asking.setdefault((copies, bool(slot.driver.rule.requests)), []).append(slot)
+        for (copies, requests), group in asking.items():
+            batched = rows.batches(copies) and not requests  # a row whose rule passes arguments gets its own call
+            calls = [group] if batched else [[slot] for slot in group]  # one call, or one per row
             for call in calls:
                 request = call[0].driver.request(0) if call[0].driver.rule.requests else {}  # type: ignore[union-attr]
                 start = time.perf_counter()
