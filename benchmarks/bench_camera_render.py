@@ -3,7 +3,8 @@
 Issue 26 needs camera episodes that this CPU can afford. Each variant runs the same task and init state for
 ``--steps`` control steps with a constant no-op action after a reset, in one process, alternating variants
 ``--repeats`` times (the best repeat of each counts: other processes only slow a repeat down). The variants change
-the MuJoCo model's visual options of the scene the offscreen renderer draws:
+the MuJoCo model's visual options of the scene the offscreen renderer draws (``env.render`` in a run's config,
+:mod:`eval_libero.sim.render`; ``fast`` is ``env.render: fast``):
 
 ==============  =======================================================================================
 ``lowdim``      no cameras at all (the physics and observation cost alone)
@@ -37,28 +38,28 @@ from typing import Any
 import torch
 
 from eval_libero.sim.env import LiberoSpatialEnv
+from eval_libero.sim.render import FAST, PARITY, RenderSettings
 from eval_libero.sim.tasks import NOOP_ACTION
 
 VARIANTS = ("lowdim", "default", "no_msaa", "no_shadow", "no_reflect", "fast")
 
 
-def configure(env: LiberoSpatialEnv, variant: str) -> None:
-    """Apply ``variant``'s visual options to the env's MuJoCo model (before the renderer draws again)."""
-    model = env.sim.model
-    if variant in ("no_msaa", "fast"):
-        model.vis.quality.offsamples = 0
-    if variant in ("no_shadow", "fast"):
-        model.vis.quality.shadowsize = 0
-    if variant in ("no_reflect", "fast"):
-        model.mat_reflectance[:] = 0.0
+SETTINGS = {
+    "default": PARITY,
+    "no_msaa": RenderSettings(msaa=False),
+    "no_shadow": RenderSettings(shadows=False),
+    "no_reflect": RenderSettings(reflections=False),
+    "fast": FAST,
+}
+"""Each camera variant's :class:`~eval_libero.sim.render.RenderSettings` (what ``env.render`` sets in a run)."""
 
 
 def rate(variant: str, task: int, steps: int, size: int) -> float:
     """Control steps per second of one episode of ``steps`` no-op steps (the env built outside the timed part)."""
-    env = LiberoSpatialEnv(task, "lowdim" if variant == "lowdim" else "camera", size, steps + 5)
+    mode = "lowdim" if variant == "lowdim" else "camera"
+    env = LiberoSpatialEnv(task, mode, size, steps + 5, render=SETTINGS.get(variant, PARITY))
     try:
         env.reset(0)
-        configure(env, variant)
         start = time.perf_counter()
         for _ in range(steps):
             env.step(NOOP_ACTION)

@@ -33,6 +33,8 @@ env:                   # null = the observation convention's parity default (low
   max_steps: null      # control steps per episode (20 Hz), after the wait steps: 220 / 280 (LeRobot) / 220 (OFT)
   num_wait_steps: 10   # no-op steps after loading an init state (objects settle)
   image_size: null     # camera height = width, pixels: 128 / 360 (LeRobot) / 256 (OFT)
+  render: parity       # camera render passes: parity (LIBERO's scene) | fast (no reflections, shadows, MSAA:
+                       # 1.7x the camera steps/s on this CPU) | {reflections: .., shadows: .., msaa: ..}
   realtime:            # --realtime: the world keeps moving while the policy computes (docs/eval_libero.md)
     enabled: false
     latency_ms: 0.0    # L of every call (fixed model); k = ceil(L / 50 ms) control steps pass per call

@@ -40,7 +40,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from eval_libero.config import QUICK_RUN, load_config
+from eval_libero.config import QUICK_RUN, load_config, render_settings
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.reporting.summary import (
     markdown_table,
@@ -470,6 +470,7 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
         start=args.start or mt["start"],
         bounds=Bounds(**mt["bounds"]),
         convention=source.convention,
+        render=render_settings(env_cfg["render"]),
     )
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))

@@ -12,6 +12,9 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
 ``methods``        per method name, its parameters (see :data:`eval_libero.run.arms.DEFAULT_METHOD_PARAMS`)
 ``env``            ``max_steps``, ``num_wait_steps`` (10), ``image_size``; ``null`` max steps / image size take
                    the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px);
+                   ``render``: the cameras' render passes, ``parity`` (LIBERO's scene, the default), ``fast``
+                   (reflections, shadows and MSAA off: 1.7× the camera steps/s here) or a mapping
+                   ``{reflections, shadows, msaa}`` (:mod:`eval_libero.sim.render`);
                    ``realtime``: ``enabled`` (false), ``latency_ms`` (0), ``model`` (``fixed`` | ``measured``),
                    ``method_latency_ms`` (method → ms), ``idle`` (``still`` | ``repeat``), see
                    :mod:`eval_libero.run.realtime`
@@ -59,6 +62,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "max_steps": None,
         "num_wait_steps": 10,
         "image_size": None,
+        "render": "parity",
         "realtime": {"enabled": False, "latency_ms": 0.0, "model": "fixed", "method_latency_ms": {}, "idle": "still"},
     },
     "moving_target": {
@@ -159,6 +163,27 @@ def _method_latencies(v: Any) -> str | None:
     return None if ok else f"must be a mapping of method name ({', '.join(METHOD_NAMES)}) to a latency in ms >= 0"
 
 
+def _render(v: Any) -> str | None:
+    from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
+
+    if isinstance(v, str):
+        return None if v in RENDER_PRESETS else f"must be one of {', '.join(RENDER_PRESETS)} or a mapping"
+    if not isinstance(v, Mapping):
+        return f"must be one of {', '.join(RENDER_PRESETS)} or a mapping of reflections / shadows / msaa"
+    try:
+        RenderSettings(**v)
+    except (TypeError, ValueError) as exc:
+        return f"must be a mapping of reflections / shadows / msaa to true / false ({exc})"
+    return None
+
+
+def render_settings(value: str | Mapping[str, bool]) -> Any:
+    """``env.render`` (a preset name or a mapping) as :class:`~eval_libero.sim.render.RenderSettings`."""
+    from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
+
+    return RENDER_PRESETS[value] if isinstance(value, str) else RenderSettings(**value)
+
+
 def _rename_map(v: Any) -> str | None:
     ok = isinstance(v, Mapping) and all(isinstance(k, str) and isinstance(x, str) for k, x in v.items())
     return None if ok else "must be a mapping of environment key to policy key (strings)"
@@ -175,6 +200,7 @@ CHECKS: dict[str, Callable[[Any], str | None]] = {
     "env.max_steps": _optional(_int_at_least(1)),
     "env.num_wait_steps": _int_at_least(0),
     "env.image_size": _optional(_int_at_least(8)),
+    "env.render": _render,
     "env.realtime.enabled": lambda v: None if isinstance(v, bool) else "must be true or false",
     "env.realtime.latency_ms": lambda v: None if _is_number(v) and v >= 0 else "must be a number of ms >= 0",
     "env.realtime.model": _one_of("fixed", "measured"),

@@ -565,7 +565,8 @@ class EpisodeLoop:
                     slot.env, slot.policy = None, None
                 mode = "camera" if s.video_dir is not None else self.source.obs_mode
                 slot.env = LiberoSpatialEnv(
-                    episode.task, mode, s.image_size, s.max_steps, s.num_wait_steps, convention=s.convention
+                    episode.task, mode, s.image_size, s.max_steps, s.num_wait_steps, convention=s.convention,
+                    render=s.render,
                 )
                 slot.policy = self.source.bind_shared(slot.env, self._shared)
                 rows.bound(slot)

@@ -29,6 +29,7 @@ from eval_libero.run.arms import MethodSpec
 from eval_libero.run.realtime import RealtimeSettings
 from eval_libero.sim.conventions import CONVENTION_DEFAULTS, Convention, check_convention
 from eval_libero.sim.moving_target import Bounds, StartRule
+from eval_libero.sim.render import PARITY, RenderSettings
 from eval_libero.sim.tasks import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
 
 __all__ = [
@@ -65,6 +66,7 @@ class EnvSettings:
             policies). Not part of the run's setup: it does not change an episode's outcome.
         realtime: the real-time mode's settings (:mod:`eval_libero.run.realtime`), ``None``: the world pauses while
             the policy computes (today's harness).
+        render: the cameras' optional render passes (:mod:`eval_libero.sim.render`; default LIBERO's own scene).
     """
 
     max_steps: int = None  # type: ignore[assignment]  # resolved in __post_init__
@@ -75,6 +77,7 @@ class EnvSettings:
     video_dir: str | None = None
     convention: Convention = "lowdim"
     realtime: RealtimeSettings | None = None
+    render: RenderSettings = PARITY
 
     def __post_init__(self) -> None:
         defaults = CONVENTION_DEFAULTS[check_convention(self.convention, "convention")]
@@ -93,22 +96,28 @@ class EnvSettings:
             raise ValueError(f"video_dir must be a path string or None, got {self.video_dir!r}")
         if self.realtime is not None and not isinstance(self.realtime, RealtimeSettings):
             raise ValueError(f"realtime must be RealtimeSettings or None, got {self.realtime!r}")
+        if not isinstance(self.render, RenderSettings):
+            raise ValueError(f"render must be RenderSettings, got {self.render!r}")
 
     def outcome_fields(self) -> dict[str, Any]:
         """The settings that change an episode's outcome, as plain data (all but ``video_dir``; ``convention``
-        only when it is not ``lowdim`` and ``realtime`` only when it is on — the settings of every run recorded
-        before they existed — so their setups still match)."""
+        only when it is not ``lowdim``, ``realtime`` only when it is on and ``render`` only when it is not LIBERO's
+        own scene — the settings of every run recorded before they existed — so their setups still match)."""
         out = {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "video_dir"}
         if out["convention"] == "lowdim":
             del out["convention"]
         if out["realtime"] is None:
             del out["realtime"]
+        if self.render.is_parity:
+            del out["render"]
         return out
 
 
 def _plain(value: Any) -> Any:
     if isinstance(value, Bounds):
         return {k: float(v) for k, v in asdict(value).items()}
+    if isinstance(value, RenderSettings):
+        return value.to_dict()
     if isinstance(value, RealtimeSettings):
         return value.outcome_fields()
     return value

@@ -42,6 +42,7 @@ from eval_libero.sim.conventions import (
     oft_observation,
 )
 from eval_libero.sim.moving_target import MovingTarget
+from eval_libero.sim.render import PARITY, RenderSettings
 from eval_libero.sim.tasks import (
     ACTION_DIM,
     NOOP_ACTION,
@@ -98,6 +99,7 @@ class LiberoSpatialEnv:
             oft, as OFT's libero_spatial setting; 280 lerobot, as LeRobot's).
         num_wait_steps: no-op steps after loading an init state (not counted in ``max_steps``).
         convention: the observation layout (:mod:`eval_libero.sim.conventions`).
+        render: the cameras' optional render passes (:mod:`eval_libero.sim.render`; default LIBERO's own scene).
 
     Attributes:
         steps: control steps taken in the current episode (wait steps excluded).
@@ -113,8 +115,12 @@ class LiberoSpatialEnv:
         max_steps: int | None = None,
         num_wait_steps: int = NUM_WAIT_STEPS,
         convention: Convention = "lowdim",
+        render: RenderSettings = PARITY,
     ) -> None:
         self.task = check_task(task)
+        if not isinstance(render, RenderSettings):
+            raise ValueError(f"render must be RenderSettings, got {render!r}")
+        self.render = render
         self.convention: Convention = check_convention(convention, "convention")
         defaults = CONVENTION_DEFAULTS[convention]
         if obs_mode not in ("lowdim", "camera"):
@@ -229,6 +235,10 @@ class LiberoSpatialEnv:
         if init_index is None:
             np.random.seed(int(seed) % (2**32))  # robosuite's placement samplers draw from numpy's global generator
         raw = self._env.reset()
+        if not self.render.is_parity:  # a hard reset rebuilt the model: switch the passes off, then render anew
+            self.render.apply(self.sim.model)
+            if self.obs_mode == "camera":
+                raw = self._env.env._get_observations(force_update=True)
         if init_index is not None:
             raw = self._env.set_init_state(self._init_states[int(init_index)])
         for _ in range(self.num_wait_steps):
