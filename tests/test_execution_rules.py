@@ -247,3 +247,13 @@ def test_world_only_self_guidance_on_a_lerobot_diffusion_policy() -> None:
     assert torch.equal(full, every)
     world = actions(keys=["observation.environment_state"])
     assert not torch.equal(world, full)  # the robot's own state is not shifted: another guided difference
+
+
+def test_gripper_separate_with_checkpoint_scaling_normalises_all_dimensions_then_compares_the_arm() -> None:
+    stats = ActionStats(min=torch.tensor([-2.0, -1.0, -1.0]), max=torch.tensor([2.0, 1.0, 1.0]))
+    rule = AdaptiveChunkingRule(tau=0.9, gripper=2, stats=stats, center=False)
+    plan = torch.tensor([[2.0, 0.0, 1.0]])
+    new = torch.tensor([[2.0, 0.0, -1.0]])  # the same arm command, the opposite gripper
+    assert float(rule.similarity(plan, new)[0]) == pytest.approx(1.0)
+    scaled = torch.tensor([[0.0, 1.0, 1.0]])  # (0, 1) against (1, 0) after scaling the first dimension by 2
+    assert float(rule.similarity(torch.tensor([[2.0, 0.0, 1.0]]), scaled)[0]) == pytest.approx(0.0, abs=1e-6)

@@ -141,7 +141,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError, json.JSONDecodeError) as exc:
         parser.error(str(exc))
     print(json.dumps({"tau": result.tau, "pairs": result.pairs, "quantiles": result.quantiles,
-                      "quantile": args.quantile, "P": args.P, "policy": args.policy, "ac": json.loads(args.ac)}))
+                      "quantile": args.quantile, "P": args.P, "policy": args.policy, "ac": json.loads(args.ac),
+                      "tasks": args.tasks, "inits": args.inits}), flush=True)
     return 0
 
 

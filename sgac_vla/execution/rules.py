@@ -406,6 +406,7 @@ class AdaptiveChunkingRule(Rule):
         object.__setattr__(self, "tau", compare.tau)
         object.__setattr__(self, "stats", compare.stats)
         object.__setattr__(self, "_compare", compare)
+        object.__setattr__(self, "_raw_compare", dataclasses.replace(compare, stats=None))
         chunk = self.chunk
         if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
             raise ValueError(f"chunk (actions of each chunk AC uses) must be an int >= 1 or None, got {chunk!r}")
@@ -455,9 +456,15 @@ class AdaptiveChunkingRule(Rule):
 
     def similarity(self, plan: Tensor, new: Tensor) -> Tensor:
         """The rule's similarity (or distance) of a plan ``(T, D)`` and a chunk ``(T', D)``, shape ``(1,)``: the
-        mean over the first ``window`` shared steps, on the compared dimensions."""
+        mean over the first ``window`` shared steps, on the compared dimensions (normalised over all D first,
+        then the gripper dropped)."""
         k = min(self.window, plan.shape[0], new.shape[0])
-        sims = self.compare.similarity(self._arm(plan[:k]), self._arm(new[:k])).float().cpu()
+        a, b = plan[:k], new[:k]
+        compare = self.compare
+        if self.gripper is not None and isinstance(compare.stats, ActionStats):  # the stats cover every dimension
+            a, b = compare.stats.normalize(a, self.center), compare.stats.normalize(b, self.center)
+            compare = self._raw_compare  # type: ignore[attr-defined]
+        sims = compare.similarity(self._arm(a), self._arm(b)).float().cpu()
         return sims[:1] if k == 1 else sims.mean(dim=0, keepdim=True)
 
     def calibrated(self, first: Tensor, second: Tensor, quantile: float = 0.05) -> AdaptiveChunkingRule:
