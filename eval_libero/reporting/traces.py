@@ -201,7 +201,8 @@ def plot_phases(
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=6, ncol=2)
-    axes[2].legend(fontsize=7)
+    if axes[2].get_legend_handles_labels()[0]:  # no AC arm: no similarity to draw
+        axes[2].legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
     return _save(plt, fig, path)
