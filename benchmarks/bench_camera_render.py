@@ -13,6 +13,8 @@ the MuJoCo model's visual options of the scene the offscreen renderer draws (``e
 ``no_shadow``   ``model.vis.quality.shadowsize = 0`` (no shadow maps)
 ``no_reflect``  every material's ``reflectance = 0`` (no reflection pass of the floor and table)
 ``fast``        all three off
+``lowpoly``     ``fast`` and the visual meshes simplified on a 32-cell grid (``mesh_cells = 32``, the
+                renderer's copy only: physics and low-dim observations stay bit-identical)
 ==============  =======================================================================================
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/bench_camera_render.py --steps 40 --repeats 3
@@ -38,10 +40,10 @@ from typing import Any
 import torch
 
 from eval_libero.sim.env import LiberoSpatialEnv
-from eval_libero.sim.render import FAST, PARITY, RenderSettings
+from eval_libero.sim.render import FAST, LOWPOLY, PARITY, RenderSettings
 from eval_libero.sim.tasks import NOOP_ACTION
 
-VARIANTS = ("lowdim", "default", "no_msaa", "no_shadow", "no_reflect", "fast")
+VARIANTS = ("lowdim", "default", "no_msaa", "no_shadow", "no_reflect", "fast", "lowpoly")
 
 
 SETTINGS = {
@@ -50,6 +52,7 @@ SETTINGS = {
     "no_shadow": RenderSettings(shadows=False),
     "no_reflect": RenderSettings(reflections=False),
     "fast": FAST,
+    "lowpoly": LOWPOLY,
 }
 """Each camera variant's :class:`~eval_libero.sim.render.RenderSettings` (what ``env.render`` sets in a run)."""
 

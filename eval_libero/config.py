@@ -169,15 +169,15 @@ def _render(v: Any) -> str | None:
     if isinstance(v, str):
         return None if v in RENDER_PRESETS else f"must be one of {', '.join(RENDER_PRESETS)} or a mapping"
     if not isinstance(v, Mapping):
-        return f"must be one of {', '.join(RENDER_PRESETS)} or a mapping of reflections / shadows / msaa"
+        return f"must be one of {', '.join(RENDER_PRESETS)} or a mapping of reflections / shadows / msaa / mesh_cells"
     try:
         RenderSettings(**v)
     except (TypeError, ValueError) as exc:
-        return f"must be a mapping of reflections / shadows / msaa to true / false ({exc})"
+        return f"must be a mapping of reflections / shadows / msaa (true / false) and mesh_cells (null / int) ({exc})"
     return None
 
 
-def render_settings(value: str | Mapping[str, bool]) -> Any:
+def render_settings(value: str | Mapping[str, Any]) -> Any:
     """``env.render`` (a preset name or a mapping) as :class:`~eval_libero.sim.render.RenderSettings`."""
     from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
 

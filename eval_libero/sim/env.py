@@ -238,7 +238,13 @@ class LiberoSpatialEnv:
         if not self.render.is_parity:  # a hard reset rebuilt the model: switch the passes off, then render anew
             self.render.apply(self.sim.model)
             if self.obs_mode == "camera":
-                raw = self._env.env._get_observations(force_update=True)
+                context = self.sim._render_context_offscreen
+                if context is not None:
+                    self.render.apply_to_renderer(self.sim.model._model, context.con)
+                if init_index is None and self.num_wait_steps == 0:
+                    # nothing below renders again. (A forced update advances robosuite's observable timers, so it
+                    # is skipped otherwise: episodes stay bit-identical to LIBERO's scene and to low-dim runs.)
+                    raw = self._env.env._get_observations(force_update=True)
         if init_index is not None:
             raw = self._env.set_init_state(self._init_states[int(init_index)])
         for _ in range(self.num_wait_steps):

@@ -1,0 +1,78 @@
+"""Camera demonstrations by replay (:mod:`eval_libero.training.camera_demos`): a low-dim expert episode replayed
+with cameras reproduces its recording bit for bit, lands in LeRobot's LIBERO layout with exactly what LeRobot's
+LIBERO eval hands a policy, resumes shard by shard, and refuses a replay that diverges."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from eval_libero.training.recorder import record_demos
+
+    root = tmp_path_factory.mktemp("camera_demos") / "lowdim"
+    summary = record_demos(root, tasks=[1], episodes=1, sampled=True, speed_range=(0.5, 1.5))
+    assert summary.kept == 1
+    return root
+
+
+def test_replay_renders_the_recorded_episode_in_lerobots_libero_layout_and_resumes(source: Path,
+                                                                                   tmp_path: Path) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from eval_libero.sim.render import FAST, LOWPOLY
+    from eval_libero.training.camera_demos import REPO_ID, render_demos, source_episodes
+
+    (episode,) = source_episodes(source)
+    assert episode.task == 1 and episode.state.shape == (len(episode.action), 9)
+    out = tmp_path / "camera"
+    assert render_demos(source, out, size=32, speed_range=(0.5, 1.5), max_shards=0) is None, "nothing rendered yet"
+    summary = render_demos(source, out, size=32, speed_range=(0.5, 1.5))
+    assert summary is not None and summary.episodes == 1 and summary.rendered_shards == 1
+    assert summary.frames == len(episode.action)
+    again = render_demos(source, out, size=32, speed_range=(0.5, 1.5))
+    assert again is not None and again.rendered_shards == 0, "a rerun renders nothing"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["settings"]["render"] == LOWPOLY.to_dict()
+    assert list(manifest["shards"]) == ["task1_part00"] and manifest["shards"]["task1_part00"]["placements"] == {"0": 0}
+    with pytest.raises(ValueError, match="manifest.json was written with"):
+        render_demos(source, out, size=32, render=FAST, speed_range=(0.5, 1.5))
+
+    data = LeRobotDataset(REPO_ID, root=summary.dataset)
+    assert data.num_episodes == 1 and data.num_frames == len(episode.action)
+    assert set(data.meta.camera_keys) == {"observation.images.image", "observation.images.image2"}
+    first = data[0]
+    assert first["observation.images.image"].shape == (3, 32, 32) and first["observation.state"].shape == (8,)
+    assert np.allclose(first["action"].numpy(), episode.action[0])
+    assert np.array_equal(first["observation.environment_state"].numpy(), episode.environment_state[0])
+    assert first["task"].startswith("pick up the black bowl")
+    assert np.allclose(first["observation.state"][:3].numpy(), episode.state[0, :3]), "eef position is shared"
+    assert float(first["observation.images.image"].std()) > 0.02, "the scene is drawn"
+
+
+def test_a_replay_that_diverges_from_its_recording_is_refused_with_the_frame(source: Path, tmp_path: Path) -> None:
+    from eval_libero.sim.render import LOWPOLY
+    from eval_libero.training.camera_demos import _replay_shard, render_demos, source_episodes
+
+    (episode,) = source_episodes(source)
+    action = episode.action.copy()
+    action[2, 0] = -action[2, 0] + 0.5
+    tampered = dataclasses.replace(episode, action=action)
+    with pytest.raises(RuntimeError, match="diverged from its recording at frame 3"):
+        _replay_shard(tmp_path / "t", [tampered], {1: 0}, 32, LOWPOLY, 0, (0.5, 1.5))
+    with pytest.raises(RuntimeError, match="at frame 1: was --speed-range"):  # a standing plate: the scene differs
+        _replay_shard(tmp_path / "u", [episode], {1: 0}, 32, LOWPOLY, 0, None)
+    with pytest.raises(RuntimeError, match=r"matches none of placements 0\.\.1: were --seed"):  # other placements
+        _replay_shard(tmp_path / "x", [episode], {1: 0}, 32, LOWPOLY, 7, (0.5, 1.5), gap=2)
+    with pytest.raises(ValueError, match="--size must be an int >= 16"):
+        render_demos(source, tmp_path / "v", size=8)
+    with pytest.raises(ValueError, match="is not a LeRobotDataset"):
+        render_demos(tmp_path, tmp_path / "w")
