@@ -27,6 +27,12 @@ no_reflect 4.40 (1.65×); fast 4.53 (1.70×). MSAA and shadows cost nothing meas
 scene twice. What is left is the visual meshes: hiding geom group 1 (the 82 visual geoms) with reflections off
 gives 21 steps/s, so the cost is per triangle, not per pixel — which is why the rate hardly depends on the
 resolution.
+
+Session 11, the same command with ``--repeats 2 --variants lowdim default fast lowpoly`` while a study ran on the
+other core: lowdim 28.9 steps/s; default 2.36; fast 3.90 (1.65×); **lowpoly 9.35 (3.95×)**. ``lowpoly`` keeps 17 % of
+the visual triangles (293 104 → ~49 000). What remains of a lowpoly step: ~35 ms of physics and observables, and per
+camera ~50 ms split between ``mjr_render`` (scene submission) and ``mjr_readPixels`` (where llvmpipe rasterises);
+a hard reset costs ~5 s with cameras (1.8 s of it creating the render context, which uploads the full meshes).
 """
 
 from __future__ import annotations
