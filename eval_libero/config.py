@@ -6,15 +6,16 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
                    a LeRobot diffusion checkpoint; ``null`` keeps the checkpoint's), ``full_chunk`` (a diffusion
                    checkpoint returns its whole predicted future, not only ``n_action_steps``), ``device``, ``options``
                    (keyword arguments for a ``py:module:factory`` plugin), ``convention`` (the observation
-                   layout, ``lowdim`` | ``lerobot`` | ``oft``; ``null``: detected from the checkpoint's input
-                   features, see :mod:`eval_libero.sim.conventions`), ``rename_map`` (environment key → policy key, as
-                   ``lerobot-eval --rename_map``)
+                   layout, ``lowdim`` | ``lerobot`` | ``lerobot_objects`` | ``oft``; ``null``: detected from the
+                   checkpoint's input features, see :mod:`eval_libero.sim.conventions`), ``rename_map``
+                   (environment key → policy key, as ``lerobot-eval --rename_map``)
 ``methods``        per method name, its parameters (see :data:`eval_libero.run.arms.DEFAULT_METHOD_PARAMS`)
 ``env``            ``max_steps``, ``num_wait_steps`` (10), ``image_size``; ``null`` max steps / image size take
                    the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px);
                    ``render``: the cameras' render passes, ``parity`` (LIBERO's scene, the default), ``fast``
-                   (reflections, shadows and MSAA off: 1.7× the camera steps/s here) or a mapping
-                   ``{reflections, shadows, msaa}`` (:mod:`eval_libero.sim.render`);
+                   (reflections, shadows and MSAA off: 1.7× the camera steps/s here), ``lowpoly`` (``fast`` and
+                   visual meshes simplified in the renderer only: 3.95×) or a mapping
+                   ``{reflections, shadows, msaa, mesh_cells}`` (:mod:`eval_libero.sim.render`);
                    ``realtime``: ``enabled`` (false), ``latency_ms`` (0), ``model`` (``fixed`` | ``measured``),
                    ``method_latency_ms`` (method → ms), ``idle`` (``still`` | ``repeat``), see
                    :mod:`eval_libero.run.realtime`

@@ -39,7 +39,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from eval_libero.sim.conventions import Convention, check_convention, check_features, detect_convention
+from eval_libero.sim.conventions import (
+    LEROBOT_CONVENTIONS,
+    Convention,
+    check_convention,
+    check_features,
+    detect_convention,
+)
 from eval_libero.sim.env import LiberoSpatialEnv, ObsMode
 from eval_libero.sim.tasks import ACTION_DIM
 from sgac_vla.executors import ActionStats
@@ -320,7 +326,7 @@ class _LeRobotPolicy(EpisodePolicy):
     def preprocess(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """The LeRobot batch of one env observation: every preprocessor tensor ``(1, ...)`` and ``task``
         (a list of one string). The batched runner stacks these rows itself."""
-        frame = dict(obs) if self._convention == "lerobot" else _to_tensor_frame(obs)
+        frame = dict(obs) if self._convention in LEROBOT_CONVENTIONS else _to_tensor_frame(obs)
         batch = self._pre(frame)
         inputs: dict[str, Any] = {k: v for k, v in batch.items() if isinstance(v, Tensor) and k != "action"}
         task = batch.get("task", obs.get("task"))

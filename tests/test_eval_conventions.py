@@ -35,6 +35,11 @@ def test_detection_reads_the_feature_layout() -> None:
     renamed = {"observation.images.base_0_rgb": {"shape": [3, 224, 224]}, "observation.state": {"shape": [8]}}
     rename = {"observation.images.image": "observation.images.base_0_rgb"}
     assert detect_convention(renamed, rename) == "lerobot"
+    objects = {**LEROBOT_LIBERO, "observation.state": {"type": "STATE", "shape": [23]}}
+    assert detect_convention(objects) == "lerobot_objects", "LeRobot's images and a 23-d state: poses appended"
+    check_features(objects, "lerobot_objects")
+    with pytest.raises(ValueError, match=r"shape \[23\].*provides \[8\].*lerobot_objects: 23-d state"):
+        check_features(objects, "lerobot")
     assert CONVENTION_DEFAULTS["lerobot"].max_steps == 280 and CONVENTION_DEFAULTS["oft"].max_steps == 220
     assert CONVENTION_DEFAULTS["lerobot"].render_size == 360 and CONVENTION_DEFAULTS["oft"].render_size == 256
 
@@ -129,6 +134,21 @@ def test_lerobot_convention_is_lerobots_env_plus_processor() -> None:
         vec.close()
 
 
+def test_lerobot_objects_is_lerobots_state_followed_by_the_object_positions() -> None:
+    from eval_libero.sim.conventions import LeRobotObservation
+    from eval_libero.sim.env import LiberoSpatialEnv
+    from eval_libero.sim.tasks import OBJECT_NAMES
+
+    with LiberoSpatialEnv(2, "camera", image_size=16, num_wait_steps=1, convention="lerobot_objects") as env:
+        ours = env.reset(0, seed=0)
+        plain = LeRobotObservation(2, env._env, 16)(env.raw_obs)
+        assert ours["observation.state"].shape == (1, 23) and ours["observation.state"].dtype == torch.float32
+        assert torch.equal(ours["observation.state"][:, :8], plain["observation.state"])
+        positions = np.concatenate([env.raw_obs[f"{name}_pos"] for name in OBJECT_NAMES]).astype(np.float32)
+        assert np.array_equal(ours["observation.state"][0, 8:].numpy(), positions)
+        assert torch.equal(ours["observation.images.image"], plain["observation.images.image"])
+
+
 @pytest.mark.slow
 def test_oft_convention_is_ofts_prepare_observation() -> None:
     from eval_libero.sim.env import LiberoSpatialEnv
@@ -163,7 +183,7 @@ def test_conventions_that_render_need_camera_mode() -> None:
 
     with pytest.raises(ValueError, match="'lerobot' observation convention renders both cameras"):
         LiberoSpatialEnv(0, "lowdim", convention="lerobot")
-    with pytest.raises(ValueError, match="convention must be one of lowdim, lerobot, oft"):
+    with pytest.raises(ValueError, match="convention must be one of lowdim, lerobot, lerobot_objects, oft"):
         LiberoSpatialEnv(0, "camera", convention="openvla")  # type: ignore[arg-type]
 
 

@@ -20,6 +20,10 @@ convention    observation (per control step)
               ``observation.images.image`` / ``.image2`` (1, 3, S, S) float32 in [0, 1], ``observation.state``
               (1, 8) float32 = eef pos 3 + axis-angle 3 + gripper qpos 2, and ``task`` = [instruction]. Render
               360 px (LeRobot's LIBERO config), at most 280 steps (LeRobot's libero_spatial limit).
+``lerobot_``  ``lerobot`` with the five objects' world positions appended to the state: ``observation.state``
+``objects``   (1, 23) = LeRobot's 8 values, then bowl 1, bowl 2, cookies, ramekin, plate positions (m, 3 each),
+              read from the same raw observation. For policies whose state carries object poses beside small
+              camera images (π0's state holds up to 32 values); everything else is ``lerobot``'s.
 ``oft``       OpenVLA-OFT's ``run_libero_eval.py`` inputs (``prepare_observation`` before its resize): numpy,
               unbatched. ``full_image`` / ``wrist_image`` (256, 256, 3) uint8 rotated 180° (so OFT's own resize to
               224 runs once), ``state`` (8,) float64 = eef pos + ``quat2axisangle(quat)`` + gripper qpos, ``task``
@@ -29,8 +33,9 @@ convention    observation (per control step)
 Every convention also carries ``task_index`` (int) except ``lerobot``, whose dict holds nothing LeRobot's eval
 loop would not hand over. A checkpoint's convention is detected from its ``input_features``
 (:func:`detect_convention`): LeRobot's LIBERO image keys (after the ``rename_map``) or an 8-d state without an
-environment state select ``lerobot``; anything else ``lowdim``. :func:`check_features` then refuses, before any
-episode, a checkpoint whose inputs the chosen convention does not provide (naming the feature and the shapes).
+environment state select ``lerobot`` (``lerobot_objects`` when that state is 23-d); anything else ``lowdim``.
+:func:`check_features` then refuses, before any episode, a checkpoint whose inputs the chosen convention does not
+provide (naming the feature and the shapes).
 """
 
 from __future__ import annotations
@@ -41,12 +46,14 @@ from typing import Any, Literal
 
 import numpy as np
 
-from eval_libero.sim.tasks import NUM_TASKS, _suite
+from eval_libero.sim.tasks import NUM_TASKS, OBJECT_NAMES, _suite
 
 __all__ = [
     "CONVENTIONS",
     "CONVENTION_DEFAULTS",
+    "LEROBOT_CONVENTIONS",
     "LEROBOT_IMAGE_KEYS",
+    "LEROBOT_OBJECTS_STATE_DIM",
     "LEROBOT_STATE_DIM",
     "Convention",
     "ConventionDefaults",
@@ -59,13 +66,17 @@ __all__ = [
     "provided_features",
 ]
 
-Convention = Literal["lowdim", "lerobot", "oft"]
-CONVENTIONS: tuple[Convention, ...] = ("lowdim", "lerobot", "oft")
+Convention = Literal["lowdim", "lerobot", "lerobot_objects", "oft"]
+CONVENTIONS: tuple[Convention, ...] = ("lowdim", "lerobot", "lerobot_objects", "oft")
+LEROBOT_CONVENTIONS: tuple[Convention, ...] = ("lerobot", "lerobot_objects")
+"""The conventions built by LeRobot's own LIBERO observation path (:class:`LeRobotObservation`)."""
 
 LEROBOT_IMAGE_KEYS: tuple[str, str] = ("observation.images.image", "observation.images.image2")
 """LeRobot's LIBERO camera keys: agentview, wrist."""
 LEROBOT_STATE_DIM = 8
 """LeRobot's (and OFT's) LIBERO state: eef pos 3 + axis-angle 3 + gripper qpos 2."""
+LEROBOT_OBJECTS_STATE_DIM = LEROBOT_STATE_DIM + 3 * len(OBJECT_NAMES)
+"""``lerobot_objects``' state: LeRobot's 8 values and the five objects' positions (23)."""
 LOWDIM_STATE_DIM = 9
 LOWDIM_ENV_STATE_DIM = 45
 LOWDIM_IMAGE_KEYS: tuple[str, str] = ("observation.images.agentview", "observation.images.wrist")
@@ -90,6 +101,7 @@ class ConventionDefaults:
 CONVENTION_DEFAULTS: dict[str, ConventionDefaults] = {
     "lowdim": ConventionDefaults(render_size=128, max_steps=220, renders=False),
     "lerobot": ConventionDefaults(render_size=360, max_steps=280, renders=True),
+    "lerobot_objects": ConventionDefaults(render_size=360, max_steps=280, renders=True),
     "oft": ConventionDefaults(render_size=256, max_steps=220, renders=True),
 }
 """LeRobot: ``LiberoEnv`` config (360 px) and ``TASK_SUITE_MAX_STEPS["libero_spatial"]`` (280); OFT:
@@ -129,7 +141,7 @@ def detect_convention(input_features: Mapping[str, Any], rename_map: Mapping[str
     """
     env = _env_side(input_features, rename_map)
     if any(key in env for key in LEROBOT_IMAGE_KEYS):
-        return "lerobot"
+        return "lerobot_objects" if env.get("observation.state") == (LEROBOT_OBJECTS_STATE_DIM,) else "lerobot"
     state = env.get("observation.state")
     if state == (LEROBOT_STATE_DIM,) and "observation.environment_state" not in env:
         return "lerobot"
@@ -138,8 +150,9 @@ def detect_convention(input_features: Mapping[str, Any], rename_map: Mapping[str
 
 def provided_features(convention: Convention, camera: bool = True) -> dict[str, tuple[int, ...] | None]:
     """Observation keys a convention hands a LeRobot policy, with per-frame shapes (``None``: any image size)."""
-    if convention == "lerobot":
-        return {LEROBOT_IMAGE_KEYS[0]: None, LEROBOT_IMAGE_KEYS[1]: None, "observation.state": (LEROBOT_STATE_DIM,)}
+    if convention in LEROBOT_CONVENTIONS:
+        state = LEROBOT_OBJECTS_STATE_DIM if convention == "lerobot_objects" else LEROBOT_STATE_DIM
+        return {LEROBOT_IMAGE_KEYS[0]: None, LEROBOT_IMAGE_KEYS[1]: None, "observation.state": (state,)}
     if convention == "lowdim":
         out: dict[str, tuple[int, ...] | None] = {
             "observation.state": (LOWDIM_STATE_DIM,),
@@ -179,7 +192,8 @@ def check_features(
         if want is not None and shape != want:
             raise ValueError(
                 f"{where} expects {key!r} of shape {list(shape)}, but the {convention!r} observation convention "
-                f"provides {list(want)}; set policy.convention (lowdim: 9-d state, lerobot: 8-d state)"
+                f"provides {list(want)}; set policy.convention (lowdim: 9-d state, lerobot: 8-d state, "
+                "lerobot_objects: 23-d state)"
             )
 
 
@@ -235,9 +249,10 @@ class LeRobotObservation:
         task: LIBERO-Spatial task index.
         control_env: the harness's ``ControlEnv`` (cameras on, ``image_size`` px).
         image_size: its camera height = width, pixels.
+        objects: append the five objects' world positions to the state (the ``lerobot_objects`` convention).
     """
 
-    def __init__(self, task: int, control_env: Any, image_size: int) -> None:
+    def __init__(self, task: int, control_env: Any, image_size: int, objects: bool = False) -> None:
         from lerobot.envs.configs import LiberoEnv as LiberoEnvConfig
         from lerobot.envs.libero import LiberoEnv
 
@@ -254,6 +269,7 @@ class LeRobotObservation:
         config = LiberoEnvConfig(task=LIBERO_SUITE, observation_height=image_size, observation_width=image_size)
         self._processor, _ = config.get_env_processors()
         self.task_description = str(self._env.task_description)
+        self.objects = bool(objects)
 
     def __call__(self, raw: Mapping[str, Any]) -> dict[str, Any]:
         """The batch LeRobot's eval loop hands the policy preprocessor for raw LIBERO observation ``raw``."""
@@ -265,7 +281,15 @@ class LeRobotObservation:
         batched = concatenate(space, [formatted], create_empty_array(space, n=1))
         obs = preprocess_observation(batched)
         obs["task"] = [self.task_description]
-        return self._processor(obs)
+        out = self._processor(obs)
+        if self.objects:
+            import torch
+
+            state = out["observation.state"]
+            positions = np.concatenate([raw[f"{name}_pos"] for name in OBJECT_NAMES]).astype(np.float32)
+            extra = torch.as_tensor(positions, dtype=state.dtype, device=state.device).reshape(1, -1)
+            out["observation.state"] = torch.cat([state, extra], dim=1)
+        return out
 
     def detach(self) -> None:
         """Drop the reference to the simulator (LeRobot's env must never close the harness's)."""

@@ -35,6 +35,7 @@ import numpy as np
 
 from eval_libero.sim.conventions import (
     CONVENTION_DEFAULTS,
+    LEROBOT_CONVENTIONS,
     Convention,
     LeRobotObservation,
     check_convention,
@@ -157,7 +158,10 @@ class LiberoSpatialEnv:
             camera_widths=image_size,
         )
         self._init_states = _init_states(self.task)
-        self._lerobot = LeRobotObservation(self.task, self._env, image_size) if convention == "lerobot" else None
+        self._lerobot = (
+            LeRobotObservation(self.task, self._env, image_size, objects=convention == "lerobot_objects")
+            if convention in LEROBOT_CONVENTIONS else None
+        )
         self.steps = 0
         self.target: MovingTarget | None = None
         self._last_raw: dict[str, Any] = {}
