@@ -5,12 +5,16 @@ weights, no hub: SmolVLA's VLM is described by a local tiny ``SmolVLMConfig``; �
 in while the policy is built, :func:`sgac_vla.testing.lerobot_policies.tiny_gemma`), with the camera policy's
 inputs — two ``--size`` px cameras (``observation.images.image`` / ``image2``), a ``--state``-d state, 7-d actions,
 chunks of ``--chunk`` — and times one training step (``policy.forward`` → loss, backward, AdamW step) on random
-batches of ``--batch``, best of ``--repeats`` blocks of ``--steps`` steps, in one process, alternating policies
-(other processes only slow a block down)::
+batches of ``--batch`` with every parameter trained (SmolVLA's defaults would freeze its VLM), best of
+``--repeats`` blocks of ``--steps`` steps, in one process, alternating policies (other processes only slow a
+block down)::
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_vla_training.py --batch 16 --steps 5 --repeats 3
 
 Prints parameters, ms per step, samples/s and the ratio to SmolVLA; writes JSON (``--out``).
+
+Measured (session 11, ``--steps 3 --repeats 2``, two background jobs on the 2 cores): SmolVLA 4 767 648 parameters
+1 263 ms/step; PI0 6 003 744, 5 196 ms (4.11×); PI05 6 427 808, 5 214 ms (4.13×).
 """
 
 from __future__ import annotations
@@ -56,8 +60,10 @@ def build(name: str, size: int, state: int, chunk: int, workdir: Path) -> Any:
 
         vlm = write_tiny_smolvlm(workdir / "smolvlm", text_width=256, text_depth=4, vision_width=128,
                                  image_size=size, patch_size=8, vocab_words=200)
+        # from scratch everything trains (SmolVLA's defaults freeze the pretrained VLM; π0's train all)
         config = SmolVLAConfig(**common, resize_imgs_with_padding=(size, size), vlm_model_name=str(vlm),
-                               load_vlm_weights=False, num_vlm_layers=4, num_steps=10)
+                               load_vlm_weights=False, num_vlm_layers=4, num_steps=10,
+                               freeze_vision_encoder=False, train_expert_only=False)
         return SmolVLAPolicy(config).train()
     if name == "pi0":
         from lerobot.policies.pi0 import modeling_pi0 as modeling
