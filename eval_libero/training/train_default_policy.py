@@ -27,16 +27,15 @@ the step, the sampler's epoch and offset, torch's RNG state). ``--resume`` conti
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager, nullcontext
-from dataclasses import asdict, dataclass, field, fields
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from eval_libero.training.loop import STATE_FILE, TrainSummary, WeightAverage, run_training
 
 __all__ = [
     "DemoWindows",
@@ -111,27 +110,6 @@ class TrainSettings:
         snap = self.snapshot_every
         if snap is not None and (isinstance(snap, bool) or not isinstance(snap, int) or snap < 1):
             raise ValueError(f"snapshot_every must be an int >= 1 or None, got {snap!r}")
-
-
-@dataclass
-class TrainSummary:
-    """What a run did: steps completed, final mean loss, wall time and the loss curve.
-
-    Attributes:
-        out: checkpoint folder.
-        steps_done: optimiser steps taken (fewer than planned when the time limit stopped it).
-        final_loss: mean training loss over the last log window (ε-prediction MSE, normalised units).
-        wall_min: wall-clock minutes of the training loop (data loading included).
-        stopped_early: whether the time limit ended the run.
-        loss_curve: ``(step, mean loss over the preceding window)`` pairs.
-    """
-
-    out: Path
-    steps_done: int
-    final_loss: float
-    wall_min: float
-    stopped_early: bool
-    loss_curve: list[tuple[int, float]] = field(default_factory=list)
 
 
 class DemoWindows:
@@ -219,37 +197,6 @@ class DemoWindows:
                     raise RuntimeError(f"DemoWindows differs from LeRobotDataset at frame {i}, key {key!r}")
 
 
-class WeightAverage:
-    """Exponential moving average of a module's floating-point parameters and buffers.
-
-    ``update(step)`` blends the live weights in with decay ``min(decay, (1 + step) / (10 + step))``;
-    ``swapped_in(module)`` is a context manager that puts the averaged weights into the module (for saving or
-    evaluating) and always puts the live ones back.
-    """
-
-    def __init__(self, module: torch.nn.Module, decay: float) -> None:
-        self.decay = float(decay)
-        self.shadow = {k: v.detach().clone() for k, v in module.state_dict().items() if v.is_floating_point()}
-
-    @torch.no_grad()
-    def update(self, module: torch.nn.Module, step: int) -> None:
-        """Blend in the module's current weights after optimiser step ``step`` (1-based)."""
-        decay = min(self.decay, (1.0 + step) / (10.0 + step))
-        for key, value in module.state_dict().items():
-            if key in self.shadow:
-                self.shadow[key].lerp_(value.detach(), 1.0 - decay)
-
-    @contextmanager
-    def swapped_in(self, module: torch.nn.Module) -> Iterator[None]:
-        """Within the block ``module`` holds the averaged weights; the live ones are restored on exit."""
-        live = {k: v.detach().clone() for k, v in module.state_dict().items() if k in self.shadow}
-        module.load_state_dict(self.shadow, strict=False)
-        try:
-            yield
-        finally:
-            module.load_state_dict(live, strict=False)
-
-
 def default_policy_config(
     input_features: dict[str, Any], output_features: dict[str, Any], settings: TrainSettings
 ) -> Any:
@@ -283,25 +230,6 @@ def default_policy_config(
     )
 
 
-STATE_FILE = "training_state.pt"
-
-
-def _save(policy: Any, pre: Any, post: Any, out: Path, log: dict[str, Any], average: WeightAverage | None) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    with average.swapped_in(policy) if average is not None else nullcontext():
-        policy.save_pretrained(out)
-    pre.save_pretrained(out)
-    post.save_pretrained(out)
-    (out / "train_log.json").write_text(json.dumps(log, indent=1) + "\n")
-
-
-def _save_state(out: Path, state: dict[str, Any]) -> None:
-    """Write the resumable training state atomically (a kill mid-write leaves the previous one)."""
-    tmp = out / (STATE_FILE + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(out / STATE_FILE)
-
-
 def train_default_policy(
     dataset_roots: Sequence[str | Path], out: str | Path, settings: TrainSettings, resume: bool = False
 ) -> TrainSummary:
@@ -327,7 +255,6 @@ def train_default_policy(
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.feature_utils import dataset_to_policy_features
     from lerobot.utils.random_utils import set_seed
-    from tqdm import tqdm
 
     roots = [Path(root) for root in dataset_roots]
     if not roots:
@@ -376,90 +303,10 @@ def train_default_policy(
         "parameters": params,
         "loss": [],
     }
-    step = epoch = skip = 0
-    wall_before = 0.0
-    if resume:
-        state_path = out / STATE_FILE
-        if not state_path.is_file():
-            raise ValueError(f"--resume: no {STATE_FILE} in {str(out)!r} to resume from")
-        state = torch.load(state_path, map_location=config.device, weights_only=False)
-        saved = {k: v for k, v in state["log"]["settings"].items() if k != "time_limit_min"}
-        wanted = {k: v for k, v in json.loads(json.dumps(asdict(settings))).items() if k != "time_limit_min"}
-        saved = json.loads(json.dumps(saved))
-        if saved != wanted:
-            diff = {k: (saved.get(k), wanted.get(k)) for k in wanted if saved.get(k) != wanted.get(k)}
-            raise ValueError(f"--resume: {str(state_path)!r} was trained with other settings (saved, given): {diff}")
-        policy.load_state_dict(state["policy"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        if average is not None:
-            average.shadow = state["average"]
-        torch.set_rng_state(state["torch_rng"])
-        step, epoch, skip = state["step"], state["epoch"], state["offset"]
-        log = state["log"]
-        log["settings"] = asdict(settings)
-        log.setdefault("resumed_at", []).append(step)
-        wall_before = float(log.get("wall_min", 0.0)) * 60.0
-    start = time.perf_counter() - wall_before
-    limit_s = None if settings.time_limit_min is None else 60.0 * settings.time_limit_min + wall_before
-    window: list[float] = []
-    stopped_early = False
-    bar = tqdm(total=settings.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
-    while step < settings.steps and not stopped_early:
-        sampler.set_epoch(epoch)
-        order = torch.tensor(list(iter(sampler)), dtype=torch.long)
-        for first in range(skip, len(order) - settings.batch_size + 1, settings.batch_size):
-            batch = windows.gather(order[first : first + settings.batch_size])
-            loss, _ = policy.forward(pre(batch))
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
-            optimizer.step()
-            scheduler.step()
-            step += 1
-            if average is not None:
-                average.update(policy, step)
-            window.append(float(loss.detach()))
-            bar.update(1)
-            if step % settings.log_every == 0 or step == settings.steps:
-                mean = sum(window) / len(window)
-                window.clear()
-                elapsed = time.perf_counter() - start
-                log["loss"].append({"step": step, "loss": mean, "lr": scheduler.get_last_lr()[0], "s": elapsed})
-                bar.set_postfix(loss=f"{mean:.4f}")
-                stopped_early = limit_s is not None and elapsed > limit_s and step < settings.steps
-            if step % settings.save_every == 0 or step == settings.steps or stopped_early:
-                log.update(steps_done=step, wall_min=(time.perf_counter() - start) / 60, stopped_early=stopped_early)
-                _save(policy, pre, post, out, log, average)
-                _save_state(
-                    out,
-                    {
-                        "policy": policy.state_dict(),
-                        "optimizer": optimizer.state_dict(),
-                        "scheduler": scheduler.state_dict(),
-                        "average": average.shadow if average is not None else None,
-                        "torch_rng": torch.get_rng_state(),
-                        "step": step,
-                        "epoch": epoch,
-                        "offset": first + settings.batch_size,
-                        "log": log,
-                    },
-                )
-            if settings.snapshot_every is not None and step % settings.snapshot_every == 0:
-                _save(policy, pre, post, out / "snapshots" / f"step_{step:06d}", log, average)
-            if step >= settings.steps or stopped_early:
-                break
-        epoch += 1
-        skip = 0
-    bar.close()
-    curve = [(entry["step"], entry["loss"]) for entry in log["loss"]]
-    return TrainSummary(
-        out=out,
-        steps_done=step,
-        final_loss=curve[-1][1] if curve else float("nan"),
-        wall_min=(time.perf_counter() - start) / 60,
-        stopped_early=stopped_early,
-        loss_curve=curve,
+    return run_training(
+        policy=policy, pre=pre, post=post, optimizer=optimizer, scheduler=scheduler, sampler=sampler,
+        make_batch=windows.gather, settings=settings, out=out, log=log, average=average, resume=resume,
+        map_location=config.device,
     )
 
 
