@@ -35,6 +35,8 @@ def test_replay_renders_the_recorded_episode_in_lerobots_libero_layout_and_resum
     assert episode.task == 1 and episode.state.shape == (len(episode.action), 9)
     out = tmp_path / "camera"
     assert render_demos(source, out, size=32, speed_range=(0.5, 1.5), max_shards=0) is None, "nothing rendered yet"
+    assert render_demos(source, out, size=32, speed_range=(0.5, 1.5), tasks=[0]) is None, "task 1 is another's"
+    assert json.loads((out / "manifest.json").read_text())["shards"] == {}
     summary = render_demos(source, out, size=32, speed_range=(0.5, 1.5))
     assert summary is not None and summary.episodes == 1 and summary.rendered_shards == 1
     assert summary.frames == len(episode.action)

@@ -30,10 +30,11 @@ feature                            shape         content
 Generation is resumable: episodes are written in shards of ``--shard-size`` source episodes, each a LeRobotDataset
 that is moved into ``OUT/shards/`` only when complete (the shards go round robin over the tasks, so a stopped run
 covers every task); a rerun skips complete shards, and when all are there they are merged with LeRobot's
-``aggregate_datasets`` into ``OUT/dataset``::
+``aggregate_datasets`` into ``OUT/dataset``. Processes given disjoint ``--tasks`` may share one ``--out`` (the
+manifest is merged under a file lock; the last to finish merges the dataset)::
 
     python -m eval_libero.training.camera_demos --source runs/demos/moving_v1 --out runs/demos/camera_v1 \\
-        --speed-range 0 2 --size 64 --render lowpoly
+        --speed-range 0 2 --size 64 --render lowpoly [--tasks 0 1 2 3 4]
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ import json
 import shutil
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -218,6 +220,7 @@ def render_demos(
     max_shards: int | None = None,
     log: Any = None,
     first_placement: int = 0,
+    tasks: Sequence[int] | None = None,
 ) -> ReplaySummary | None:
     """Replay every episode of ``source`` with cameras into ``out`` (resumable; see the module docstring).
 
@@ -232,9 +235,11 @@ def render_demos(
         max_shards: render at most this many shards now (``None``: all), then return ``None`` if some are left.
         log: a text stream for progress lines (``None``: quiet).
         first_placement: the recording's first sampled placement (its ``first_init``).
+        tasks: render only these tasks' shards (``None``: all). Processes given disjoint tasks may share ``out``:
+            the manifest is merged under a file lock, and whichever finishes the last shard merges the dataset.
 
     Returns:
-        The summary once the merged dataset exists, else ``None``.
+        The summary once the merged dataset exists, else ``None`` (shards left, here or in another process).
     """
     if isinstance(size, bool) or not isinstance(size, int) or size < 16:
         raise ValueError(f"--size must be an int >= 16 (pixels), got {size!r}")
@@ -251,21 +256,17 @@ def render_demos(
                 "speed_range": None if speed_range is None else list(speed_range), "shard_size": shard_size}
     if first_placement:
         settings["first_placement"] = first_placement
+    mine = None if tasks is None else {check_task(task) for task in tasks}
     manifest_path = out / "manifest.json"
-    if manifest_path.is_file():
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        if manifest["settings"] != settings:
-            raise ValueError(f"{manifest_path} was written with {manifest['settings']}, not {settings}: use another "
-                             "--out or the same arguments")
-    else:
-        manifest = {"settings": settings, "shards": {}}
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = _update_manifest(manifest_path, settings)
     episodes = source_episodes(source)
     for episode in episodes:
         check_task(episode.task)
     by_task: dict[int, list[list[SourceEpisode]]] = {}
     for task in sorted({e.task for e in episodes}):
-        mine = [e for e in episodes if e.task == task]
-        by_task[task] = [mine[i:i + shard_size] for i in range(0, len(mine), shard_size)]
+        of_task = [e for e in episodes if e.task == task]
+        by_task[task] = [of_task[i:i + shard_size] for i in range(0, len(of_task), shard_size)]
     # round robin over the tasks (part 0 of every task, then part 1, ...), so a stopped run covers all tasks
     order = [(task, part) for part in range(max(len(p) for p in by_task.values()))
              for task in by_task if part < len(by_task[task])]
@@ -274,7 +275,7 @@ def render_demos(
     rendered = 0
     for task, part in order:
         name, shard = _shard_name(task, part), by_task[task][part]
-        if name in manifest["shards"]:
+        if name in manifest["shards"] or (mine is not None and task not in mine):
             continue
         if max_shards is not None and rendered >= max_shards:
             return None
@@ -289,26 +290,60 @@ def render_demos(
         began = time.perf_counter()
         placements = _replay_shard(partial, shard, start, size, render, seed, speed_range)
         partial.rename(out / "shards" / name)
-        manifest["shards"][name] = {"task": task, "placements": {str(i): k for i, k in placements.items()},
-                                    "frames": int(sum(len(e.action) for e in shard)),
-                                    "seconds": round(time.perf_counter() - began, 1)}
-        tmp = manifest_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
-        tmp.replace(manifest_path)
+        entry = {"task": task, "placements": {str(i): k for i, k in placements.items()},
+                 "frames": int(sum(len(e.action) for e in shard)), "seconds": round(time.perf_counter() - began, 1)}
+        manifest = _update_manifest(manifest_path, settings, name, entry)
         rendered += 1
         if log is not None:
             print(f"{name}: {len(shard)} episodes, {manifest['shards'][name]['frames']} frames in "
                   f"{manifest['shards'][name]['seconds']} s ({len(manifest['shards'])}/{len(order)} shards)",
                   file=log, flush=True)
     dataset = out / "dataset"
-    if not dataset.exists():
-        from lerobot.datasets.aggregate import aggregate_datasets
+    with _locked(manifest_path):
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        if len(manifest["shards"]) < len(order):
+            return None  # another process still renders its tasks; it merges the dataset when it is done
+        if not dataset.exists():
+            from lerobot.datasets.aggregate import aggregate_datasets
 
-        names = sorted(manifest["shards"])
-        aggregate_datasets([f"{REPO_ID}_{n}" for n in names], REPO_ID, roots=[out / "shards" / n for n in names],
-                           aggr_root=dataset)
+            names = [_shard_name(task, part) for task, part in sorted(order)]
+            aggregate_datasets([f"{REPO_ID}_{n}" for n in names], REPO_ID,
+                               roots=[out / "shards" / n for n in names], aggr_root=dataset)
     frames = sum(s["frames"] for s in manifest["shards"].values())
     return ReplaySummary(dataset, len(episodes), frames, rendered, time.perf_counter() - start_time)
+
+
+@contextmanager
+def _locked(manifest_path: Path) -> Iterator[None]:
+    """An exclusive lock on ``manifest_path`` (a ``.lock`` file beside it) for one read-merge-write."""
+    import fcntl
+
+    with open(manifest_path.with_suffix(".lock"), "a+") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _update_manifest(path: Path, settings: dict[str, Any], name: str | None = None,
+                     entry: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Read the manifest (checking its settings), add shard ``name`` if given, write it atomically; under the lock,
+    so processes rendering other tasks into the same folder never lose each other's shards."""
+    with _locked(path):
+        if path.is_file():
+            manifest = json.loads(path.read_text(encoding="utf-8"))
+            if manifest["settings"] != settings:
+                raise ValueError(f"{path} was written with {manifest['settings']}, not {settings}: use another "
+                                 "--out or the same arguments")
+        else:
+            manifest = {"settings": settings, "shards": {}}
+        if name is not None:
+            manifest["shards"][name] = entry
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(manifest, indent=1) + "\n", encoding="utf-8")
+        tmp.replace(path)
+        return manifest
 
 
 def _shard_name(task: int, part: int) -> str:
@@ -329,15 +364,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--first-placement", type=int, default=0, help="the recording's --first-init")
     parser.add_argument("--shard-size", type=int, default=10)
     parser.add_argument("--max-shards", type=int, help="stop after rendering this many shards")
+    parser.add_argument("--tasks", type=int, nargs="+",
+                        help="render only these tasks (run processes with disjoint tasks on the same --out)")
     args = parser.parse_args(argv)
     try:
         summary = render_demos(args.source, args.out, args.size, RENDER_PRESETS[args.render], args.seed,
                                None if args.speed_range is None else tuple(args.speed_range), args.shard_size,
-                               args.max_shards, log=sys.stdout, first_placement=args.first_placement)
+                               args.max_shards, log=sys.stdout, first_placement=args.first_placement,
+                               tasks=args.tasks)
     except ValueError as exc:
         parser.error(str(exc))
     if summary is None:
-        print("stopped by --max-shards; rerun the same command to go on")
+        print("shards are left (--max-shards, or other tasks another process renders); rerun to go on")
     else:
         print(f"{summary.episodes} episodes, {summary.frames} frames in {summary.dataset}")
     return 0
