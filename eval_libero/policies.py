@@ -70,6 +70,8 @@ DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_polic
 MOVING_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "moving_policy"
 """The second built-in policy (``--policy moving``): the same model, trained on demonstrations recorded while the
 plate moves (docs/default_policy.md)."""
+BUNDLED_VLM_SUBDIR = "vlm"
+"""A checkpoint's own VLM description (``SmolVLMConfig`` and processor) beside its weights."""
 WEAK_SUBDIR = "weak"
 """Sub-folder of a checkpoint holding its weak model (BID's / AutoGuidance's), when it ships one."""
 RTC_POLICY_TYPES = ("pi0", "pi05", "smolvla")
@@ -419,6 +421,10 @@ class LeRobotSource(PolicySource):
     executors then decide how much of it runs, as in the paper: OL executes ``h = 8``, AC appends the chunk's
     last action, EMA blends the whole overlap, and BID's backward coherence has a prior (the unexecuted tail).
     The first 8 actions are the same either way, so OL and CL behave exactly as with the trained setting.
+
+    A SmolVLA checkpoint with a ``vlm/`` folder (its VLM's config and tokenizer, as
+    :mod:`eval_libero.training.train_camera_policy` writes) reads them from there, wherever the checkpoint lies:
+    ``vlm_model_name`` and the tokenizer step are pointed at it when loading.
     """
 
     path: str
@@ -495,9 +501,15 @@ class LeRobotSource(PolicySource):
             config.num_inference_steps = self.num_inference_steps
         if self.full_chunk and config.type == "diffusion":
             config.n_action_steps = config.horizon - config.n_obs_steps + 1
+        overrides: dict[str, Any] = {"device_processor": {"device": device}}
+        bundled = Path(self.path) / BUNDLED_VLM_SUBDIR
+        if hasattr(config, "vlm_model_name") and (bundled / "config.json").is_file():
+            # a checkpoint that carries its VLM's config and tokenizer (the camera policy trained here) loads them
+            # from where it lies now, not from the path it was trained at
+            config.vlm_model_name = str(bundled.resolve())
+            overrides["tokenizer_processor"] = {"tokenizer_name": str(bundled.resolve())}
         policy = get_policy_class(config.type).from_pretrained(self.path, config=config, local_files_only=True)
         policy.to(device).eval()
-        overrides: dict[str, Any] = {"device_processor": {"device": device}}
         if self.rename_map:
             overrides["rename_observations_processor"] = {"rename_map": dict(self.rename_map)}
         pre, post = make_pre_post_processors(config, pretrained_path=self.path, preprocessor_overrides=overrides)

@@ -80,6 +80,7 @@ def test_training_writes_a_smolvla_checkpoint_that_acts_and_resumes_bit_for_bit(
     result = train_camera_policy([data], tmp_path / "ckpt", settings)
     assert result.steps_done == 4 and len(result.loss_curve) == 2 and np.isfinite(result.final_loss)
     assert sorted(p.name for p in (tmp_path / "ckpt" / "snapshots").iterdir()) == ["step_000002", "step_000004"]
+    assert (tmp_path / "ckpt" / "snapshots" / "step_000002" / "vlm" / "config.json").is_file(), "snapshots load alone"
 
     policy = SmolVLAPolicy.from_pretrained(tmp_path / "ckpt").eval()
     assert policy.config.vlm_model_name == str((tmp_path / "ckpt" / "vlm").resolve())
@@ -91,6 +92,22 @@ def test_training_writes_a_smolvla_checkpoint_that_acts_and_resumes_bit_for_bit(
     with torch.no_grad():
         action = post(policy.select_action(pre(obs)))
     assert action.shape == (1, 7) and torch.isfinite(action).all()
+
+    # moved elsewhere (the training folder gone), the harness loads it from its own vlm/ folder
+    import shutil
+
+    from eval_libero.policies import LeRobotSource
+
+    moved = tmp_path / "elsewhere" / "camera"
+    shutil.copytree(tmp_path / "ckpt", moved, ignore=shutil.ignore_patterns("snapshots", "training_state.pt"))
+    shutil.move(tmp_path / "ckpt", tmp_path / "gone")
+    source = LeRobotSource(str(moved), device="cpu")
+    assert source.convention == "lerobot_objects" and source.obs_mode == "camera" and source.n_action_steps() == 2
+    loaded, pre2, post2 = source.load()
+    assert loaded.config.vlm_model_name == str((moved / "vlm").resolve())
+    with torch.no_grad():
+        assert post2(loaded.select_action(pre2(obs))).shape == (1, 7)
+    shutil.move(tmp_path / "gone", tmp_path / "ckpt")
 
     stopped = train_camera_policy([data], tmp_path / "ckpt2", replace(settings, save_every=2, time_limit_min=1e-9))
     assert stopped.stopped_early and stopped.steps_done == 2

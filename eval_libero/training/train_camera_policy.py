@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import shutil
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -228,11 +229,16 @@ def train_camera_policy(
         "parameters": sum(p.numel() for p in policy.parameters()),
         "loss": [],
     }
-    return run_training(
+    summary = run_training(
         policy=policy, pre=pre, post=post, optimizer=optimizer, scheduler=scheduler, sampler=sampler,
         make_batch=frames.batch, settings=settings, out=out, log=log, average=average, resume=resume,
         map_location=device,
     )
+    snapshots = out / "snapshots"
+    for snapshot in sorted(snapshots.iterdir()) if snapshots.is_dir() else []:
+        if not (snapshot / "vlm").exists():  # each snapshot loads on its own (the weak model is one)
+            shutil.copytree(vlm, snapshot / "vlm")
+    return summary
 
 
 def main(argv: Sequence[str] | None = None) -> int:
