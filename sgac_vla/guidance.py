@@ -34,6 +34,9 @@ from torch import Tensor
 
 __all__ = [
     "DEFAULT_W",
+    "WEIGHT_SCHEDULES",
+    "check_schedule",
+    "schedule_factor",
     "guide",
     "check_weight",
     "is_weight",
@@ -113,6 +116,42 @@ def guide(cond: Tensor, neg: Tensor, w: float) -> Tensor:
     if w == 0:
         return cond
     return cond + w * (cond - neg)
+
+
+# ---------------------------------------------------------------------------------------------- w over the sampler
+WEIGHT_SCHEDULES: tuple[str, ...] = ("constant", "early", "late", "decay")
+"""How the guidance weight varies over a sampler's denoising steps; at step k of K (progress p = k / K, the share
+of the steps already taken) the weight is ``w · schedule_factor(schedule, p)``:
+
+============  ============================  ===============================================================
+schedule      factor at progress p          what it guides
+============  ============================  ===============================================================
+``constant``  1                             every step (the paper's; bit-identical to no schedule)
+``early``     1 if p < 0.5 else 0           the first half of the steps, where the chunk's coarse shape forms
+``late``      0 if p < 0.5 else 1           the second half, where its details are refined
+``decay``     1 − p                         linearly less: w at the first step, w / K at the last
+============  ============================  ===============================================================
+"""
+
+
+def check_schedule(schedule: Any) -> str:
+    """Validate a weight schedule name (:data:`WEIGHT_SCHEDULES`); raises ``ValueError`` naming it."""
+    if not isinstance(schedule, str) or schedule not in WEIGHT_SCHEDULES:
+        raise ValueError(f"schedule must be one of {', '.join(WEIGHT_SCHEDULES)}, got {schedule!r}")
+    return schedule
+
+
+def schedule_factor(schedule: str, progress: float) -> float:
+    """The factor of ``w`` at ``progress`` p ∈ [0, 1) of a sampler's steps (see :data:`WEIGHT_SCHEDULES`)."""
+    if schedule == "constant":
+        return 1.0
+    if schedule == "early":
+        return 1.0 if progress < 0.5 else 0.0
+    if schedule == "late":
+        return 0.0 if progress < 0.5 else 1.0
+    if schedule == "decay":
+        return max(0.0, 1.0 - progress)
+    raise ValueError(f"schedule must be one of {', '.join(WEIGHT_SCHEDULES)}, got {schedule!r}")
 
 
 # ---------------------------------------------------------------------------------------------- negatives

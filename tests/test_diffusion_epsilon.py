@@ -61,10 +61,11 @@ def reference_sample(
     policy: Any,
     condition: Mapping[str, Tensor],
     negative_eps: Callable[[Tensor, Tensor], Tensor],
-    w: float,
+    w: float | list[float],
     seed: int,
 ) -> Tensor:
-    """A hand-written guided sampler: ε = (1 + w)·ε(x, t, s_t) − w·ε_neg(x, t), LeRobot's scheduler steps."""
+    """A hand-written guided sampler: ε = (1 + w)·ε(x, t, s_t) − w·ε_neg(x, t), LeRobot's scheduler steps
+    (``w`` a list: step k's own weight)."""
     diffusion = policy.diffusion
     scheduler = diffusion.noise_scheduler
     with torch.no_grad():
@@ -72,9 +73,10 @@ def reference_sample(
         torch.manual_seed(seed)
         x = torch.randn(cond.shape[0], policy.config.horizon, policy.config.action_feature.shape[0])
         scheduler.set_timesteps(diffusion.num_inference_steps)
-        for t in scheduler.timesteps:
+        for k, t in enumerate(scheduler.timesteps):
             steps = torch.full((x.shape[0],), t, dtype=torch.long)
-            eps = (1 + w) * diffusion.unet(x, steps, global_cond=cond) - w * negative_eps(x, steps)
+            wk = w[k] if isinstance(w, list) else w
+            eps = (1 + wk) * diffusion.unet(x, steps, global_cond=cond) - wk * negative_eps(x, steps)
             x = scheduler.step(eps, t, x).prev_sample
     start = policy.config.n_obs_steps - 1
     return x[:, start : start + policy.config.n_action_steps]
@@ -96,6 +98,27 @@ def test_guided_chunk_matches_hand_written_guided_sampler(dp: Any) -> None:
         dp, window(observations, 4), condition_eps(dp, window(observations, 3)), W, 104
     )
     torch.testing.assert_close(actions[4:6].transpose(0, 1), expected[:, :2], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("schedule", ["early", "late", "decay"])
+def test_a_weight_schedule_guides_each_denoising_step_with_its_own_weight(dp: Any, schedule: str) -> None:
+    from sgac_vla.guidance import schedule_factor
+
+    observations = episode(dp)
+    with apply_self_guidance(dp, w=W, schedule=schedule):
+        actions = run_episode(dp, observations)
+    steps = dp.diffusion.num_inference_steps
+    weights = [W * schedule_factor(schedule, k / steps) for k in range(steps)]
+    assert len(set(weights)) > 1, "the schedule changes the weight across the steps"
+    expected = reference_sample(dp, window(observations, 4), condition_eps(dp, window(observations, 3)), weights, 104)
+    torch.testing.assert_close(actions[4:6].transpose(0, 1), expected[:, :2], rtol=0, atol=1e-5)
+    with apply_self_guidance(dp, w=W, schedule="constant"):
+        constant = run_episode(dp, observations)
+    with apply_self_guidance(dp, w=W):
+        plain = run_episode(dp, observations)
+    assert torch.equal(constant, plain), "constant is the unscheduled guidance, bit for bit"
+    with pytest.raises(ValueError, match="schedule must be one of constant, early, late, decay"):
+        apply_self_guidance(dp, w=W, schedule="cosine")
 
 
 def test_w0_is_bit_identical_to_the_unwrapped_policy(dp: Any) -> None:

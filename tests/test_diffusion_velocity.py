@@ -70,18 +70,20 @@ def reference_chunk(
     policy: Any,
     batch: Mapping[str, Any],
     negative_velocity: Callable[[Tensor, Tensor], Tensor],
-    w: float,
+    w: float | Callable[[Tensor], float],
     noise: Tensor,
     **rtc: Any,
 ) -> Tensor:
-    """A hand-written guided Euler loop: v = (1 + w)·v(x, s_t) − w·v_neg(x, t), then LeRobot's unpadding."""
+    """A hand-written guided Euler loop: v = (1 + w)·v(x, s_t) − w·v_neg(x, t), then LeRobot's unpadding
+    (``w`` callable: the weight at flow time t)."""
     from lerobot.policies.common.flow_matching import euler_integrate
 
     context = denoise_context(policy, batch)
     model = policy.model
 
     def velocity(x: Tensor, t: Tensor) -> Tensor:
-        return (1 + w) * model.denoise_step(**context, x_t=x, timestep=t) - w * negative_velocity(x, t)
+        wt = w(t) if callable(w) else w
+        return (1 + wt) * model.denoise_step(**context, x_t=x, timestep=t) - wt * negative_velocity(x, t)
 
     with torch.no_grad():
         x = euler_integrate(
@@ -156,6 +158,33 @@ def test_guided_chunk_matches_hand_written_guided_loop(flow_policy: Any, mode: s
         flow_policy, second, past_velocity(flow_policy, first), W, prior_noise(flow_policy, 2, seed=11)
     )
     torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("schedule", ["early", "decay"])
+def test_a_weight_schedule_guides_each_euler_step_with_its_own_weight(flow_policy: Any, schedule: str) -> None:
+    from sgac_vla.guidance import schedule_factor
+
+    first, second = make_batch(flow_policy, 2, seed=1), make_batch(flow_policy, 2, seed=2)
+    with apply_self_guidance(flow_policy, w=W, schedule=schedule):
+        seeded_chunk(flow_policy, first, seed=10)
+        guided = seeded_chunk(flow_policy, second, seed=11)
+    steps = num_steps(flow_policy)
+
+    def weight(t: Tensor) -> float:  # progress k / N from flow time t = 1 − k / N
+        return W * schedule_factor(schedule, round(1.0 - float(t.reshape(-1)[0]), 6))
+
+    assert {weight(torch.tensor(1.0 - k / steps)) for k in range(steps)} != {W}, "the weight changes over the steps"
+    expected = reference_chunk(
+        flow_policy, second, past_velocity(flow_policy, first), weight, prior_noise(flow_policy, 2, seed=11)
+    )
+    torch.testing.assert_close(guided, expected, rtol=0, atol=1e-5)
+    with apply_self_guidance(flow_policy, w=W, schedule="constant"):
+        seeded_chunk(flow_policy, first, seed=10)
+        constant = seeded_chunk(flow_policy, second, seed=11)
+    with apply_self_guidance(flow_policy, w=W):
+        seeded_chunk(flow_policy, first, seed=10)
+        plain = seeded_chunk(flow_policy, second, seed=11)
+    assert torch.equal(constant, plain)
 
 
 def test_w0_is_bit_identical_to_the_unwrapped_policy(flow_policy: Any) -> None:

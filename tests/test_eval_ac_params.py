@@ -69,6 +69,20 @@ def test_at_their_defaults_the_params_leave_specs_labels_and_keys_as_before() ->
     assert normalized.label == 'ac{"chunk": 8, "metric": "cos", "stats": "checkpoint", "tau": 0.97}'
 
 
+def test_sg_w_schedule_reaches_the_guidance_and_stays_out_of_the_label_at_constant() -> None:
+    assert method_spec("sg", {"w_schedule": "constant"}) == method_spec("sg")
+    assert "w_schedule" not in method_spec("sg+ac").params, "records before the schedule keep their keys"
+    early = method_spec("sg", {"w": 0.5, "w_schedule": "early"})
+    assert early.label == 'sg{"delta_t": 1, "executor": "cl", "negative": "past", "w": 0.5, "w_schedule": "early"}'
+    assert early.config().guidance.options == {"schedule": "early"}
+    world = method_spec("sg+ac", {"w_schedule": "decay", "keys": ["observation.environment_state"]})
+    assert world.config().guidance.options == {"keys": ("observation.environment_state",), "schedule": "decay"}
+    with pytest.raises(ValueError, match="methods.sg.w_schedule: schedule must be one of constant, early"):
+        method_spec("sg", {"w_schedule": "cosine"})
+    with pytest.raises(ValueError, match="activation steering .* has none"):
+        method_spec("sg", {"w_schedule": "late", "kind": "activation", "layers": [-1]})
+
+
 def test_default_params_give_the_same_record_as_before(tmp_path: Path) -> None:
     source, settings = ScriptedSource(), EnvSettings(max_steps=4)
     specs = [method_spec("ac"), method_spec("ac", {"stats": "raw", "chunk": None})]

@@ -15,9 +15,10 @@ method      what runs (parameters from the config's ``methods:`` section)
             sampler stops after ``probe`` denoising steps when its clean-sample prediction agrees with the plan;
             ``ac`` only, latency 0) (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`)
 ``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``, ``keys``: the observation
-            entries taken from the past, ``null``: all) with the ``executor`` named (``cl``)
-``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``keys``, ``tau``, ``metric``,
-            ``stats``, ``chunk`` and AC's options)
+            entries taken from the past, ``null``: all; ``w_schedule``: ``w`` over the denoising steps) with the
+            ``executor`` named (``cl``)
+``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``keys``, ``w_schedule``, ``tau``,
+            ``metric``, ``stats``, ``chunk`` and AC's options)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``; ``null``: the one the
             policy ships) with ``executor``
 ``rtc``     real-time chunking (LeRobot's RTC, π0 / π0.5 / SmolVLA checkpoints): :class:`~sgac_vla.executors.OpenLoop`
@@ -74,7 +75,7 @@ from eval_libero.run.realtime import RealtimeSettings, idle_rule
 from sgac_vla import Composition, SGACConfig
 from sgac_vla.execution import ChunkDriver, RTCRule
 from sgac_vla.executors import ActionStats, executor_defaults
-from sgac_vla.guidance import DEFAULT_W, PastObservation, check_weight
+from sgac_vla.guidance import DEFAULT_W, PastObservation, check_schedule, check_weight
 
 __all__ = [
     "DEFAULT_METHOD_PARAMS",
@@ -109,9 +110,11 @@ _AC_DEFAULTS: dict[str, Any] = {
 """What AC of ``ac`` / ``sg+ac`` compares; at these values they are left out of :attr:`MethodSpec.params`."""
 _PREFETCH_DEFAULT: dict[str, Any] = {"prefetch": False}
 """OL's / BID's real-time request schedule; at ``false`` it is left out of :attr:`MethodSpec.params`."""
-_WORLD_DEFAULT: dict[str, Any] = {"keys": None}
+_WORLD_DEFAULT: dict[str, Any] = {"keys": None, "w_schedule": "constant"}
 """SG's negative: ``keys: null`` shifts the whole observation window back Δt steps; a list of observation keys
-(e.g. ``[observation.environment_state]``) takes only those from the past (the world moved, the robot did not)."""
+(e.g. ``[observation.environment_state]``) takes only those from the past (the world moved, the robot did not).
+``w_schedule`` varies ``w`` over the sampler's denoising steps (``constant``, ``early``, ``late``, ``decay``:
+:data:`sgac_vla.guidance.WEIGHT_SCHEDULES`)."""
 _QUIET_DEFAULTS: dict[str, Any] = {**_AC_DEFAULTS, **_PREFETCH_DEFAULT, **_WORLD_DEFAULT}
 """Parameters added after records existed: at their defaults they stay out of params, labels and episode keys."""
 AC_STATS: tuple[str, ...] = ("raw", "checkpoint")
@@ -212,8 +215,13 @@ class MethodSpec:
         elif self.name in GUIDED_METHODS:
             flat.update(w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
             flat.update(kind=p.get("kind", "auto"), layers=p.get("layers"))
+            options: dict[str, Any] = {}
             if p.get("keys") is not None:
-                flat["options"] = {"keys": tuple(p["keys"])}
+                options["keys"] = tuple(p["keys"])
+            if p.get("w_schedule", "constant") != "constant":
+                options["schedule"] = p["w_schedule"]
+            if options:
+                flat["options"] = options
         return SGACConfig.from_flat(executor=executor, guided=self.name in GUIDED_METHODS, **flat)
 
 
@@ -259,6 +267,14 @@ def _validate(spec: MethodSpec) -> None:
         raise ValueError(f"methods.{spec.name}.stats must be one of {', '.join(AC_STATS)}, got {p['stats']!r}")
     if not isinstance(p.get("prefetch", False), bool):
         raise ValueError(f"methods.{spec.name}.prefetch must be true or false, got {p['prefetch']!r}")
+    if "w_schedule" in p:
+        try:
+            check_schedule(p["w_schedule"])
+        except ValueError as err:
+            raise ValueError(f"methods.{spec.name}.w_schedule: {err}") from None
+        if p["w_schedule"] != "constant" and p.get("kind") == "activation":
+            raise ValueError(f"methods.{spec.name}.w_schedule {p['w_schedule']!r} varies w over denoising steps; "
+                             "activation steering (kind: activation) steers one forward pass and has none")
     keys = p.get("keys")
     if keys is not None:
         try:

@@ -31,7 +31,7 @@ from torch import Tensor
 
 from sgac_vla.denoising.branches import check_weak_model, reject_layers, resolve_branch
 from sgac_vla.denoising.recording import CallRecorder
-from sgac_vla.guidance import NegativeBranch, check_negative
+from sgac_vla.guidance import NegativeBranch, check_negative, check_schedule, schedule_factor
 from sgac_vla.handle import GuidanceHandle, GuidanceTrace
 from sgac_vla.history import ObservationHistory, rows_mask
 from sgac_vla.patching import PatchSet
@@ -104,6 +104,8 @@ class LeRobotGuidanceOptions(TypedDict, total=False):
         alpha: exponent of the timestep shift (``"timestep"``, default 1).
         keys: observation keys to noise (``"noised"``; default: float entries except images and language).
         weak_model: the weaker policy of the same type and I/O (``"weak"``).
+        schedule: how ``w`` varies over the sampler's denoising steps (:data:`sgac_vla.guidance.WEIGHT_SCHEDULES`;
+            default ``"constant"``).
     """
 
     negative: str | NegativeBranch
@@ -114,6 +116,7 @@ class LeRobotGuidanceOptions(TypedDict, total=False):
     alpha: float | None
     keys: Sequence[str] | None
     weak_model: Any
+    schedule: str
 
 
 def read_options(
@@ -140,6 +143,7 @@ def read_options(
         weak_model=options.get("weak_model"),
     )
     check_weak_model(model, branch, weak_fields)
+    check_schedule(options.get("schedule", "constant"))
     return branch, options.get("mode", "batched")
 
 
@@ -181,6 +185,12 @@ class LeRobotGuidanceHandle(GuidanceHandle):
             )
         self.recorder = CallRecorder(history)
         self._plain_rows: Tensor | None = None  # (B,) rows of the current SG call that have no past
+        self.schedule = "constant"
+
+    def weight_at(self, progress: float) -> float:
+        """The weight of a denoising step at ``progress`` p = k / K of the sampler (``w`` times the schedule's
+        factor; exactly ``w`` for ``"constant"``)."""
+        return self.w if self.schedule == "constant" else self.w * schedule_factor(self.schedule, progress)
 
     # ------------------------------------------------------------------ episode state
     @property

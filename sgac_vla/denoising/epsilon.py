@@ -115,6 +115,14 @@ class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
         return tile_rows({key: past[key] for key in batch}, batch_size(batch))
 
     # ------------------------------------------------------------------ replacements
+    def _progress(self, timestep: Tensor | int) -> float:
+        """k / K for the scheduler step at ``timestep`` (the sampler's timesteps run from noisy to clean)."""
+        if self.schedule == "constant":
+            return 0.0
+        steps = [int(t) for t in self.model.diffusion.noise_scheduler.timesteps]
+        value = int(timestep if _scalar(timestep) else timestep.reshape(-1)[0])
+        return steps.index(value) / len(steps) if value in steps else 0.0
+
     @staticmethod
     def _stacked_condition(
         prepare: Callable[..., Tensor], negative: Mapping[str, Any]
@@ -133,7 +141,7 @@ class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
             rows = x.shape[0]
             steps = torch.as_tensor(timestep, device=x.device).expand(rows) if _scalar(timestep) else timestep
             eps = forward(repeat_rows(x), repeat_rows(steps), global_cond=global_cond)
-            return guide(eps[:rows], eps[rows:], self.w)
+            return guide(eps[:rows], eps[rows:], self.weight_at(self._progress(timestep)))
 
         return unet
 
@@ -149,7 +157,7 @@ class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
             shifted = shift.shift(steps, t_max=last)
             cond = None if global_cond is None else repeat_rows(global_cond)
             eps = forward(repeat_rows(x), torch.cat([steps, shifted]), global_cond=cond)
-            return guide(eps[:rows], eps[rows:], self.w)
+            return guide(eps[:rows], eps[rows:], self.weight_at(self._progress(timestep)))
 
         return unet
 
@@ -172,7 +180,7 @@ class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
         def unet(x: Tensor, timestep: Tensor | int, global_cond: Tensor | None = None) -> Tensor:
             eps = forward(x, timestep, global_cond=global_cond)
             weak_eps = weak.diffusion.unet(x, timestep, global_cond=weak_condition[-1])
-            return guide(eps, weak_eps.to(eps), self.w)
+            return guide(eps, weak_eps.to(eps), self.weight_at(self._progress(timestep)))
 
         return unet
 
@@ -193,7 +201,7 @@ def apply_epsilon_guidance(
         layers: must be ``None`` (layer selection belongs to ``method="activation"``).
         **options: see :class:`~sgac_vla.denoising.base.LeRobotGuidanceOptions`; ``mode`` only
             ``"batched"`` (the UNet has no prefix cache to reuse); for ``"weak"`` a DiffusionPolicy with the
-            same inputs and horizon.
+            same inputs and horizon; ``schedule`` varies ``w`` over the scheduler's steps.
 
     Returns:
         An :class:`EpsilonGuidanceHandle`; ``remove()`` restores the policy exactly.
@@ -211,6 +219,7 @@ def apply_epsilon_guidance(
     history = ObservationHistory(n_obs_steps=model.config.n_obs_steps, delta_t=branch.lag)
     patches = PatchSet(f"epsilon guidance on {type(model).__name__}")
     handle = EpsilonGuidanceHandle(model, patches, w, negative=branch, history=history)
+    handle.schedule = options.get("schedule", "constant")
     with patches.installing():
         handle.claim(model)
         original_generate = model.diffusion.generate_actions

@@ -315,6 +315,14 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
 
         return shared
 
+    def _weight(self, kwargs: Mapping[str, Any]) -> float:
+        """The weight of this Euler step: progress p = 1 − t at flow time t (t runs from 1, noise, towards 0)."""
+        if self.schedule == "constant":
+            return self.w
+        timestep = kwargs["timestep"]
+        t = float(timestep.reshape(-1)[0]) if isinstance(timestep, Tensor) else float(timestep)
+        return self.weight_at(round(min(max(1.0 - t, 0.0), 1.0), 6))  # t accumulates dt: k / N to ~1e-7
+
     def _capturing_step(self, denoise: Callable[..., Tensor], call: int, rows: int) -> Callable[..., Tensor]:
         captured = False
 
@@ -340,7 +348,7 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
                 self._keep_prefix(call, _context_from_kwargs(kwargs, rows))
             shared = repeat_rows(x_t[:rows])
             velocity = denoise(**{**kwargs, "x_t": shared})
-            guided = guide(velocity[:rows], velocity[rows:], self.w)
+            guided = guide(velocity[:rows], velocity[rows:], self._weight(kwargs))
             return torch.cat([guided, guided.detach()], dim=0)
 
         return step
@@ -362,7 +370,7 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
                 stacked = current.stacked(past)
             doubled = {"x_t": repeat_rows(x_t), "timestep": repeat_rows(kwargs["timestep"])}
             velocity = denoise(**{**kwargs, **stacked.as_kwargs(), **doubled})
-            return guide(velocity[:rows], velocity[rows:], self.w)
+            return guide(velocity[:rows], velocity[rows:], self._weight(kwargs))
 
         return step
 
@@ -393,7 +401,7 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
                     "timestep": torch.cat([timestep, shifted.to(timestep)]),
                 }
             )
-            return guide(velocity[:rows], velocity[rows:], self.w)
+            return guide(velocity[:rows], velocity[rows:], self._weight(kwargs))
 
         return step
 
@@ -442,7 +450,7 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
                 x_t=x_t.to(weak_context.pad_masks.device),
                 timestep=kwargs["timestep"],
             )
-            return guide(velocity, weak_velocity.to(velocity), self.w)
+            return guide(velocity, weak_velocity.to(velocity), self._weight(kwargs))
 
         return step
 
@@ -457,7 +465,8 @@ def apply_velocity_guidance(
         w: guidance weight, finite and ≥ 0.
         layers: must be ``None``: layer selection belongs to activation steering (``method="activation"``).
         **options: see :class:`~sgac_vla.denoising.base.LeRobotGuidanceOptions` (``negative``, ``delta_t``,
-            ``mode="batched"|"cached"``, ``scale``, ``seed``, ``alpha``, ``keys``, ``weak_model``).
+            ``mode="batched"|"cached"``, ``scale``, ``seed``, ``alpha``, ``keys``, ``weak_model``, ``schedule``:
+            ``w`` over the Euler steps, progress p = 1 − t at flow time t).
 
     Returns:
         A :class:`VelocityGuidanceHandle`; ``remove()`` restores the policy exactly.
@@ -479,6 +488,7 @@ def apply_velocity_guidance(
     handle = VelocityGuidanceHandle(
         model, patches, w, family=family, negative=branch, mode=mode, history=history  # type: ignore[arg-type]
     )
+    handle.schedule = options.get("schedule", "constant")
     with patches.installing():
         handle.claim(model)
         _install_entry_points(model, family, handle)
