@@ -19,3 +19,12 @@ torch.set_num_threads(1)
 def one_torch_thread() -> None:
     """Keep torch on one intra-op thread for the whole session."""
     torch.set_num_threads(1)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist (``scripts/run_tests.sh`` runs ``-n 2 --dist loadgroup``) every test file stays on one
+    worker, so its module fixtures are built once and its fixed ports never meet. Tests marked ``serial`` (a local
+    Ray cluster, real-time loopbacks) run afterwards in one process with the machine to themselves."""
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))

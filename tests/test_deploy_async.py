@@ -15,7 +15,7 @@ import torch
 from sgac_vla.testing.so101_policies import ACTION_NAMES, build_tiny_so101_pi0, offline_paligemma_tokenizer, so101_stats
 from sgac_vla.testing.so_hardware import patch_robot_factories
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.serial]  # real-time gRPC loopbacks at 30 fps: alone on the machine
 
 
 def _free_port() -> int:

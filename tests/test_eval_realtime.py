@@ -197,6 +197,7 @@ def test_batched_rows_in_real_time_give_the_unbatched_records() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.serial
 def test_the_ray_backend_runs_real_time_episodes_like_the_local_one(tmp_path: Path) -> None:
     from eval_libero.run.ray_backend import RayOptions, ray_session, run_episodes_ray
     from eval_libero.run.runner import run_episodes
