@@ -77,6 +77,8 @@ def test_sg_w_schedule_reaches_the_guidance_and_stays_out_of_the_label_at_consta
     assert early.config().guidance.options == {"schedule": "early"}
     world = method_spec("sg+ac", {"w_schedule": "decay", "keys": ["observation.environment_state"]})
     assert world.config().guidance.options == {"keys": ("observation.environment_state",), "schedule": "decay"}
+    assert "w_schedule" not in method_spec("ag").params
+    assert method_spec("ag", {"w_schedule": "late"}).config().guidance.options == {"schedule": "late"}
     with pytest.raises(ValueError, match="methods.sg.w_schedule: schedule must be one of constant, early"):
         method_spec("sg", {"w_schedule": "cosine"})
     with pytest.raises(ValueError, match="activation steering .* has none"):

@@ -20,7 +20,7 @@ method      what runs (parameters from the config's ``methods:`` section)
 ``sg+ac``   self-guidance with adaptive chunking (``w``, ``kind``, ``layers``, ``keys``, ``w_schedule``, ``tau``,
             ``metric``, ``stats``, ``chunk`` and AC's options)
 ``ag``      AutoGuidance: guidance against a weaker checkpoint (``w``, ``weak_checkpoint``; ``null``: the one the
-            policy ships) with ``executor``
+            policy ships; ``w_schedule``) with ``executor``
 ``rtc``     real-time chunking (LeRobot's RTC, π0 / π0.5 / SmolVLA checkpoints): :class:`~sgac_vla.executors.OpenLoop`
             ``(h)`` by :class:`~sgac_vla.execution.rules.RTCRule`: the next call starts after
             ``h`` actions while the chunk keeps running, its first k actions inpainted onto them
@@ -131,7 +131,7 @@ DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "sg+ac": {
         **_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_WORLD_DEFAULT, **_defaults("ac", "tau", "metric"), **_AC_DEFAULTS,
     },
-    "ag": {"w": DEFAULT_W, "weak_checkpoint": None, "executor": "cl"},
+    "ag": {"w": DEFAULT_W, "weak_checkpoint": None, "executor": "cl", "w_schedule": "constant"},
     "rtc": {"h": None, "execution_horizon": 10, "max_guidance_weight": 10.0, "schedule": "linear"},
 }
 """The paper's settings (H = 16): OL executes the checkpoint's n_action_steps (H/2), EMA λ = 0.5, BID N = 15 /
@@ -210,8 +210,11 @@ class MethodSpec:
             flat["stats"] = action_stats if p.get("stats") == "checkpoint" else None
         if self.name == "ag":
             flat.update(w=p["w"], negative="weak")
-            if weak_model is not None:
-                flat["options"] = {"weak_model": weak_model}
+            options = {"weak_model": weak_model} if weak_model is not None else {}
+            if p.get("w_schedule", "constant") != "constant":
+                options["schedule"] = p["w_schedule"]
+            if options:
+                flat["options"] = options
         elif self.name in GUIDED_METHODS:
             flat.update(w=p["w"], negative=p["negative"], delta_t=p["delta_t"])
             flat.update(kind=p.get("kind", "auto"), layers=p.get("layers"))
