@@ -23,7 +23,34 @@ from typing import Any
 
 import torch
 
-__all__ = ["STATE_FILE", "TrainSummary", "WeightAverage", "run_training"]
+__all__ = ["STATE_FILE", "TrainSummary", "WeightAverage", "check_loop_settings", "run_training"]
+
+
+def check_loop_settings(settings: Any) -> None:
+    """Validate the fields every run's settings share (``steps``, ``batch_size``, ``threads``, ``log_every``,
+    ``save_every`` ints ≥ 1; ``warmup_steps`` ≥ 0; ``lr`` > 0; ``time_limit_min`` > 0 or ``None``; ``ema_decay`` in
+    [0, 1); ``snapshot_every`` ≥ 1 or ``None``). Raises ``ValueError`` naming the field and the value."""
+    import math
+
+    for name in ("steps", "batch_size", "threads", "log_every", "save_every"):
+        value = getattr(settings, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+    warmup = settings.warmup_steps
+    if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+        raise ValueError(f"warmup_steps must be an int >= 0, got {warmup!r}")
+    lr = settings.lr
+    if isinstance(lr, bool) or not (isinstance(lr, float | int) and math.isfinite(lr) and lr > 0):
+        raise ValueError(f"lr must be a finite number > 0, got {lr!r}")
+    limit = settings.time_limit_min
+    if limit is not None and not (isinstance(limit, float | int) and math.isfinite(limit) and limit > 0):
+        raise ValueError(f"time_limit_min must be a finite number > 0 or None, got {limit!r}")
+    decay = settings.ema_decay
+    if isinstance(decay, bool) or not (isinstance(decay, float | int) and 0.0 <= decay < 1.0):
+        raise ValueError(f"ema_decay must be a number in [0, 1), got {decay!r}")
+    snap = settings.snapshot_every
+    if snap is not None and (isinstance(snap, bool) or not isinstance(snap, int) or snap < 1):
+        raise ValueError(f"snapshot_every must be an int >= 1 or None, got {snap!r}")
 
 
 class WeightAverage:

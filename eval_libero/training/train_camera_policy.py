@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import math
 import shutil
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -42,7 +41,7 @@ from eval_libero.training.camera_policy import (
     instruction_words,
     write_vlm,
 )
-from eval_libero.training.loop import STATE_FILE, TrainSummary, WeightAverage, run_training
+from eval_libero.training.loop import STATE_FILE, TrainSummary, WeightAverage, check_loop_settings, run_training
 from eval_libero.training.train_default_policy import DemoWindows
 
 __all__ = ["CameraFrames", "CameraTrainSettings", "main", "object_positions", "train_camera_policy"]
@@ -84,23 +83,7 @@ class CameraTrainSettings:
     sizes: CameraPolicySizes = field(default_factory=CameraPolicySizes)
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "threads", "log_every", "save_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if isinstance(self.warmup_steps, bool) or not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be an int >= 0, got {self.warmup_steps!r}")
-        if not (isinstance(self.lr, float | int) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
-        limit = self.time_limit_min
-        if limit is not None and not (isinstance(limit, float | int) and math.isfinite(limit) and limit > 0):
-            raise ValueError(f"time_limit_min must be a finite number > 0 or None, got {limit!r}")
-        if isinstance(self.ema_decay, bool) or not (isinstance(self.ema_decay, float | int)
-                                                    and 0.0 <= self.ema_decay < 1.0):
-            raise ValueError(f"ema_decay must be a number in [0, 1), got {self.ema_decay!r}")
-        snap = self.snapshot_every
-        if snap is not None and (isinstance(snap, bool) or not isinstance(snap, int) or snap < 1):
-            raise ValueError(f"snapshot_every must be an int >= 1 or None, got {snap!r}")
+        check_loop_settings(self)
         if not isinstance(self.sizes, CameraPolicySizes):
             raise ValueError(f"sizes must be CameraPolicySizes, got {self.sizes!r}")
 

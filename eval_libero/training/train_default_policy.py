@@ -27,7 +27,6 @@ the step, the sampler's epoch and offset, torch's RNG state). ``--resume`` conti
 from __future__ import annotations
 
 import argparse
-import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -35,7 +34,7 @@ from typing import Any
 
 import torch
 
-from eval_libero.training.loop import STATE_FILE, TrainSummary, WeightAverage, run_training
+from eval_libero.training.loop import STATE_FILE, TrainSummary, WeightAverage, check_loop_settings, run_training
 
 __all__ = [
     "DemoWindows",
@@ -90,26 +89,10 @@ class TrainSettings:
     down_dims: tuple[int, ...] = DOWN_DIMS
 
     def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "threads", "log_every", "save_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if isinstance(self.warmup_steps, bool) or not isinstance(self.warmup_steps, int) or self.warmup_steps < 0:
-            raise ValueError(f"warmup_steps must be an int >= 0, got {self.warmup_steps!r}")
-        if not (isinstance(self.lr, float | int) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
-        limit = self.time_limit_min
-        if limit is not None and not (isinstance(limit, float | int) and math.isfinite(limit) and limit > 0):
-            raise ValueError(f"time_limit_min must be a finite number > 0 or None, got {limit!r}")
-        decay = self.ema_decay
-        if isinstance(decay, bool) or not (isinstance(decay, float | int) and 0.0 <= decay < 1.0):
-            raise ValueError(f"ema_decay must be a number in [0, 1), got {decay!r}")
+        check_loop_settings(self)
         dims = self.down_dims
         if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d < 8 for d in dims):
             raise ValueError(f"down_dims must be a non-empty tuple of ints >= 8, got {dims!r}")
-        snap = self.snapshot_every
-        if snap is not None and (isinstance(snap, bool) or not isinstance(snap, int) or snap < 1):
-            raise ValueError(f"snapshot_every must be an int >= 1 or None, got {snap!r}")
 
 
 class DemoWindows:
