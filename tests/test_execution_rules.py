@@ -88,7 +88,32 @@ def test_keep_m_bounds_the_executed_actions_age_and_keep_0_is_closed_loop() -> N
     assert all(torch.equal(a, b) for a, b in zip(_actions(cl), _actions(zero), strict=True))
 
 
-@pytest.mark.parametrize("options", [{}, {"window": 3}, {"gripper": D - 1}, {"keep": 2}, {"confirm": 2}])
+def test_append_false_keeps_the_plan_as_it_is_and_replans_when_it_runs_out_or_disagrees() -> None:
+    same = AdaptiveChunking(Chunks(noise=0.0), tau=0.9, append=False)  # identical chunks: every chunk agrees
+    _actions(same, 2 * H + 3)
+    # the first plan runs down whole (ages 0 … H−1), then the empty queue takes a fresh chunk: open loop with h = H
+    assert [float(t.age[0]) for t in same.trace] == [*range(H), *range(H), 0, 1, 2]
+    assert [bool(t.replanned[0]) for t in same.trace] == ([True] + [False] * (H - 1)) * 2 + [True, False, False]
+    steps = torch.arange(H, dtype=torch.float32).view(1, H, 1)
+
+    def by_obs(obs: object) -> torch.Tensor:  # a deterministic chunk of the observation (OL asks less often)
+        return (steps + 10.0 * float(obs)).expand(2, H, D).clone()
+
+    assert all(torch.equal(a, b) for a, b in zip(_actions(OpenLoop(by_obs, h=H), 20),
+                                                 _actions(AdaptiveChunking(by_obs, tau=-1.0, append=False), 20),
+                                                 strict=True)), "a threshold every chunk passes: open loop, h = H"
+    noisy = AdaptiveChunking(Chunks(b=2, seed=6, noise=2.0), tau=0.999, append=False)
+    _actions(noisy, 12)
+    assert all(bool(t.replanned.all()) for t in noisy.trace), "a disagreeing chunk replaces the plan every step"
+    assert AdaptiveChunkingRule(append=False).describe()["append"] is False
+    with pytest.raises(ValueError, match="append=False keeps the whole plan; it cannot be combined with keep=2"):
+        AdaptiveChunkingRule(append=False, keep=2)
+    with pytest.raises(ValueError, match="append .* must be true or false"):
+        AdaptiveChunkingRule(append="no")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("options", [{}, {"window": 3}, {"gripper": D - 1}, {"keep": 2}, {"confirm": 2},
+                                     {"append": False}])
 def test_tau_inf_is_closed_loop_whatever_the_options(options: dict) -> None:
     n = options.get("confirm")
     policy = Chunks(b=2, seed=5, n=n) if n else Chunks(b=2, seed=5)

@@ -380,13 +380,17 @@ class AdaptiveChunkingRule(Rule):
       is :func:`sgac_vla.denoising.probe.probed_generate_actions`): a keep then costs k of the K denoiser
       evaluations and appends that prediction's far end; a disagreement finishes the same sample (K in all) and
       merges it as above. ``k >= K`` is the rule without a probe. Latency 0 only (the probe compares with the
-      plan at the step it was asked), one sample per step (not with ``confirm``).
+      plan at the step it was asked), one sample per step (not with ``confirm``);
+    * ``append = False``: a keep appends nothing (Q is left as it is, so it runs down one action per step); the
+      plan is replaced when a chunk disagrees or when it has run out — open loop that replans early on
+      disagreement. With ``probe``, a keep then never puts the early prediction x̂₀ into the plan. Not with
+      ``keep``.
 
     Attributes:
         tau, metric, stats, center: the comparison (:class:`ACRule`).
         chunk: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
             ``None``: all H.
-        window, gripper, keep, confirm, probe: see above (``None`` / 1: the paper's rule).
+        window, gripper, keep, confirm, probe, append: see above (``None`` / 1 / ``True``: the paper's rule).
     """
 
     name: ClassVar[str] = "ac"
@@ -400,6 +404,7 @@ class AdaptiveChunkingRule(Rule):
     keep: int | None = None
     confirm: int = 1
     probe: int | None = None
+    append: bool = True
 
     def __post_init__(self) -> None:
         compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats, center=self.center)
@@ -421,6 +426,11 @@ class AdaptiveChunkingRule(Rule):
             if self.confirm > 1:
                 raise ValueError(f"probe={self.probe} takes one sample per step; it cannot be combined with "
                                  f"confirm={self.confirm}")
+        if not isinstance(self.append, bool):
+            raise ValueError(f"append (whether a keep appends the new chunk's far end) must be true or false, got "
+                             f"{self.append!r}")
+        if not self.append and self.keep is not None:
+            raise ValueError(f"append=False keeps the whole plan; it cannot be combined with keep={self.keep}")
         object.__setattr__(self, "sampled", self.confirm > 1)  # several samples per row: (N, H, D) candidates
         object.__setattr__(self, "requests", self.probe is not None)  # each call carries the row's probe
 
@@ -527,7 +537,7 @@ class AdaptiveChunkingRule(Rule):
         sims = torch.cat([self.similarity(plan, c) for c in candidates])  # (n,)
         keeps = self.compare.keep(sims)
         nearest = int(torch.argmax(sims) if self.metric == "cos" else torch.argmin(sims))
-        if not self.sampled and self.keep is None and self.gripper is None:  # the paper's rule, exactly
+        if not self.sampled and self.keep is None and self.gripper is None and self.append:  # the paper's rule
             if bool(keeps[0]):
                 row.plan = torch.cat([plan, new[plan.shape[0] :]], dim=0)
                 return Merge(replanned=False, similarity=float(sims[0]), kept=plan.shape[0])
@@ -535,6 +545,9 @@ class AdaptiveChunkingRule(Rule):
             return Merge(replanned=True, similarity=float(sims[0]))
         chosen = candidates[nearest]  # the agreeing sample nearest the plan, or (none agrees) the nearest one
         if bool(keeps.any()):
+            if not self.append:  # the plan as it is: it runs down and is replaced when it disagrees or runs out
+                row.plan = self._gripper_from(plan, chosen)
+                return Merge(replanned=False, similarity=float(sims[nearest]), kept=plan.shape[0])
             merged, m = self._keep(plan, chosen)
             row.plan = self._gripper_from(merged, chosen)  # the arm's kept actions keep their age
             return Merge(replanned=False, similarity=float(sims[nearest]), kept=m)
@@ -546,7 +559,8 @@ class AdaptiveChunkingRule(Rule):
                                "normalized": self.stats is not None}
         if self.chunk is not None:
             out["chunk"] = self.chunk
-        defaults = {"center": True, "window": 1, "gripper": None, "keep": None, "confirm": 1, "probe": None}
+        defaults = {"center": True, "window": 1, "gripper": None, "keep": None, "confirm": 1, "probe": None,
+                    "append": True}
         return {**out, **{k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v}}
 
 
