@@ -165,6 +165,7 @@ class LeRobotGuidanceHandle(GuidanceHandle):
         w: guidance weight.
         negative: the negative branch (any of the three kinds).
         history: the observation history (``n_obs_steps`` of the policy, ``delta_t`` = the branch's lag).
+        schedule: how ``w`` varies over the denoising steps (:data:`sgac_vla.guidance.WEIGHT_SCHEDULES`).
 
     Attributes:
         negative: the negative branch.
@@ -174,7 +175,8 @@ class LeRobotGuidanceHandle(GuidanceHandle):
     supported_kinds: tuple[str, ...] = ("observation", "timestep", "model")
 
     def __init__(
-        self, policy: Any, patches: PatchSet, w: float, *, negative: NegativeBranch, history: ObservationHistory
+        self, policy: Any, patches: PatchSet, w: float, *, negative: NegativeBranch, history: ObservationHistory,
+        schedule: str = "constant",
     ) -> None:
         super().__init__(policy, patches, w)
         self.negative = check_negative(negative)
@@ -185,7 +187,7 @@ class LeRobotGuidanceHandle(GuidanceHandle):
             )
         self.recorder = CallRecorder(history)
         self._plain_rows: Tensor | None = None  # (B,) rows of the current SG call that have no past
-        self.schedule = "constant"
+        self.schedule = check_schedule(schedule)
 
     def weight_at(self, progress: float) -> float:
         """The weight of a denoising step at ``progress`` p = k / K of the sampler (``w`` times the schedule's

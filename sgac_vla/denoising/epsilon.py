@@ -121,7 +121,9 @@ class EpsilonGuidanceHandle(LeRobotGuidanceHandle):
             return 0.0
         steps = [int(t) for t in self.model.diffusion.noise_scheduler.timesteps]
         value = int(timestep if _scalar(timestep) else timestep.reshape(-1)[0])
-        return steps.index(value) / len(steps) if value in steps else 0.0
+        if value not in steps:
+            raise RuntimeError(f"schedule {self.schedule!r}: timestep {value} is not one of the scheduler's {steps}")
+        return steps.index(value) / len(steps)
 
     @staticmethod
     def _stacked_condition(
@@ -218,8 +220,8 @@ def apply_epsilon_guidance(
         raise ValueError(f"DiffusionPolicy guidance has only mode='batched' (no prefix cache), got {mode!r}")
     history = ObservationHistory(n_obs_steps=model.config.n_obs_steps, delta_t=branch.lag)
     patches = PatchSet(f"epsilon guidance on {type(model).__name__}")
-    handle = EpsilonGuidanceHandle(model, patches, w, negative=branch, history=history)
-    handle.schedule = options.get("schedule", "constant")
+    handle = EpsilonGuidanceHandle(model, patches, w, negative=branch, history=history,
+                                   schedule=options.get("schedule", "constant"))
     with patches.installing():
         handle.claim(model)
         original_generate = model.diffusion.generate_actions

@@ -193,8 +193,9 @@ class VelocityGuidanceHandle(LeRobotGuidanceHandle):
         negative: NegativeBranch,
         mode: Mode,
         history: ObservationHistory,
+        schedule: str = "constant",
     ) -> None:
-        super().__init__(policy, patches, w, negative=negative, history=history)
+        super().__init__(policy, patches, w, negative=negative, history=history, schedule=schedule)
         self.family = family
         self.mode: Mode = mode
         self._prefixes: dict[int, tuple[_PrefixContext, dict[str, tuple[Any, ...]]]] = {}
@@ -486,9 +487,9 @@ def apply_velocity_guidance(
     history = ObservationHistory(n_obs_steps=1, delta_t=branch.lag)
     patches = PatchSet(f"velocity guidance on {type(model).__name__}")
     handle = VelocityGuidanceHandle(
-        model, patches, w, family=family, negative=branch, mode=mode, history=history  # type: ignore[arg-type]
+        model, patches, w, family=family, negative=branch, mode=mode, history=history,  # type: ignore[arg-type]
+        schedule=options.get("schedule", "constant"),
     )
-    handle.schedule = options.get("schedule", "constant")
     with patches.installing():
         handle.claim(model)
         _install_entry_points(model, family, handle)
