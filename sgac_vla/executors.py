@@ -252,12 +252,12 @@ class AdaptiveChunking(ChunkExecutor):
         chunk: use only the first ``chunk`` actions of every predicted chunk (e.g. the ``n_action_steps`` a
             policy was trained to execute), so H = ``chunk``; ``None``: all H. A policy returning fewer actions is
             an error.
-        center, window, gripper, keep, confirm, probe, append: the rule's options
+        center, window, gripper, keep, confirm, probe, append, blend, period: the rule's options
             (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`: scale without offset, compare k actions, the
             gripper from the newest chunk, a keep retains m actions, n confirming samples — ``policy`` then
             returns ``(B, n, H, D)`` —, a probe after k denoising steps — ``policy`` then takes ``probe=``, as
             :class:`~sgac_vla.denoising.source.LeRobotChunks` over a DiffusionPolicy does —, a keep that appends
-            nothing); at their defaults the paper's AC.
+            nothing, a keep that blends like EMA, a query only every m steps); at their defaults the paper's AC.
     """
 
     def __init__(
@@ -276,11 +276,13 @@ class AdaptiveChunking(ChunkExecutor):
         confirm: int = rules.AdaptiveChunkingRule.confirm,
         probe: int | None = None,
         append: bool = rules.AdaptiveChunkingRule.append,
+        blend: float | None = None,
+        period: int = rules.AdaptiveChunkingRule.period,
         **runtime: Any,
     ) -> None:
         rule = rules.AdaptiveChunkingRule(
             tau=tau, metric=metric, stats=stats, chunk=chunk, center=center, window=window, gripper=gripper,
-            keep=keep, confirm=confirm, probe=probe, append=append,
+            keep=keep, confirm=confirm, probe=probe, append=append, blend=blend, period=period,
         )
         if chunk is not None and horizon is not None:
             rule.check_horizon(horizon)

@@ -112,6 +112,68 @@ def test_append_false_keeps_the_plan_as_it_is_and_replans_when_it_runs_out_or_di
         AdaptiveChunkingRule(append="no")  # type: ignore[arg-type]
 
 
+def test_blend_keeps_like_ema_and_reduces_to_ema_the_paper_rule_and_closed_loop() -> None:
+    from sgac_vla import TemporalEnsemble
+
+    def pair(**options: object) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        return (_actions(AdaptiveChunking(Chunks(b=2, seed=8, noise=0.3), **options)),
+                _actions(TemporalEnsemble(Chunks(b=2, seed=8, noise=0.3), lam=0.5)))
+
+    blended, ema = pair(tau=-1.0, blend=0.5)  # every chunk passes: EMA
+    assert all(torch.equal(a, b) for a, b in zip(blended, ema, strict=True))
+    paper = _actions(AdaptiveChunking(Chunks(b=2, seed=8, noise=0.3), tau=0.97))
+    one = _actions(AdaptiveChunking(Chunks(b=2, seed=8, noise=0.3), tau=0.97, blend=1.0))
+    assert all(torch.equal(a, b) for a, b in zip(paper, one, strict=True)), "blend=1 is the paper's keep"
+    policy = Chunks(b=2, seed=8, noise=0.3)
+    cl = _actions(AdaptiveChunking(policy, tau=math.inf, blend=0.5), 10)
+    assert all(torch.equal(a, c[:, 0]) for a, c in zip(cl, policy.calls, strict=True)), "tau=inf: closed loop"
+    # a keep blends the whole overlap; a disagreement replaces the plan by the new chunk
+    rule = AdaptiveChunkingRule(tau=0.9, blend=0.25)
+    plan, agree = torch.ones(3, D), torch.full((H, D), 2.0)
+    row = RowState(plan=plan.clone(), fresh=False)
+    merge = rule.merge(row, agree)
+    assert not merge.replanned and merge.kept == 0
+    assert torch.equal(row.plan[:3], torch.full((3, D), 1.75)) and torch.equal(row.plan[3:], agree[3:])
+    row = RowState(plan=plan.clone(), fresh=False)
+    assert rule.merge(row, -agree).replanned and torch.equal(row.plan, -agree)
+    assert AdaptiveChunkingRule(blend=0.5).describe()["blend"] == 0.5
+    assert "blend" not in AdaptiveChunkingRule().describe()
+    with pytest.raises(ValueError, match=r"blend \(weight of the old plan in a keep\) must lie in \[0, 1\]"):
+        AdaptiveChunkingRule(blend=1.5)
+    with pytest.raises(ValueError, match="blend=0.5 merges the whole overlap; it cannot be combined with keep=2"):
+        AdaptiveChunkingRule(blend=0.5, keep=2)
+    with pytest.raises(ValueError, match="cannot be combined with append=False"):
+        AdaptiveChunkingRule(blend=0.5, append=False)
+
+
+def test_period_m_queries_every_m_steps_and_reduces_to_open_loop_and_to_the_paper_rule() -> None:
+    steps = torch.arange(H, dtype=torch.float32).view(1, H, 1)
+
+    def by_obs(obs: object) -> torch.Tensor:  # a deterministic chunk of the observation
+        return (steps + 10.0 * float(obs)).expand(2, H, D).clone()
+
+    for m in (2, 3):
+        ol, ac = OpenLoop(by_obs, h=m), AdaptiveChunking(by_obs, tau=math.inf, period=m)
+        assert all(torch.equal(a, b) for a, b in zip(_actions(ol, 20), _actions(ac, 20), strict=True)), m
+        assert [bool(t.queried[0]) for t in ac.trace] == [t % m == 0 for t in range(20)]
+    paper = AdaptiveChunking(Chunks(b=2, seed=4, noise=0.3), tau=0.97)
+    one = AdaptiveChunking(Chunks(b=2, seed=4, noise=0.3), tau=0.97, period=1)
+    assert all(torch.equal(a, b) for a, b in zip(_actions(paper), _actions(one), strict=True))
+    # every chunk agrees: a keep every m steps appends the new chunk's far end, the plan never runs out
+    same = AdaptiveChunking(Chunks(noise=0.0), tau=0.9, period=2)
+    _actions(same, 3 * H)
+    assert [bool(t.queried[0]) for t in same.trace] == [t % 2 == 0 for t in range(3 * H)]
+    assert not any(bool(t.replanned[0]) for t in same.trace[1:])
+    # a plan that runs out is replaced at once, whatever the period (append=False, m > H)
+    long = AdaptiveChunking(Chunks(noise=0.0), tau=0.9, period=H + 3, append=False)
+    _actions(long, 2 * H)
+    assert [bool(t.queried[0]) for t in long.trace] == [t % H == 0 for t in range(2 * H)]
+    assert AdaptiveChunkingRule(period=2).describe()["period"] == 2
+    assert "period" not in AdaptiveChunkingRule().describe()
+    with pytest.raises(ValueError, match=r"period \(control steps between AC's queries\) must be an int >= 1"):
+        AdaptiveChunkingRule(period=0)
+
+
 @pytest.mark.parametrize("options", [{}, {"window": 3}, {"gripper": D - 1}, {"keep": 2}, {"confirm": 2},
                                      {"append": False}])
 def test_tau_inf_is_closed_loop_whatever_the_options(options: dict) -> None:
@@ -241,6 +303,8 @@ def test_harness_arms_take_acs_options_and_a_world_only_negative() -> None:
     rule = arm_driver(spec, Bound()).rule  # type: ignore[arg-type]
     assert (rule.window, rule.keep, rule.gripper, rule.confirm) == (3, 4, 6, 1)
     assert arm_driver(method_spec("ac", {"confirm": 2}), Bound()).rule.sampled  # type: ignore[arg-type]
+    assert arm_driver(method_spec("ac", {"period": 2}), Bound()).rule.period == 2  # type: ignore[arg-type]
+    assert "period" not in method_spec("ac").params and "period" not in method_spec("ac", {"period": 1}).label
     with pytest.raises(ValueError, match="methods.sg.keys"):
         method_spec("sg", {"keys": "observation.state"})
 

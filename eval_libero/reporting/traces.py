@@ -200,7 +200,8 @@ def plot_phases(
         ax.set_xticks(range(len(PHASES)), list(PHASES))
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=6, ncol=2)
+    if axes[0].get_legend_handles_labels()[0]:  # no arm with traces: nothing to name
+        axes[0].legend(fontsize=6, ncol=2)
     if axes[2].get_legend_handles_labels()[0]:  # no AC arm: no similarity to draw
         axes[2].legend(fontsize=7)
     if title:

@@ -11,9 +11,10 @@ method      what runs (parameters from the config's ``methods:`` section)
             ``weak_checkpoint`` (an early checkpoint of the same run) for forward contrast; ``null``: the one the
             policy ships (``<checkpoint>/weak``, as the built-in policy does), else strong samples only
 ``ac``      :class:`~sgac_vla.executors.AdaptiveChunking` ``(tau, metric, stats, chunk)`` and its options
-            ``window``, ``gripper``, ``keep``, ``confirm``, ``center``, ``append``, ``probe`` (a LeRobot
-            DiffusionPolicy's sampler stops after ``probe`` denoising steps when its clean-sample prediction agrees
-            with the plan; ``ac`` only, latency 0) (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`)
+            ``window``, ``gripper``, ``keep``, ``confirm``, ``center``, ``append``, ``blend``, ``period``, ``probe``
+            (a LeRobot DiffusionPolicy's sampler stops after ``probe`` denoising steps when its clean-sample
+            prediction agrees with the plan; ``ac`` only, latency 0)
+            (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`)
 ``sg``      self-guidance (``w``, ``negative="past"``, ``delta_t``, ``kind``, ``layers``, ``keys``: the observation
             entries taken from the past, ``null``: all; ``w_schedule``: ``w`` over the denoising steps) with the
             ``executor`` named (``cl``)
@@ -105,7 +106,7 @@ _KIND_DEFAULTS: dict[str, Any] = {"kind": "auto", "layers": None}
 """Which self-guidance ``sg`` / ``sg+ac`` run; at these values they are left out of :attr:`MethodSpec.label`."""
 _AC_DEFAULTS: dict[str, Any] = {
     "stats": "raw", "chunk": None, "window": 1, "gripper": None, "keep": None, "confirm": 1, "center": True,
-    "probe": None, "append": True,
+    "probe": None, "append": True, "blend": None, "period": 1,
 }
 """What AC of ``ac`` / ``sg+ac`` compares; at these values they are left out of :attr:`MethodSpec.params`."""
 _PREFETCH_DEFAULT: dict[str, Any] = {"prefetch": False}

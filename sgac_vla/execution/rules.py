@@ -236,6 +236,14 @@ class ClosedLoopRule(Rule):
         return Merge(replanned=True)
 
 
+def ema_merge(plan: Tensor, new: Tensor, lam: float) -> Tensor:
+    """λ·plan + (1 − λ)·new on the overlap of a plan ``(T, D)`` and a chunk ``(T', D)``, the chunk beyond it."""
+    overlap = min(plan.shape[0], new.shape[0])
+    merged = new.clone()
+    merged[:overlap] = lam * plan[:overlap] + (1 - lam) * new[:overlap]
+    return merged
+
+
 @dataclass(frozen=True)
 class TemporalEnsembleRule(Rule):
     """EMA temporal ensembling: Q ← λ·Q + (1 − λ)·C' on the overlap, C' beyond it.
@@ -258,10 +266,7 @@ class TemporalEnsembleRule(Rule):
         if row.fresh or plan is None or plan.shape[0] == 0:
             row.plan = new.clone()
             return Merge(replanned=True)
-        overlap = min(plan.shape[0], new.shape[0])
-        merged = new.clone()
-        merged[:overlap] = self.lam * plan[:overlap] + (1 - self.lam) * new[:overlap]
-        row.plan = merged
+        row.plan = ema_merge(plan, new, self.lam)
         return Merge(replanned=False)
 
     def describe(self) -> dict[str, Any]:
@@ -384,13 +389,21 @@ class AdaptiveChunkingRule(Rule):
     * ``append = False``: a keep appends nothing (Q is left as it is, so it runs down one action per step); the
       plan is replaced when a chunk disagrees or when it has run out — open loop that replans early on
       disagreement. With ``probe``, a keep then never puts the early prediction x̂₀ into the plan. Not with
-      ``keep``.
+      ``keep``;
+    * ``blend = λ``: a keep merges as EMA does, Q ← λ·Q + (1 − λ)·C' on the overlap and C' beyond it, instead of
+      keeping Q's actions as they are; a disagreement still replaces Q by C'. ``λ = 1`` is the paper's keep
+      (Q ⧺ C'[|Q|:]); with a threshold every chunk passes (``tau=-1`` for ``cos``) it is EMA with weight λ, and with
+      ``tau=math.inf`` closed loop. Not with ``keep`` or ``append=False``;
+    * ``period = m``: ask for a chunk only every m steps (and whenever the plan has run out), executing the plan in
+      between — the rule's compute is 1/m of closed loop's. ``m = 1`` is the paper's every-step query; with
+      ``tau=math.inf`` it is open loop with ``h = m``.
 
     Attributes:
         tau, metric, stats, center: the comparison (:class:`ACRule`).
         chunk: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
             ``None``: all H.
-        window, gripper, keep, confirm, probe, append: see above (``None`` / 1 / ``True``: the paper's rule).
+        window, gripper, keep, confirm, probe, append, blend, period: see above (``None`` / 1 / ``True``: the
+            paper's rule).
     """
 
     name: ClassVar[str] = "ac"
@@ -405,6 +418,8 @@ class AdaptiveChunkingRule(Rule):
     confirm: int = 1
     probe: int | None = None
     append: bool = True
+    blend: float | None = None
+    period: int = 1
 
     def __post_init__(self) -> None:
         compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats, center=self.center)
@@ -421,6 +436,13 @@ class AdaptiveChunkingRule(Rule):
         if self.keep is not None:
             _check_int("keep (planned actions a keep retains)", self.keep, 0)
         _check_int("confirm (samples per step)", self.confirm)
+        _check_int("period (control steps between AC's queries)", self.period)
+        if self.blend is not None:
+            object.__setattr__(self, "blend", _check_float("blend", self.blend, 0.0, 1.0,
+                                                           "weight of the old plan in a keep"))
+            if self.keep is not None or not self.append:
+                raise ValueError(f"blend={self.blend} merges the whole overlap; it cannot be combined with "
+                                 f"{'keep=' + str(self.keep) if self.keep is not None else 'append=False'}")
         if self.probe is not None:
             _check_int("probe (denoising steps before the keep/replace question)", self.probe)
             if self.confirm > 1:
@@ -456,7 +478,7 @@ class AdaptiveChunkingRule(Rule):
         return chunk[..., : self.chunk, :]
 
     def wants(self, row: RowState, expected_delay: int) -> bool:
-        return True
+        return self.period == 1 or row.left == 0 or row.executed >= self.period
 
     def _arm(self, actions: Tensor) -> Tensor:
         if self.gripper is None:
@@ -529,6 +551,7 @@ class AdaptiveChunkingRule(Rule):
         return merged
 
     def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
+        row.executed = 0  # actions run since this query (``period``)
         candidates = new if self.sampled else new[None]  # (n, T, D)
         plan = row.plan
         if row.fresh or plan is None or plan.shape[0] == 0:
@@ -537,7 +560,7 @@ class AdaptiveChunkingRule(Rule):
         sims = torch.cat([self.similarity(plan, c) for c in candidates])  # (n,)
         keeps = self.compare.keep(sims)
         nearest = int(torch.argmax(sims) if self.metric == "cos" else torch.argmin(sims))
-        if not self.sampled and self.keep is None and self.gripper is None and self.append:  # the paper's rule
+        if not self.sampled and self.keep is None and self.gripper is None and self.append and self.blend is None:
             if bool(keeps[0]):
                 row.plan = torch.cat([plan, new[plan.shape[0] :]], dim=0)
                 return Merge(replanned=False, similarity=float(sims[0]), kept=plan.shape[0])
@@ -548,6 +571,9 @@ class AdaptiveChunkingRule(Rule):
             if not self.append:  # the plan as it is: it runs down and is replaced when it disagrees or runs out
                 row.plan = self._gripper_from(plan, chosen)
                 return Merge(replanned=False, similarity=float(sims[nearest]), kept=plan.shape[0])
+            if self.blend is not None:  # EMA's merge: every planned action is partly the new chunk's (age 0)
+                row.plan = self._gripper_from(ema_merge(plan, chosen, self.blend), chosen)
+                return Merge(replanned=False, similarity=float(sims[nearest]))
             merged, m = self._keep(plan, chosen)
             row.plan = self._gripper_from(merged, chosen)  # the arm's kept actions keep their age
             return Merge(replanned=False, similarity=float(sims[nearest]), kept=m)
@@ -560,7 +586,7 @@ class AdaptiveChunkingRule(Rule):
         if self.chunk is not None:
             out["chunk"] = self.chunk
         defaults = {"center": True, "window": 1, "gripper": None, "keep": None, "confirm": 1, "probe": None,
-                    "append": True}
+                    "append": True, "blend": None, "period": 1}
         return {**out, **{k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v}}
 
 
