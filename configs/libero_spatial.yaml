@@ -32,9 +32,11 @@ methods:               # parameters of each method (see eval_libero/run/arms.py)
 env:                   # null = the observation convention's parity default (lowdim / lerobot / oft)
   max_steps: null      # control steps per episode (20 Hz), after the wait steps: 220 / 280 (LeRobot) / 220 (OFT)
   num_wait_steps: 10   # no-op steps after loading an init state (objects settle)
-  image_size: null     # camera height = width, pixels: 128 / 360 (LeRobot) / 256 (OFT)
-  render: parity       # camera render passes: parity (LIBERO's scene) | fast (no reflections, shadows, MSAA:
-                       # 1.7x the camera steps/s on this CPU) | {reflections: .., shadows: .., msaa: ..}
+  image_size: null     # camera height = width, pixels: 128 / 360 (LeRobot) / 256 (OFT); a checkpoint's sgac_env.json first
+  render: null         # camera render passes: parity (LIBERO's scene) | fast (no reflections, shadows, MSAA:
+                       # 1.7x the camera steps/s on this CPU) | lowpoly (fast + simplified meshes: 3.95x) |
+                       # {reflections: .., shadows: .., msaa: .., mesh_cells: ..}; null: the checkpoint's
+                       # sgac_env.json (the built-in camera policy: lowpoly), else parity
   realtime:            # --realtime: the world keeps moving while the policy computes (docs/eval_libero.md)
     enabled: false
     latency_ms: 0.0    # L of every call (fixed model); k = ceil(L / 50 ms) control steps pass per call

@@ -264,6 +264,16 @@ def check_method_horizon(spec: MethodSpec, horizon: int) -> None:
     spec.config().executor.check_horizon(horizon)
 
 
+def env_choice(env_cfg: Mapping[str, Any], source: PolicySource) -> tuple[int | None, str | Mapping[str, Any]]:
+    """``(image_size, render)`` of a run: the config's ``env.image_size`` / ``env.render``, and where they are
+    ``null`` the policy's own (:meth:`~eval_libero.policies.PolicySource.env_defaults`), else the convention's size
+    (``None``) and LIBERO's scene (``parity``)."""
+    own = source.env_defaults()
+    image_size = env_cfg["image_size"] if env_cfg["image_size"] is not None else own.get("image_size")
+    render = env_cfg["render"] if env_cfg["render"] is not None else own.get("render", "parity")
+    return image_size, render
+
+
 def _check_batchable(source: PolicySource, shared: Any, methods: Sequence[MethodSpec], policy: str) -> None:
     """Guided methods share one model among a worker's rows only for LeRobot DiffusionPolicy checkpoints."""
     from eval_libero.policies import LeRobotSource
@@ -463,14 +473,15 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
         _check_batchable(source, shared, methods, args.policy)
     ray_options = _ray_options(args, workers)
     env_cfg, mt = config["env"], config["moving_target"]
+    image_size, render = env_choice(env_cfg, source)
     settings = EnvSettings(
         max_steps=env_cfg["max_steps"],
         num_wait_steps=env_cfg["num_wait_steps"],
-        image_size=env_cfg["image_size"],
+        image_size=image_size,
         start=args.start or mt["start"],
         bounds=Bounds(**mt["bounds"]),
         convention=source.convention,
-        render=render_settings(env_cfg["render"]),
+        render=render_settings(render),
     )
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))

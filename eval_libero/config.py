@@ -12,6 +12,8 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
 ``methods``        per method name, its parameters (see :data:`eval_libero.run.arms.DEFAULT_METHOD_PARAMS`)
 ``env``            ``max_steps``, ``num_wait_steps`` (10), ``image_size``; ``null`` max steps / image size take
                    the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px);
+                   (a checkpoint's ``sgac_env.json`` supplies its own ``image_size`` and ``render`` where they are
+                   ``null``: the built-in camera policy's 64 px ``lowpoly``);
                    ``render``: the cameras' render passes, ``parity`` (LIBERO's scene, the default), ``fast``
                    (reflections, shadows and MSAA off: 1.7× the camera steps/s here), ``lowpoly`` (``fast`` and
                    visual meshes simplified in the renderer only: 3.95×) or a mapping
@@ -63,7 +65,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "max_steps": None,
         "num_wait_steps": 10,
         "image_size": None,
-        "render": "parity",
+        "render": None,
         "realtime": {"enabled": False, "latency_ms": 0.0, "model": "fixed", "method_latency_ms": {}, "idle": "still"},
     },
     "moving_target": {
@@ -178,6 +180,21 @@ def _render(v: Any) -> str | None:
     return None
 
 
+def check_env_defaults(values: Any, where: str) -> dict[str, Any]:
+    """A policy's env defaults (``render``, ``image_size``: :meth:`~eval_libero.policies.PolicySource.env_defaults`)
+    checked as the config's ``env.*`` keys are; raises ``ValueError`` naming ``where``, the key and the value."""
+    if not isinstance(values, Mapping):
+        raise ValueError(f"{where}: must be a mapping of render / image_size, got {values!r}")
+    unknown = sorted(set(values) - {"render", "image_size"})
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r} (expected render, image_size)")
+    for key, value in values.items():
+        problem = CHECKS[f"env.{key}"](value)
+        if problem or value is None:
+            raise ValueError(f"{where}: {key} {problem or 'must not be null'}, got {value!r}")
+    return dict(values)
+
+
 def render_settings(value: str | Mapping[str, Any]) -> Any:
     """``env.render`` (a preset name or a mapping) as :class:`~eval_libero.sim.render.RenderSettings`."""
     from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
@@ -201,7 +218,7 @@ CHECKS: dict[str, Callable[[Any], str | None]] = {
     "env.max_steps": _optional(_int_at_least(1)),
     "env.num_wait_steps": _int_at_least(0),
     "env.image_size": _optional(_int_at_least(8)),
-    "env.render": _render,
+    "env.render": _optional(_render),
     "env.realtime.enabled": lambda v: None if isinstance(v, bool) else "must be true or false",
     "env.realtime.latency_ms": lambda v: None if _is_number(v) and v >= 0 else "must be a number of ms >= 0",
     "env.realtime.model": _one_of("fixed", "measured"),

@@ -70,6 +70,9 @@ DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_polic
 MOVING_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "moving_policy"
 """The second built-in policy (``--policy moving``): the same model, trained on demonstrations recorded while the
 plate moves (docs/default_policy.md)."""
+ENV_DEFAULTS_FILE = "sgac_env.json"
+"""A checkpoint's env settings (render passes, image size) beside its ``config.json``
+(:meth:`PolicySource.env_defaults`)."""
 BUNDLED_VLM_SUBDIR = "vlm"
 """A checkpoint's own VLM description (``SmolVLMConfig`` and processor) beside its weights."""
 WEAK_SUBDIR = "weak"
@@ -182,6 +185,12 @@ class PolicySource(ABC):
         """What :attr:`EpisodePolicy.action_stats` of a bound policy will be, read before any episode (``None``:
         the policy has no action normalisation statistics)."""
         return None
+
+    def env_defaults(self) -> dict[str, Any]:
+        """The env settings the policy was trained with, used where the config leaves them ``null``:
+        ``render`` (a preset name or mapping) and ``image_size`` (px). Empty by default: LIBERO's own scene and the
+        convention's image size."""
+        return {}
 
     @abstractmethod
     def describe(self) -> dict[str, Any]:
@@ -472,6 +481,23 @@ class LeRobotSource(PolicySource):
             return "camera"
         features = self._config().get("input_features") or {}
         return "camera" if any(k.startswith("observation.images.") for k in features) else "lowdim"
+
+    def env_defaults(self) -> dict[str, Any]:
+        """The checkpoint's ``sgac_env.json`` (:data:`ENV_DEFAULTS_FILE`: ``render``, ``image_size``, as the camera
+        policy's trainer writes them from its demonstrations), or nothing; a malformed one raises ``ValueError``
+        naming the file and key."""
+        import json
+
+        from eval_libero.config import check_env_defaults
+
+        file = Path(self.path) / ENV_DEFAULTS_FILE
+        if not file.is_file():
+            return {}
+        try:
+            values = json.loads(file.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{file}: not readable JSON ({exc})") from None
+        return check_env_defaults(values, str(file))
 
     def n_action_steps(self) -> int | None:
         steps = self._config().get("n_action_steps")

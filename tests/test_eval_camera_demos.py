@@ -78,3 +78,31 @@ def test_a_replay_that_diverges_from_its_recording_is_refused_with_the_frame(sou
         render_demos(source, tmp_path / "v", size=8)
     with pytest.raises(ValueError, match="is not a LeRobotDataset"):
         render_demos(tmp_path, tmp_path / "w")
+
+
+def test_a_task_whose_placements_carry_over_between_resets_replays_from_a_fresh_process(tmp_path: Path) -> None:
+    """Task 4's sampled scene depends on the resets before it (placement 1 from a fresh env is another scene), so
+    a shard that starts past the recording's first placement is matched after resetting the earlier placements."""
+    from eval_libero.sim.env import LiberoSpatialEnv
+    from eval_libero.sim.render import LOWPOLY
+    from eval_libero.training.camera_demos import _lowdim, _replay_shard, _reset_to, render_demos, source_episodes
+    from eval_libero.training.recorder import record_demos
+
+    root = tmp_path / "lowdim"
+    assert record_demos(root, tasks=[4], episodes=2, sampled=True, speed_range=(0.5, 1.5)).kept == 2
+    episodes = source_episodes(root)
+    env = LiberoSpatialEnv(4, "lowdim", max_steps=10)
+    try:
+        _reset_to(env, 0, (0.5, 1.5), 1)
+        fresh = _lowdim(env)["observation.environment_state"]
+    finally:
+        env.close()
+    assert not np.array_equal(fresh, episodes[1].environment_state[0]), "placement 1 differs from a fresh env"
+    summary = render_demos(root, tmp_path / "camera", size=32, speed_range=(0.5, 1.5), shard_size=1)
+    assert summary is not None and summary.episodes == 2 and summary.rendered_shards == 2
+    manifest = json.loads((tmp_path / "camera" / "manifest.json").read_text())
+    assert manifest["shards"]["task4_part01"]["placements"] == {str(episodes[1].index): 1}
+    assert manifest["shards"]["task4_part01"]["warm"] is True and "warm" not in manifest["shards"]["task4_part00"]
+    # a shard after a warmed one resets the earlier placements at once, without trying a fresh env first
+    placements, warmed = _replay_shard(tmp_path / "again", episodes[1:], {4: 1}, 32, LOWPOLY, 0, (0.5, 1.5), warm=True)
+    assert placements == {episodes[1].index: 1} and warmed

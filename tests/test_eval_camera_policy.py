@@ -3,6 +3,7 @@ LeRobot's own pieces on camera demonstrations, resumable bit for bit."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -72,9 +73,11 @@ def test_training_writes_a_smolvla_checkpoint_that_acts_and_resumes_bit_for_bit(
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from safetensors.torch import load_file
 
+    from eval_libero.sim.render import LOWPOLY
     from eval_libero.training.train_camera_policy import train_camera_policy
 
     data = _camera_dataset(tmp_path / "data")
+    (tmp_path / "manifest.json").write_text(json.dumps({"settings": {"render": LOWPOLY.to_dict(), "size": 16}}))
     settings = CameraTrainSettings(steps=4, batch_size=4, warmup_steps=0, device="cpu", log_every=2, save_every=4,
                                    snapshot_every=2, sizes=TINY)
     result = train_camera_policy([data], tmp_path / "ckpt", settings)
@@ -103,6 +106,14 @@ def test_training_writes_a_smolvla_checkpoint_that_acts_and_resumes_bit_for_bit(
     shutil.move(tmp_path / "ckpt", tmp_path / "gone")
     source = LeRobotSource(str(moved), device="cpu")
     assert source.convention == "lerobot_objects" and source.obs_mode == "camera" and source.n_action_steps() == 2
+    # evaluated as it was trained (the demos' size and render) where the config leaves env.* null
+    from eval_libero.cli import env_choice
+
+    assert source.env_defaults() == {"image_size": 16, "render": "lowpoly"}
+    assert json.loads((tmp_path / "gone" / "snapshots" / "step_000002" / "sgac_env.json").read_text())["render"] == \
+        "lowpoly", "the weak snapshot carries it too"
+    assert env_choice({"image_size": None, "render": None}, source) == (16, "lowpoly")
+    assert env_choice({"image_size": 32, "render": "parity"}, source) == (32, "parity"), "the config wins"
     loaded, pre2, post2 = source.load()
     assert loaded.config.vlm_model_name == str((moved / "vlm").resolve())
     with torch.no_grad():
@@ -115,7 +126,21 @@ def test_training_writes_a_smolvla_checkpoint_that_acts_and_resumes_bit_for_bit(
     assert resumed.steps_done == 4
     unbroken, continued = (load_file(tmp_path / d / "model.safetensors") for d in ("ckpt", "ckpt2"))
     assert unbroken.keys() == continued.keys() and all(torch.equal(unbroken[k], continued[k]) for k in unbroken)
+    log = json.loads((tmp_path / "ckpt2" / "train_log.json").read_text())
+    assert [(s["from_step"], s["device"], s["threads"]) for s in log["segments"]] == [(0, "cpu", 1), (2, "cpu", 1)]
+    assert all(s["hardware"] for s in log["segments"]), "each stretch of steps names the hardware it ran on"
+    # the time limit, threads and device may change between resumes; anything else is refused
+    assert train_camera_policy([data], tmp_path / "ckpt2", replace(settings, save_every=2, threads=2),
+                               resume=True).steps_done == 4
     with pytest.raises(ValueError, match="other settings"):
         train_camera_policy([data], tmp_path / "ckpt2", replace(settings, lr=1e-3), resume=True)
+    bad = tmp_path / "bad"
+    shutil.copytree(moved, bad)
+    (bad / "sgac_env.json").write_text(json.dumps({"image_size": 16, "render": "glossy"}))
+    with pytest.raises(ValueError, match=r"bad/sgac_env.json: render must be one of parity, fast, lowpoly"):
+        LeRobotSource(str(bad), device="cpu").env_defaults()
+    (bad / "sgac_env.json").write_text(json.dumps({"image_size": 16, "size": 3}))
+    with pytest.raises(ValueError, match="unknown key 'size'"):
+        LeRobotSource(str(bad), device="cpu").env_defaults()
     with pytest.raises(ValueError, match="images are 16 px but sizes.image_size is 32"):
         train_camera_policy([data], tmp_path / "ckpt3", replace(settings, sizes=replace(TINY, image_size=32)))

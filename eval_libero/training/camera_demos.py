@@ -141,6 +141,17 @@ def _reset_to(env: LiberoSpatialEnv, seed: int, speed_range: tuple[float, float]
     return env.reset(None, seed=ep_seed % (2**31), target=target)
 
 
+def _match(env: LiberoSpatialEnv, episode: SourceEpisode, seed: int, speed_range: tuple[float, float] | None,
+           first: int, gap: int) -> tuple[int, dict[str, Any]] | None:
+    """Reset placements ``first, first+1, …`` until one's scene is ``episode``'s first frame; that placement and
+    its observation, or ``None``."""
+    for k in range(first, first + gap):
+        obs = _reset_to(env, seed, speed_range, k)
+        if np.array_equal(_lowdim(env)["observation.environment_state"], episode.environment_state[0]):
+            return k, obs
+    return None
+
+
 def _lowdim(env: LiberoSpatialEnv) -> dict[str, Any]:
     return lowdim_observation(env.raw_obs, env.language, env.task, OBJECT_NAMES, camera=False)
 
@@ -166,9 +177,13 @@ def _replay_shard(
     seed: int,
     speed_range: tuple[float, float] | None,
     gap: int = MAX_PLACEMENT_GAP,
-) -> dict[int, int]:
+    base: int = 0,
+    warm: bool = False,
+) -> tuple[dict[int, int], bool]:
     """Render ``episodes`` (all of one task) into a new LeRobotDataset at ``path``; returns the placement of each
-    (``gap``: placements tried per episode before it is refused)."""
+    and whether the env was brought to the recording's history first (``gap``: placements tried per episode before
+    it is refused; ``base``: the recording's first placement; ``warm``: do that at once, without trying a fresh
+    env: an earlier shard of the task needed it)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     dataset = LeRobotDataset.create(repo_id=REPO_ID, fps=FPS, features=camera_features(size), root=path,
@@ -176,17 +191,30 @@ def _replay_shard(
     placements: dict[int, int] = {}
     task = episodes[0].task
     env = LiberoSpatialEnv(task, "camera", size, max_steps=10_000, convention="lerobot", render=render)
+    warmed = False
     try:
         first = start[task]
-        for episode in episodes:
-            for k in range(first, first + gap):
-                obs = _reset_to(env, seed, speed_range, k)
-                if np.array_equal(_lowdim(env)["observation.environment_state"], episode.environment_state[0]):
-                    break
-            else:
+        for n, episode in enumerate(episodes):
+            matched = None if warm and n == 0 and first > base else _match(env, episode, seed, speed_range, first, gap)
+            if matched is None and n == 0 and first > base:
+                # Some tasks' placements depend on the resets before them (task 4's drawer: each sampled scene
+                # carries over from the previous reset). The recording reset placements base, base+1, ... in one
+                # env, so a fresh env is brought to the same history by those resets before matching again.
+                if not warm:  # the env was reset while matching: start from a fresh one (a warm start never was)
+                    env.close()
+                    env = LiberoSpatialEnv(task, "camera", size, max_steps=10_000, convention="lerobot",
+                                           render=render)
+                for earlier in range(base, first):
+                    _reset_to(env, seed, speed_range, earlier)
+                warmed = True
+                matched = _match(env, episode, seed, speed_range, first, gap)
+            if matched is None:
+                warmed = n == 0 and first > base
+                history = f", nor after resetting placements {base}..{first - 1} first" if warmed else ""
                 raise RuntimeError(f"source episode {episode.index} (task {task}) matches none of placements "
-                                   f"{first}..{first + gap - 1}: were --seed and --first-placement those of the "
-                                   "recording?")
+                                   f"{first}..{first + gap - 1}{history}: were --seed and --first-placement those of "
+                                   "the recording?")
+            k, obs = matched
             result = None
             for t, action in enumerate(episode.action):
                 low = _lowdim(env)
@@ -206,7 +234,7 @@ def _replay_shard(
     finally:
         env.close()
         dataset.finalize()
-    return placements
+    return placements, warmed
 
 
 def render_demos(
@@ -279,19 +307,23 @@ def render_demos(
             continue
         if max_shards is not None and rendered >= max_shards:
             return None
-        start = {task: first_placement}
+        start, warm = {task: first_placement}, False
         if part > 0:  # one past the previous part's last match (the source kept only the expert's successes)
             previous = manifest["shards"][_shard_name(task, part - 1)]
             start[task] = max(int(k) for k in previous["placements"].values()) + 1
+            warm = bool(previous.get("warm", False))
         partial = out / "partial" / name
         if partial.exists():
             shutil.rmtree(partial)
         partial.parent.mkdir(parents=True, exist_ok=True)
         began = time.perf_counter()
-        placements = _replay_shard(partial, shard, start, size, render, seed, speed_range)
+        placements, warmed = _replay_shard(partial, shard, start, size, render, seed, speed_range,
+                                           base=first_placement, warm=warm)
         partial.rename(out / "shards" / name)
         entry = {"task": task, "placements": {str(i): k for i, k in placements.items()},
                  "frames": int(sum(len(e.action) for e in shard)), "seconds": round(time.perf_counter() - began, 1)}
+        if warmed:  # the task's scenes carry over between resets: its next shard warms up at once
+            entry["warm"] = True
         manifest = _update_manifest(manifest_path, settings, name, entry)
         rendered += 1
         if log is not None:

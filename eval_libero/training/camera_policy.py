@@ -33,12 +33,6 @@ __all__ = ["CameraPolicySizes", "IMAGE_KEYS", "camera_policy_config", "instructi
 IMAGE_KEYS: tuple[str, str] = ("observation.images.image", "observation.images.image2")
 STATE_DIM = 23
 ACTION_DIM = 7
-SPECIAL_TOKENS = {
-    "fake_image_token": "<fake_token_around_image>",
-    "global_image_token": "<global-img>",
-    "image_token": "<image>",
-    "end_of_utterance_token": "<end_of_utterance>",
-}
 
 
 @dataclass(frozen=True)
@@ -91,55 +85,13 @@ def instruction_words(instructions: list[str] | None = None) -> list[str]:
 
 
 def write_vlm(directory: str | Path, words: list[str], sizes: CameraPolicySizes) -> Path:
-    """Write the VLM's ``SmolVLMConfig`` and ``SmolVLMProcessor`` (word-level tokenizer over ``words``) to
-    ``directory`` (a few tens of KB); returns it."""
-    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers
-    from transformers import (
-        PreTrainedTokenizerFast,
-        SmolVLMConfig,
-        SmolVLMImageProcessor,
-        SmolVLMProcessor,
-        SmolVLMVideoProcessor,
-    )
+    """Write the VLM's ``SmolVLMConfig`` and ``SmolVLMProcessor`` (word-level, lower-casing tokenizer over
+    ``words``; :func:`sgac_vla.local_vlm.write_smolvlm`) to ``directory`` (a few tens of KB); returns it."""
+    from sgac_vla.local_vlm import write_smolvlm
 
-    path = Path(directory)
-    path.mkdir(parents=True, exist_ok=True)
-    specials = ["<pad>", "<unk>", "<bos>", "<eos>", *SPECIAL_TOKENS.values()]
-    vocab = {token: index for index, token in enumerate([*specials, *words])}
-    if len(vocab) != len(specials) + len(words):
-        raise ValueError("words must be distinct and must not repeat a special token")
-    core = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
-    core.normalizer = normalizers.Lowercase()
-    core.pre_tokenizer = pre_tokenizers.Whitespace()
-    tokenizer = PreTrainedTokenizerFast(tokenizer_object=core, unk_token="<unk>", pad_token="<pad>",
-                                        bos_token="<bos>", eos_token="<eos>",
-                                        extra_special_tokens=dict(SPECIAL_TOKENS))
-    heads = 4
-    config = SmolVLMConfig(
-        text_config={
-            "model_type": "llama", "hidden_size": sizes.text_width, "intermediate_size": 4 * sizes.text_width,
-            "num_hidden_layers": sizes.text_depth, "num_attention_heads": heads, "num_key_value_heads": 2,
-            "head_dim": sizes.text_width // heads, "vocab_size": len(vocab), "max_position_embeddings": 512,
-            "pad_token_id": vocab["<pad>"],
-        },
-        vision_config={
-            "hidden_size": sizes.vision_width, "intermediate_size": 4 * sizes.vision_width,
-            "num_hidden_layers": sizes.vision_depth, "num_attention_heads": heads,
-            "image_size": sizes.image_size, "patch_size": sizes.patch_size,
-        },
-        scale_factor=2,
-        image_token_id=vocab["<image>"],
-        pad_token_id=vocab["<pad>"],
-    )
-    config.save_pretrained(path)
-    processor = SmolVLMProcessor(
-        image_processor=SmolVLMImageProcessor(size={"longest_edge": sizes.image_size},
-                                              max_image_size={"longest_edge": sizes.image_size}),
-        tokenizer=tokenizer,
-        video_processor=SmolVLMVideoProcessor(),
-        image_seq_len=((sizes.image_size // sizes.patch_size) ** 2) // 4,
-    )
-    processor.save_pretrained(path)
+    path = write_smolvlm(directory, words, text_width=sizes.text_width, text_depth=sizes.text_depth,
+                         vision_width=sizes.vision_width, vision_depth=sizes.vision_depth,
+                         image_size=sizes.image_size, patch_size=sizes.patch_size, lowercase=True)
     (path / "sgac_vlm.json").write_text(json.dumps({"sizes": asdict(sizes), "words": words}, indent=1) + "\n")
     return path
 

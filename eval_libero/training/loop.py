@@ -7,8 +7,10 @@ LeRobot's ``EpisodeAwareSampler`` and a ``make_batch(indices) -> batch`` functio
 ``save_every`` steps ``out`` receives the checkpoint (``save_pretrained`` of the EMA weights and both processors),
 ``train_log.json`` and ``training_state.pt`` (live weights, optimiser, scheduler, the average, the step, the
 sampler's epoch and offset, torch's RNG state); ``resume=True`` continues from the latter with the same settings
-(any difference but ``time_limit_min`` is refused), so a killed and resumed run sees the same batches as an unbroken
-one: the data order is a pure function of ``(seed, epoch)``.
+(any difference but :data:`RESUME_FREE`'s — the time limit, threads, device — is refused), so a killed and resumed
+run sees the same batches as an unbroken one: the data order is a pure function of ``(seed, epoch)``. The log's
+``segments`` name the device and hardware each stretch of steps ran on (a resume on another device continues the
+same batches; its random draws are that device's).
 """
 
 from __future__ import annotations
@@ -23,7 +25,32 @@ from typing import Any
 
 import torch
 
-__all__ = ["STATE_FILE", "TrainSummary", "WeightAverage", "check_loop_settings", "run_training"]
+__all__ = ["RESUME_FREE", "STATE_FILE", "TrainSummary", "WeightAverage", "check_loop_settings", "hardware",
+           "run_training"]
+
+
+RESUME_FREE: tuple[str, ...] = ("time_limit_min", "threads", "device")
+"""Settings a resume may change: how long, and on what hardware (the data order does not depend on them; the
+log's ``segments`` record which hardware trained which steps)."""
+
+
+def hardware(policy: torch.nn.Module, settings: Any) -> dict[str, Any]:
+    """What trains ``policy`` now: its device, the GPU's or CPU's name and the torch threads."""
+    import platform
+
+    device = next(policy.parameters()).device
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = platform.processor() or platform.machine()
+        try:
+            for line in Path("/proc/cpuinfo").read_text(encoding="utf-8").splitlines():
+                if line.startswith("model name"):
+                    name = line.split(":", 1)[1].strip()
+                    break
+        except OSError:
+            pass
+    return {"device": str(device), "hardware": name, "threads": int(getattr(settings, "threads", 1))}
 
 
 def check_loop_settings(settings: Any) -> None:
@@ -152,7 +179,7 @@ def run_training(
         sampler: LeRobot's ``EpisodeAwareSampler`` over the training frames (``set_epoch`` and iteration).
         make_batch: frame indices (B,) → the raw batch ``pre`` takes.
         settings: a dataclass with ``steps``, ``batch_size``, ``log_every``, ``save_every``, ``time_limit_min``
-            and ``snapshot_every`` (recorded in the log; a resume must match it but for ``time_limit_min``).
+            and ``snapshot_every`` (recorded in the log; a resume must match it but for :data:`RESUME_FREE`).
         out: checkpoint folder.
         log: the run's log (settings, datasets, parameters, ``loss: []``), extended in place and saved.
         average: the EMA of the weights that is saved as the checkpoint (``None``: the raw weights).
@@ -171,8 +198,8 @@ def run_training(
         if not state_path.is_file():
             raise ValueError(f"--resume: no {STATE_FILE} in {str(out)!r} to resume from")
         state = torch.load(state_path, map_location=map_location, weights_only=False)
-        saved = {k: v for k, v in state["log"]["settings"].items() if k != "time_limit_min"}
-        wanted = {k: v for k, v in json.loads(json.dumps(asdict(settings))).items() if k != "time_limit_min"}
+        saved = {k: v for k, v in state["log"]["settings"].items() if k not in RESUME_FREE}
+        wanted = {k: v for k, v in json.loads(json.dumps(asdict(settings))).items() if k not in RESUME_FREE}
         saved = json.loads(json.dumps(saved))
         if saved != wanted:
             diff = {k: (saved.get(k), wanted.get(k)) for k in wanted if saved.get(k) != wanted.get(k)}
@@ -182,12 +209,13 @@ def run_training(
         scheduler.load_state_dict(state["scheduler"])
         if average is not None:
             average.shadow = state["average"]
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())
         step, epoch, skip = state["step"], state["epoch"], state["offset"]
         log = state["log"]
         log["settings"] = asdict(settings)
         log.setdefault("resumed_at", []).append(step)
         wall_before = float(log.get("wall_min", 0.0)) * 60.0
+    log.setdefault("segments", []).append({"from_step": step, **hardware(policy, settings)})
     start = time.perf_counter() - wall_before
     limit_s = None if settings.time_limit_min is None else 60.0 * settings.time_limit_min + wall_before
     window: list[float] = []

@@ -17,13 +17,15 @@ past the episode's end, and the task text::
         --steps 20000 --snapshot-every 4000 --time-limit-min 60
 
 ``--out`` holds the checkpoint (``config.json``, ``model.safetensors``, both processors), ``vlm/`` (the VLM's
-config and tokenizer that ``config.json``'s ``vlm_model_name`` names), ``train_log.json`` and the resumable state.
+config and tokenizer that ``config.json``'s ``vlm_model_name`` names), ``sgac_env.json`` (the image size and render
+passes of the demonstrations, which the harness then evaluates with), ``train_log.json`` and the resumable state.
 """
 
 from __future__ import annotations
 
 import argparse
 import io
+import json
 import shutil
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -44,7 +46,8 @@ from eval_libero.training.camera_policy import (
 from eval_libero.training.loop import STATE_FILE, TrainSummary, WeightAverage, check_loop_settings, run_training
 from eval_libero.training.train_default_policy import DemoWindows
 
-__all__ = ["CameraFrames", "CameraTrainSettings", "main", "object_positions", "train_camera_policy"]
+__all__ = ["CameraFrames", "CameraTrainSettings", "main", "object_positions", "train_camera_policy",
+           "write_env_defaults"]
 
 REPO_ID = "local/libero_spatial_camera"
 
@@ -165,6 +168,36 @@ class CameraFrames:
         return out
 
 
+def write_env_defaults(out: Path, roots: Sequence[Path], image_size: int) -> Path:
+    """Write ``out/sgac_env.json``: the image size and render passes the demonstrations were rendered with, so the
+    harness evaluates the checkpoint as it was trained (:meth:`~eval_libero.policies.PolicySource.env_defaults`).
+
+    The render comes from the ``manifest.json`` that :mod:`~eval_libero.training.camera_demos` keeps beside a
+    dataset (``OUT/dataset`` or ``OUT/shards/*``); datasets rendered differently are refused; without a manifest
+    only the size is written."""
+    from eval_libero.policies import ENV_DEFAULTS_FILE
+    from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
+
+    renders = set()
+    for root in roots:
+        for manifest in (root.parent / "manifest.json", root.parent.parent / "manifest.json"):
+            if manifest.is_file():
+                settings = json.loads(manifest.read_text(encoding="utf-8"))["settings"]
+                renders.add(json.dumps(settings["render"], sort_keys=True))
+                break
+    if len(renders) > 1:
+        raise ValueError(f"--dataset: the datasets were rendered with different settings: {sorted(renders)}")
+    values: dict[str, Any] = {"image_size": int(image_size)}
+    if renders:
+        render = RenderSettings(**json.loads(renders.pop()))
+        names = [name for name, preset in RENDER_PRESETS.items() if preset == render]
+        values["render"] = names[0] if names else render.to_dict()
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / ENV_DEFAULTS_FILE
+    path.write_text(json.dumps(values, indent=1) + "\n", encoding="utf-8")
+    return path
+
+
 def train_camera_policy(
     dataset_roots: Sequence[str | Path], out: str | Path, settings: CameraTrainSettings, resume: bool = False
 ) -> TrainSummary:
@@ -194,6 +227,7 @@ def train_camera_policy(
         raise ValueError(f"the datasets' images are {side} px but sizes.image_size is {sizes.image_size}")
     device = settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
     vlm = write_vlm(out / "vlm", instruction_words(), sizes)
+    env_file = write_env_defaults(out, roots, side)
     config = camera_policy_config(vlm, sizes, settings.lr, settings.warmup_steps, settings.steps, device)
     starts, ends = frames.windows.episode_bounds()
     sampler = EpisodeAwareSampler(starts, ends, shuffle=True, seed=settings.seed)
@@ -221,6 +255,7 @@ def train_camera_policy(
     for snapshot in sorted(snapshots.iterdir()) if snapshots.is_dir() else []:
         if not (snapshot / "vlm").exists():  # each snapshot loads on its own (the weak model is one)
             shutil.copytree(vlm, snapshot / "vlm")
+        shutil.copyfile(env_file, snapshot / env_file.name)
     return summary
 
 

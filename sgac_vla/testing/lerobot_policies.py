@@ -297,14 +297,6 @@ def make_tiny_pi05(
 
 
 # ------------------------------------------------------------------------------------------- SmolVLA
-_SMOLVLM_SPECIAL_TOKENS = {
-    "fake_image_token": "<fake_token_around_image>",
-    "global_image_token": "<global-img>",
-    "image_token": "<image>",
-    "end_of_utterance_token": "<end_of_utterance>",
-}
-
-
 def write_tiny_smolvlm(
     directory: str | Path,
     *,
@@ -318,69 +310,16 @@ def write_tiny_smolvlm(
     """Write a tiny ``SmolVLMConfig`` and ``SmolVLMProcessor`` (word-level tokenizer) into ``directory``.
 
     SmolVLA loads ``AutoConfig`` and ``AutoProcessor`` from its ``vlm_model_name``; pointing it at this
-    directory builds a toy VLM offline (~24 KB on disk). The tokenizer knows ``vocab_words`` words
-    ``w0 … w{n-1}`` plus the SmolVLM special tokens. Returns the directory.
+    directory builds a toy VLM offline (~24 KB on disk; :func:`sgac_vla.local_vlm.write_smolvlm`). The tokenizer
+    knows ``vocab_words`` words ``w0 … w{n-1}`` plus the SmolVLM special tokens. Returns the directory.
     """
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import (
-        PreTrainedTokenizerFast,
-        SmolVLMConfig,
-        SmolVLMImageProcessor,
-        SmolVLMProcessor,
-        SmolVLMVideoProcessor,
-    )
+    from sgac_vla.local_vlm import BASE_TOKENS, SMOLVLM_SPECIAL_TOKENS, write_smolvlm
 
-    path = Path(directory)
-    path.mkdir(parents=True, exist_ok=True)
-    specials = ["<pad>", "<unk>", "<bos>", "<eos>", *_SMOLVLM_SPECIAL_TOKENS.values()]
-    vocab = {tok: i for i, tok in enumerate([*specials, *(f"w{i}" for i in range(vocab_words))])}
-    core = Tokenizer(models.WordLevel(vocab=vocab, unk_token="<unk>"))
-    core.pre_tokenizer = pre_tokenizers.Whitespace()
-    tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=core,
-        unk_token="<unk>",
-        pad_token="<pad>",
-        bos_token="<bos>",
-        eos_token="<eos>",
-        extra_special_tokens=dict(_SMOLVLM_SPECIAL_TOKENS),
-    )
-    config = SmolVLMConfig(
-        text_config={
-            "model_type": "llama",
-            "hidden_size": text_width,
-            "intermediate_size": 2 * text_width,
-            "num_hidden_layers": text_depth,
-            "num_attention_heads": 4,
-            "num_key_value_heads": 2,
-            "head_dim": text_width // 4,
-            "vocab_size": len(vocab),
-            "max_position_embeddings": 512,
-            "pad_token_id": vocab["<pad>"],
-        },
-        vision_config={
-            "hidden_size": vision_width,
-            "intermediate_size": 2 * vision_width,
-            "num_hidden_layers": 2,
-            "num_attention_heads": 2,
-            "image_size": image_size,
-            "patch_size": patch_size,
-        },
-        scale_factor=2,
-        image_token_id=vocab["<image>"],
-        pad_token_id=vocab["<pad>"],
-    )
-    config.save_pretrained(path)
-    image_seq_len = ((image_size // patch_size) ** 2) // 4
-    processor = SmolVLMProcessor(
-        image_processor=SmolVLMImageProcessor(
-            size={"longest_edge": image_size}, max_image_size={"longest_edge": image_size}
-        ),
-        tokenizer=tokenizer,
-        video_processor=SmolVLMVideoProcessor(),
-        image_seq_len=image_seq_len,
-    )
-    processor.save_pretrained(path)
-    (path / "sgac_tiny.json").write_text(json.dumps({"vocab": len(vocab), "image_size": image_size}))
+    path = write_smolvlm(directory, [f"w{i}" for i in range(vocab_words)], text_width=text_width,
+                         text_depth=text_depth, vision_width=vision_width, vision_depth=2, image_size=image_size,
+                         patch_size=patch_size, vision_heads=2, mlp_ratio=2)
+    vocab = len(BASE_TOKENS) + len(SMOLVLM_SPECIAL_TOKENS) + vocab_words
+    (path / "sgac_tiny.json").write_text(json.dumps({"vocab": vocab, "image_size": image_size}))
     return path
 
 
