@@ -26,10 +26,12 @@ def source(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_replay_renders_the_recorded_episode_in_lerobots_libero_layout_and_resumes(source: Path,
                                                                                    tmp_path: Path) -> None:
+    import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from eval_libero.sim.render import FAST, LOWPOLY
-    from eval_libero.training.camera_demos import REPO_ID, render_demos, source_episodes
+    from eval_libero.training.camera_demos import REPO_ID, VIDEO_ENCODER, render_demos, source_episodes
+    from eval_libero.training.train_camera_policy import CameraFrames
 
     (episode,) = source_episodes(source)
     assert episode.task == 1 and episode.state.shape == (len(episode.action), 9)
@@ -48,9 +50,12 @@ def test_replay_renders_the_recorded_episode_in_lerobots_libero_layout_and_resum
     with pytest.raises(ValueError, match="manifest.json was written with"):
         render_demos(source, out, size=32, render=FAST, speed_range=(0.5, 1.5))
 
-    data = LeRobotDataset(REPO_ID, root=summary.dataset)
+    assert manifest["settings"]["storage"] == {"video": VIDEO_ENCODER}
+
+    data = LeRobotDataset(REPO_ID, root=summary.dataset, video_backend="pyav")
     assert data.num_episodes == 1 and data.num_frames == len(episode.action)
     assert set(data.meta.camera_keys) == {"observation.images.image", "observation.images.image2"}
+    assert set(data.meta.video_keys) == set(data.meta.camera_keys), "the cameras are stored as video by default"
     first = data[0]
     assert first["observation.images.image"].shape == (3, 32, 32) and first["observation.state"].shape == (8,)
     assert np.allclose(first["action"].numpy(), episode.action[0])
@@ -58,6 +63,33 @@ def test_replay_renders_the_recorded_episode_in_lerobots_libero_layout_and_resum
     assert first["task"].startswith("pick up the black bowl")
     assert np.allclose(first["observation.state"][:3].numpy(), episode.state[0, :3]), "eef position is shared"
     assert float(first["observation.images.image"].std()) > 0.02, "the scene is drawn"
+
+    # the lossless PNG storage renders the same frames; the video decodes to them within the codec's error, in order
+    png = render_demos(source, tmp_path / "png", size=32, speed_range=(0.5, 1.5), storage="png")
+    assert png is not None and not LeRobotDataset(REPO_ID, root=png.dataset, video_backend="pyav").meta.video_keys
+    exact, coded = (CameraFrames.load([folder], chunk=4) for folder in (png.dataset, summary.dataset))
+    assert torch.equal(exact.state, coded.state) and torch.equal(exact.tasks, coded.tasks)
+    for key, image in exact.images.items():
+        assert coded.images[key].shape == image.shape == (len(episode.action), 3, 32, 32)
+        mse = (coded.images[key].double() - image.double()).pow(2).mean(dim=(1, 2, 3))
+        assert float((10 * torch.log10(255.0**2 / mse.clamp_min(1e-9))).min()) > 28.0, key
+    with pytest.raises(ValueError, match="--storage must be one of"):
+        render_demos(source, tmp_path / "bad", size=32, storage="jpeg")
+
+
+def test_several_sources_are_one_recording_numbered_on(source: Path, tmp_path: Path) -> None:
+    """Datasets recorded separately (one per task) replay as one: episodes numbered on from folder to folder."""
+    from eval_libero.training.camera_demos import render_demos
+    from eval_libero.training.recorder import record_demos
+
+    other = tmp_path / "task0"
+    assert record_demos(other, tasks=[0], episodes=1, sampled=True, speed_range=(0.5, 1.5)).kept == 1
+    out = tmp_path / "camera"
+    summary = render_demos([source, other], out, size=32, speed_range=(0.5, 1.5), tasks=[0])
+    assert summary is None, "task 1's shard is left"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["settings"]["source"] == [str(source.resolve()), str(other.resolve())]
+    assert manifest["shards"] == {"task0_part00": {**manifest["shards"]["task0_part00"], "placements": {"1": 0}}}
 
 
 def test_a_replay_that_diverges_from_its_recording_is_refused_with_the_frame(source: Path, tmp_path: Path) -> None:

@@ -17,7 +17,8 @@ Features written (LeRobot 0.6.1's LIBERO names; images upright, as LeRobot's LIB
 =================================  ============  ======================================================================
 feature                            shape         content
 =================================  ============  ======================================================================
-``observation.images.image``       (S, S, 3)     agent-view camera, uint8 (LeRobot's float [0, 1] image × 255, exact)
+``observation.images.image``       (S, S, 3)     agent-view camera, uint8 (LeRobot's float [0, 1] image × 255; exact as
+                                                 PNG, within the codec's error as video)
 ``observation.images.image2``      (S, S, 3)     wrist camera, uint8
 ``observation.state``              (8,)          eef position 3 (m), axis-angle 3 (rad), finger qpos 2: LeRobot's own
                                                  state for the frame (``convention: lerobot``)
@@ -26,6 +27,12 @@ feature                            shape         content
 ``action``                         (7,)          the expert's action, in [−1, 1]
 ``task``                           text          the task's language instruction
 =================================  ============  ======================================================================
+
+Images are stored as LeRobot stores cameras, as video (``--storage video``, the default): one H.264 stream per
+camera and shard, 4:4:4 chroma (the bowls are ~5 px wide at 64 px, too small for 4:2:0's 2 × 2 chroma), CRF 18 and
+one keyframe per episode. Measured on a 487-frame shard at 64 px: ~300 B per frame against PNG's 5.7 KB, a PSNR of
+39.8 dB (agent view) and 37.0 dB (wrist) against the rendered frames, so the whole set fits in the repository.
+``--storage png`` keeps LeRobot's lossless image columns instead.
 
 Generation is resumable: episodes are written in shards of ``--shard-size`` source episodes, each a LeRobotDataset
 that is moved into ``OUT/shards/`` only when complete (the shards go round robin over the tasks, so a stopped run
@@ -40,6 +47,7 @@ manifest is merged under a file lock; the last to finish merges the dataset)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shutil
 import sys
@@ -60,8 +68,8 @@ from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
 from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, OBJECT_NAMES, STATE_DIM, check_task
 from eval_libero.training.recorder import FPS, SAMPLED_BASE, check_speed_range, sampled_speed
 
-__all__ = ["LEROBOT_STATE_DIM", "ReplaySummary", "SourceEpisode", "camera_features", "main", "render_demos",
-           "source_episodes"]
+__all__ = ["LEROBOT_STATE_DIM", "STORAGES", "VIDEO_ENCODER", "ReplaySummary", "SourceEpisode", "camera_features",
+           "main", "render_demos", "source_episodes"]
 
 LEROBOT_STATE_DIM = 8
 REPO_ID = "local/libero_spatial_camera"
@@ -69,10 +77,19 @@ MAX_PLACEMENT_GAP = 20
 """Placements tried past the previous match before a source episode is refused (the source dropped failures)."""
 
 
-def camera_features(size: int) -> dict[str, dict[str, Any]]:
-    """LeRobot feature specification of the camera dataset (the module table)."""
+STORAGES = ("video", "png")
+VIDEO_ENCODER: dict[str, Any] = {"vcodec": "h264", "pix_fmt": "yuv444p", "g": 300, "crf": 18}
+"""LeRobot ``RGBEncoderConfig`` of ``--storage video`` (the module docstring says why)."""
+
+
+def camera_features(size: int, storage: str = "png") -> dict[str, dict[str, Any]]:
+    """LeRobot feature specification of the camera dataset (the module table); ``storage`` ``"video"`` or
+    ``"png"`` sets the cameras' dtype."""
+    if storage not in STORAGES:
+        raise ValueError(f"--storage must be one of {list(STORAGES)}, got {storage!r}")
+    dtype = "video" if storage == "video" else "image"
     features: dict[str, dict[str, Any]] = {
-        key: {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
+        key: {"dtype": dtype, "shape": (size, size, 3), "names": ["height", "width", "channels"]}
         for key in LEROBOT_IMAGE_KEYS
     }
     features["observation.state"] = {"dtype": "float32", "shape": (LEROBOT_STATE_DIM,), "names": None}
@@ -110,7 +127,7 @@ def source_episodes(root: str | Path) -> list[SourceEpisode]:
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
         raise ValueError(f"--source {str(root)!r} is not a LeRobotDataset (no meta/info.json)")
-    table = LeRobotDataset(REPO_ID, root=root).hf_dataset.data
+    table = LeRobotDataset(REPO_ID, root=root, video_backend="pyav").hf_dataset.data
     names = set(table.column_names)
     for key in ("observation.state", "observation.environment_state", "action", "episode_index", "frame_index"):
         if key not in names:
@@ -179,15 +196,20 @@ def _replay_shard(
     gap: int = MAX_PLACEMENT_GAP,
     base: int = 0,
     warm: bool = False,
+    storage: str = "png",
 ) -> tuple[dict[int, int], bool]:
     """Render ``episodes`` (all of one task) into a new LeRobotDataset at ``path``; returns the placement of each
     and whether the env was brought to the recording's history first (``gap``: placements tried per episode before
     it is refused; ``base``: the recording's first placement; ``warm``: do that at once, without trying a fresh
-    env: an earlier shard of the task needed it)."""
+    env: an earlier shard of the task needed it; ``storage``: ``"video"`` or ``"png"``)."""
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    dataset = LeRobotDataset.create(repo_id=REPO_ID, fps=FPS, features=camera_features(size), root=path,
-                                    robot_type="panda", use_videos=False)
+    video = storage == "video"
+    dataset = LeRobotDataset.create(repo_id=REPO_ID, fps=FPS, features=camera_features(size, storage), root=path,
+                                    robot_type="panda", use_videos=video,
+                                    rgb_encoder=RGBEncoderConfig(**VIDEO_ENCODER) if video else None,
+                                    encoder_threads=1 if video else None)
     placements: dict[int, int] = {}
     task = episodes[0].task
     env = LiberoSpatialEnv(task, "camera", size, max_steps=10_000, convention="lerobot", render=render)
@@ -238,7 +260,7 @@ def _replay_shard(
 
 
 def render_demos(
-    source: str | Path,
+    source: str | Path | Sequence[str | Path],
     out: str | Path,
     size: int = 64,
     render: RenderSettings = RENDER_PRESETS["lowpoly"],
@@ -249,11 +271,13 @@ def render_demos(
     log: Any = None,
     first_placement: int = 0,
     tasks: Sequence[int] | None = None,
+    storage: str = "video",
 ) -> ReplaySummary | None:
     """Replay every episode of ``source`` with cameras into ``out`` (resumable; see the module docstring).
 
     Args:
-        source: low-dim expert dataset folder.
+        source: low-dim expert dataset folder, or several (e.g. one per task, recorded separately): their episodes
+            in order, numbered on from one folder to the next.
         out: output folder (``shards/``, ``manifest.json``, and ``dataset/`` when all shards are done).
         size: camera height = width, pixels.
         render: the cameras' render settings (recorded in ``manifest.json``; evaluate with the same).
@@ -265,6 +289,7 @@ def render_demos(
         first_placement: the recording's first sampled placement (its ``first_init``).
         tasks: render only these tasks' shards (``None``: all). Processes given disjoint tasks may share ``out``:
             the manifest is merged under a file lock, and whichever finishes the last shard merges the dataset.
+        storage: ``"video"`` (H.264 per camera, :data:`VIDEO_ENCODER`) or ``"png"`` (lossless image columns).
 
     Returns:
         The summary once the merged dataset exists, else ``None`` (shards left, here or in another process).
@@ -277,18 +302,28 @@ def render_demos(
         check_speed_range(speed_range)
     if isinstance(first_placement, bool) or not isinstance(first_placement, int) or first_placement < 0:
         raise ValueError(f"--first-placement must be an int >= 0, got {first_placement!r}")
+    if storage not in STORAGES:
+        raise ValueError(f"--storage must be one of {list(STORAGES)}, got {storage!r}")
     if max_shards is not None and (isinstance(max_shards, bool) or not isinstance(max_shards, int) or max_shards < 0):
         raise ValueError(f"--max-shards must be an int >= 0, got {max_shards!r}")
     out = Path(out)
-    settings = {"source": str(Path(source).resolve()), "size": size, "render": render.to_dict(), "seed": seed,
-                "speed_range": None if speed_range is None else list(speed_range), "shard_size": shard_size}
+    sources = [Path(source)] if isinstance(source, (str, Path)) else [Path(s) for s in source]
+    if not sources:
+        raise ValueError("--source: give at least one low-dim expert dataset")
+    named = [str(s.resolve()) for s in sources]
+    settings = {"source": named[0] if len(named) == 1 else named, "size": size, "render": render.to_dict(),
+                "seed": seed, "speed_range": None if speed_range is None else list(speed_range),
+                "shard_size": shard_size}
     if first_placement:
         settings["first_placement"] = first_placement
+    settings["storage"] = {"video": VIDEO_ENCODER} if storage == "video" else "png"
     mine = None if tasks is None else {check_task(task) for task in tasks}
     manifest_path = out / "manifest.json"
     out.mkdir(parents=True, exist_ok=True)
     manifest = _update_manifest(manifest_path, settings)
-    episodes = source_episodes(source)
+    episodes: list[SourceEpisode] = []
+    for root in sources:
+        episodes += [dataclasses.replace(e, index=len(episodes) + n) for n, e in enumerate(source_episodes(root))]
     for episode in episodes:
         check_task(episode.task)
     by_task: dict[int, list[list[SourceEpisode]]] = {}
@@ -318,7 +353,7 @@ def render_demos(
         partial.parent.mkdir(parents=True, exist_ok=True)
         began = time.perf_counter()
         placements, warmed = _replay_shard(partial, shard, start, size, render, seed, speed_range,
-                                           base=first_placement, warm=warm)
+                                           base=first_placement, warm=warm, storage=storage)
         partial.rename(out / "shards" / name)
         entry = {"task": task, "placements": {str(i): k for i, k in placements.items()},
                  "frames": int(sum(len(e.action) for e in shard)), "seconds": round(time.perf_counter() - began, 1)}
@@ -386,7 +421,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m eval_libero.training.camera_demos",
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("--source", required=True, help="low-dim expert dataset (generate_demos --sampled)")
+    parser.add_argument("--source", required=True, nargs="+",
+                        help="low-dim expert dataset(s) (generate_demos --sampled), e.g. one per task")
     parser.add_argument("--out", required=True, help="output folder (resumable)")
     parser.add_argument("--size", type=int, default=64, help="camera height = width, pixels")
     parser.add_argument("--render", default="lowpoly", choices=sorted(RENDER_PRESETS))
@@ -395,6 +431,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="the recording's --speed-range in cm/s (omit for a static recording)")
     parser.add_argument("--first-placement", type=int, default=0, help="the recording's --first-init")
     parser.add_argument("--shard-size", type=int, default=10)
+    parser.add_argument("--storage", default="video", choices=STORAGES,
+                        help="cameras as H.264 video (LeRobot's layout, compact) or lossless PNG columns")
     parser.add_argument("--max-shards", type=int, help="stop after rendering this many shards")
     parser.add_argument("--tasks", type=int, nargs="+",
                         help="render only these tasks (run processes with disjoint tasks on the same --out)")
@@ -403,7 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         summary = render_demos(args.source, args.out, args.size, RENDER_PRESETS[args.render], args.seed,
                                None if args.speed_range is None else tuple(args.speed_range), args.shard_size,
                                args.max_shards, log=sys.stdout, first_placement=args.first_placement,
-                               tasks=args.tasks)
+                               tasks=args.tasks, storage=args.storage)
     except ValueError as exc:
         parser.error(str(exc))
     if summary is None:

@@ -11,7 +11,9 @@ Data: one or more LeRobotDatasets written by :mod:`eval_libero.training.camera_d
 while it still runs, its finished ``shards/*``). Every frame is held in memory: both cameras as uint8 (N, 3, S, S),
 the 23-d state = LeRobot's 8-d state and the five objects' positions taken from ``observation.environment_state``
 (the ``lerobot_objects`` convention at evaluation), the actions as ``chunk_size`` windows with ``action_is_pad``
-past the episode's end, and the task text::
+past the episode's end, and the task text. Cameras stored as video (LeRobot's layout, the demos' default) are
+decoded once, episode by episode, with LeRobot's ``decode_video_frames`` at the frames' own timestamps; PNG columns
+are read as they are::
 
     python -m eval_libero.training.train_camera_policy --dataset runs/demos/camera_v1/dataset --out runs/camera_v1 \\
         --steps 20000 --snapshot-every 4000 --time-limit-min 60
@@ -128,9 +130,12 @@ class CameraFrames:
         states, parts, tasks = [], [], []
         languages: dict[int, str] = {}
         for root in roots:
-            dataset = LeRobotDataset(REPO_ID, root=root)
+            dataset = LeRobotDataset(REPO_ID, root=root, video_backend="pyav")
             table = dataset.hf_dataset.data
             for key in IMAGE_KEYS:
+                if key in dataset.meta.video_keys:
+                    images[key].append(_decode_video(dataset, key))
+                    continue
                 cells = table.column(key).to_pylist()
                 decoded = [np.asarray(Image.open(io.BytesIO(cell["bytes"])).convert("RGB")) for cell in cells]
                 images[key].append(torch.from_numpy(np.stack(decoded)).permute(0, 3, 1, 2).contiguous())
@@ -166,6 +171,25 @@ class CameraFrames:
         out.update(self.windows.gather(index))
         out["task"] = [self.languages[int(t)] for t in self.tasks[index]]
         return out
+
+
+def _decode_video(dataset: Any, key: str) -> torch.Tensor:
+    """Every frame of camera ``key`` of a LeRobotDataset stored as video, in the dataset's row order:
+    (N, 3, S, S) uint8, decoded episode by episode at the rows' timestamps (LeRobot's ``decode_video_frames``)."""
+    from lerobot.datasets.video_utils import decode_video_frames
+
+    table = dataset.hf_dataset.data
+    episodes = table.column("episode_index").to_numpy()
+    stamps = table.column("timestamp").to_numpy().astype(np.float64)
+    out = torch.empty((len(episodes), 3, *dataset.meta.features[key]["shape"][:2]), dtype=torch.uint8)
+    for index in np.unique(episodes):
+        rows = np.flatnonzero(episodes == index)
+        start = float(dataset.meta.episodes[int(index)][f"videos/{key}/from_timestamp"])
+        path = dataset.root / dataset.meta.get_video_file_path(int(index), key)
+        frames = decode_video_frames(path, [start + float(t) for t in stamps[rows]], dataset.tolerance_s,
+                                     backend="pyav", return_uint8=True)
+        out[torch.from_numpy(rows)] = frames.reshape(len(rows), *out.shape[1:])
+    return out
 
 
 def write_env_defaults(out: Path, roots: Sequence[Path], image_size: int) -> Path:
