@@ -225,3 +225,23 @@ def test_a_probed_ac_row_gets_its_own_probed_call_beside_batched_rows(checkpoint
             assert r["denoiser_evals"] == steps * r["steps"]
         else:  # the first call samples fully (no plan yet); every later one stops after its first step
             assert r["replans"] == 1 and r["denoiser_evals"] == steps + (r["steps"] - 1)
+
+
+@pytest.mark.slow
+def test_a_guided_call_counts_its_stacked_rows_and_autoguidance_its_weak_model(checkpoint: Path) -> None:
+    """Denoiser evaluations of guided rows: the first SG call has no past and runs unguided (``steps``), every later
+    one runs the stacked [current; past] pass (2 · ``steps`` per row); AutoGuidance runs its own and the weak
+    model's UNet at every step (2 · ``steps`` from the first call); CL beside them ``steps`` per call."""
+    source = LeRobotSource(str(checkpoint), device="cpu")
+    settings = EnvSettings(max_steps=5)
+    specs = [method_spec("sg"), method_spec("ag", {"weak_checkpoint": str(checkpoint)}), method_spec("cl")]
+    episodes = plan_episodes(specs, [0.0], [0], 1, [7])
+    records = list(run_loop(episodes, source, settings, n=1))
+    assert all(r["error"] is None for r in records), [r.get("traceback") for r in records]
+    steps = source.load()[0].config.num_inference_steps
+    evals = {r["method"]: (r["denoiser_evals"], r["model_calls"]) for r in records}
+    calls = evals["cl"][1]
+    assert calls == settings.max_steps and {m: c for m, (_, c) in evals.items()} == dict.fromkeys(evals, calls)
+    assert evals["cl"][0] == steps * calls
+    assert evals["sg"][0] == steps + 2 * steps * (calls - 1)
+    assert evals["ag"][0] == 2 * steps * calls

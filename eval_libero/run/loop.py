@@ -272,7 +272,9 @@ _UNET_ROWS: weakref.WeakKeyDictionary[Any, list[int]] = weakref.WeakKeyDictionar
 def unet_rows(model: Any) -> int:
     """Rows ``model.diffusion.unet`` has evaluated so far in this process (denoiser evaluations: one per row and
     denoising step; a guided call's stacked current/past rows count twice). The harness's own instrumentation: a
-    forward pre-hook, installed on the first call for a model and left on it for the process's life."""
+    forward pre-hook on the UNet's timestep encoder, installed on the first call for a model and left on it for the
+    process's life. It sits inside the UNet because a guided call runs its stacked 2B pass through the UNet's
+    ``forward`` directly, past any hook on the UNet module itself (which would count that pass as B rows)."""
     unet = model.diffusion.unet
     counter = _UNET_ROWS.get(unet)
     if counter is None:
@@ -281,8 +283,18 @@ def unet_rows(model: Any) -> int:
         def count(module: Any, args: tuple[Any, ...]) -> None:
             counter[0] += int(args[0].shape[0]) if args else 0
 
-        unet.register_forward_pre_hook(count)
+        getattr(unet, "diffusion_step_encoder", unet).register_forward_pre_hook(count)
     return counter[0]
+
+
+def _guided_rows(model: Any, handle: Any) -> int:
+    """:func:`unet_rows` of ``model``, plus those of the guidance's weak model when its negative is one
+    (AutoGuidance evaluates both UNets at every denoising step)."""
+    rows = unet_rows(model)
+    weak = getattr(getattr(handle, "negative", None), "model", None)
+    if weak is not None and weak is not model:
+        rows += unet_rows(weak)
+    return rows
 
 
 class _DiffusionRows(_Rows):
@@ -368,7 +380,7 @@ class _DiffusionRows(_Rows):
         noise = torch.stack(parts, dim=1).reshape(-1, *shape[1:])  # sample-major: sample k of row b at k·B + b
         noise = noise.to(device=next(model.parameters()).device, dtype=next(model.parameters()).dtype)
         handle = self.guidance if model is self.model else None
-        before = unet_rows(model)
+        before = _guided_rows(model, handle)
         with torch.no_grad():
             if probe is not None:
                 if handle is not None:
@@ -384,7 +396,7 @@ class _DiffusionRows(_Rows):
                     chunk = model.diffusion.generate_actions(inputs, noise=noise)
             else:
                 chunk = model.diffusion.generate_actions(inputs, noise=noise)
-        self.last_evals = (unet_rows(model) - before) / len(rows)  # each row's share: the call ran len(rows) rows
+        self.last_evals = (_guided_rows(model, handle) - before) / len(rows)  # each row's share of the call
         chunk = self._post(chunk).to(torch.float32)
         if alone:
             return chunk
