@@ -92,8 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--policy",
         default="default",
-        help="'default' (built-in), 'moving' (built-in, trained with a moving plate), 'scripted', a LeRobot "
-        "checkpoint directory, or 'py:module:factory'",
+        help="'default' (built-in), 'moving' (built-in, trained with a moving plate), 'camera' (built-in SmolVLA "
+        "on both cameras), 'scripted', a LeRobot checkpoint directory, or 'py:module:factory'",
     )
     parser.add_argument("--methods", nargs="+", help="methods to evaluate (space or comma separated)")
     parser.add_argument("--P", nargs="+", help="perturbation levels: plate speeds in cm/s, each >= 0")

@@ -8,6 +8,8 @@ A source is resolved once per process from the ``--policy`` string and then boun
 ``default``            the built-in policy: the LeRobot checkpoint under ``eval_libero/assets/default_policy``;
                        while none is shipped, the scripted expert (a notice is printed)
 ``moving``             the second built-in policy, trained with a moving plate (``assets/moving_policy``)
+``camera``             the built-in camera policy: a SmolVLA (π0 family) trained here from both cameras, the state
+                       and the task text (``assets/camera_policy``, docs/camera_policy.md)
 ``scripted``           :class:`~eval_libero.sim.expert.ScriptedExpert`, its action repeated over the chunk
 a directory            a LeRobot policy checkpoint (``config.json`` + weights, saved by ``save_pretrained``)
 ``py:module:factory``  a plugin: ``factory(**policy_options)`` returns a chunk policy (see below)
@@ -52,6 +54,8 @@ from sgac_vla.executors import ActionStats
 
 __all__ = [
     "DEFAULT_POLICY_DIR",
+    "BUILTIN_POLICY_DIRS",
+    "CAMERA_POLICY_DIR",
     "MOVING_POLICY_DIR",
     "CheckpointConfigError",
     "EpisodePolicy",
@@ -70,6 +74,12 @@ DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "default_polic
 MOVING_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "moving_policy"
 """The second built-in policy (``--policy moving``): the same model, trained on demonstrations recorded while the
 plate moves (docs/default_policy.md)."""
+CAMERA_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "camera_policy"
+"""The built-in camera policy (``--policy camera``): LeRobot's SmolVLA trained here on the camera demonstrations
+(docs/camera_policy.md); it carries its VLM description (``vlm/``) and its env settings (``sgac_env.json``)."""
+BUILTIN_POLICY_DIRS = {"moving": MOVING_POLICY_DIR, "camera": CAMERA_POLICY_DIR}
+"""The ``--policy`` names of the built-in checkpoints besides ``default`` (which falls back to the scripted expert
+while none is shipped)."""
 ENV_DEFAULTS_FILE = "sgac_env.json"
 """A checkpoint's env settings (render passes, image size) beside its ``config.json``
 (:meth:`PolicySource.env_defaults`)."""
@@ -748,7 +758,7 @@ def resolve_policy(
     """Turn a ``--policy`` value into a :class:`PolicySource`; raises ``ValueError`` naming a bad value.
 
     Args:
-        spec: ``None``/``"default"``, ``"moving"``, ``"scripted"``, a checkpoint directory, or
+        spec: ``None``/``"default"``, ``"moving"``, ``"camera"``, ``"scripted"``, a checkpoint directory, or
             ``"py:module:factory"``.
         horizon: chunk length H for the scripted expert.
         device: torch device for checkpoint policies (default: CUDA when available).
@@ -768,10 +778,11 @@ def resolve_policy(
         if convention is None and not rename_map:
             return default_policy_source(horizon, device, quiet, num_inference_steps, full_chunk)
         return LeRobotSource(str(DEFAULT_POLICY_DIR), device, num_inference_steps, full_chunk, **checkpoint)
-    if spec == "moving":
-        if not (MOVING_POLICY_DIR / "config.json").is_file():
-            raise ValueError(f"--policy moving: no checkpoint at {MOVING_POLICY_DIR} (this checkout ships none)")
-        return LeRobotSource(str(MOVING_POLICY_DIR), device, num_inference_steps, full_chunk, **checkpoint)
+    if spec in BUILTIN_POLICY_DIRS:
+        folder = BUILTIN_POLICY_DIRS[spec]
+        if not (folder / "config.json").is_file():
+            raise ValueError(f"--policy {spec}: no checkpoint at {folder} (this checkout ships none)")
+        return LeRobotSource(str(folder), device, num_inference_steps, full_chunk, **checkpoint)
     if (spec == "scripted" or spec.startswith("py:")) and rename_map:
         raise ValueError(f"policy.rename_map applies to LeRobot checkpoints, not --policy {spec!r}")
     if spec == "scripted":
@@ -786,8 +797,8 @@ def resolve_policy(
     path = Path(spec)
     if not path.exists():
         raise ValueError(
-            f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'moving', 'scripted', a LeRobot "
-            "checkpoint directory or 'py:module:factory')"
+            f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'moving', 'camera', 'scripted', a "
+            "LeRobot checkpoint directory or 'py:module:factory')"
         )
     try:
         return LeRobotSource(

@@ -120,6 +120,32 @@ def test_training_writes_a_smolvla_checkpoint_that_acts_and_resumes_bit_for_bit(
         assert post2(loaded.select_action(pre2(obs))).shape == (1, 7)
     shutil.move(tmp_path / "gone", tmp_path / "ckpt")
 
+    # shipped as a built-in folder: the checkpoint's files byte for byte, its vlm/ and env defaults, an early
+    # snapshot as weak/; never the resumable state or the snapshots
+    from eval_libero.policies import files_sha256
+    from eval_libero.training.ship import ship_checkpoint
+
+    shipped = ship_checkpoint(tmp_path / "ckpt", tmp_path / "assets" / "camera_policy",
+                              weak=tmp_path / "ckpt" / "snapshots" / "step_000002")
+    folder = tmp_path / "assets" / "camera_policy"
+    assert not (folder / "training_state.pt").exists() and not (folder / "snapshots").exists()
+    assert {"config.json", "model.safetensors", "sgac_env.json", "train_log.json", "vlm/config.json",
+            "weak/model.safetensors", "weak/vlm/config.json"} <= set(shipped.files)
+    assert shipped.bytes == sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+    ship_source = LeRobotSource(str(folder), device="cpu")
+    assert ship_source.weak_checkpoint() == str(folder / "weak") and ship_source.env_defaults() == source.env_defaults()
+    assert files_sha256(str(folder)) == files_sha256(str(moved)), "the same checkpoint, wherever it lies"
+    weak_model, weak_pre, weak_post = LeRobotSource(str(folder / "weak"), device="cpu").load()
+    with torch.no_grad():
+        assert weak_post(weak_model.select_action(weak_pre(obs))).shape == (1, 7)
+    with pytest.raises(ValueError, match="exists; pass --replace"):
+        ship_checkpoint(tmp_path / "ckpt", folder)
+    with pytest.raises(ValueError, match=r"--max-mb: the shipped folder would be .* MB"):
+        ship_checkpoint(tmp_path / "ckpt", tmp_path / "small", max_bytes=1000)
+    assert not (tmp_path / "small").exists(), "refused before anything is written"
+    with pytest.raises(ValueError, match="not a LeRobot checkpoint"):
+        ship_checkpoint(tmp_path / "data", tmp_path / "other")
+
     stopped = train_camera_policy([data], tmp_path / "ckpt2", replace(settings, save_every=2, time_limit_min=1e-9))
     assert stopped.stopped_early and stopped.steps_done == 2
     resumed = train_camera_policy([data], tmp_path / "ckpt2", replace(settings, save_every=2), resume=True)
