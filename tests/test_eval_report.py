@@ -179,6 +179,19 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
         report.load_studies(results)
 
 
+def test_a_table_study_shows_its_reproduction_check_against_the_study_it_pairs_with(tmp_path: Path) -> None:
+    results = tmp_path / "results"
+    _study(results / "main", [_record("ol", 1, 0, i, i != 10) for i in range(10, 14)],
+           arms=[{"label": "ol", "method": "ol"}], references=["ol"], commands=[])
+    rerun = [_record("ol", 1, 0, i, i != 10) for i in (10, 11)]
+    rerun[1]["steps"] = 11
+    _study(results / "report", [*rerun, _record("cl", 1, 0, 10, True)], P=[1], main=False,
+           references=["ol"], arms=[{"label": "ol", "method": "ol", "from": "main"}, {"label": "cl", "method": "cl"}],
+           check_against={"study": "main", "where": {"method": "ol"}, "text": "OL rerun"})
+    page = report.render_page(report.load_studies(results), tmp_path, plots=False)
+    assert "Check — OL rerun: 2 episodes are in both; 2 have the same outcome and 1 the same" in page
+
+
 def test_the_matrix_pairs_each_method_with_the_reference_in_the_same_column(tmp_path: Path) -> None:
     def timed(record: dict, latency: float) -> dict:
         return {**record, "key": json.dumps([*json.loads(record["key"]), latency]), "realtime": {"latency_ms": latency}}

@@ -377,6 +377,7 @@ def _findings(studies: Mapping[str, Study], study: Study, labels: Sequence[str],
 def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
     levels = [float(p) for p in study.spec["P"]]
     out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
+    out += _check_lines(studies, study)
     out += ["Success rate, 95 % Wilson interval, successes/episodes:", ""]
     out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
     out.append("|---|" + "---|" * len(levels))
