@@ -8,14 +8,12 @@ from __future__ import annotations
 import hashlib
 import json
 
-import numpy as np
 import pytest
-import torch
+from builtin_policy_checks import hand_to_bowl_open_loop
 
 from eval_libero.policies import CAMERA_POLICY_DIR, LeRobotSource, resolve_policy
 from eval_libero.sim.env import LiberoSpatialEnv
 from eval_libero.sim.render import LOWPOLY
-from eval_libero.sim.tasks import ACTION_DIM
 
 WEIGHTS_SHA256 = "3a145291ecef36370dfde880bb136ca5c5becc264ee79cad9728dcd298051bb3"
 WEAK_WEIGHTS_SHA256 = "ee7e3dfb2f477ba63fbc18f4743b380d8d8252008e2587a41dce35b5791d8e56"
@@ -50,16 +48,5 @@ def test_camera_policy_loads_offline_and_acts_in_a_short_camera_episode(monkeypa
     policy = source.bind(None)  # type: ignore[arg-type]
     with LiberoSpatialEnv(0, obs_mode="camera", image_size=64, max_steps=16, convention="lerobot_objects",
                           render=LOWPOLY) as env:
-        obs = env.reset(0, seed=0)
-        start = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
-        policy.reset()
-        torch.manual_seed(0)
-        policy.observe(obs)
-        for _ in range(2):
-            chunk = policy(obs)
-            assert chunk.shape == (1, 16, ACTION_DIM) and torch.isfinite(chunk).all()
-            for action in chunk[0, :8].cpu().numpy():
-                obs = env.step(action).obs
-                policy.observe(obs)
-        end = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
+        start, end = hand_to_bowl_open_loop(policy, env, env.reset(0, seed=0), chunks=2, chunk_len=16)
     assert end < start - 0.02, f"hand-to-bowl distance went from {start:.3f} m to {end:.3f} m"

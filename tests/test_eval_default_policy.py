@@ -10,13 +10,12 @@ from __future__ import annotations
 import hashlib
 import json
 
-import numpy as np
 import pytest
 import torch
+from builtin_policy_checks import hand_to_bowl_open_loop
 
 from eval_libero.policies import DEFAULT_POLICY_DIR, LeRobotSource, resolve_policy
 from eval_libero.sim.env import LiberoSpatialEnv
-from eval_libero.sim.tasks import ACTION_DIM
 
 WEIGHTS_SHA256 = "54457c56eb76ab1b7007d6732e3cb276875fbaee4842e9ef4a0a5a376b8bc54c"
 WEAK_WEIGHTS_SHA256 = "6f36e4eed6ac49028aa8671f1b376a464f10e2a238f9f9d941d022f9b4e72a4e"
@@ -49,20 +48,9 @@ def test_default_policy_loads_offline_and_moves_the_hand_towards_the_bowl(monkey
     assert isinstance(source, LeRobotSource)
     policy = source.bind(None)  # type: ignore[arg-type]  # a LeRobot source ignores the env
     with LiberoSpatialEnv(0, max_steps=40) as env:
-        obs = env.reset(0, seed=0)
-        start = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
-        policy.reset()
-        torch.manual_seed(0)
-        policy.observe(obs)
-        for _ in range(2):
-            chunk = policy(obs)
-            # the full predicted future (horizon 16 − 2 observations + 1); the trained setting executes 8 of it
-            assert chunk.shape == (1, 15, ACTION_DIM) and chunk.dtype == torch.float32
-            assert torch.isfinite(chunk).all() and chunk.abs().max() <= 1.0 + 1e-5
-            for action in chunk[0, :8].cpu().numpy():
-                obs = env.step(action).obs
-                policy.observe(obs)
-        end = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
+        # the full predicted future (horizon 16 − 2 observations + 1); the trained setting executes 8 of it
+        start, end = hand_to_bowl_open_loop(policy, env, env.reset(0, seed=0), chunks=2, chunk_len=15,
+                                            bound=1.0 + 1e-5)
     assert end < start - 0.02, f"hand-to-bowl distance went from {start:.3f} m to {end:.3f} m"
 
 

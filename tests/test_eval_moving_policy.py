@@ -7,14 +7,12 @@ from __future__ import annotations
 import hashlib
 import json
 
-import numpy as np
 import pytest
-import torch
+from builtin_policy_checks import hand_to_bowl_open_loop
 
 from eval_libero.policies import DEFAULT_POLICY_DIR, MOVING_POLICY_DIR, LeRobotSource, resolve_policy
 from eval_libero.sim.env import LiberoSpatialEnv
 from eval_libero.sim.moving_target import MovingTarget
-from eval_libero.sim.tasks import ACTION_DIM
 
 WEIGHTS_SHA256 = "45ff0741617fdf76563ecd19e04788d381fe5be14c3830c5d76114ab6a8814d0"
 WEAK_WEIGHTS_SHA256 = "f3fa477b735d49cade128de7c1d31c5a5daa29e795d3e0aa0d7660cacee70bd9"
@@ -43,15 +41,5 @@ def test_moving_policy_loads_offline_and_acts_in_a_moving_episode(monkeypatch: p
     policy = resolve_policy("moving", device="cpu", quiet=True).bind(None)  # type: ignore[arg-type]
     with LiberoSpatialEnv(0, max_steps=24) as env:
         obs = env.reset(0, seed=0, target=MovingTarget(1.0, heading=0.0))
-        start = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
-        policy.reset()
-        torch.manual_seed(0)
-        policy.observe(obs)
-        for _ in range(3):
-            chunk = policy(obs)
-            assert chunk.shape == (1, 15, ACTION_DIM) and torch.isfinite(chunk).all()
-            for action in chunk[0, :8].cpu().numpy():
-                obs = env.step(action).obs
-                policy.observe(obs)
-        end = float(np.linalg.norm(env.raw_obs["akita_black_bowl_1_to_robot0_eef_pos"]))
+        start, end = hand_to_bowl_open_loop(policy, env, obs, chunks=3, chunk_len=15)
     assert end < start - 0.02, f"hand-to-bowl distance went from {start:.3f} m to {end:.3f} m"
