@@ -27,11 +27,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from eval_libero.policies import BUNDLED_VLM_SUBDIR, ENV_DEFAULTS_FILE, WEAK_SUBDIR
+
 __all__ = ["ShippedPolicy", "main", "ship_checkpoint", "shipped_files"]
 
-OPTIONAL_FILES = ("sgac_env.json", "train_log.json")
-OPTIONAL_DIRS = ("vlm",)
-WEAK_SUBDIR = "weak"
+OPTIONAL_FILES = (ENV_DEFAULTS_FILE, "train_log.json")
+OPTIONAL_DIRS = (BUNDLED_VLM_SUBDIR,)
 
 
 @dataclass(frozen=True)
