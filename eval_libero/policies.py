@@ -62,6 +62,7 @@ __all__ = [
     "LeRobotSource",
     "PluginSource",
     "PolicySource",
+    "FLOW_POLICY_TYPES",
     "RTC_POLICY_TYPES",
     "ScriptedSource",
     "action_stats_of",
@@ -88,6 +89,8 @@ BUNDLED_VLM_SUBDIR = "vlm"
 WEAK_SUBDIR = "weak"
 """Sub-folder of a checkpoint holding its weak model (BID's / AutoGuidance's), when it ships one."""
 RTC_POLICY_TYPES = ("pi0", "pi05", "smolvla")
+FLOW_POLICY_TYPES = ("pi0", "pi05", "smolvla")
+"""LeRobot's flow-matching policies: the harness stacks N environments' rows into one ``predict_action_chunk``."""
 """LeRobot policy types with real-time chunking (``predict_action_chunk(batch, inference_delay=k,
 prev_chunk_left_over=...)``)."""
 _CHECKPOINT_FILES = ("*.json", "*.safetensors", "*.bin", "*.pt", "*.pth", "*.model")
@@ -520,6 +523,12 @@ class LeRobotSource(PolicySource):
     @property
     def supports_rtc(self) -> bool:
         return self._config().get("type") in RTC_POLICY_TYPES
+
+    @property
+    def stacks_rows(self) -> bool:
+        """Whether several environments per worker share one batched call (a DiffusionPolicy or a π0-family
+        checkpoint), guided methods included."""
+        return self._config().get("type") in ("diffusion", *FLOW_POLICY_TYPES)
 
     @property
     def has_ddim_sampler(self) -> bool:

@@ -11,14 +11,16 @@ row follows its own method's rule, so OL, CL, EMA, AC and BID rows can share a w
 3. **one** model call for the chunks of all asking rows (a DiffusionPolicy's call always has all N rows — rows that
    did not ask are computed and dropped — and each row's prior noise comes from its own episode's generator, so a
    record depends on its episode and N only; a BID row's ``n`` samples are one call of ``n`` rows of its own; other
-   sources get one call per asking row), delivered to the asking slots' drivers with the call's wall time;
+   π0 / π0.5 / SmolVLA rows likewise stack into one ``predict_action_chunk``; other sources get one call per asking
+   row), delivered to the asking slots' drivers with the call's wall time;
 4. every running slot's driver acts and its environment steps.
 
 A slot whose episode ended takes the next episode at once. Guided methods run in *waves*: the guidance of one guided
 arm is installed on the model (and handed explicitly to the rows that record observations for it) while only
 episodes of that arm run; episodes of another arm wait until the wave drains. A handle that forgets single rows
 (``reset(rows=...)``) lets a refilled row restart its own past while the others stay guided; with one that cannot,
-rows of a wave start together (synchronous waves). Several guided rows need a LeRobot DiffusionPolicy checkpoint.
+rows of a wave start together (synchronous waves). Several guided rows need a LeRobot DiffusionPolicy or π0-family
+checkpoint.
 
 Records (see :mod:`eval_libero.run.records`): :func:`base_record` fields, completed by :func:`close_record` from the
 slot's driver (steps, model calls, replans, AC's trace, the real-time fields), its video and its call times. An
@@ -44,7 +46,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from eval_libero.policies import EpisodePolicy, LeRobotSource, PolicySource
+from eval_libero.policies import FLOW_POLICY_TYPES, EpisodePolicy, LeRobotSource, PolicySource
 from eval_libero.run.arms import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.realtime import realtime_fields
@@ -297,21 +299,18 @@ def _guided_rows(model: Any, handle: Any) -> int:
     return rows
 
 
-class _DiffusionRows(_Rows):
-    """A LeRobot DiffusionPolicy over N rows: the window from an N-row history, one call for the asking rows."""
+class _StackedRows(_Rows):
+    """A LeRobot checkpoint over N rows: every running row's preprocessed observation is stacked into one N-row
+    batch per step, which a live guidance handle records (a refilled row forgets only its own past when the handle
+    can, :func:`resets_rows`), and one call serves the asking rows. Subclasses keep what their sampler reads
+    (:meth:`_push`) and make the call."""
 
     batched = True
 
     def __init__(self, shared: Any, n: int) -> None:
-        from sgac_vla.denoising.observation_batches import stack_cameras
-        from sgac_vla.history import ObservationHistory
-
         super().__init__()
         self.model, self._pre, self._post = shared
         self.n = n
-        self._stack_cameras = stack_cameras
-        self._cameras = list(self.model.config.image_features)
-        self._history = ObservationHistory(n_obs_steps=int(self.model.config.n_obs_steps))
         self._rows: list[dict[str, Any] | None] = [None] * n
         self._fresh: set[int] = set()
 
@@ -328,27 +327,53 @@ class _DiffusionRows(_Rows):
         assert slot.policy is not None
         self._rows[slot.index] = slot.policy.preprocess(slot.obs)  # type: ignore[attr-defined]
 
-    def commit(self, slots: Sequence[_Slot]) -> None:
-        filler = next(r for r in self._rows if r is not None)
-        rows = [r if r is not None else filler for r in self._rows]  # a slot never used yet repeats a row
+    def _stack(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
         stacked: dict[str, Any] = {}
         for key, value in rows[0].items():
             if isinstance(value, Tensor):
                 stacked[key] = torch.cat([r[key] for r in rows], dim=0)
             else:
                 stacked[key] = [item for r in rows for item in r[key]]
+        return stacked
+
+    def _records(self, handle: Any) -> bool:
+        """Whether ``handle`` records the observation batch (activation steering hooks the model instead)."""
+        return handle is not None
+
+    def _push(self, stacked: dict[str, Any], fresh: list[int]) -> None:
+        """Keep the step's N-row batch for the sampler (``fresh``: rows whose episode starts now)."""
+
+    def commit(self, slots: Sequence[_Slot]) -> None:
+        filler = next(r for r in self._rows if r is not None)
+        stacked = self._stack([r if r is not None else filler for r in self._rows])  # an unused slot repeats a row
         handle = self.guidance
-        if self._fresh:
-            fresh = sorted(self._fresh)
-            self._history.reset(rows=fresh)
-            if handle is not None:
-                if resets_rows(handle):
-                    handle.reset(rows=fresh)  # the other rows keep their past
-                else:
-                    handle.reset()  # a new synchronous wave: every row starts now (see EpisodeLoop.accepts)
-            self._fresh.clear()
-        if handle is not None:
+        fresh = sorted(self._fresh)
+        if fresh and handle is not None:
+            if resets_rows(handle):
+                handle.reset(rows=fresh)  # the other rows keep their past
+            else:
+                handle.reset()  # a new synchronous wave: every row starts now (see EpisodeLoop.accepts)
+        self._fresh.clear()
+        if self._records(handle):
             handle.observe(stacked)
+        self._push(stacked, fresh)
+
+
+class _DiffusionRows(_StackedRows):
+    """A LeRobot DiffusionPolicy over N rows: the window from an N-row history, one call for the asking rows."""
+
+    def __init__(self, shared: Any, n: int) -> None:
+        from sgac_vla.denoising.observation_batches import stack_cameras
+        from sgac_vla.history import ObservationHistory
+
+        super().__init__(shared, n)
+        self._stack_cameras = stack_cameras
+        self._cameras = list(self.model.config.image_features)
+        self._history = ObservationHistory(n_obs_steps=int(self.model.config.n_obs_steps))
+
+    def _push(self, stacked: dict[str, Any], fresh: list[int]) -> None:
+        if fresh:
+            self._history.reset(rows=fresh)
         window = {k: v for k, v in stacked.items() if isinstance(v, Tensor)}
         self._history.push(self._stack_cameras(window, self._cameras))
 
@@ -411,6 +436,110 @@ class _DiffusionRows(_Rows):
             raise ValueError("a DiffusionPolicy's sampler takes no keyword arguments but AC's probe (method 'rtc')")
         if request:
             return [self._call(self.model, slots, copies, probe=request["probe"])]
+        if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
+            return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
+        chunk = self._call(self.model, slots, copies)
+        return [chunk[i : i + 1] for i in range(len(slots))]
+
+    def weak(self, slot: _Slot, model: Any, copies: int) -> Tensor:
+        return self._call(model, [slot], copies).unsqueeze(0)
+
+
+class _FlowRows(_StackedRows):
+    """A LeRobot π0 / π0.5 / SmolVLA checkpoint over N rows: one ``predict_action_chunk`` call on the N-row batch.
+
+    Like :class:`_DiffusionRows`, a chunk call always runs all N rows with each row's prior noise
+    ``(chunk_size, max_action_dim)`` from its own episode's generator (rows that did not ask get zeros and are
+    dropped), and BID's samples are a call of ``copies`` rows of the asking row alone. The language tokens of every
+    row are right-padded to the checkpoint's ``tokenizer_max_length`` with a zero attention mask, so rows of
+    different tasks stack and the recorded batch keeps one shape: the models never attend to a masked token and
+    their position ids count valid tokens only, so a row's chunk is the one it gets alone, up to float rounding
+    (tested). A velocity guidance handle records the N-row batch; activation steering hooks the model and records
+    nothing (its handle forgets all rows at once, so its rows run in synchronous waves).
+    """
+
+    _TOKENS = "observation.language.tokens"
+    _MASK = "observation.language.attention_mask"
+
+    def __init__(self, shared: Any, n: int) -> None:
+        super().__init__(shared, n)
+        config = self.model.config
+        self._length = getattr(config, "tokenizer_max_length", None)
+        self._noise_shape = (int(config.chunk_size), int(config.max_action_dim))
+        self._batch: dict[str, Any] | None = None
+
+    def _pad(self, row: dict[str, Any]) -> dict[str, Any]:
+        if self._TOKENS not in row or self._length is None:
+            return row
+        tokens, mask = row[self._TOKENS], row[self._MASK]
+        missing = int(self._length) - int(tokens.shape[1])
+        if missing < 0:
+            raise ValueError(f"{self._TOKENS} holds {tokens.shape[1]} tokens, more than the checkpoint's "
+                             f"tokenizer_max_length={self._length}")
+        if missing == 0:
+            return row
+        out = dict(row)
+        out[self._TOKENS] = torch.nn.functional.pad(tokens, (0, missing), value=0)
+        out[self._MASK] = torch.nn.functional.pad(mask, (0, missing), value=0)
+        return out
+
+    def _stack(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
+        return super()._stack([self._pad(r) for r in rows])
+
+    def _records(self, handle: Any) -> bool:
+        from sgac_vla.denoising.base import LeRobotGuidanceHandle
+
+        return isinstance(handle, LeRobotGuidanceHandle)
+
+    def _push(self, stacked: dict[str, Any], fresh: list[int]) -> None:
+        self._batch = stacked
+
+    def _noise(self, rows: Sequence[int], by_row: dict[int, torch.Generator | None], copies: int) -> Tensor:
+        shape = (max(copies, 1), *self._noise_shape)
+        parts = [torch.randn(shape, generator=by_row[r]) if r in by_row else torch.zeros(shape) for r in rows]
+        noise = torch.stack(parts, dim=1).reshape(-1, *self._noise_shape)  # sample-major: sample k of row b at k·B + b
+        parameter = next(self.model.parameters())
+        return noise.to(device=parameter.device, dtype=parameter.dtype)
+
+    def _call(self, model: Any, slots: Sequence[_Slot], copies: int) -> Tensor:
+        """``(copies · rows, H, D)``, sample-major: all N rows for a chunk call, the one asking row for samples."""
+        from sgac_vla.denoising.observation_batches import repeat_rows
+
+        if self._batch is None:
+            raise RuntimeError("commit() the control step's observations before asking for chunks")
+        rows = [s.index for s in slots] if copies > 0 else list(range(self.n))
+        if copies > 0 and len(rows) != 1:
+            raise ValueError(f"a sampling call runs one row at a time, got {len(rows)}")
+        index = torch.as_tensor(rows)
+        inputs: dict[str, Any] = {}
+        for key, value in self._batch.items():
+            if isinstance(value, Tensor):
+                value = value.index_select(0, index.to(value.device))
+                inputs[key] = repeat_rows(value, copies) if copies > 1 else value
+            else:
+                picked = [value[r] for r in rows]
+                inputs[key] = picked * max(copies, 1)
+        noise = self._noise(rows, {s.index: s.generator for s in slots}, copies)
+        handle = self.guidance if model is self.model else None
+        with torch.no_grad():
+            if self._records(handle):
+                with handle.querying():
+                    chunk = model.predict_action_chunk(inputs, noise=noise)
+            else:
+                chunk = model.predict_action_chunk(inputs, noise=noise)
+        chunk = self._post(chunk).to(torch.float32)
+        if copies > 0:
+            return chunk
+        keep = torch.as_tensor([s.index for s in slots])  # the asking rows only
+        return chunk.index_select(0, keep.to(chunk.device))
+
+    def batches(self, copies: int) -> bool:
+        return copies == 0
+
+    def chunks(self, slots: Sequence[_Slot], copies: int, request: dict[str, Any]) -> list[Tensor]:
+        if request:
+            raise ValueError(f"batched π0-family rows take no sampler arguments, got {sorted(request)} (RTC and AC's "
+                             "probe run one environment per worker)")
         if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
             return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
         chunk = self._call(self.model, slots, copies)
@@ -490,8 +619,14 @@ class EpisodeLoop:
             self.loads += 1
         if self._rows is None:
             shared = self._shared
-            diffusion = isinstance(self.source, LeRobotSource) and shared[0].config.type == "diffusion"
-            self._rows = _DiffusionRows(shared, self.n) if diffusion else _Rows()
+            lerobot = isinstance(self.source, LeRobotSource)
+            kind = shared[0].config.type if lerobot else None
+            if kind == "diffusion":
+                self._rows = _DiffusionRows(shared, self.n)
+            elif kind in FLOW_POLICY_TYPES and self.n > 1:
+                self._rows = _FlowRows(shared, self.n)
+            else:
+                self._rows = _Rows()
 
     @property
     def free(self) -> int:
@@ -541,7 +676,8 @@ class EpisodeLoop:
             assert config.guidance is not None
             if not self._rows.batched and self.n > 1:
                 raise ValueError(
-                    f"method {spec.name!r} with several envs per worker needs a LeRobot DiffusionPolicy checkpoint"
+                    f"method {spec.name!r} with several envs per worker needs a LeRobot DiffusionPolicy or π0-family "
+                    "checkpoint"
                 )
             if model is None:
                 raise ValueError(f"method {spec.name!r} needs a model to guide; this policy has none")

@@ -197,7 +197,8 @@ def run_setup(
     batched, the environments per worker (a batched call rounds differently from a call of one row).
 
     Returns ``{"policy": ..., "env": ..., "weak_checkpoints": {path: sha256}}`` plus ``"run": {"envs_per_worker":
-    N}`` for N > 1 (plain JSON data; absent at N = 1, so setups recorded before batching existed still match).
+    N}`` for N > 1 (plain JSON data; absent at N = 1, so setups recorded before batching existed still match), with
+    ``"rows": "stacked"`` when a π0-family checkpoint's rows share one call (before that, each row had its own).
     """
     weak: dict[str, str] = {}
     for episode in episodes:
@@ -207,6 +208,8 @@ def run_setup(
     setup: dict[str, Any] = {"policy": source.identity(), "env": settings.outcome_fields(), "weak_checkpoints": weak}
     if envs_per_worker > 1:
         setup["run"] = {"envs_per_worker": int(envs_per_worker)}
+        if getattr(source, "stacks_rows", False) and not getattr(source, "has_ddim_sampler", True):
+            setup["run"]["rows"] = "stacked"  # π0-family rows share one call (each row's noise its own generator's)
     return setup
 
 
