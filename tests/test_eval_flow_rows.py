@@ -149,7 +149,7 @@ def test_the_camera_policy_runs_cl_and_both_guidances_on_stacked_rows(tmp_path: 
 
     source = LeRobotSource(str(CAMERA_POLICY_DIR), device="cpu")
     settings = EnvSettings(max_steps=3, image_size=64, render=LOWPOLY, convention=source.convention)  # type: ignore[arg-type]
-    specs = [method_spec("sg"), method_spec("sg", {"kind": "activation", "layers": [-1]})]
+    specs = [method_spec("sg"), method_spec("sg", {"kind": "activation", "layers": [-2]})]  # the last block changes nothing
     episodes = plan_episodes(specs, [1.0], [0], 2, [0])
     records = list(run_loop(episodes, source, settings, n=2))
     assert len(records) == 4 and all(r["error"] is None for r in records), [r.get("traceback") for r in records]
