@@ -138,7 +138,7 @@ def _replayed(seed: int, draws_before: int, policy: Any) -> torch.Generator:
 
 
 @pytest.mark.slow
-def test_the_camera_policy_runs_cl_and_both_guidances_on_stacked_rows(tmp_path: Path) -> None:
+def test_the_camera_policy_runs_both_guidances_on_stacked_rows(tmp_path: Path) -> None:
     """The shipped SmolVLA at 2 envs per worker: velocity SG and activation steering run without errors, and the
     run setup says the rows were stacked."""
     from eval_libero.policies import CAMERA_POLICY_DIR, LeRobotSource
@@ -149,7 +149,8 @@ def test_the_camera_policy_runs_cl_and_both_guidances_on_stacked_rows(tmp_path: 
 
     source = LeRobotSource(str(CAMERA_POLICY_DIR), device="cpu")
     settings = EnvSettings(max_steps=3, image_size=64, render=LOWPOLY, convention=source.convention)  # type: ignore[arg-type]
-    specs = [method_spec("sg"), method_spec("sg", {"kind": "activation", "layers": [-2]})]  # the last block changes nothing
+    # block -2: steering the last block changes nothing (the expert reads keys and values from a block's input)
+    specs = [method_spec("sg"), method_spec("sg", {"kind": "activation", "layers": [-2]})]
     episodes = plan_episodes(specs, [1.0], [0], 2, [0])
     records = list(run_loop(episodes, source, settings, n=2))
     assert len(records) == 4 and all(r["error"] is None for r in records), [r.get("traceback") for r in records]
