@@ -349,3 +349,55 @@ def test_works_with_gradients(vla: ReferenceVLA) -> None:
     grad = vla.action_head.model[1].weight.grad
     assert grad is not None and torch.isfinite(grad).all()
     vla.zero_grad(set_to_none=True)
+
+
+def _rows(*seeds: int) -> dict[str, Tensor]:
+    """A batch whose row i is the one-row observation ``obs(seeds[i])``."""
+    parts = [obs(s) for s in seeds]
+    return {k: torch.cat([p[k] for p in parts], dim=0) for k in parts[0]}
+
+
+@pytest.mark.parametrize("delta_t", [1, 2])
+def test_cached_reset_of_some_rows_restarts_only_those_rows(vla: ReferenceVLA, delta_t: int) -> None:
+    """Two rows; row 1 starts a new episode before the third call. Row 0 is steered as if nothing happened; row 1
+    is exactly unsteered on its restart call and then steered from its own new past only, as a handle reset alone
+    would steer it (Δt = 2 clamps to the restart as an episode's first calls clamp to its first)."""
+    w, layers = 1.0, [1, 2]
+    row0, row1 = [10, 11, 12, 13, 14], [20, 21, 30, 31, 32]
+    with apply_self_guidance(vla, w=w, layers=layers, mode="cached", delta_t=delta_t) as handle:
+        out = []
+        for t in range(5):
+            if t == 2:
+                handle.reset(rows=[1])
+            out.append(vla.predict_action(**_rows(row0[t], row1[t])))
+        assert [e.guided for e in handle.trace] == [False, True, True, True, True]
+    alone: dict[int, list[Tensor]] = {0: [], 1: []}
+    for row, seeds in ((0, row0), (1, row1)):
+        with apply_self_guidance(vla, w=w, layers=layers, mode="cached", delta_t=delta_t) as handle:
+            for t, seed in enumerate(seeds):
+                if row == 1 and t == 2:
+                    handle.reset()
+                alone[row].append(vla.predict_action(**obs(seed)))
+    for t in range(5):
+        for row in (0, 1):
+            assert torch.allclose(out[t][row], alone[row][t][0], atol=1e-5, rtol=0), (t, row)
+    assert torch.allclose(out[2][1], vla.predict_action(**obs(row1[2]))[0], atol=1e-6, rtol=0)
+    assert not torch.allclose(out[3][1], vla.predict_action(**obs(row1[3]))[0], atol=1e-4)
+
+
+def test_row_resets_are_checked(vla: ReferenceVLA) -> None:
+    with apply_self_guidance(vla, w=1.0, layers=[1], mode="cached") as handle:
+        handle.reset(rows=[0, 3])  # nothing called yet: nothing to forget, the rows are still checked
+        vla.predict_action(**_rows(1, 2))
+        with pytest.raises(ValueError, match=r"out of range for batch size 2"):
+            handle.reset(rows=[2])
+        with pytest.raises(ValueError, match="must be integer row indices"):
+            handle.reset(rows=[0.5])
+        with pytest.raises(ValueError, match=r"row mask has shape \(3,\)"):
+            handle.reset(rows=torch.tensor([True, False, True]))
+        handle.reset(rows=torch.tensor([False, True]))
+        vla.predict_action(**_rows(3, 4))
+        assert handle.trace[-1].guided is True
+        from eval_libero.run.loop import resets_rows
+
+        assert resets_rows(handle), "the harness refills a freed row at once instead of waiting for the wave"

@@ -455,7 +455,7 @@ class _FlowRows(_StackedRows):
     different tasks stack and the recorded batch keeps one shape: the models never attend to a masked token and
     their position ids count valid tokens only, so a row's chunk is the one it gets alone, up to float rounding
     (tested). A velocity guidance handle records the N-row batch; activation steering hooks the model and records
-    nothing (its handle forgets all rows at once, so its rows run in synchronous waves).
+    nothing. Both forget single rows (``reset(rows=...)``), so a refilled row restarts while the others stay guided.
     """
 
     _TOKENS = "observation.language.tokens"

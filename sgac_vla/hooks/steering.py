@@ -19,7 +19,10 @@ Two ways to get the past activation ``T^i(A^i_{t−1})``:
     them as the past activation. One forward at batch ``B``, plus a copy of the steered tokens per chosen
     block. The first call of an episode (after creation or :meth:`~sgac_vla.handle.GuidanceHandle.reset`),
     and any block whose output shape, dtype or device differs from the stored one, is exactly unsteered; the
-    handle's trace says which and why.
+    handle's trace says which and why. ``reset(rows=[...])`` restarts some rows of a batch only (N robots or
+    environments sharing one model): each of those rows takes its own present as its past on its next call
+    (unsteered, up to the tap's one rounding) and reaches no further back than that call afterwards, while the
+    other rows keep their past.
 
     *One chosen block*: the input of the block, ``A^i_{t−1}``, is computed by unsteered blocks in both modes,
     so cached mode at call t equals batched mode at call t whose past rows hold call t−1's input.
@@ -48,6 +51,7 @@ from torch import Tensor, nn
 
 from sgac_vla.guidance import NEGATIVES, NegativeBranch, PastObservation, check_negative, guide
 from sgac_vla.handle import GuidanceHandle, GuidanceTrace
+from sgac_vla.history import rows_mask
 from sgac_vla.hooks.blocks import BlockStack, resolve_blocks, select_layers
 from sgac_vla.hooks.positions import PositionSpec, TokenPositions
 from sgac_vla.hooks.taps import TAP_KINDS, default_tap, install_tap
@@ -118,6 +122,8 @@ class ActivationSteeringHandle(GuidanceHandle):
         self._seen: set[int] = set()  # chosen blocks the current call has passed
         # one more than Δt: a call that raised mid-stack is dropped without losing the past the next call needs
         self._stored: dict[int, deque[_StoredOutput]] = {i: deque(maxlen=delta_t + 1) for i in layers}
+        self._row_start: dict[int, int] = {}  # row -> its first call after reset(rows=...) (cached mode)
+        self._rows_seen: int | None = None  # batch rows of the last call
 
     # -------------------------------------------------------------- introspection
     @property
@@ -129,10 +135,37 @@ class ActivationSteeringHandle(GuidanceHandle):
         """Name of the hook(s) on block ``layer``."""
         return f"{self.name}:{self.stack.path}[{layer}]"
 
+    def reset(self, rows: Sequence[int] | Tensor | None = None) -> None:
+        """Start a new episode for all rows (``None``: the next call is unsteered; clears the trace), or only for
+        ``rows`` (indices or a bool mask over the last call's rows). In cached mode those rows' next call takes its
+        own present as its past, so they get exactly the unsteered output while the other rows stay steered, and a
+        later call reaches no further back than the row's restart (Δt > 1). Batched mode keeps no past: the caller
+        stacks each row's own past, so there is nothing to forget.
+
+        Raises:
+            ValueError: ``rows`` fractional, negative or out of range of the last call's batch, or a mask of another
+                shape.
+        """
+        if rows is None:
+            super().reset()
+            return
+        index = torch.as_tensor(rows)
+        if self._rows_seen is not None:
+            size = self._rows_seen
+        elif index.dtype == torch.bool:
+            size = index.numel()
+        else:  # nothing called yet: no row has a past to forget (the rows are still checked)
+            size = int(index.max()) + 1 if index.numel() and not index.is_floating_point() else 0
+        mask = rows_mask(rows, size)
+        for row in mask.nonzero().flatten().tolist():
+            self._row_start[int(row)] = self._call + 1
+
     def _reset(self) -> None:
         self._call = -1
         self._entry = None
         self._seen = set()
+        self._row_start.clear()
+        self._rows_seen = None
         for stored in self._stored.values():
             stored.clear()
 
@@ -205,12 +238,27 @@ class ActivationSteeringHandle(GuidanceHandle):
         steered[:half, index] = guide(hidden[:half, index], hidden[half:, index], self._w)
         return steered
 
+    def _restarted_past(self, layer: int, past: Tensor, target: int) -> Tensor:
+        """``past`` with the rows restarted after call ``target`` taken from their own restart (their own present
+        on the call they restart at)."""
+        late = {row: start for row, start in self._row_start.items() if start > target and row < past.shape[0]}
+        if not late:
+            return past
+        out = past.clone()
+        for row, start in late.items():
+            source = next(s for s in self._stored[layer] if s.call == min(start, self._call))
+            out[row] = source.tokens[row]
+        return out
+
     def _steer_cached(self, layer: int, hidden: Tensor) -> Tensor | None:
         entry = self._open_call(layer, hidden.shape[0])
+        self._rows_seen = int(hidden.shape[0])
         index = self.positions.index(hidden.shape[1], hidden.device)
         tokens = hidden if self.positions.everything else hidden[:, index]
         stored = self._stored[layer]
         target = max(self._call - self.delta_t, 0)
+        if layer == self._first_layer:  # restarts that reach no further back than Δt are plain past now
+            self._row_start = {r: s for r, s in self._row_start.items() if s > target}
         past = next((s for s in stored if s.call == target), None)
         stored.append(
             _StoredOutput(self._call, hidden.shape, hidden.dtype, hidden.device, tokens.detach().clone())
@@ -232,10 +280,11 @@ class ActivationSteeringHandle(GuidanceHandle):
             self._not_steered(entry, "w=0")
             return None
         self._steered(entry, layer)
+        past_tokens = self._restarted_past(layer, past.tokens, target)
         if self.positions.everything:
-            return guide(hidden, past.tokens, self._w)
+            return guide(hidden, past_tokens, self._w)
         steered = hidden.clone()
-        steered[:, index] = guide(tokens, past.tokens, self._w)
+        steered[:, index] = guide(tokens, past_tokens, self._w)
         return steered
 
     def __repr__(self) -> str:
