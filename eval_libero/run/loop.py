@@ -343,6 +343,29 @@ class _StackedRows(_Rows):
     def _push(self, stacked: dict[str, Any], fresh: list[int]) -> None:
         """Keep the step's N-row batch for the sampler (``fresh``: rows whose episode starts now)."""
 
+    def _call(self, model: Any, slots: Sequence[_Slot], copies: int) -> Tensor:
+        """``(copies · rows, H, D)``, sample-major: a chunk call over all N rows (the asking rows' chunks kept) or
+        ``copies`` samples of the one asking row."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _asking(chunk: Tensor, slots: Sequence[_Slot]) -> Tensor:
+        """The rows of an N-row chunk call that asked."""
+        keep = torch.as_tensor([s.index for s in slots])
+        return chunk.index_select(0, keep.to(chunk.device))
+
+    def batches(self, copies: int) -> bool:
+        return copies == 0
+
+    def _split(self, slots: Sequence[_Slot], copies: int) -> list[Tensor]:
+        if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
+            return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
+        chunk = self._call(self.model, slots, copies)
+        return [chunk[i : i + 1] for i in range(len(slots))]
+
+    def weak(self, slot: _Slot, model: Any, copies: int) -> Tensor:
+        return self._call(model, [slot], copies).unsqueeze(0)
+
     def commit(self, slots: Sequence[_Slot]) -> None:
         filler = next(r for r in self._rows if r is not None)
         stacked = self._stack([r if r is not None else filler for r in self._rows])  # an unused slot repeats a row
@@ -423,26 +446,14 @@ class _DiffusionRows(_StackedRows):
                 chunk = model.diffusion.generate_actions(inputs, noise=noise)
         self.last_evals = (_guided_rows(model, handle) - before) / len(rows)  # each row's share of the call
         chunk = self._post(chunk).to(torch.float32)
-        if alone:
-            return chunk
-        keep = torch.as_tensor([s.index for s in slots])  # the asking rows only
-        return chunk.index_select(0, keep.to(chunk.device))
-
-    def batches(self, copies: int) -> bool:
-        return copies == 0
+        return chunk if alone else self._asking(chunk, slots)
 
     def chunks(self, slots: Sequence[_Slot], copies: int, request: dict[str, Any]) -> list[Tensor]:
         if request and set(request) != {"probe"}:
             raise ValueError("a DiffusionPolicy's sampler takes no keyword arguments but AC's probe (method 'rtc')")
         if request:
             return [self._call(self.model, slots, copies, probe=request["probe"])]
-        if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
-            return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
-        chunk = self._call(self.model, slots, copies)
-        return [chunk[i : i + 1] for i in range(len(slots))]
-
-    def weak(self, slot: _Slot, model: Any, copies: int) -> Tensor:
-        return self._call(model, [slot], copies).unsqueeze(0)
+        return self._split(slots, copies)
 
 
 class _FlowRows(_StackedRows):
@@ -528,25 +539,13 @@ class _FlowRows(_StackedRows):
             else:
                 chunk = model.predict_action_chunk(inputs, noise=noise)
         chunk = self._post(chunk).to(torch.float32)
-        if copies > 0:
-            return chunk
-        keep = torch.as_tensor([s.index for s in slots])  # the asking rows only
-        return chunk.index_select(0, keep.to(chunk.device))
-
-    def batches(self, copies: int) -> bool:
-        return copies == 0
+        return chunk if copies > 0 else self._asking(chunk, slots)
 
     def chunks(self, slots: Sequence[_Slot], copies: int, request: dict[str, Any]) -> list[Tensor]:
         if request:
             raise ValueError(f"batched π0-family rows take no sampler arguments, got {sorted(request)} (RTC and AC's "
                              "probe run one environment per worker)")
-        if copies > 0:  # (copies, H, D) of one row -> (1, copies, H, D)
-            return [self._call(self.model, [slot], copies).unsqueeze(0) for slot in slots]
-        chunk = self._call(self.model, slots, copies)
-        return [chunk[i : i + 1] for i in range(len(slots))]
-
-    def weak(self, slot: _Slot, model: Any, copies: int) -> Tensor:
-        return self._call(model, [slot], copies).unsqueeze(0)
+        return self._split(slots, copies)
 
 
 def _count_evals(slot: _Slot, evals: float | None) -> None:
