@@ -274,7 +274,7 @@ def env_choice(env_cfg: Mapping[str, Any], source: PolicySource) -> tuple[int | 
     return image_size, render
 
 
-def _check_batchable(source: PolicySource, shared: Any, methods: Sequence[MethodSpec], policy: str) -> None:
+def _check_batchable(source: PolicySource, methods: Sequence[MethodSpec], policy: str) -> None:
     """Guided methods share one model among a worker's rows only for LeRobot DiffusionPolicy and π0-family
     checkpoints (their rows stack into one call)."""
     from eval_libero.policies import LeRobotSource
@@ -471,7 +471,7 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
     if envs < 1:
         raise ValueError(f"--envs-per-worker: must be >= 1, got {envs}")
     if envs > 1:
-        _check_batchable(source, shared, methods, args.policy)
+        _check_batchable(source, methods, args.policy)
     ray_options = _ray_options(args, workers)
     env_cfg, mt = config["env"], config["moving_target"]
     image_size, render = env_choice(env_cfg, source)

@@ -157,3 +157,17 @@ def test_the_camera_policy_runs_both_guidances_on_stacked_rows(tmp_path: Path) -
     assert all(r["steps"] == 3 for r in records)
     assert run_setup(source, settings, episodes, envs_per_worker=2)["run"] == {"envs_per_worker": 2, "rows": "stacked"}
     assert "rows" not in run_setup(source, settings, episodes, envs_per_worker=1).get("run", {})
+
+
+def test_several_envs_per_worker_with_guidance_need_a_stacking_checkpoint() -> None:
+    from eval_libero.cli import _check_batchable
+    from eval_libero.policies import CAMERA_POLICY_DIR, LeRobotSource, ScriptedSource
+
+    camera = LeRobotSource(str(CAMERA_POLICY_DIR), device="cpu")
+    assert camera.stacks_rows
+    _check_batchable(camera, [method_spec("sg"), method_spec("ag"), method_spec("cl")], "camera")  # accepted
+    with pytest.raises(ValueError, match=r"guided methods \['sg'\] needs a LeRobot DiffusionPolicy or π0 / π0.5 / "
+                                         r"SmolVLA checkpoint; policy 'scripted' is not one"):
+        _check_batchable(ScriptedSource(), [method_spec("sg"), method_spec("cl")], "scripted")
+    with pytest.raises(ValueError, match="method rtc"):
+        _check_batchable(camera, [method_spec("rtc")], "camera")
