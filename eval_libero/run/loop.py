@@ -36,6 +36,7 @@ import math
 import time
 import traceback
 import weakref
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -299,7 +300,7 @@ def _guided_rows(model: Any, handle: Any) -> int:
     return rows
 
 
-class _StackedRows(_Rows):
+class _StackedRows(_Rows, ABC):
     """A LeRobot checkpoint over N rows: every running row's preprocessed observation is stacked into one N-row
     batch per step, which a live guidance handle records (a refilled row forgets only its own past when the handle
     can, :func:`resets_rows`), and one call serves the asking rows. Subclasses keep what their sampler reads
@@ -343,10 +344,10 @@ class _StackedRows(_Rows):
     def _push(self, stacked: dict[str, Any], fresh: list[int]) -> None:
         """Keep the step's N-row batch for the sampler (``fresh``: rows whose episode starts now)."""
 
+    @abstractmethod
     def _call(self, model: Any, slots: Sequence[_Slot], copies: int) -> Tensor:
         """``(copies · rows, H, D)``, sample-major: a chunk call over all N rows (the asking rows' chunks kept) or
         ``copies`` samples of the one asking row."""
-        raise NotImplementedError
 
     @staticmethod
     def _asking(chunk: Tensor, slots: Sequence[_Slot]) -> Tensor:
