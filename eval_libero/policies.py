@@ -89,10 +89,10 @@ BUNDLED_VLM_SUBDIR = "vlm"
 WEAK_SUBDIR = "weak"
 """Sub-folder of a checkpoint holding its weak model (BID's / AutoGuidance's), when it ships one."""
 RTC_POLICY_TYPES = ("pi0", "pi05", "smolvla")
-FLOW_POLICY_TYPES = ("pi0", "pi05", "smolvla")
-"""LeRobot's flow-matching policies: the harness stacks N environments' rows into one ``predict_action_chunk``."""
 """LeRobot policy types with real-time chunking (``predict_action_chunk(batch, inference_delay=k,
 prev_chunk_left_over=...)``)."""
+FLOW_POLICY_TYPES = ("pi0", "pi05", "smolvla")
+"""LeRobot's flow-matching policies: the harness stacks N environments' rows into one ``predict_action_chunk``."""
 _CHECKPOINT_FILES = ("*.json", "*.safetensors", "*.bin", "*.pt", "*.pth", "*.model")
 """The checkpoint files whose bytes identify a policy (config, weights, processors, tokenizers)."""
 _NOT_IDENTITY = frozenset({"train_log.json"})
