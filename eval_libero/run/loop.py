@@ -470,29 +470,29 @@ class _FlowRows(_StackedRows):
     nothing. Both forget single rows (``reset(rows=...)``), so a refilled row restarts while the others stay guided.
     """
 
-    _TOKENS = "observation.language.tokens"
-    _MASK = "observation.language.attention_mask"
-
     def __init__(self, shared: Any, n: int) -> None:
+        from lerobot.utils.constants import OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+
         super().__init__(shared, n)
+        self._tokens_key, self._mask_key = OBS_LANGUAGE_TOKENS, OBS_LANGUAGE_ATTENTION_MASK
         config = self.model.config
         self._length = getattr(config, "tokenizer_max_length", None)
         self._noise_shape = (int(config.chunk_size), int(config.max_action_dim))
         self._batch: dict[str, Any] | None = None
 
     def _pad(self, row: dict[str, Any]) -> dict[str, Any]:
-        if self._TOKENS not in row or self._length is None:
+        if self._tokens_key not in row or self._length is None:
             return row
-        tokens, mask = row[self._TOKENS], row[self._MASK]
+        tokens, mask = row[self._tokens_key], row[self._mask_key]
         missing = int(self._length) - int(tokens.shape[1])
         if missing < 0:
-            raise ValueError(f"{self._TOKENS} holds {tokens.shape[1]} tokens, more than the checkpoint's "
+            raise ValueError(f"{self._tokens_key} holds {tokens.shape[1]} tokens, more than the checkpoint's "
                              f"tokenizer_max_length={self._length}")
         if missing == 0:
             return row
         out = dict(row)
-        out[self._TOKENS] = torch.nn.functional.pad(tokens, (0, missing), value=0)
-        out[self._MASK] = torch.nn.functional.pad(mask, (0, missing), value=0)
+        out[self._tokens_key] = torch.nn.functional.pad(tokens, (0, missing), value=0)
+        out[self._mask_key] = torch.nn.functional.pad(mask, (0, missing), value=0)
         return out
 
     def _stack(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
