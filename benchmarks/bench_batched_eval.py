@@ -31,7 +31,7 @@ from pathlib import Path
 
 import torch
 
-from eval_libero.policies import default_policy_source, resolve_policy
+from eval_libero.policies import FLOW_POLICY_TYPES, default_policy_source, resolve_policy
 from eval_libero.reporting.summary import wilson_interval
 from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop, _Rows, batch_order
@@ -100,7 +100,7 @@ def main() -> None:
     else:
         source = resolve_policy(args.policy, device=args.device)
     shared = source.load_shared()
-    flow = getattr(shared[0], "config", None) is not None and shared[0].config.type in ("pi0", "pi05", "smolvla")
+    flow = getattr(source, "policy_type", None) in FLOW_POLICY_TYPES
     rows = []
     for method in args.methods:
         for n in args.ns:

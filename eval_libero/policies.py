@@ -525,10 +525,16 @@ class LeRobotSource(PolicySource):
         return self._config().get("type") in RTC_POLICY_TYPES
 
     @property
+    def policy_type(self) -> str | None:
+        """The checkpoint's LeRobot policy type (``config.json``'s ``type``: ``diffusion``, ``smolvla``, ...)."""
+        kind = self._config().get("type")
+        return kind if isinstance(kind, str) else None
+
+    @property
     def stacks_rows(self) -> bool:
         """Whether several environments per worker share one batched call (a DiffusionPolicy or a π0-family
         checkpoint), guided methods included."""
-        return self._config().get("type") in ("diffusion", *FLOW_POLICY_TYPES)
+        return self.policy_type in ("diffusion", *FLOW_POLICY_TYPES)
 
     @property
     def has_ddim_sampler(self) -> bool:

@@ -53,12 +53,19 @@ def _batch_size(frame: Mapping[str, Any]) -> int:
     return distinct.pop()
 
 
-def rows_mask(rows: Sequence[int] | Tensor | None, batch: int) -> Tensor:
+def rows_mask(rows: Sequence[int] | Tensor | None, batch: int | None) -> Tensor:
     """``rows`` (integer indices or a ``(batch,)`` bool mask; ``None``: all) as a ``(batch,)`` bool mask (CPU).
+
+    ``batch=None``: the batch is not known yet (a handle that has seen no call): the rows are still checked, and the
+    mask is as long as they need (a mask's own length, or the largest index + 1).
 
     Raises:
         ValueError: fractional (or complex) values, a mask of another shape, or indices out of range.
     """
+    if batch is None:
+        idx = torch.as_tensor([] if rows is None else rows)
+        integral = not (idx.dtype == torch.bool or idx.is_floating_point() or idx.is_complex())
+        batch = int(idx.max()) + 1 if integral and idx.numel() else idx.numel() if not integral else 0
     mask = torch.zeros(batch, dtype=torch.bool)
     if rows is None:
         mask[:] = True

@@ -619,8 +619,7 @@ class EpisodeLoop:
             self.loads += 1
         if self._rows is None:
             shared = self._shared
-            lerobot = isinstance(self.source, LeRobotSource)
-            kind = shared[0].config.type if lerobot else None
+            kind = self.source.policy_type if isinstance(self.source, LeRobotSource) else None
             if kind == "diffusion":
                 self._rows = _DiffusionRows(shared, self.n)
             elif kind in FLOW_POLICY_TYPES and self.n > 1:

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.policies import PolicySource, files_sha256
+from eval_libero.policies import FLOW_POLICY_TYPES, PolicySource, files_sha256
 from eval_libero.run.lock import write_atomic
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.progress import Progress
@@ -208,7 +208,7 @@ def run_setup(
     setup: dict[str, Any] = {"policy": source.identity(), "env": settings.outcome_fields(), "weak_checkpoints": weak}
     if envs_per_worker > 1:
         setup["run"] = {"envs_per_worker": int(envs_per_worker)}
-        if getattr(source, "stacks_rows", False) and not getattr(source, "has_ddim_sampler", True):
+        if getattr(source, "policy_type", None) in FLOW_POLICY_TYPES:
             setup["run"]["rows"] = "stacked"  # π0-family rows share one call (each row's noise its own generator's)
     return setup
 

@@ -212,12 +212,9 @@ class LeRobotGuidanceHandle(GuidanceHandle):
             super().reset()
             return
         batch = self.history.batch
-        if batch is None:  # nothing recorded: no row has a past to forget (the rows are still checked)
-            index = torch.as_tensor(rows)
-            size = index.numel() if index.dtype == torch.bool or index.is_floating_point() else None
-            rows_mask(rows, size if size is not None else int(index.max()) + 1 if index.numel() else 0)
-            return
-        self.history.reset(rows_mask(rows, batch))
+        mask = rows_mask(rows, batch)  # nothing recorded (batch None): no row has a past, the rows are still checked
+        if batch is not None:
+            self.history.reset(mask)
 
     def _reset(self) -> None:
         self.recorder.reset()

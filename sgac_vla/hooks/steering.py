@@ -149,14 +149,7 @@ class ActivationSteeringHandle(GuidanceHandle):
         if rows is None:
             super().reset()
             return
-        index = torch.as_tensor(rows)
-        if self._rows_seen is not None:
-            size = self._rows_seen
-        elif index.dtype == torch.bool:
-            size = index.numel()
-        else:  # nothing called yet: no row has a past to forget (the rows are still checked)
-            size = int(index.max()) + 1 if index.numel() and not index.is_floating_point() else 0
-        mask = rows_mask(rows, size)
+        mask = rows_mask(rows, self._rows_seen)  # no call yet (None): nothing to forget, the rows are still checked
         for row in mask.nonzero().flatten().tolist():
             self._row_start[int(row)] = self._call + 1
 
