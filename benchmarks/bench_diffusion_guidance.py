@@ -7,7 +7,7 @@ DiffusionPolicy (DDIM-30, horizon 16) this measures
   the past prefix KV cache reused), BID with N = 15 samples in one batched call, and BID with its weak policy
   (N = 15 more samples from a second checkpoint, as BID's default setting);
 * **per control step**: mean wall time per step of a ``--steps`` long episode -- vanilla open loop
-  (LeRobot's ``select_action``, h = H/2), vanilla closed loop, SG batched + AC (τ = 0.97: a chunk every
+  (LeRobot's ``select_action``, h = H/2), vanilla closed loop, SG batched + the paper's AC (τ = 0.97: a chunk every
   step), SG cached + AC, BID closed loop (h = 1) without and with the weak policy;
 * **FLOPs per chunk** with ``torch.utils.flop_counter.FlopCounterMode``.
 
@@ -41,7 +41,7 @@ from torch import Tensor
 
 from sgac_vla.denoising.observation_batches import repeat_rows
 from sgac_vla.denoising.sgac_policy import SGACPolicy
-from sgac_vla.executors import BidirectionalDecoding, ClosedLoop
+from sgac_vla.executors import PAPER_AC, BidirectionalDecoding, ClosedLoop
 from sgac_vla.testing.lerobot_policies import (
     BENCHMARK_PI0_SIZES,
     count_parameters,
@@ -124,9 +124,10 @@ def measure_model(
     horizon = plain.predict_action_chunk(dict(inputs[0])).shape[1]
 
     # ---------------------------------------------------------------- per chunk
-    guided = {"sg_batched": SGACPolicy(build(0), w=W, **({"mode": "batched"} if flow else {}))}
+    paper_ac = {"executor_params": dict(PAPER_AC)}  # a chunk every step (the shipped AC queries every 2nd)
+    guided = {"sg_batched": SGACPolicy(build(0), w=W, **paper_ac, **({"mode": "batched"} if flow else {}))}
     if flow:
-        guided["sg_cached"] = SGACPolicy(build(0), w=W, mode="cached")
+        guided["sg_cached"] = SGACPolicy(build(0), w=W, mode="cached", **paper_ac)
     bid_strong, bid_weak = _samples(plain), _samples(weak)
 
     def bid_with_weak(batch: dict[str, Any]) -> Tensor:

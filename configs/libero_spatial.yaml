@@ -19,11 +19,14 @@ methods:               # parameters of each method (see eval_libero/run/arms.py)
   cl: {}                                           # closed loop: replan every step
   ema: {lam: 0.5}                                  # temporal ensembling, weight of the old plan
   bid: {h: 8, num_samples: 15, num_modes: 3, beta: 0.99, weak_checkpoint: null}   # null: strong samples only
-  ac: {tau: 0.97, metric: cos, stats: raw, chunk: null}   # tau 0.97 closed-loop setting; 0.99 in the open-loop one
+  ac: {tau: -1.0, metric: cos, stats: raw, chunk: null, blend: 0.5, period: 2}
+  # the shipped rule (docs/adaptive_rules.md): a query every 2nd step, every chunk kept (tau -1) and blended
+  # (0.5); the paper's AC is tau 0.97, blend null, period 1 (configs/paper_ac.yaml)
   # stats: raw (env units) | checkpoint (the checkpoint's normalised actions); chunk: null (the whole predicted
   # future) | N (AC sees the first N actions of each chunk, e.g. 8 = n_action_steps)
   sg: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, executor: cl}
-  sg+ac: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, tau: 0.97, metric: cos, stats: raw, chunk: null}
+  sg+ac: {w: 1.0, delta_t: 1, negative: past, kind: auto, layers: null, tau: -1.0, metric: cos, stats: raw, chunk: null,
+          blend: 0.5, period: 2}
   # kind: auto (velocity guidance for pi0/pi05/SmolVLA, epsilon for DiffusionPolicy) | activation (steer the
   # transformer blocks in layers, e.g. [-2, -1], OpenVLA-OFT style) | velocity | epsilon
   ag: {w: 1.0, weak_checkpoint: null, executor: cl}   # AutoGuidance needs a weaker checkpoint directory

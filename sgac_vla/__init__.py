@@ -5,7 +5,8 @@ One call makes a policy self-guided, an executor decides when to replan::
     from sgac_vla import apply_self_guidance, AdaptiveChunking
     handle = apply_self_guidance(policy, w=1.0)          # LeRobot π0 / π0.5 / SmolVLA / DiffusionPolicy
     handle = apply_self_guidance(vla, w=0.5, layers=[-2]) # a transformer VLA (activation steering)
-    executor = AdaptiveChunking(chunk_policy, tau=0.97)
+    executor = AdaptiveChunking(chunk_policy)             # shipped: a chunk every 2nd step, blended (λ = 0.5)
+    paper = AdaptiveChunking.paper(chunk_policy)          # the paper's AC: every step, keep while cos ≥ 0.97
 
 and one typed configuration composes the two (what the harness, ``sgac-rollout`` and the policy server run)::
 

@@ -4,7 +4,7 @@ A configuration has two typed parts, validated when built (bad input fails befor
 
     config = SGACConfig(
         guidance=GuidanceConfig(w=1.0, negative="past", delta_t=1),   # None: unguided
-        executor=ExecutorConfig("ac", {"tau": 0.97}),                  # defaults from the executor class
+        executor=ExecutorConfig("ac", {"period": 1}),                  # defaults from the executor class
     )
     run = config.compose(source, model=policy)   # guidance installed on ``policy``, executor on ``source``
     run.reset()                                  # new episode: no plan, no past
@@ -36,7 +36,14 @@ from sgac_vla.adapters import ADAPTERS, apply_self_guidance
 from sgac_vla.execution.driver import ChunkDriver, IdleRule
 from sgac_vla.execution.latency import Latency
 from sgac_vla.execution.rules import Rule
-from sgac_vla.executors import EXECUTORS, ChunkExecutor, executor_defaults, make_executor, make_rule
+from sgac_vla.executors import (
+    EXECUTORS,
+    ChunkExecutor,
+    executor_defaults,
+    make_executor,
+    make_rule,
+    nullable_parameters,
+)
 from sgac_vla.guidance import DEFAULT_W, NEGATIVES, NegativeBranch, check_weight, is_weight
 from sgac_vla.handle import GuidanceHandle
 
@@ -240,7 +247,7 @@ class SGACConfig:
 
     Attributes:
         guidance: how the model is guided, ``None`` for an unguided run.
-        executor: which executor runs the chunks (AC with τ = 0.97 by default).
+        executor: which executor runs the chunks (AC, the shipped rule, by default).
     """
 
     guidance: GuidanceConfig | None = field(default_factory=GuidanceConfig)
@@ -249,13 +256,17 @@ class SGACConfig:
     @classmethod
     def from_flat(cls, *, executor: str, guided: bool = True, **flat: Any) -> SGACConfig:
         """From flat keys: :data:`GUIDANCE_KEYS` (plus ``options``) build the guidance when ``guided``; every
-        other key is an executor parameter (``None`` values are dropped: "keep the default").
+        other key is an executor parameter. A ``None`` value is dropped ("keep the default") unless the executor's
+        parameter takes ``None`` as a value (:func:`~sgac_vla.executors.nullable_parameters`, e.g. AC's
+        ``blend=None``: no blend, where the shipped default blends).
 
         Raises:
             ValueError: a guidance key for an unguided run, or any value :class:`GuidanceConfig` /
                 :class:`ExecutorConfig` refuses.
         """
-        given = {k: v for k, v in flat.items() if v is not None}
+        nullable = nullable_parameters(executor) if executor in EXECUTORS else frozenset()
+        nullable -= {*GUIDANCE_KEYS, "options"}
+        given = {k: v for k, v in flat.items() if v is not None or k in nullable}
         guidance_part = {k: given.pop(k) for k in (*GUIDANCE_KEYS, "options") if k in given}
         if guidance_part and not guided:
             raise ValueError(f"an unguided run takes no guidance settings, got {sorted(guidance_part)}")

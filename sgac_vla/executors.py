@@ -18,8 +18,9 @@ chunk, deliver, act. Every executor keeps per-row state (``reset(rows=...)`` res
 :class:`OpenLoop` ``(h)``        query every ``h`` steps, execute the first ``h`` actions (``h = H/2``: the paper's
                                  OL; ``h = 1``: closed loop, :class:`ClosedLoop`)
 :class:`TemporalEnsemble`        query every step, execute the EMA Â_t = λ·Â_{t−1} + (1−λ)·A_t of overlapping plans
-:class:`AdaptiveChunking`        query every step; keep the queue while sim(queue[0], new[0]) ≥ τ (appending
-                                 new[H−1]), else replace it by the new chunk (the paper's AC)
+:class:`AdaptiveChunking`        keep the queue while sim(queue[0], new[0]) ≥ τ, else replace it by the new chunk;
+                                 default: a query every 2nd step, every chunk kept and blended (λ = 0.5, τ = −1);
+                                 :meth:`AdaptiveChunking.paper`: every step, τ = 0.97, appending new[H−1]
 :class:`BidirectionalDecoding`   BID: pick among ``N`` samples by backward coherence and forward contrast
 :class:`RealtimeExecutor`        any of them with calls that take time (stale actions dropped; RTC)
 =============================  =================================================================================
@@ -37,7 +38,17 @@ from torch import Tensor
 from sgac_vla.execution import rules
 from sgac_vla.execution.driver import ChunkDriver, IdleRule, StepTrace, drive_step
 from sgac_vla.execution.latency import Latency
-from sgac_vla.execution.rules import DEFAULT_TAU, METRICS, ACRule, ActionStats, Metric, Rule
+from sgac_vla.execution.rules import (
+    DEFAULT_AC,
+    DEFAULT_TAU,
+    METRICS,
+    PAPER_AC,
+    PAPER_TAU,
+    ACRule,
+    ActionStats,
+    Metric,
+    Rule,
+)
 
 __all__ = [
     "ChunkPolicy",
@@ -50,12 +61,16 @@ __all__ = [
     "AdaptiveChunking",
     "BidirectionalDecoding",
     "RealtimeExecutor",
+    "DEFAULT_AC",
     "DEFAULT_TAU",
     "METRICS",
+    "PAPER_AC",
+    "PAPER_TAU",
     "ActionStats",
     "EXECUTORS",
     "executor_defaults",
     "make_executor",
+    "nullable_parameters",
     "make_rule",
 ]
 
@@ -235,18 +250,25 @@ class TemporalEnsemble(ChunkExecutor):
 
 
 class AdaptiveChunking(ChunkExecutor):
-    """Adaptive chunking (AC): query every step, keep the plan while it still agrees with the new one.
+    """Adaptive chunking (AC): keep the plan while it still agrees with the new chunk, else replace it.
 
-    Per row, with the queue head q = queue[0] (the action about to run) and the new chunk's head n = new[0]:
+    Per row, at each query, with the queue head q = queue[0] (the action about to run) and the new chunk's head
+    n = new[0]:
 
     * ``cos``: keep if cos(q, n) ≥ τ;  ``l1`` / ``l2``: keep if ‖q − n‖ ≤ τ (mean absolute / Euclidean);
-    * keep → append new[H−1] to the queue (its length stays H), execute q;
+    * keep → merge the new chunk into the queue (``blend=λ``: λ·queue + (1 − λ)·new on the overlap; ``None``: append
+      new[H−1]), execute the queue's head;
     * otherwise → replace the queue with the new chunk and execute new[0].
+
+    The defaults are the shipped rule (:data:`~sgac_vla.execution.rules.DEFAULT_AC`, docs/adaptive_rules.md): a
+    query every 2nd step (``period=2``, half closed loop's model calls), τ = −1 (every chunk kept), λ = 0.5. The
+    paper's AC (a query every step, τ = 0.97, append) is :meth:`paper`.
 
     Args:
         policy: chunk policy, ``obs -> (B, H, D)``.
-        tau: threshold τ. For ``cos`` in [−1, 1] (0.97 closed-loop setting, 0.99 open-loop setting), or
-            ``math.inf`` to always replan (exactly closed loop); for ``l1``/``l2`` a distance ≥ 0 (0.1 in the paper).
+        tau: threshold τ. For ``cos`` in [−1, 1] (−1 shipped: always keep; the paper's 0.97 closed-loop setting,
+            0.99 open-loop setting), or ``math.inf`` to always replan (exactly closed loop at ``period=1``); for
+            ``l1``/``l2`` a distance ≥ 0 (0.1 in the paper) must be given.
         metric: ``"cos"`` (default), ``"l1"`` or ``"l2"``.
         stats: compare in a normalised action space (:class:`ActionStats` or a stats mapping) instead of raw.
         chunk: use only the first ``chunk`` actions of every predicted chunk (e.g. the ``n_action_steps`` a
@@ -257,7 +279,8 @@ class AdaptiveChunking(ChunkExecutor):
             gripper from the newest chunk, a keep retains m actions, n confirming samples — ``policy`` then
             returns ``(B, n, H, D)`` —, a probe after k denoising steps — ``policy`` then takes ``probe=``, as
             :class:`~sgac_vla.denoising.source.LeRobotChunks` over a DiffusionPolicy does —, a keep that appends
-            nothing, a keep that blends like EMA, a query only every m steps); at their defaults the paper's AC.
+            nothing, a keep that blends like EMA, a query only every m steps); at their paper values (``None`` /
+            1 / ``True``) the paper's AC.
     """
 
     def __init__(
@@ -276,7 +299,7 @@ class AdaptiveChunking(ChunkExecutor):
         confirm: int = rules.AdaptiveChunkingRule.confirm,
         probe: int | None = None,
         append: bool = rules.AdaptiveChunkingRule.append,
-        blend: float | None = None,
+        blend: float | None = rules.AdaptiveChunkingRule.blend,
         period: int = rules.AdaptiveChunkingRule.period,
         **runtime: Any,
     ) -> None:
@@ -288,6 +311,13 @@ class AdaptiveChunking(ChunkExecutor):
             rule.check_horizon(horizon)
             horizon = chunk
         super().__init__(policy, rule, horizon, **runtime)
+
+    @classmethod
+    def paper(cls, policy: ChunkPolicy, horizon: int | None = None, **options: Any) -> AdaptiveChunking:
+        """The paper's AC (:data:`~sgac_vla.execution.rules.PAPER_AC`: a query every step, keep while
+        cos(queue[0], new[0]) ≥ 0.97 and append new[H−1], else replace), with ``options`` (any of the rule's, e.g.
+        ``tau=0.99``, and runtime arguments) over it."""
+        return cls(policy, horizon=horizon, **{**PAPER_AC, **options})
 
     tau = _rule_parameter("tau", "The threshold τ.")
     metric = _rule_parameter("metric", "``cos``, ``l1`` or ``l2``.")
@@ -412,6 +442,20 @@ def executor_defaults(name: str) -> dict[str, Any]:
             continue
         out[f.name] = inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
     return out
+
+
+def nullable_parameters(name: str) -> frozenset[str]:
+    """The parameters of executor ``name`` that take ``None`` as a value (e.g. AC's ``blend=None``: no blend,
+    while its default blends), read off the rule's field types.
+
+    Raises:
+        ValueError: unknown ``name``.
+    """
+    executor_defaults(name)
+    return frozenset(
+        f.name for f in dataclasses.fields(rules.RULES[name])  # type: ignore[arg-type]
+        if "None" in str(f.type)
+    )
 
 
 def make_rule(name: str, **params: Any) -> Rule:

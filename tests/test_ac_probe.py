@@ -51,7 +51,7 @@ def test_an_agreeing_probe_stops_after_k_steps_with_the_clean_sample_prediction(
 
 
 def test_the_rule_asks_its_comparison_and_refuses_what_it_cannot_do() -> None:
-    rule = AdaptiveChunkingRule(tau=0.97, probe=2)
+    rule = AdaptiveChunkingRule.paper(tau=0.97, probe=2)
     assert rule.requests and not rule.sampled
     plan = torch.tensor([[1.0, 0.0], [1.0, 0.0]])
     row = RowState(plan=plan.clone(), fresh=False)
@@ -61,15 +61,15 @@ def test_the_rule_asks_its_comparison_and_refuses_what_it_cannot_do() -> None:
     assert not probe.agrees(torch.tensor([[[0.0, 1.0], [1.0, 0.0]]]))
     assert not rule.request(RowState(), 0)["probe"].agrees(plan[None]), "a row without a plan needs a full sample"
     assert not rule.request(None, 0)["probe"].agrees(plan[None])
-    assert AdaptiveChunkingRule(tau=0.97).request(row, 0) == {} and not AdaptiveChunkingRule().requests
+    assert AdaptiveChunkingRule.paper(tau=0.97).request(row, 0) == {} and not AdaptiveChunkingRule.paper().requests
     with pytest.raises(ValueError, match="latency 0"):
         rule.request(row, 2)
     with pytest.raises(ValueError, match="cannot be combined with confirm"):
-        AdaptiveChunkingRule(probe=2, confirm=2)
+        AdaptiveChunkingRule.paper(probe=2, confirm=2)
     with pytest.raises(ValueError, match="probe"):
-        AdaptiveChunkingRule(probe=0)
-    assert AdaptiveChunkingRule(probe=2).describe()["probe"] == 2
-    closed = AdaptiveChunkingRule(tau=float("inf"), probe=2)  # tau = inf: never keeps, so never stops early
+        AdaptiveChunkingRule.paper(probe=0)
+    assert AdaptiveChunkingRule.paper(probe=2).describe()["probe"] == 2
+    closed = AdaptiveChunkingRule.paper(tau=float("inf"), probe=2)  # tau = inf: never keeps, so never stops early
     assert not closed.request(row, 0)["probe"].agrees(plan[None])
 
 
@@ -79,7 +79,7 @@ def test_adaptive_chunking_with_a_probe_over_lerobot_chunks_spends_less_on_keeps
 
     policy, inputs, _ = _policy_and_inputs(rows=1)
     source = LeRobotChunks(policy)
-    executor = AdaptiveChunking(source, tau=-1.0, probe=1)  # tau = -1: every comparison keeps
+    executor = AdaptiveChunking.paper(source, tau=-1.0, probe=1)  # tau = -1: every comparison keeps
     calls = []
     unet = policy.diffusion.unet
     hook = unet.register_forward_pre_hook(lambda module, args: calls.append(args[0].shape[0]))

@@ -44,7 +44,7 @@ dims = st.tuples(st.integers(1, 3), st.integers(2, 8), st.integers(1, 4), st.int
 def test_ac_with_tau_above_one_is_closed_loop(d, steps):
     b, h, dd, seed = d
     p1, p2 = RandomChunks(b, h, dd, seed), RandomChunks(b, h, dd, seed)
-    ac, cl = AdaptiveChunking(p1, tau=math.inf), ClosedLoop(p2)
+    ac, cl = AdaptiveChunking.paper(p1, tau=math.inf), ClosedLoop(p2)
     for _ in range(steps):
         assert torch.equal(ac.step(None), cl.step(None))
     assert all(bool(t.replanned.all()) for t in ac.trace)
@@ -55,7 +55,7 @@ def test_ac_with_tau_above_one_is_closed_loop(d, steps):
 def test_ac_queue_length_and_never_executes_rejected_plan(d, steps, tau, smooth):
     b, h, dd, seed = d
     pol = RandomChunks(b, h, dd, seed, smooth=smooth)
-    ac = AdaptiveChunking(pol, tau=tau)
+    ac = AdaptiveChunking.paper(pol, tau=tau)
     for _ in range(steps):
         before = None if ac.queue is None else ac.queue.clone()
         action = ac.step(None)
@@ -162,10 +162,10 @@ def test_row_reset_restarts_only_that_row():
 @pytest.mark.parametrize(
     "make, match",
     [
-        (lambda p: AdaptiveChunking(p, tau=1.5), "tau"),
-        (lambda p: AdaptiveChunking(p, tau=-2.0), "tau"),
-        (lambda p: AdaptiveChunking(p, tau=-0.1, metric="l2"), "tau"),
-        (lambda p: AdaptiveChunking(p, metric="cosine"), "metric"),
+        (lambda p: AdaptiveChunking.paper(p, tau=1.5), "tau"),
+        (lambda p: AdaptiveChunking.paper(p, tau=-2.0), "tau"),
+        (lambda p: AdaptiveChunking.paper(p, tau=-0.1, metric="l2"), "tau"),
+        (lambda p: AdaptiveChunking.paper(p, metric="cosine"), "metric"),
         (lambda p: OpenLoop(p, h=0), "h"),
         (lambda p: OpenLoop(p, h=5, horizon=4), r"h=5 must lie in \[1, H=4\]"),
         (lambda p: TemporalEnsemble(p, lam=1.5), "lam"),
@@ -192,7 +192,7 @@ def test_h_larger_than_chunk_found_at_first_query():
 )
 def test_bad_chunks(chunk, match):
     with pytest.raises(ValueError, match=match):
-        AdaptiveChunking(lambda obs: chunk).step(None)
+        AdaptiveChunking.paper(lambda obs: chunk).step(None)
 
 
 def test_bid_needs_sample_dim():
@@ -202,6 +202,6 @@ def test_bid_needs_sample_dim():
 
 def test_normalized_comparison():
     stats = {"mean": torch.tensor([0.0, 100.0]), "std": torch.tensor([1.0, 100.0])}
-    ac = AdaptiveChunking(lambda obs: torch.zeros(1, 2, 2), tau=0.5, metric="l2", stats=stats)
+    ac = AdaptiveChunking.paper(lambda obs: torch.zeros(1, 2, 2), tau=0.5, metric="l2", stats=stats)
     a, b = torch.tensor([[0.0, 100.0]]), torch.tensor([[0.0, 150.0]])
     assert ac.similarity(a, b).item() == pytest.approx(0.5)

@@ -115,7 +115,9 @@ def test_sync_engine_pi0_velocity_sg_with_ac(
     _check_report(report, STEPS)
     _check_clamped(report, sent)
     assert report["engine"] == "sync" and report["guidance"]["method"] == "velocity"
-    assert report["executor"] == {"executor": "ac", "tau": 0.97, "metric": "cos", "normalized": False}
+    assert report["executor"] == {  # the shipped AC: a query every 2nd step, every chunk blended
+        "executor": "ac", "tau": -1.0, "metric": "cos", "normalized": False, "blend": 0.5, "period": 2,
+    }
     from sgac_vla.handle import guidance_of
 
     assert guidance_of(policy) is None  # run_rollout removed the guidance from the shared policy
@@ -196,7 +198,7 @@ def test_engine_reset_between_episodes_clears_sg_history(
     offline_paligemma_tokenizer(monkeypatch)
     serve_in_memory_policy(monkeypatch, policy)
     robots = patch_robot_factories(monkeypatch)
-    cfg = _config(checkpoint, w=1.0, **sgac)
+    cfg = _config(checkpoint, w=1.0, ac_rule="paper", **sgac)  # the paper's AC: a guided call every step
     ctx = build_rollout_context(cfg, threading.Event())
     deployment = install_sgac(ctx, cfg.sgac)
     engine, guided = ctx.policy.inference, deployment.policy
@@ -236,6 +238,7 @@ def test_cli_flags_parse_into_the_rollout_config(monkeypatch: pytest.MonkeyPatch
             "--sgac.w=1.5",
             "--sgac.tau=0.95",
             "--sgac.executor=ac",
+            "--sgac.ac_rule=paper",
             "--sgac.clamp=quantile",
             "--sgac.delta_t=2",
         ]
@@ -249,6 +252,8 @@ def test_cli_flags_parse_into_the_rollout_config(monkeypatch: pytest.MonkeyPatch
     assert cfg.robot.max_relative_target == 5.0
     assert cfg.policy.type == "diffusion" and cfg.policy.pretrained_path == str(checkpoint)
     assert (cfg.sgac.w, cfg.sgac.tau, cfg.sgac.clamp, cfg.sgac.delta_t) == (1.5, 0.95, "quantile", 2)
+    rule = cfg.sgac.sgac_config().executor.rule()  # the paper's AC with the given tau
+    assert (rule.tau, rule.blend, rule.period) == (0.95, None, 1)
 
 
 @pytest.mark.parametrize(
@@ -257,6 +262,8 @@ def test_cli_flags_parse_into_the_rollout_config(monkeypatch: pytest.MonkeyPatch
         ({"method": "activation"}, "needs --sgac.layers"),
         ({"layers": [-1]}, "applies to --sgac.method=activation only"),
         ({"clamp": "percentile"}, "--sgac.clamp must be one of"),
+        ({"ac_rule": "fast"}, "--sgac.ac_rule must be one of"),
+        ({"period": 0}, "--sgac.period"),
         ({"executor": "ol"}, "needs --sgac.h"),
         ({"executor": "bid"}, "not offered on hardware"),
         ({"mode": "fast"}, "'batched' or 'cached', got 'fast'"),

@@ -14,8 +14,11 @@ from lerobot_fixtures import tiny_policy
 from torch import Tensor
 
 from sgac_vla.denoising.sgac_policy import SGACPolicy
-from sgac_vla.executors import AdaptiveChunking, BidirectionalDecoding
+from sgac_vla.executors import PAPER_AC, AdaptiveChunking, BidirectionalDecoding
 from sgac_vla.testing.lerobot_policies import TOKEN_MASK_KEY, TOKENS_KEY, make_batch
+
+PAPER = dict(PAPER_AC)
+"""The paper's AC (a guided call every step), for the tests that count calls; the default queries every 2nd."""
 
 
 @pytest.fixture
@@ -37,7 +40,7 @@ def dp() -> Iterator[Any]:
 
 
 def test_wrapper_exposes_the_lerobot_policy_surface(pi0: Any) -> None:
-    sgac = SGACPolicy(pi0, w=1.0)
+    sgac = SGACPolicy(pi0, w=1.0, executor_params=PAPER)  # a chunk every step
     try:
         assert isinstance(sgac, torch.nn.Module)
         assert sgac.config is pi0.config
@@ -112,7 +115,7 @@ def test_bid_executor_samples_n_chunks_per_row_in_one_call(kind: str) -> None:
 
 def test_diffusion_wrapper_feeds_the_observation_window_every_step(dp: Any) -> None:
     observations = [make_batch(dp, 2, seed=s) for s in range(3)]
-    sgac = SGACPolicy(dp, w=1.0)
+    sgac = SGACPolicy(dp, w=1.0, executor_params=PAPER)
     try:
         sgac.reset()
         for obs in observations:
@@ -186,7 +189,7 @@ def test_wrapper_runs_inside_lerobots_eval_rollout(pi0: Any) -> None:
             TOKEN_MASK_KEY: torch.ones(rows, 5, dtype=torch.bool),
         }
 
-    sgac = SGACPolicy(pi0, w=1.0, mode="cached")
+    sgac = SGACPolicy(pi0, w=1.0, mode="cached", executor_params=PAPER)
     try:
         result = rollout(
             env,
@@ -231,7 +234,7 @@ def test_wrapper_runs_inside_lerobots_sync_rollout_engine(pi0: Any) -> None:
     from lerobot.rollout.inference.sync import SyncInferenceEngine
 
     names = [f"joint_{i}" for i in range(6)]
-    sgac = SGACPolicy(pi0, w=1.0)
+    sgac = SGACPolicy(pi0, w=1.0, executor_params=PAPER)
     engine = SyncInferenceEngine(
         policy=sgac,
         preprocessor=_LanguageStep(),

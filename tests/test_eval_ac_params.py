@@ -15,7 +15,7 @@ import torch
 
 from eval_libero.cli import main
 from eval_libero.policies import LeRobotSource, ScriptedSource, action_stats_of
-from eval_libero.run.arms import build_method, method_spec
+from eval_libero.run.arms import PAPER_AC_PARAMS, build_method, method_spec
 from eval_libero.run.runner import RESULTS_FILE, EnvSettings, plan_episodes, read_results, run_episodes
 from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
@@ -56,17 +56,24 @@ def _comparable(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
 def test_at_their_defaults_the_params_leave_specs_labels_and_keys_as_before() -> None:
     for name, before in (
-        ("ac", 'ac{"metric": "cos", "tau": 0.97}'),
-        ("sg+ac", 'sg+ac{"delta_t": 1, "metric": "cos", "negative": "past", "tau": 0.97, "w": 1.0}'),
+        ("ac", 'ac{"blend": 0.5, "metric": "cos", "period": 2, "tau": -1.0}'),  # the shipped rule
+        ("sg+ac", 'sg+ac{"blend": 0.5, "delta_t": 1, "metric": "cos", "negative": "past", "period": 2, "tau": -1.0, '
+                  '"w": 1.0}'),
     ):
         plain, explicit = method_spec(name), method_spec(name, {"stats": "raw", "chunk": None})
         assert plain == explicit and plain.label == before
         assert "stats" not in plain.params and "chunk" not in plain.params  # records carry what they did
         [a], [b] = plan_episodes([plain], [1.0], [0], 1, [0]), plan_episodes([explicit], [1.0], [0], 1, [0])
         assert a.key == b.key
-    normalized = method_spec("ac", {"stats": "checkpoint", "chunk": 8})
+    normalized = method_spec("ac", {"stats": "checkpoint", "chunk": 8, "tau": 0.97, "blend": None, "period": 1})
     assert normalized.params == {"tau": 0.97, "metric": "cos", "stats": "checkpoint", "chunk": 8}
     assert normalized.label == 'ac{"chunk": 8, "metric": "cos", "stats": "checkpoint", "tau": 0.97}'
+    # the paper's AC (configs/paper_ac.yaml) is the paper-era record key: its quiet values stay out of the label
+    assert method_spec("ac", PAPER_AC_PARAMS).label == 'ac{"metric": "cos", "tau": 0.97}'
+    assert method_spec("sg+ac", PAPER_AC_PARAMS).label == (
+        'sg+ac{"delta_t": 1, "metric": "cos", "negative": "past", "tau": 0.97, "w": 1.0}')
+    rule = method_spec("ac", PAPER_AC_PARAMS).config().executor.rule()  # left out of params is not the default
+    assert (rule.tau, rule.blend, rule.period) == (0.97, None, 1)
 
 
 def test_sg_w_schedule_reaches_the_guidance_and_stays_out_of_the_label_at_constant() -> None:
@@ -92,7 +99,7 @@ def test_default_params_give_the_same_record_as_before(tmp_path: Path) -> None:
                          progress=False)
     second = run_episodes(plan_episodes(specs[1:], [0.0], [0], 1, [3]), source, tmp_path / "b", settings=settings,
                           progress=False)
-    assert first[0]["error"] is None and first[0]["params"] == {"tau": 0.97, "metric": "cos"}
+    assert first[0]["error"] is None and first[0]["params"] == {"tau": -1.0, "metric": "cos", "blend": 0.5, "period": 2}
     assert _comparable(first) == _comparable(second)
 
 
@@ -227,7 +234,8 @@ def test_sweeps_over_stats_and_chunk_run_through_sgac_eval(checkpoint: Path, tmp
             "--episodes", "1", "--config", str(config), "--no-progress"]
     assert main([*argv, "--out", str(tmp_path / "stats"), "--sweep", "ac.stats=raw,checkpoint"]) == 0
     params = sorted((r["params"] for r in read_results(tmp_path / "stats" / RESULTS_FILE)), key=len)
-    assert params == [{"tau": 0.97, "metric": "cos"}, {"tau": 0.97, "metric": "cos", "stats": "checkpoint"}]
+    shipped = {"tau": -1.0, "metric": "cos", "blend": 0.5, "period": 2}
+    assert params == [shipped, {**shipped, "stats": "checkpoint"}]
     assert (tmp_path / "stats" / "sweeps.png").stat().st_size > 1000  # raw / checkpoint on a categorical axis
     assert main([*argv, "--out", str(tmp_path / "chunk"), "--sweep", "sg+ac.chunk=8", "--sweep", "ac.chunk=8"]) == 0
     records = read_results(tmp_path / "chunk" / RESULTS_FILE)

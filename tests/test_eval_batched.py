@@ -80,7 +80,8 @@ def test_n4_runs_each_episode_once_refills_rows_and_mixes_methods(
     assert all(r["error"] is None for r in records), [r.get("traceback") for r in records if r["error"]]
     for r in records:
         assert r["steps"] == (3 if r["task"] == 1 else 8)
-        expected_calls = {"ol": (1, 1), "cl": (3, 8), "ac": (3, 8), "sg+ac": (3, 8)}[r["method"]]
+        # the shipped AC (and sg+ac) query every 2nd step: steps 0, 2 (of 3) and 0, 2, 4, 6 (of 8)
+        expected_calls = {"ol": (1, 1), "cl": (3, 8), "ac": (2, 4), "sg+ac": (2, 4)}[r["method"]]
         assert r["model_calls"] == expected_calls[0 if r["task"] == 1 else 1]  # each row by its own rules
 
 
@@ -215,7 +216,7 @@ def test_a_probed_ac_row_gets_its_own_probed_call_beside_batched_rows(checkpoint
     denoising step per keep, the CL rows evaluate every step; each row's compute is in its record."""
     source = LeRobotSource(str(checkpoint), device="cpu")
     settings = EnvSettings(max_steps=6)
-    specs = [method_spec("ac", {"tau": -1.0, "probe": 1}), method_spec("cl")]
+    specs = [method_spec("ac", {"tau": -1.0, "probe": 1, "blend": None, "period": 1}), method_spec("cl")]
     episodes = plan_episodes(specs, [0.0], [0], 2, [7])  # ac, cl, ac, cl: mixed in one wave
     records = list(run_loop(episodes, source, settings, n=4))
     assert all(r["error"] is None for r in records), [r.get("traceback") for r in records]

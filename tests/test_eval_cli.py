@@ -33,7 +33,8 @@ def test_short_scripted_run_writes_results_table_and_plots(tmp_path: Path, capsy
     records = read_results(out / RESULTS_FILE)
     assert sorted((r["method"], r["P"]) for r in records) == [("ac", 0.0), ("ac", 3.0), ("cl", 0.0), ("cl", 3.0)]
     for r in records:
-        assert r["error"] is None and r["steps"] == 30 and r["model_calls"] == 30
+        calls = 30 if r["method"] == "cl" else 15  # the shipped AC queries every 2nd step
+        assert r["error"] is None and r["steps"] == 30 and r["model_calls"] == calls
         assert r["latency_p50_ms"] is not None and r["latency_p95_ms"] >= r["latency_p50_ms"]
         assert {"key", "params", "task", "init", "seed", "success", "replans", "wall_s"} <= set(r)
     assert all(len(r["trace"]["replanned"]) == 30 for r in records if r["method"] == "ac")

@@ -262,7 +262,9 @@ def test_batched_diffusion_rows_in_real_time(tmp_path: Path) -> None:
     for record in records:
         assert record["error"] is None, record.get("traceback")
         assert record["steps"] == 12 and record["realtime"]["latency_ms"] == 100.0
-    assert by_method["cl"]["model_calls"] == by_method["ac"]["model_calls"] == 6  # a call every k = 2 steps
+    assert by_method["cl"]["model_calls"] == 6  # a call every k = 2 steps
+    # the shipped AC asks 2 executed steps after a chunk arrives (period 2), and the call takes k = 2: every 4th
+    assert by_method["ac"]["model_calls"] == 3
     assert by_method["ol"]["model_calls"] == 2 and by_method["sg"]["model_calls"] == 6
 
 

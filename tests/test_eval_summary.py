@@ -66,7 +66,7 @@ def test_sweep_points_group_by_value_per_level_in_value_order() -> None:
 
 
 def test_method_parameters_are_validated_with_names() -> None:
-    assert method_spec("ac").params["tau"] == 0.97
+    assert method_spec("ac").params["tau"] == -1.0  # the shipped rule's
     with pytest.raises(ValueError, match="'taux'"):
         method_spec("ac", {"taux": 0.9})
     with pytest.raises(ValueError, match="1.5"):

@@ -64,7 +64,7 @@ def test_ages_count_steps_since_the_observation_an_action_came_from() -> None:
     cl = ClosedLoop(Chunks())
     _actions(cl, 5)
     assert all(float(t.age[0]) == 0 for t in cl.trace)
-    ac = AdaptiveChunking(Chunks(noise=0.0), tau=0.9)  # identical chunks: AC keeps its first plan
+    ac = AdaptiveChunking.paper(Chunks(noise=0.0), tau=0.9)  # identical chunks: AC keeps its first plan
     _actions(ac, 10)
     # the queue holds H actions; each keep appends the new chunk's far end, which runs H − 1 steps later
     assert [float(t.age[0]) for t in ac.trace] == [*range(H), H - 1, H - 1]
@@ -76,20 +76,20 @@ def test_ages_count_steps_since_the_observation_an_action_came_from() -> None:
 
 
 def test_keep_m_bounds_the_executed_actions_age_and_keep_0_is_closed_loop() -> None:
-    paper = AdaptiveChunking(Chunks(noise=0.01), tau=0.5)
+    paper = AdaptiveChunking.paper(Chunks(noise=0.01), tau=0.5)
     _actions(paper)
     assert max(float(t.age[0]) for t in paper.trace) > 3  # the paper's keep runs actions predicted long ago
     for m in (1, 3):
-        bounded = AdaptiveChunking(Chunks(noise=0.01), tau=0.5, keep=m)
+        bounded = AdaptiveChunking.paper(Chunks(noise=0.01), tau=0.5, keep=m)
         _actions(bounded)
         ages = [float(t.age[0]) for t in bounded.trace]
         assert max(ages) == m and not any(bool(t.replanned[0]) for t in bounded.trace[1:])
-    cl, zero = ClosedLoop(Chunks(b=2, seed=3)), AdaptiveChunking(Chunks(b=2, seed=3), tau=0.5, keep=0)
+    cl, zero = ClosedLoop(Chunks(b=2, seed=3)), AdaptiveChunking.paper(Chunks(b=2, seed=3), tau=0.5, keep=0)
     assert all(torch.equal(a, b) for a, b in zip(_actions(cl), _actions(zero), strict=True))
 
 
 def test_append_false_keeps_the_plan_as_it_is_and_replans_when_it_runs_out_or_disagrees() -> None:
-    same = AdaptiveChunking(Chunks(noise=0.0), tau=0.9, append=False)  # identical chunks: every chunk agrees
+    same = AdaptiveChunking.paper(Chunks(noise=0.0), tau=0.9, append=False)  # identical chunks: every chunk agrees
     _actions(same, 2 * H + 3)
     # the first plan runs down whole (ages 0 … H−1), then the empty queue takes a fresh chunk: open loop with h = H
     assert [float(t.age[0]) for t in same.trace] == [*range(H), *range(H), 0, 1, 2]
@@ -100,35 +100,35 @@ def test_append_false_keeps_the_plan_as_it_is_and_replans_when_it_runs_out_or_di
         return (steps + 10.0 * float(obs)).expand(2, H, D).clone()
 
     assert all(torch.equal(a, b) for a, b in zip(_actions(OpenLoop(by_obs, h=H), 20),
-                                                 _actions(AdaptiveChunking(by_obs, tau=-1.0, append=False), 20),
+                                                 _actions(AdaptiveChunking.paper(by_obs, tau=-1.0, append=False), 20),
                                                  strict=True)), "a threshold every chunk passes: open loop, h = H"
-    noisy = AdaptiveChunking(Chunks(b=2, seed=6, noise=2.0), tau=0.999, append=False)
+    noisy = AdaptiveChunking.paper(Chunks(b=2, seed=6, noise=2.0), tau=0.999, append=False)
     _actions(noisy, 12)
     assert all(bool(t.replanned.all()) for t in noisy.trace), "a disagreeing chunk replaces the plan every step"
-    assert AdaptiveChunkingRule(append=False).describe()["append"] is False
+    assert AdaptiveChunkingRule.paper(append=False).describe()["append"] is False
     with pytest.raises(ValueError, match="append=False keeps the whole plan; it cannot be combined with keep=2"):
-        AdaptiveChunkingRule(append=False, keep=2)
+        AdaptiveChunkingRule.paper(append=False, keep=2)
     with pytest.raises(ValueError, match="append .* must be true or false"):
-        AdaptiveChunkingRule(append="no")  # type: ignore[arg-type]
+        AdaptiveChunkingRule.paper(append="no")  # type: ignore[arg-type]
 
 
 def test_blend_keeps_like_ema_and_reduces_to_ema_the_paper_rule_and_closed_loop() -> None:
     from sgac_vla import TemporalEnsemble
 
     def pair(**options: object) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        return (_actions(AdaptiveChunking(Chunks(b=2, seed=8, noise=0.3), **options)),
+        return (_actions(AdaptiveChunking.paper(Chunks(b=2, seed=8, noise=0.3), **options)),
                 _actions(TemporalEnsemble(Chunks(b=2, seed=8, noise=0.3), lam=0.5)))
 
     blended, ema = pair(tau=-1.0, blend=0.5)  # every chunk passes: EMA
     assert all(torch.equal(a, b) for a, b in zip(blended, ema, strict=True))
-    paper = _actions(AdaptiveChunking(Chunks(b=2, seed=8, noise=0.3), tau=0.97))
-    one = _actions(AdaptiveChunking(Chunks(b=2, seed=8, noise=0.3), tau=0.97, blend=1.0))
+    paper = _actions(AdaptiveChunking.paper(Chunks(b=2, seed=8, noise=0.3), tau=0.97))
+    one = _actions(AdaptiveChunking.paper(Chunks(b=2, seed=8, noise=0.3), tau=0.97, blend=1.0))
     assert all(torch.equal(a, b) for a, b in zip(paper, one, strict=True)), "blend=1 is the paper's keep"
     policy = Chunks(b=2, seed=8, noise=0.3)
-    cl = _actions(AdaptiveChunking(policy, tau=math.inf, blend=0.5), 10)
+    cl = _actions(AdaptiveChunking.paper(policy, tau=math.inf, blend=0.5), 10)
     assert all(torch.equal(a, c[:, 0]) for a, c in zip(cl, policy.calls, strict=True)), "tau=inf: closed loop"
     # a keep blends the whole overlap; a disagreement replaces the plan by the new chunk
-    rule = AdaptiveChunkingRule(tau=0.9, blend=0.25)
+    rule = AdaptiveChunkingRule.paper(tau=0.9, blend=0.25)
     plan, agree = torch.ones(3, D), torch.full((H, D), 2.0)
     row = RowState(plan=plan.clone(), fresh=False)
     merge = rule.merge(row, agree)
@@ -136,14 +136,14 @@ def test_blend_keeps_like_ema_and_reduces_to_ema_the_paper_rule_and_closed_loop(
     assert torch.equal(row.plan[:3], torch.full((3, D), 1.75)) and torch.equal(row.plan[3:], agree[3:])
     row = RowState(plan=plan.clone(), fresh=False)
     assert rule.merge(row, -agree).replanned and torch.equal(row.plan, -agree)
-    assert AdaptiveChunkingRule(blend=0.5).describe()["blend"] == 0.5
-    assert "blend" not in AdaptiveChunkingRule().describe()
+    assert AdaptiveChunkingRule.paper(blend=0.5).describe()["blend"] == 0.5
+    assert "blend" not in AdaptiveChunkingRule.paper().describe()
     with pytest.raises(ValueError, match=r"blend \(weight of the old plan in a keep\) must lie in \[0, 1\]"):
-        AdaptiveChunkingRule(blend=1.5)
+        AdaptiveChunkingRule.paper(blend=1.5)
     with pytest.raises(ValueError, match="blend=0.5 merges the whole overlap; it cannot be combined with keep=2"):
-        AdaptiveChunkingRule(blend=0.5, keep=2)
+        AdaptiveChunkingRule.paper(blend=0.5, keep=2)
     with pytest.raises(ValueError, match="cannot be combined with append=False"):
-        AdaptiveChunkingRule(blend=0.5, append=False)
+        AdaptiveChunkingRule.paper(blend=0.5, append=False)
 
 
 def test_period_m_queries_every_m_steps_and_reduces_to_open_loop_and_to_the_paper_rule() -> None:
@@ -153,25 +153,25 @@ def test_period_m_queries_every_m_steps_and_reduces_to_open_loop_and_to_the_pape
         return (steps + 10.0 * float(obs)).expand(2, H, D).clone()
 
     for m in (2, 3):
-        ol, ac = OpenLoop(by_obs, h=m), AdaptiveChunking(by_obs, tau=math.inf, period=m)
+        ol, ac = OpenLoop(by_obs, h=m), AdaptiveChunking.paper(by_obs, tau=math.inf, period=m)
         assert all(torch.equal(a, b) for a, b in zip(_actions(ol, 20), _actions(ac, 20), strict=True)), m
         assert [bool(t.queried[0]) for t in ac.trace] == [t % m == 0 for t in range(20)]
-    paper = AdaptiveChunking(Chunks(b=2, seed=4, noise=0.3), tau=0.97)
-    one = AdaptiveChunking(Chunks(b=2, seed=4, noise=0.3), tau=0.97, period=1)
+    paper = AdaptiveChunking.paper(Chunks(b=2, seed=4, noise=0.3), tau=0.97)
+    one = AdaptiveChunking.paper(Chunks(b=2, seed=4, noise=0.3), tau=0.97, period=1)
     assert all(torch.equal(a, b) for a, b in zip(_actions(paper), _actions(one), strict=True))
     # every chunk agrees: a keep every m steps appends the new chunk's far end, the plan never runs out
-    same = AdaptiveChunking(Chunks(noise=0.0), tau=0.9, period=2)
+    same = AdaptiveChunking.paper(Chunks(noise=0.0), tau=0.9, period=2)
     _actions(same, 3 * H)
     assert [bool(t.queried[0]) for t in same.trace] == [t % 2 == 0 for t in range(3 * H)]
     assert not any(bool(t.replanned[0]) for t in same.trace[1:])
     # a plan that runs out is replaced at once, whatever the period (append=False, m > H)
-    long = AdaptiveChunking(Chunks(noise=0.0), tau=0.9, period=H + 3, append=False)
+    long = AdaptiveChunking.paper(Chunks(noise=0.0), tau=0.9, period=H + 3, append=False)
     _actions(long, 2 * H)
     assert [bool(t.queried[0]) for t in long.trace] == [t % H == 0 for t in range(2 * H)]
-    assert AdaptiveChunkingRule(period=2).describe()["period"] == 2
-    assert "period" not in AdaptiveChunkingRule().describe()
+    assert AdaptiveChunkingRule.paper(period=2).describe()["period"] == 2
+    assert "period" not in AdaptiveChunkingRule.paper().describe()
     with pytest.raises(ValueError, match=r"period \(control steps between AC's queries\) must be an int >= 1"):
-        AdaptiveChunkingRule(period=0)
+        AdaptiveChunkingRule.paper(period=0)
 
 
 @pytest.mark.parametrize("options", [{}, {"window": 3}, {"gripper": D - 1}, {"keep": 2}, {"confirm": 2},
@@ -179,7 +179,7 @@ def test_period_m_queries_every_m_steps_and_reduces_to_open_loop_and_to_the_pape
 def test_tau_inf_is_closed_loop_whatever_the_options(options: dict) -> None:
     n = options.get("confirm")
     policy = Chunks(b=2, seed=5, n=n) if n else Chunks(b=2, seed=5)
-    ac = AdaptiveChunking(policy, tau=math.inf, **options)
+    ac = AdaptiveChunking.paper(policy, tau=math.inf, **options)
     actions = _actions(ac, 12)
     for t, (action, chunk) in enumerate(zip(actions, policy.calls, strict=True)):
         if n:  # replaced every step by the sample nearest the plan: one of this step's samples
@@ -189,14 +189,14 @@ def test_tau_inf_is_closed_loop_whatever_the_options(options: dict) -> None:
 
 
 def test_the_paper_rule_and_its_options_at_their_defaults_are_bit_identical() -> None:
-    plain = AdaptiveChunking(Chunks(b=3, seed=9, noise=0.3), tau=0.97)
+    plain = AdaptiveChunking.paper(Chunks(b=3, seed=9, noise=0.3), tau=0.97)
     explicit = make_executor("ac", Chunks(b=3, seed=9, noise=0.3), tau=0.97, window=1, gripper=None, keep=None,
-                             confirm=1, center=True)
+                             confirm=1, center=True, blend=None, period=1)
     assert all(torch.equal(a, b) for a, b in zip(_actions(plain), _actions(explicit), strict=True))
 
 
 def test_window_compares_the_mean_similarity_of_the_next_k_actions() -> None:
-    rule = AdaptiveChunkingRule(tau=0.5, window=3)
+    rule = AdaptiveChunkingRule.paper(tau=0.5, window=3)
     plan = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [5.0, 5.0]])
     new = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 1.0], [-5.0, 5.0]])
     cos = torch.nn.functional.cosine_similarity(plan[:3], new[:3], dim=-1)
@@ -215,11 +215,11 @@ def test_gripper_is_decided_by_the_newest_chunk_and_never_replans_the_arm() -> N
         calls.append(chunk)
         return chunk
 
-    ac = AdaptiveChunking(policy, tau=0.99, gripper=g)
+    ac = AdaptiveChunking.paper(policy, tau=0.99, gripper=g)
     actions = _actions(ac, 6)
     assert [float(a[0, g]) for a in actions] == [1.0, -1.0, 1.0, -1.0, 1.0, -1.0]  # always the newest command
     assert [bool(t.replanned[0]) for t in ac.trace] == [True] + [False] * 5  # the arm never replans for it
-    paper = AdaptiveChunking(policy, tau=0.99)
+    paper = AdaptiveChunking.paper(policy, tau=0.99)
     _actions(paper, 6)
     assert all(bool(t.replanned[0]) for t in paper.trace)  # the raw cosine replans on every gripper flip
 
@@ -227,17 +227,17 @@ def test_gripper_is_decided_by_the_newest_chunk_and_never_replans_the_arm() -> N
 def test_center_false_compares_actions_divided_by_the_scale_without_the_offset() -> None:
     stats = ActionStats(min=torch.tensor([-1.0, 0.0]), max=torch.tensor([1.0, 4.0]))
     a, b = torch.tensor([[0.5, 1.0]]), torch.tensor([[0.4, 2.0]])
-    scaled = AdaptiveChunkingRule(stats=stats, center=False).similarity(a, b)
+    scaled = AdaptiveChunkingRule.paper(stats=stats, center=False).similarity(a, b)
     scale = torch.tensor([1.0, 2.0])  # half the range
     assert float(scaled[0]) == pytest.approx(float(torch.nn.functional.cosine_similarity(a / scale, b / scale)))
-    centred = AdaptiveChunkingRule(stats=stats).similarity(a, b)
+    centred = AdaptiveChunkingRule.paper(stats=stats).similarity(a, b)
     lo = torch.tensor([-1.0, 0.0])
     expect = torch.nn.functional.cosine_similarity(2 * (a - lo) / (2 * scale) - 1, 2 * (b - lo) / (2 * scale) - 1)
     assert float(centred[0]) == pytest.approx(float(expect))
 
 
 def test_confirm_keeps_when_any_sample_agrees_and_else_takes_the_sample_nearest_the_plan() -> None:
-    rule = AdaptiveChunkingRule(tau=0.9, confirm=2)
+    rule = AdaptiveChunkingRule.paper(tau=0.9, confirm=2)
     plan = torch.tensor([[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]])
     agree, outlier = torch.tensor([[1.0, 0.1]] * 4), torch.tensor([[-1.0, 0.0]] * 4)
     row = RowState(plan=plan.clone(), fresh=False)
@@ -247,7 +247,7 @@ def test_confirm_keeps_when_any_sample_agrees_and_else_takes_the_sample_nearest_
     row = RowState(plan=plan.clone(), fresh=False)
     merge = rule.merge(row, torch.stack([far, near]))
     assert merge.replanned and torch.equal(row.plan, near)  # none agrees: the sample nearest the plan
-    one = AdaptiveChunkingRule(tau=0.9)
+    one = AdaptiveChunkingRule.paper(tau=0.9)
     assert one.sampled is False and rule.sampled is True and rule.num_samples == 2
 
 
@@ -256,11 +256,11 @@ def test_a_calibrated_tau_replans_two_samples_of_one_observation_at_the_given_ra
     base = torch.randn(400, 1, D, generator=gen)
     first = base + 0.3 * torch.randn(400, H, D, generator=gen)
     second = base + 0.3 * torch.randn(400, H, D, generator=gen)
-    rule = AdaptiveChunkingRule().calibrated(first, second, quantile=0.1)
+    rule = AdaptiveChunkingRule.paper().calibrated(first, second, quantile=0.1)
     sims = torch.nn.functional.cosine_similarity(first[:, 0], second[:, 0], dim=-1)
     assert float((sims < rule.tau).float().mean()) == pytest.approx(0.1, abs=0.01)
     with pytest.raises(ValueError, match="quantile"):
-        AdaptiveChunkingRule().calibrated(first, second, quantile=1.0)
+        AdaptiveChunkingRule.paper().calibrated(first, second, quantile=1.0)
 
 
 @pytest.mark.parametrize(
@@ -270,7 +270,7 @@ def test_a_calibrated_tau_replans_two_samples_of_one_observation_at_the_given_ra
 )
 def test_bad_ac_options_are_refused_naming_them(options: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        AdaptiveChunkingRule(**options)
+        AdaptiveChunkingRule.paper(**options)
 
 
 def test_a_world_only_past_takes_the_given_keys_from_the_past_and_the_rest_from_now() -> None:
@@ -294,7 +294,8 @@ def test_harness_arms_take_acs_options_and_a_world_only_negative() -> None:
 
     plain = method_spec("sg+ac")
     assert "window" not in plain.params and "keys" not in plain.params  # at their defaults: today's keys
-    spec = method_spec("sg+ac", {"window": 3, "keep": 4, "gripper": 6, "keys": ["observation.environment_state"]})
+    spec = method_spec("sg+ac", {"window": 3, "keep": 4, "gripper": 6, "keys": ["observation.environment_state"],
+                                 "blend": None, "period": 1})
     assert spec.label != plain.label and spec.typed.guidance.options == {"keys": ("observation.environment_state",)}
 
     class Bound:
@@ -303,8 +304,11 @@ def test_harness_arms_take_acs_options_and_a_world_only_negative() -> None:
     rule = arm_driver(spec, Bound()).rule  # type: ignore[arg-type]
     assert (rule.window, rule.keep, rule.gripper, rule.confirm) == (3, 4, 6, 1)
     assert arm_driver(method_spec("ac", {"confirm": 2}), Bound()).rule.sampled  # type: ignore[arg-type]
-    assert arm_driver(method_spec("ac", {"period": 2}), Bound()).rule.period == 2  # type: ignore[arg-type]
-    assert "period" not in method_spec("ac").params and "period" not in method_spec("ac", {"period": 1}).label
+    assert arm_driver(method_spec("ac", {"period": 3}), Bound()).rule.period == 3  # type: ignore[arg-type]
+    assert method_spec("ac").params["period"] == 2  # the shipped rule's: a record says so
+    assert "period" not in method_spec("ac", {"period": 1}).label  # the paper's: left out, as in older records
+    paper = arm_driver(method_spec("ac", {"tau": 0.97, "blend": None, "period": 1}), Bound()).rule  # type: ignore[arg-type]
+    assert (paper.tau, paper.blend, paper.period) == (0.97, None, 1)
     with pytest.raises(ValueError, match="methods.sg.keys"):
         method_spec("sg", {"keys": "observation.state"})
 
@@ -340,9 +344,44 @@ def test_world_only_self_guidance_on_a_lerobot_diffusion_policy() -> None:
 
 def test_gripper_separate_with_checkpoint_scaling_normalises_all_dimensions_then_compares_the_arm() -> None:
     stats = ActionStats(min=torch.tensor([-2.0, -1.0, -1.0]), max=torch.tensor([2.0, 1.0, 1.0]))
-    rule = AdaptiveChunkingRule(tau=0.9, gripper=2, stats=stats, center=False)
+    rule = AdaptiveChunkingRule.paper(tau=0.9, gripper=2, stats=stats, center=False)
     plan = torch.tensor([[2.0, 0.0, 1.0]])
     new = torch.tensor([[2.0, 0.0, -1.0]])  # the same arm command, the opposite gripper
     assert float(rule.similarity(plan, new)[0]) == pytest.approx(1.0)
     scaled = torch.tensor([[0.0, 1.0, 1.0]])  # (0, 1) against (1, 0) after scaling the first dimension by 2
     assert float(rule.similarity(torch.tensor([[2.0, 0.0, 1.0]]), scaled)[0]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_the_shipped_default_is_half_rate_blending_and_the_paper_rule_is_its_own_name() -> None:
+    """``AdaptiveChunking()`` is :data:`DEFAULT_AC` (a chunk every 2nd step, every chunk blended with λ = 0.5), checked
+    against a loop written from that definition; ``.paper()`` is the paper's AC, keyword for keyword."""
+    from sgac_vla.execution import DEFAULT_AC, PAPER_AC, PAPER_TAU
+
+    assert dict(DEFAULT_AC) == {"tau": -1.0, "blend": 0.5, "period": 2}
+    assert dict(PAPER_AC) == {"tau": PAPER_TAU, "blend": None, "period": 1} and PAPER_TAU == 0.97
+    rule = AdaptiveChunkingRule()
+    assert (rule.tau, rule.blend, rule.period) == (-1.0, 0.5, 2)
+    assert AdaptiveChunkingRule.paper() == AdaptiveChunkingRule(tau=0.97, blend=None, period=1)
+    assert AdaptiveChunkingRule.paper(tau=0.99, window=3).window == 3
+
+    shipped = AdaptiveChunking(Chunks(b=2, seed=11, noise=0.3))
+    got = _actions(shipped, 15)
+    policy = Chunks(b=2, seed=11, noise=0.3)  # the same chunks, by hand
+    plan, want = None, []
+    for t in range(15):
+        if t % 2 == 0:  # a query every 2nd step
+            new = policy(None)
+            if plan is None:
+                plan = new
+            else:  # keep always (τ = −1) and blend the overlap: λ·plan + (1 − λ)·new, the new chunk beyond it
+                n = plan.shape[1]
+                plan = torch.cat([0.5 * plan + 0.5 * new[:, :n], new[:, n:]], dim=1)
+        want.append(plan[:, 0])
+        plan = plan[:, 1:]
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(got, want, strict=True))
+    assert len(policy.calls) == 8 and not any(bool(t.replanned.any()) for t in shipped.trace[1:])
+    paper = _actions(AdaptiveChunking.paper(Chunks(b=2, seed=11, noise=0.3)), 15)
+    explicit = _actions(AdaptiveChunking(Chunks(b=2, seed=11, noise=0.3), tau=0.97, blend=None, period=1), 15)
+    assert all(torch.equal(a, b) for a, b in zip(paper, explicit, strict=True))
+    with pytest.raises(ValueError, match="pass blend=None"):  # options that exclude a blend say how to get none
+        AdaptiveChunkingRule(keep=4)

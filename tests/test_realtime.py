@@ -56,7 +56,7 @@ def _executors(b: int, seed: int) -> dict[str, tuple]:
         if name == "ema":
             return TemporalEnsemble(RandomChunks(b, seed), lam=0.5)
         if name == "ac":
-            return AdaptiveChunking(RandomChunks(b, seed, smooth=0.1), tau=0.99)
+            return AdaptiveChunking.paper(RandomChunks(b, seed, smooth=0.1), tau=0.99)
         if name == "bid":
             return BidirectionalDecoding(RandomChunks(b, seed, n=5), h=3, num_samples=5, num_modes=2)
         weak = RandomChunks(b, seed + 1, n=4)
@@ -159,7 +159,7 @@ def test_ema_under_latency_blends_the_aged_plan_with_the_aligned_chunk() -> None
 
 def test_ac_under_latency_keeps_an_agreeing_plan_and_extends_it_in_time() -> None:
     policy = Clock()
-    actions, rt = _run(AdaptiveChunking(policy, tau=0.99), 100, 11)
+    actions, rt = _run(AdaptiveChunking.paper(policy, tau=0.99), 100, 11)
     # every chunk points the same way (cos = 1): the plan is kept, so each executed action is the one planned for
     # its step, from the first chunk and then from the later chunks' parts beyond the plan
     assert actions[2:] == [float(t) for t in range(2, 11)]
@@ -171,7 +171,7 @@ def test_ac_under_latency_keeps_an_agreeing_plan_and_extends_it_in_time() -> Non
 
 
 def test_ac_under_latency_replaces_a_disagreeing_plan_with_the_aligned_chunk() -> None:
-    actions, rt = _run(AdaptiveChunking(Clock(flip=True), tau=0.99), 100, 8)
+    actions, rt = _run(AdaptiveChunking.paper(Clock(flip=True), tau=0.99), 100, 8)
     # calls at 0, 2, 4, 6; even calls point the other way (cos = -1): every arrival replaces the plan
     assert actions == [0, 0, 2, 3, -4, -5, 6, 7]
     assert [bool(t.replanned[0]) for t in rt.trace] == [False, False, True, False, True, False, True, False]
@@ -311,8 +311,8 @@ def test_a_step_repeated_after_the_policy_raised_resumes_it() -> None:
         ready["chunk"] = False
         return probed_policy(obs)
 
-    plain = RealtimeExecutor(AdaptiveChunking(plain_policy, tau=0.99), Latency(100))
-    probed_rt = RealtimeExecutor(AdaptiveChunking(probed, tau=0.99), Latency(100), measure=lambda: 12.5)
+    plain = RealtimeExecutor(AdaptiveChunking.paper(plain_policy, tau=0.99), Latency(100))
+    probed_rt = RealtimeExecutor(AdaptiveChunking.paper(probed, tau=0.99), Latency(100), measure=lambda: 12.5)
     for t in range(9):
         expected = plain.step(t)
         try:
@@ -346,7 +346,7 @@ def test_prefetching_bid_selects_on_time_and_prefetch_is_refused_where_it_means_
     assert actions == [0, 0, 0, *range(3, 20)] and rt.idle_steps == [3]
     k_big, _ = _run(BidirectionalDecoding(Clock(n=3), h=4, num_samples=3, num_modes=1), 300, 14, prefetch=True)
     assert k_big[6:8] == [6, 7] and k_big[8:12] == [7, 7, 7, 7]  # k = 6, H = 8: 2 fresh actions, then a wait
-    for executor in (ClosedLoop(Clock()), TemporalEnsemble(Clock(), lam=0.5), AdaptiveChunking(Clock())):
+    for executor in (ClosedLoop(Clock()), TemporalEnsemble(Clock(), lam=0.5), AdaptiveChunking.paper(Clock())):
         with pytest.raises(TypeError, match="prefetch=True asks early"):
             RealtimeExecutor(executor, Latency(100), prefetch=True)
     with pytest.raises(TypeError, match="prefetch=True asks early"):

@@ -74,12 +74,13 @@ from eval_libero.policies import EpisodePolicy, PolicySource
 from eval_libero.run.names import GUIDED_METHODS, METHOD_NAMES
 from eval_libero.run.realtime import RealtimeSettings, idle_rule
 from sgac_vla import Composition, SGACConfig
-from sgac_vla.execution import ChunkDriver, RTCRule
+from sgac_vla.execution import PAPER_AC, ChunkDriver, RTCRule
 from sgac_vla.executors import ActionStats, executor_defaults
 from sgac_vla.guidance import DEFAULT_W, PastObservation, check_schedule, check_weight
 
 __all__ = [
     "DEFAULT_METHOD_PARAMS",
+    "PAPER_AC_PARAMS",
     "GUIDED_METHODS",
     "METHOD_NAMES",
     "MethodSpec",
@@ -108,7 +109,10 @@ _AC_DEFAULTS: dict[str, Any] = {
     "stats": "raw", "chunk": None, "window": 1, "gripper": None, "keep": None, "confirm": 1, "center": True,
     "probe": None, "append": True, "blend": None, "period": 1,
 }
-"""What AC of ``ac`` / ``sg+ac`` compares; at these values they are left out of :attr:`MethodSpec.params`."""
+"""What AC of ``ac`` / ``sg+ac`` compares, at the paper's values; at these values they are left out of
+:attr:`MethodSpec.params` (so records written before the shipped default keep their keys). The methods' own
+defaults of ``tau`` / ``blend`` / ``period`` are the shipped rule's (:data:`sgac_vla.execution.rules.DEFAULT_AC`),
+which therefore appear in their params."""
 _PREFETCH_DEFAULT: dict[str, Any] = {"prefetch": False}
 """OL's / BID's real-time request schedule; at ``false`` it is left out of :attr:`MethodSpec.params`."""
 _WORLD_DEFAULT: dict[str, Any] = {"keys": None, "w_schedule": "constant"}
@@ -127,17 +131,22 @@ DEFAULT_METHOD_PARAMS: dict[str, dict[str, Any]] = {
     "cl": {},
     "ema": _defaults("ema", "lam"),
     "bid": {**_defaults("bid", "h", "num_samples", "num_modes", "beta"), "weak_checkpoint": None, **_PREFETCH_DEFAULT},
-    "ac": {**_defaults("ac", "tau", "metric"), **_AC_DEFAULTS},
+    "ac": {**_defaults("ac", "tau", "metric"), **_AC_DEFAULTS, **_defaults("ac", "blend", "period")},
     "sg": {**_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_WORLD_DEFAULT, "executor": "cl"},
     "sg+ac": {
         **_GUIDANCE_DEFAULTS, **_KIND_DEFAULTS, **_WORLD_DEFAULT, **_defaults("ac", "tau", "metric"), **_AC_DEFAULTS,
+        **_defaults("ac", "blend", "period"),
     },
     "ag": {"w": DEFAULT_W, "weak_checkpoint": None, "executor": "cl", "w_schedule": "constant"},
     "rtc": {"h": None, "execution_horizon": 10, "max_guidance_weight": 10.0, "schedule": "linear"},
 }
-"""The paper's settings (H = 16): OL executes the checkpoint's n_action_steps (H/2), EMA λ = 0.5, BID N = 15 /
-3 modes, AC cosine τ = 0.97 (closed-loop setting; 0.99 in the open-loop setting), SG Δt = 1; RTC: LeRobot's
-``RTCConfig`` defaults (execution horizon 10, guidance weight cap 10, linear prefix weights)."""
+"""The paper's settings (H = 16) but for AC: OL executes the checkpoint's n_action_steps (H/2), EMA λ = 0.5, BID
+N = 15 / 3 modes, SG Δt = 1; RTC: LeRobot's ``RTCConfig`` defaults (execution horizon 10, guidance weight cap 10,
+linear prefix weights). ``ac`` / ``sg+ac`` default to the shipped rule (:data:`sgac_vla.execution.rules.DEFAULT_AC`:
+τ = −1, λ = 0.5, a query every 2nd step); the paper's AC (τ = 0.97, every step, append) is
+``configs/paper_ac.yaml`` (:data:`PAPER_AC_PARAMS`)."""
+PAPER_AC_PARAMS: dict[str, Any] = dict(PAPER_AC)
+"""The paper's AC as ``ac`` / ``sg+ac`` parameters (τ = 0.97, ``blend: null``, ``period: 1``)."""
 RTC_SCHEDULES: tuple[str, ...] = ("zeros", "ones", "linear", "exp")
 
 
@@ -206,7 +215,11 @@ class MethodSpec:
         p = dict(self.params)
         executor = self.executor_name
         known = executor_defaults(executor)
-        flat: dict[str, Any] = {k: p[k] for k in known if k in p}
+        # a parameter left out of params at its quiet value is that value, not the executor's default (``blend`` /
+        # ``period`` default to the shipped rule's, while their absence from a record means the paper's)
+        flat: dict[str, Any] = {
+            k: p[k] if k in p else _QUIET_DEFAULTS[k] for k in known if k in p or k in _QUIET_DEFAULTS
+        }
         if "stats" in known:
             flat["stats"] = action_stats if p.get("stats") == "checkpoint" else None
         if self.name == "ag":

@@ -136,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if stats is None:
                 raise ValueError(f"--ac: stats checkpoint needs action statistics; policy {args.policy!r} has none")
             options = {**options, "stats": stats}
-        rule = AdaptiveChunkingRule(**options)
+        rule = AdaptiveChunkingRule.paper(**options)  # the comparison of the paper's rule; only tau is calibrated
         result = calibrate(source, rule, args.tasks, args.inits, args.P, args.quantile, args.h)
     except (ValueError, TypeError, json.JSONDecodeError) as exc:
         parser.error(str(exc))

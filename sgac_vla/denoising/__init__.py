@@ -3,7 +3,7 @@
 ==================================  =========================================================================
 :func:`apply_velocity_guidance`     π0 / π0.5 / SmolVLA (flow matching): guided velocity at every Euler step
 :func:`apply_epsilon_guidance`      DiffusionPolicy (DDPM / DDIM): guided ε at every denoising step
-:class:`SGACPolicy`                 a LeRobot-compatible policy: SG + a chunk executor (AC, τ = 0.97)
+:class:`SGACPolicy`                 a LeRobot-compatible policy: SG + a chunk executor (AC by default)
 ``LeRobotChunks``                   the chunk source SGACPolicy and the harness share (:mod:`.source`)
 ==================================  =========================================================================
 

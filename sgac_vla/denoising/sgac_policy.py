@@ -2,8 +2,9 @@
 
 :class:`SGACPolicy` wraps a π0 / π0.5 / SmolVLA / DiffusionPolicy: it applies self-guidance to it
 (:func:`sgac_vla.apply_self_guidance`) and lets an executor from :mod:`sgac_vla.executors` decide, at every
-control step, which action to run (adaptive chunking with τ = 0.97 by default: a chunk is sampled every
-step and the plan is kept while its next action agrees with the new one). It exposes the LeRobot policy
+control step, which action to run (adaptive chunking's shipped rule by default: a chunk every 2nd control step,
+blended into the plan with λ = 0.5; the paper's rule — a chunk every step, the plan kept while its next action
+agrees with the new one — with ``executor_params=dict(PAPER_AC)``). It exposes the LeRobot policy
 surface -- ``select_action``, ``predict_action_chunk``, ``reset``, ``config``, ``device``, ``forward`` -- so
 it drops into LeRobot's loops (``lerobot_eval``'s rollout, the rollout engines, the async policy server)
 unchanged.
@@ -58,7 +59,8 @@ class SGACPolicy(nn.Module):
             ``None``. Without it, the keyword form below builds one.
         w: guidance weight (finite, ≥ 0; ``0`` = the plain policy under the executor).
         executor: executor short name (``"ac"``, ``"cl"``, ``"ol"``, ``"ema"``, ``"bid"``).
-        executor_params: its parameters (defaults: the executor's own, e.g. AC's ``tau=0.97``; ``"ol"`` needs
+        executor_params: its parameters (defaults: the executor's own, e.g. AC's shipped rule; ``dict(PAPER_AC)``: the
+            paper's; ``"ol"`` needs
             ``h``; ``"bid"`` takes ``num_samples`` and gets that many samples per row from one batched call).
         **guidance_options: :func:`~sgac_vla.apply_self_guidance` options (``method``, ``negative``,
             ``delta_t``, ``mode``, ``layers``...).

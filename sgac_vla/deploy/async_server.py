@@ -68,7 +68,7 @@ from sgac_vla.deploy.secure import (
 )
 from sgac_vla.deploy.timing import ControlTimer
 from sgac_vla.deploy.wire import WireError, decode
-from sgac_vla.execution.rules import DEFAULT_TAU, AdaptiveChunkingRule, Metric, RowState
+from sgac_vla.execution.rules import PAPER_TAU, AdaptiveChunkingRule, Metric, RowState
 
 __all__ = [
     "ClientSecurity",
@@ -274,13 +274,17 @@ class SGACPolicyServer(PolicyServer):
 class ACMerge:
     """Adaptive-chunking merge of a timed action queue with an incoming chunk (client side).
 
-    The merge is the executor's own rule (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`, the one
-    :class:`~sgac_vla.executors.AdaptiveChunking` and the harness run), on the plan aligned to the first timestep
-    both the queue and the new chunk cover: the queued actions from there on are the row's plan, the new chunk's
-    are the aligned chunk; the rule keeps the plan (and appends the new chunk's later timesteps) or replaces it.
+    The merge is the executor's own rule in the paper's form (:meth:`AdaptiveChunkingRule.paper
+    <sgac_vla.execution.rules.AdaptiveChunkingRule.paper>`, the one :class:`~sgac_vla.executors.AdaptiveChunking`
+    and the harness run), on the plan aligned to the first timestep both the queue and the new chunk cover: the
+    queued actions from there on are the row's plan, the new chunk's are the aligned chunk; the rule keeps the plan
+    (and appends the new chunk's later timesteps) or replaces it. The shipped default's query schedule (every 2nd
+    step) and blend have no counterpart here: the server decides when chunks come, and a kept queue is sent as
+    queued.
 
     Args:
-        tau: AC's threshold (cosine similarity ≥ ``tau`` keeps; ``math.inf`` always replaces).
+        tau: AC's threshold (cosine similarity ≥ ``tau`` keeps, the paper's 0.97 by default; ``math.inf`` always
+            replaces).
         metric: ``"cos"``, ``"l1"`` or ``"l2"`` (see :class:`~sgac_vla.executors.ACRule`).
 
     Attributes:
@@ -289,12 +293,12 @@ class ACMerge:
             none) and ``replaced``.
     """
 
-    tau: float = DEFAULT_TAU
+    tau: float = PAPER_TAU
     metric: Metric = "cos"
     trace: list[dict[str, Any]] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.rule = AdaptiveChunkingRule(tau=self.tau, metric=self.metric)
+        self.rule = AdaptiveChunkingRule.paper(tau=self.tau, metric=self.metric)
 
     def merge(self, queued: list[TimedAction], incoming: list[TimedAction], latest: int) -> list[TimedAction]:
         """The new queue: actions after timestep ``latest``, ordered by timestep."""
@@ -338,7 +342,7 @@ class SGACRobotClient(SafeActionReceiver, RobotClient):
         self,
         config: RobotClientConfig,
         *,
-        tau: float = DEFAULT_TAU,
+        tau: float = PAPER_TAU,
         bounds: ActionBounds | None = None,
         security: ClientSecurity | None = None,
     ) -> None:

@@ -19,8 +19,10 @@ FLAG_NAMES: dict[str, str] = {
     "negative": "--sgac.negative",
     "delta_t": "--sgac.delta_t",
     "executor": "--sgac.executor",
+    "ac_rule": "--sgac.ac_rule",
     "tau": "--sgac.tau",
     "metric": "--sgac.metric",
+    "period": "--sgac.period",
     "h": "--sgac.h",
     "lam": "--sgac.lam",
 }

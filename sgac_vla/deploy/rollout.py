@@ -4,7 +4,8 @@ Every LeRobot flag works unchanged (``--robot.*``, ``--policy.path``, ``--infere
 ``--strategy.*``, ``--fps``, ``--duration``...); the ``--sgac.*`` flags (:class:`SGACDeployConfig`) add::
 
     --sgac.w=1.0  --sgac.method=auto|velocity|epsilon|activation  --sgac.layers=[-1]  --sgac.mode=cached
-    --sgac.negative=past  --sgac.delta_t=1  --sgac.executor=ac  --sgac.tau=0.97  --sgac.metric=cos  --sgac.h=...
+    --sgac.negative=past  --sgac.delta_t=1  --sgac.executor=ac  --sgac.ac_rule=default|paper  --sgac.tau=...
+    --sgac.period=...  --sgac.metric=cos  --sgac.h=...
     --sgac.clamp=minmax|quantile|mean_std|none  --sgac.clamp_margin=0.0  --sgac.report_path=report.json
 
 The guidance and executor flags are read into one :class:`~sgac_vla.composition.SGACConfig`
@@ -61,12 +62,12 @@ from lerobot.utils.utils import init_logging
 
 from sgac_vla.composition import ExecutorConfig, SettingError, SGACConfig
 from sgac_vla.denoising.sgac_policy import SGACPolicy
-from sgac_vla.deploy.flags import GuidanceFlags, flag_error
+from sgac_vla.deploy.flags import FLAG_NAMES, GuidanceFlags, flag_error
 from sgac_vla.deploy.guidance_trace import guidance_summary
 from sgac_vla.deploy.safety import BOUNDS_SOURCES, ActionBounds, ActionClamp, action_stats_from_postprocessor
 from sgac_vla.deploy.steps import ActionClampStep, ControlTickStep, with_steps
 from sgac_vla.deploy.timing import ControlTimer, TimingReport, time_policy_calls
-from sgac_vla.executors import DEFAULT_TAU, EXECUTORS, executor_defaults
+from sgac_vla.executors import EXECUTORS, PAPER_AC, executor_defaults
 from sgac_vla.patching import PatchSet
 
 __all__ = ["SGACDeployConfig", "SGACRolloutConfig", "Deployment", "install_sgac", "run_rollout", "main"]
@@ -76,7 +77,10 @@ logger = logging.getLogger(__name__)
 CLAMP_CHOICES: tuple[str, ...] = (*BOUNDS_SOURCES, "none")
 
 
-_EXECUTOR_FLAGS: tuple[str, ...] = ("tau", "metric", "h", "lam")
+_EXECUTOR_FLAGS: tuple[str, ...] = ("tau", "metric", "period", "h", "lam")
+AC_RULES: tuple[str, ...] = ("default", "paper")
+"""``--sgac.ac_rule``: AC's shipped default (a query every 2nd step, every chunk blended with λ = 0.5) or the
+paper's rule (a query every step, keep while cos ≥ 0.97 and append, else replace)."""
 
 
 @dataclass
@@ -86,8 +90,11 @@ class SGACDeployConfig(GuidanceFlags):
     Attributes:
         executor: ``"ac"`` (default), ``"cl"``, ``"ol"``, ``"ema"`` (sync engine); ``"rtc"`` or ``"ac"``
             with RTC.
-        tau: AC threshold (cosine similarity, 0.97).
+        ac_rule: ``"default"`` (AC's shipped rule, :data:`~sgac_vla.execution.rules.DEFAULT_AC`) or ``"paper"``
+            (:data:`~sgac_vla.execution.rules.PAPER_AC`); the flags below override it.
+        tau: AC threshold (cosine similarity); ``None``: the rule's (−1 shipped, 0.97 paper).
         metric: AC similarity ``"cos"``, ``"l1"`` or ``"l2"``.
+        period: control steps between AC's queries; ``None``: the rule's (2 shipped, 1 paper).
         h: actions per chunk for ``executor="ol"``.
         lam: EMA weight for ``executor="ema"``.
         clamp: bounds of the action clamp: ``"minmax"`` (dataset range, default), ``"quantile"`` (1st–99th
@@ -98,8 +105,10 @@ class SGACDeployConfig(GuidanceFlags):
     """
 
     executor: str = "ac"
-    tau: float = DEFAULT_TAU
+    ac_rule: str = "default"
+    tau: float | None = None
     metric: str = executor_defaults("ac")["metric"]
+    period: int | None = None
     h: int | None = None
     lam: float = executor_defaults("ema")["lam"]
     clamp: str = "minmax"
@@ -115,6 +124,8 @@ class SGACDeployConfig(GuidanceFlags):
             raise ValueError(
                 f"--sgac.executor must be one of {sorted(EXECUTORS)} or 'rtc', got {self.executor!r}"
             )
+        if self.ac_rule not in AC_RULES:
+            raise ValueError(f"--sgac.ac_rule must be one of {AC_RULES}, got {self.ac_rule!r}")
         if self.executor == "bid":
             raise ValueError("--sgac.executor=bid samples N chunks per step and is not offered on hardware")
         self.sgac_config()
@@ -124,11 +135,15 @@ class SGACDeployConfig(GuidanceFlags):
         which RTC never steps: its own queue executes the chunks)."""
         name = "ac" if self.executor == "rtc" else self.executor
         takes = executor_defaults(name)
-        params = {k: getattr(self, k) for k in _EXECUTOR_FLAGS if k in takes and getattr(self, k) is not None}
+        params = dict(PAPER_AC) if name == "ac" and self.ac_rule == "paper" else {}
+        params.update({k: getattr(self, k) for k in _EXECUTOR_FLAGS if k in takes and getattr(self, k) is not None})
         try:
             return SGACConfig(guidance=self.guidance_config(), executor=ExecutorConfig(name, params))
         except SettingError as err:
             raise flag_error(err) from None
+        except ValueError as err:  # a value the rule refuses: name the flags that set it
+            given = ", ".join(f"{FLAG_NAMES[k]}={v}" for k, v in params.items() if k in FLAG_NAMES)
+            raise ValueError(f"--sgac.executor={name} ({given or 'its defaults'}): {err}") from None
 
 
 @dataclass

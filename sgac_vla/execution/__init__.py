@@ -14,7 +14,10 @@ the harness's episode loop, the deploy client's merge — goes through these.
 from sgac_vla.execution.driver import ChunkDriver, IdleRule, StepTrace, drive_step
 from sgac_vla.execution.latency import CONTROL_PERIOD_MS, LATENCY_MODELS, CallRecord, Latency, delay_steps
 from sgac_vla.execution.rules import (
+    DEFAULT_AC,
     DEFAULT_TAU,
+    PAPER_AC,
+    PAPER_TAU,
     RULES,
     ACRule,
     ActionStats,
@@ -32,7 +35,10 @@ from sgac_vla.execution.rules import (
 
 __all__ = [
     "CONTROL_PERIOD_MS",
+    "DEFAULT_AC",
     "DEFAULT_TAU",
+    "PAPER_AC",
+    "PAPER_TAU",
     "LATENCY_MODELS",
     "RULES",
     "ACRule",

@@ -14,15 +14,17 @@ rule        wants / merge (``C'`` the aligned chunk, ``Q`` the row's plan)
 ``ol``      wants when the plan holds ≤ 0 actions (``prefetch``: ≤ k̂; ``h = 1``: every step); Q ← C'[:h]
 ``cl``      ``ol`` with ``h = 1``: every step (under latency the next call starts as the previous one arrives)
 ``ema``     every step; Q ← C' with its first min(|Q|, |C'|) actions λ·Q + (1 − λ)·C' (C' alone when Q is empty)
-``ac``      every step; keep when sim(Q[0], C'[0]) passes τ: Q ← Q ⧺ C'[|Q|:], else (or Q empty) Q ← C'
+``ac``      every ``period`` steps (shipped: 2; the paper's: 1); keep when sim(Q[0], C'[0]) passes τ (shipped:
+            τ = −1, always): Q ← λ·Q + (1 − λ)·C' on the overlap, C' beyond it (shipped λ = 0.5; the paper's:
+            Q ⧺ C'[|Q|:]), else (or Q empty) Q ← C'
 ``bid``     like ``ol``; the N candidates C'ₙ are scored against the previous selection (advanced with time)
             by backward coherence and forward contrast, Q ← selection[:h]
 ``rtc``     after ``h`` actions of the current chunk; Q ← C' (the policy inpainted C'[:k] onto what ran meanwhile)
 ==========  ====================================================================================================
 
 With latency 0 (every chunk merged at the step it was asked for) the rules are the paper's executors: OL executes
-``h`` actions per chunk, EMA blends the H − 1 overlapping actions, AC compares the queue head with the new head and
-appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their fields are the executor's parameters, and
+``h`` actions per chunk, EMA blends the H − 1 overlapping actions, AC (:meth:`AdaptiveChunkingRule.paper`) compares
+the queue head with the new head and appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their fields are the executor's parameters, and
 each default is written once, here.
 """
 
@@ -33,14 +35,18 @@ import math
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
+from types import MappingProxyType
 from typing import Any, ClassVar, Literal
 
 import torch
 from torch import Tensor
 
 __all__ = [
+    "DEFAULT_AC",
     "DEFAULT_TAU",
     "METRICS",
+    "PAPER_AC",
+    "PAPER_TAU",
     "RULES",
     "ACRule",
     "ActionStats",
@@ -57,9 +63,18 @@ __all__ = [
     "TemporalEnsembleRule",
 ]
 
-DEFAULT_TAU: float = 0.97
-"""AC's cosine threshold in the paper's closed-loop setting (0.99 in its open-loop setting); the one place it is
-written."""
+PAPER_TAU: float = 0.97
+"""AC's cosine threshold in the paper's closed-loop setting (0.99 in its open-loop setting)."""
+PAPER_AC: Mapping[str, Any] = MappingProxyType({"tau": PAPER_TAU, "blend": None, "period": 1})
+"""The paper's AC (:meth:`AdaptiveChunkingRule.paper`): a query every step, keep while cos(Q[0], C'[0]) ≥ 0.97
+(appending the new chunk's far end), else replace."""
+DEFAULT_AC: Mapping[str, Any] = MappingProxyType({"tau": -1.0, "blend": 0.5, "period": 2})
+"""The shipped default of :class:`AdaptiveChunkingRule` (docs/adaptive_rules.md, chosen by the rule
+pre-registered there on the reporting set): a query every 2nd control step, every chunk kept (τ = −1: any cosine
+passes) and blended into the plan with λ = 0.5 — temporal ensembling at half closed loop's model calls. It never
+replaces a plan: on both built-in policies the replacement decision lost to blending (the page's numbers)."""
+DEFAULT_TAU: float = DEFAULT_AC["tau"]
+"""τ of the shipped default (:data:`DEFAULT_AC`); the paper's is :data:`PAPER_TAU`."""
 
 Metric = Literal["cos", "l1", "l2"]
 METRICS: tuple[str, ...] = ("cos", "l1", "l2")
@@ -320,12 +335,13 @@ class ACRule:
     ``cos`` keeps where cos(q, n) ≥ τ; ``l1`` / ``l2`` keep where the mean absolute / Euclidean distance ≤ τ.
 
     Attributes:
-        tau: τ; for ``cos`` in [−1, 1] or ±inf (``inf``: never keep, i.e. closed loop), for a distance ≥ 0.
+        tau: τ; for ``cos`` in [−1, 1] or ±inf (``inf``: never keep, i.e. closed loop), for a distance ≥ 0
+            (default: the paper's 0.97).
         metric: ``"cos"``, ``"l1"`` or ``"l2"``.
         stats: compare in a normalised action space (:class:`ActionStats` or a stats mapping) instead of raw.
     """
 
-    tau: float = DEFAULT_TAU
+    tau: float = PAPER_TAU
     metric: Metric = "cos"
     stats: ActionStats | Mapping[str, Any] | None = None
     center: bool = True
@@ -363,12 +379,15 @@ class ACRule:
 
 @dataclass(frozen=True)
 class AdaptiveChunkingRule(Rule):
-    """Adaptive chunking: a new chunk every step; keep the plan while it agrees with the new chunk.
+    """Adaptive chunking: ask for a chunk (every ``period`` steps); keep the plan while it agrees with the new chunk.
 
-    The paper's rule (every option at its default): keep when sim(Q[0], C'[0]) passes τ, appending C'[|Q|:]
-    (the new chunk's far end); otherwise, or with no plan, Q ← C'. The options change what is compared and what
-    a keep retains; each reduces to the paper's rule at its default, and ``tau=math.inf`` is closed loop whatever
-    they are:
+    The paper's rule (:meth:`paper`, :data:`PAPER_AC`: ``tau=0.97, blend=None, period=1``, every other option at its
+    default): a chunk every step; keep when sim(Q[0], C'[0]) passes τ, appending C'[|Q|:] (the new chunk's far
+    end); otherwise, or with no plan, Q ← C'. The shipped default (:data:`DEFAULT_AC`: ``tau=-1, blend=0.5,
+    period=2``) is the rule the reporting-set numbers support (docs/adaptive_rules.md): a chunk every 2nd step,
+    always kept and blended with λ = 0.5. The options change what is compared and what a keep retains; each
+    reduces to the paper's rule at its paper value (``None`` / 1 / ``True``), and ``tau=math.inf`` with ``period=1``
+    is closed loop whatever the others are:
 
     * ``window = k``: compare the next k actions, sim = mean over i < k of sim(Q[i], C'[i]) (k is cut to the
       shorter of the two);
@@ -403,7 +422,7 @@ class AdaptiveChunkingRule(Rule):
         chunk: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
             ``None``: all H.
         window, gripper, keep, confirm, probe, append, blend, period: see above (``None`` / 1 / ``True``: the
-            paper's rule).
+            paper's rule; ``blend`` and ``period`` default to the shipped 0.5 and 2).
     """
 
     name: ClassVar[str] = "ac"
@@ -418,8 +437,13 @@ class AdaptiveChunkingRule(Rule):
     confirm: int = 1
     probe: int | None = None
     append: bool = True
-    blend: float | None = None
-    period: int = 1
+    blend: float | None = DEFAULT_AC["blend"]
+    period: int = DEFAULT_AC["period"]
+
+    @classmethod
+    def paper(cls, **options: Any) -> AdaptiveChunkingRule:
+        """The paper's AC (:data:`PAPER_AC`), with ``options`` (any field, e.g. ``tau=0.99``, ``window=3``) over it."""
+        return cls(**{**PAPER_AC, **options})
 
     def __post_init__(self) -> None:
         compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats, center=self.center)
@@ -442,7 +466,9 @@ class AdaptiveChunkingRule(Rule):
                                                            "weight of the old plan in a keep"))
             if self.keep is not None or not self.append:
                 raise ValueError(f"blend={self.blend} merges the whole overlap; it cannot be combined with "
-                                 f"{'keep=' + str(self.keep) if self.keep is not None else 'append=False'}")
+                                 f"{'keep=' + str(self.keep) if self.keep is not None else 'append=False'} (the "
+                                 f"shipped default blends: pass blend=None, or start from "
+                                 f"AdaptiveChunkingRule.paper())")
         if self.probe is not None:
             _check_int("probe (denoising steps before the keep/replace question)", self.probe)
             if self.confirm > 1:
