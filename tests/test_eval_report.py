@@ -96,6 +96,22 @@ def test_page_reports_paired_differences_errors_and_incomplete_cells(tmp_path: P
     assert "- P=0, against ol: no detectable difference: cl (+50), sg+ac (+33)." in page  # generated words
 
 
+def test_an_arm_planned_on_fewer_init_states_is_complete_at_its_own_n(tmp_path: Path) -> None:
+    records = [_record(m, p, 0, i, True) for m in ("ol", "cl") for p in (0, 1) for i in range(10, 14)]
+    records += [_record("sg+ac", p, 0, i, True) for p in (0, 1) for i in (10, 11)]
+    arms = [{"label": "ol", "method": "ol"}, {"label": "cl", "method": "cl"},
+            {"label": "sg+ac", "method": "sg+ac", "inits": [10, 11]}]
+    _study(tmp_path / "results" / "main", records, arms=arms)
+    page = report.render_page(report.load_studies(tmp_path / "results"), tmp_path, plots=False)
+    assert "20 of 20 planned episodes have an outcome (complete); 6 of 6 cells complete" in page
+    assert "sg+ac: init states 10–11, 2 per cell" in page
+    arms[2]["inits"] = [10, 20]  # not the study's init states
+    (tmp_path / "results" / "main" / "study.json").write_text(json.dumps({
+        **json.loads((tmp_path / "results" / "main" / "study.json").read_text()), "arms": arms}))
+    with pytest.raises(ValueError, match=r"arm 'sg\+ac': inits must be a non-empty list of the study's init"):
+        report.load_studies(tmp_path / "results")
+
+
 def test_a_record_matching_two_arms_and_a_bad_plan_are_refused(tmp_path: Path) -> None:
     arms = [{"label": "sg", "method": "sg", "params": {"w": 1.0}}, {"label": "sg dt", "method": "sg",
                                                                     "params": {"delta_t": 1}}]

@@ -88,6 +88,9 @@ class Arm:
     """The study whose records this arm uses (``None``: its own study's)."""
     x: Any = None
     """The arm's position in a sweep plot (``None``: its value of the group's param)."""
+    inits: tuple[int, ...] | None = None
+    """The init states this arm is planned on, when fewer than the study's (e.g. an n = 50 arm beside n = 100
+    ones); ``None``: the study's."""
 
     def matches(self, record: Mapping[str, Any]) -> bool:
         """From the arm's source study, the same method, the listed params equal, and each ``where`` entry (a
@@ -126,6 +129,13 @@ class Study:
     @property
     def planned_per_cell(self) -> int:
         return len(self.spec["tasks"]) * len(self.spec["inits"]) * len(self.spec["seeds"])
+
+    def planned(self, label: str) -> int:
+        """Episodes planned per cell for arm ``label`` (its own ``inits`` when it has them)."""
+        inits = self.arm(label).inits
+        if inits is None:
+            return self.planned_per_cell
+        return len(self.spec["tasks"]) * len(inits) * len(self.spec["seeds"])
 
     def outcomes(self, label: str, level: float) -> dict[tuple[Any, ...], bool]:
         """Episode id (task, init, seed, P) → success for an arm at P, over episodes that reached an outcome."""
@@ -185,6 +195,17 @@ def _read_jsonl(path: Path, *, torn_tail: bool = False) -> list[dict[str, Any]]:
     return list(records.values())
 
 
+def _arm_inits(spec_path: Path, arm: Mapping[str, Any], inits: Sequence[int]) -> tuple[int, ...] | None:
+    """An arm's own ``inits`` (a non-empty subset of the study's), or ``None``."""
+    own = arm.get("inits")
+    if own is None:
+        return None
+    if not isinstance(own, list) or not own or not set(own) <= set(inits):
+        raise ValueError(f"{spec_path}: arm {arm.get('label')!r}: inits must be a non-empty list of the study's "
+                         f"init states {list(inits)}, got {own!r}")
+    return tuple(int(i) for i in own)
+
+
 def load_study(folder: Path) -> Study:
     """Read ``folder/study.json`` and ``folder/results.jsonl``; a malformed plan raises ``ValueError`` naming it."""
     spec_path = folder / "study.json"
@@ -198,7 +219,8 @@ def load_study(folder: Path) -> Study:
     if spec["kind"] not in ("table", "sweep"):
         raise ValueError(f"{spec_path}: kind must be 'table' or 'sweep', got {spec['kind']!r}")
     arms = [
-        Arm(a["label"], a["method"], dict(a.get("params", {})), dict(a.get("where", {})), a.get("from"), a.get("x"))
+        Arm(a["label"], a["method"], dict(a.get("params", {})), dict(a.get("where", {})), a.get("from"), a.get("x"),
+            _arm_inits(spec_path, a, spec["inits"]))
         for a in spec["arms"]
     ]
     records = _read_jsonl(folder / "results.jsonl")
@@ -308,10 +330,10 @@ def _sizes(study: Study) -> str:
 
 
 def _completeness(study: Study) -> list[str]:
-    planned = study.planned_per_cell
     partial, empty, complete = [], 0, 0
     total = done = 0
     for arm in study.arms:
+        planned = study.planned(arm.label)
         for level in study.spec["P"]:
             n = len(study.outcomes(arm.label, float(level)))
             total += planned
@@ -334,13 +356,19 @@ def _completeness(study: Study) -> list[str]:
     return lines
 
 
+def _span(inits: list[int]) -> str:
+    return f"{min(inits)}–{max(inits)}" if inits == list(range(min(inits), max(inits) + 1)) else str(inits)
+
+
 def _plan_line(study: Study) -> str:
     s = study.spec
-    inits = s["inits"]
-    span = f"{min(inits)}–{max(inits)}" if inits == list(range(min(inits), max(inits) + 1)) else str(inits)
+    span = _span(s["inits"])
     return (
         f"Plan: tasks {s['tasks'] if len(s['tasks']) < 10 else 'all 10'}, init states {span}, seeds {s['seeds']}, "
-        f"P ∈ {{{', '.join(f'{p:g}' for p in s['P'])}}} cm/s; {study.planned_per_cell} episodes per cell. "
+        f"P ∈ {{{', '.join(f'{p:g}' for p in s['P'])}}} cm/s; {study.planned_per_cell} episodes per cell"
+        + "".join(f"; {arm.label}: init states {_span(list(arm.inits))}, {study.planned(arm.label)} per cell"
+                  for arm in study.arms if arm.inits is not None)
+        + ". "
         f"Reproduce: `python -m eval_libero.reporting.report run {study.name}`, which runs "
         + "; ".join(f"`sgac-eval {' '.join(args)}`" for args in s["commands"])
         + "."
