@@ -59,6 +59,8 @@ from eval_libero.run.records import (
     ResultsFileWarning,
     SetupMismatchError,
     check_resume,
+    platform_id,
+    platform_info,
     read_results,
     run_setup,
     seed_records,
@@ -649,6 +651,7 @@ def _run(args: argparse.Namespace, plan: dict[str, Any], episodes: Sequence[Any]
         "envs_per_worker": plan["envs_per_worker"],
         "settings": settings_dict(plan["settings"]),
         "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
+        "platform": {"id": platform_id(), **platform_info()},
     }
     write_atomic(out / "run_config.json", json.dumps(run_config, indent=2, default=str) + "\n")
     for file in plan["resume_from"] or ():  # in order: a key the folder already has is skipped

@@ -4,7 +4,7 @@ A configuration has two typed parts, validated when built (bad input fails befor
 
     config = SGACConfig(
         guidance=GuidanceConfig(w=1.0, negative="past", delta_t=1),   # None: unguided
-        executor=ExecutorConfig("ac", {"period": 1}),                  # defaults from the executor class
+        executor=ExecutorConfig("ac"),   # AC's shipped rule; ExecutorConfig("ac", dict(PAPER_AC)): the paper's
     )
     run = config.compose(source, model=policy)   # guidance installed on ``policy``, executor on ``source``
     run.reset()                                  # new episode: no plan, no past

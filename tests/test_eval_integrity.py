@@ -104,6 +104,10 @@ def test_2_resume_with_other_env_settings_or_policy_is_refused_naming_what_diffe
     records = _lines(out)
     assert [r["P"] for r in records] == [0.0, 2.0]
     assert len({r["setup"] for r in records}) == 1
+    from eval_libero.run.records import platform_id  # each record says what ran it; run_config.json what that is
+
+    assert {r["platform"] for r in records} == {platform_id()}
+    assert json.loads((out / "run_config.json").read_text())["platform"]["id"] == platform_id()
 
 
 def test_2_a_checkpoint_whose_weights_changed_is_another_setup(tmp_path: Path) -> None:

@@ -151,6 +151,24 @@ def test_export_merges_into_the_committed_records_and_never_drops_one(tmp_path: 
     assert by_init == {10: True, 11: True, 12: True}  # kept, replaced by the run's record, added
 
 
+def test_export_keeps_each_records_platform_and_the_page_says_which_ran_them(tmp_path: Path) -> None:
+    from eval_libero.run.records import platform_id, platform_info
+
+    info = platform_info()
+    assert {"cpu", "torch", "numpy", "mujoco", "python", "cuda"} <= set(info) and platform_id(info) == platform_id()
+    assert platform_id({**info, "cpu": "another CPU"}) != platform_id(info)
+    study = _study(tmp_path / "results" / "main", [_record("ol", 0, 0, 10, True)])  # an older record: none
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.jsonl").write_text(json.dumps({**_record("ol", 0, 0, 11, True), "platform": platform_id()}) + "\n")
+    (run / "run_config.json").write_text(json.dumps({"platform": {"id": platform_id(), **info}}))
+    assert report.export_records([run], study) == 2
+    assert json.loads((study / report.PLATFORM_FILE).read_text()) == {platform_id(): info}
+    page = report.render_page(report.load_studies(tmp_path / "results"), tmp_path, plots=False)
+    assert f"Records by platform: `{platform_id()}` ({info['cpu']}, torch {info['torch']}" in page
+    assert "not recorded (written before records carried it): 1." in page
+
+
 def test_check_fails_when_the_page_is_stale_and_passes_after_regeneration(tmp_path: Path) -> None:
     _study(tmp_path / "results" / "main", [_record("ol", 0, 0, 10, True)])
     page = tmp_path / "RESULTS.md"

@@ -57,7 +57,7 @@ PAGE = Path("docs/RESULTS.md")
 KEPT_FIELDS = (
     "key", "method", "params", "P", "task", "init", "seed", "success", "error", "steps", "model_calls", "replans",
     "attempt", "setup", "realtime", "replan_rate", "age_mean", "age_max",
-    "denoiser_evals",
+    "denoiser_evals", "platform",
 )
 """Record fields kept in ``results.jsonl`` (the per-step ``trace`` goes to ``traces.jsonl.gz`` beside it,
 :mod:`eval_libero.reporting.traces`; tracebacks and videos stay under runs/)."""
@@ -237,6 +237,28 @@ def load_study(folder: Path) -> Study:
     return Study(folder.name, folder, spec, arms, records, traces)
 
 
+PLATFORM_FILE = "platforms.json"
+"""Beside a study's records: platform id → what it is (CPU, torch / numpy / MuJoCo releases), from the run folders'
+``run_config.json`` (:func:`eval_libero.run.records.platform_info`)."""
+
+
+def _read_platforms(study_dir: Path) -> dict[str, dict[str, str]]:
+    path = study_dir / PLATFORM_FILE
+    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
+
+
+def _run_platform(run_dir: Path) -> tuple[str, dict[str, str]] | None:
+    """The platform a run folder's latest invocation recorded in its ``run_config.json``, or ``None``."""
+    path = Path(run_dir) / "run_config.json"
+    try:
+        info = json.loads(path.read_text(encoding="utf-8")).get("platform")
+    except (OSError, json.JSONDecodeError):
+        return None
+    if not isinstance(info, Mapping) or "id" not in info:
+        return None
+    return str(info["id"]), {k: str(v) for k, v in info.items() if k != "id"}
+
+
 def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
     """Merge the runs' records into ``study_dir/results.jsonl`` trimmed to :data:`KEPT_FIELDS`; returns the number
     of records the file then holds.
@@ -254,10 +276,14 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
     target = study_dir / "results.jsonl"
     latest = {_identity(r): {k: r[k] for k in KEPT_FIELDS if k in r} for r in _read_jsonl(target)}
     traces = read_traces(study_dir / TRACE_FILE)
+    platforms = _read_platforms(study_dir)
     for run_dir in run_dirs:
         source = Path(run_dir) / "results.jsonl"
         if not source.is_file():
             raise ValueError(f"--from: no results.jsonl in {str(run_dir)!r}")
+        known = _run_platform(Path(run_dir))
+        if known is not None:
+            platforms[known[0]] = known[1]
         for record in _read_jsonl(source, torn_tail=True):  # a malformed record refuses the whole export
             ident = _identity(record)
             trimmed = {k: record[k] for k in KEPT_FIELDS if k in record}
@@ -271,6 +297,10 @@ def export_records(run_dirs: Sequence[Path], study_dir: Path) -> int:
     lines = [json.dumps(latest[k], sort_keys=True, allow_nan=False) for k in sorted(latest)]
     write_atomic(target, "".join(line + "\n" for line in lines))
     write_traces(study_dir / TRACE_FILE, {k: v for k, v in traces.items() if k in latest})
+    used = {r["platform"] for r in latest.values() if r.get("platform")}
+    if used:
+        kept = {k: platforms.get(k, {}) for k in sorted(used)}
+        write_atomic(study_dir / PLATFORM_FILE, json.dumps(kept, indent=1, sort_keys=True) + "\n")
     return len(lines)
 
 
@@ -329,6 +359,26 @@ def _sizes(study: Study) -> str:
     return text + "."
 
 
+def _platforms(study: Study) -> str:
+    """Which platforms the study's own records ran on (their ``platform`` id), with what each is."""
+    counts: dict[str | None, int] = {}
+    for r in study.records:
+        if r.get(_FROM) is None:
+            counts[r.get("platform")] = counts.get(r.get("platform"), 0) + 1
+    if not any(k is not None for k in counts):
+        return ""
+    known = _read_platforms(study.folder)
+    parts = []
+    for pid in sorted(k for k in counts if k is not None):
+        info = known.get(pid, {})
+        what = ", ".join([info["cpu"]] * ("cpu" in info) + [f"{k} {info[k]}" for k in ("torch", "numpy", "mujoco")
+                                                             if k in info]) or "not described"
+        parts.append(f"`{pid}` ({what}): {counts[pid]}")
+    if None in counts:
+        parts.append(f"not recorded (written before records carried it): {counts[None]}")
+    return "  Records by platform: " + "; ".join(parts) + "."
+
+
 def _completeness(study: Study) -> list[str]:
     partial, empty, complete = [], 0, 0
     total = done = 0
@@ -353,6 +403,8 @@ def _completeness(study: Study) -> list[str]:
     ]
     if partial:
         lines.append(f"  Partly run: {'; '.join(partial)}.")
+    if _platforms(study):
+        lines.append(_platforms(study))
     return lines
 
 

@@ -12,16 +12,23 @@ newline is added before the next append, while a torn last line is cut off).
 Records (one JSON object per line): ``key, method, params, P, task, init, seed, success, steps, model_calls,
 replans, wall_s, latency_p50_ms, latency_p95_ms, error`` (``null`` or the exception text), ``traceback`` (with an
 error), ``trace`` (AC methods: per-step ``replanned``, ``similarity``), ``video`` (with ``--video``), and, written
-by :func:`record_episodes`: ``setup`` (the id of the run setup), ``attempt`` (1, 2, …) and, on a retry,
-``previous_errors``. Records written before ``setup``/``attempt`` existed still load. The fields' types and
-ranges are :mod:`eval_libero.run.schema`'s (``success`` a JSON boolean, counts integers >= 0, ...): the writer
-refuses a record it rejects, the reader skips one with a warning naming the file and line.
+by :func:`record_episodes`: ``setup`` (the id of the run setup), ``platform`` (:func:`platform_id`: the CPU and the
+numeric libraries that ran it), ``attempt`` (1, 2, …) and, on a retry, ``previous_errors``. Records written before
+``setup``/``attempt`` (or ``platform``) existed still load. The fields' types and ranges are
+:mod:`eval_libero.run.schema`'s (``success`` a JSON boolean, counts integers >= 0, ...): the writer refuses a record
+it rejects, the reader skips one with a warning naming the file and line.
 
 Setup. Everything that changes an episode's outcome and is not in its key — the policy's identity (for a
 checkpoint the SHA-256 of its config, weights and processor files), the environment and perturbation settings,
 the contents of weak checkpoints — is the run's *setup* (:func:`run_setup`), stored in ``setup.json`` beside the
 records. Resuming into a folder whose records came from another setup raises :class:`SetupMismatchError` naming
 every field that differs; records are never mixed.
+
+Platform. The same setup on another CPU or with other torch / numpy / MuJoCo releases can take another
+floating-point path, and a closed-loop episode amplifies the smallest difference: two such runs of one episode agree
+in distribution, not bit for bit. The platform (:func:`platform_info`) is therefore recorded with every record (its
+short id) and in ``run_config.json``, but it is not part of the setup: a study may resume on another machine, and
+the page says which platforms its records came from.
 
 Resume (:func:`record_episodes`). An episode whose latest record has no error is done and is not run again. An
 episode whose latest record is an error is run again, up to ``max_attempts`` attempts in all; every attempt stays in
@@ -60,6 +67,8 @@ __all__ = [
     "ResultsWriter",
     "SetupMismatchError",
     "check_resume",
+    "platform_id",
+    "platform_info",
     "read_history",
     "read_results",
     "record_episodes",
@@ -211,6 +220,43 @@ def run_setup(
         if getattr(source, "policy_type", None) in FLOW_POLICY_TYPES:
             setup["run"]["rows"] = "stacked"  # π0-family rows share one call (each row's noise its own generator's)
     return setup
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def platform_info() -> dict[str, str]:
+    """What ran the episodes besides the setup: ``python``, ``machine``, ``cpu`` (model name), the ``torch`` /
+    ``numpy`` / ``mujoco`` releases and ``cuda`` (the first GPU's name, ``none`` without one)."""
+    import importlib.metadata
+    import platform
+
+    import torch
+
+    info = {"python": platform.python_version(), "machine": platform.machine(), "cpu": _cpu_model()}
+    for name in ("torch", "numpy", "mujoco"):
+        try:
+            info[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            info[name] = "absent"
+    info["cuda"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none"
+    return info
+
+
+def platform_id(info: Mapping[str, str] | None = None) -> str:
+    """Short stable id (8 hex digits) of :func:`platform_info` (this machine's when ``info`` is ``None``)."""
+    info = platform_info() if info is None else info
+    return hashlib.sha256(json.dumps(dict(info), sort_keys=True).encode()).hexdigest()[:8]
 
 
 LOCATION_FIELDS = ("path",)
@@ -382,10 +428,10 @@ def record_episodes(
     folder = Path(out_dir)
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / RESULTS_FILE
-    sid = None
+    sid = pid = None
     if setup is not None:
         check_resume(folder, setup)
-        sid = setup_id(setup)
+        sid, pid = setup_id(setup), platform_id()
     unique = list({e.key: e for e in episodes}.values())
     wanted = {e.key for e in unique}
     history = {k: v for k, v in _current(read_history(path)).items() if k in wanted}
@@ -404,7 +450,7 @@ def record_episodes(
                 earlier = history.get(record["key"], [])
                 record = {**record, "attempt": len(earlier) + 1}
                 if sid is not None:
-                    record["setup"] = sid
+                    record["setup"], record["platform"] = sid, pid
                 if earlier:
                     record["previous_errors"] = [str(r.get("error")) for r in earlier]
                 writer.write(record)

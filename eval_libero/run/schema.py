@@ -31,7 +31,7 @@ field              JSON type                           range
 =================  ==================================  ============================================================
 
 Optional fields, checked when present: ``error`` (string or null), ``traceback`` (string), ``attempt`` (integer
->= 1), ``setup`` (string), ``previous_errors`` (list of strings), ``wall_s`` (number >= 0, s),
+>= 1), ``setup`` (string), ``platform`` (string), ``previous_errors`` (list of strings), ``wall_s`` (number >= 0, s),
 ``latency_p50_ms`` / ``latency_p95_ms`` (number >= 0 or null, ms), ``call_latency_ms`` (list of numbers >= 0,
 ms), ``video`` / ``video_error`` (string), ``envs_per_worker`` (integer >= 1), ``trace`` (object: ``replanned``
 a list of booleans, ``similarity`` a list of numbers or nulls, ``age`` a list of integers >= 0 or nulls, ``gripper``
@@ -139,6 +139,7 @@ OPTIONAL_FIELDS: dict[str, Check] = {
     "traceback": _string(),
     "attempt": _integer(1),
     "setup": _string(non_empty=True),
+    "platform": _string(non_empty=True),
     "previous_errors": _list_of(_string()),
     "wall_s": _number(0.0),
     "latency_p50_ms": _or_null(_number(0.0)),
