@@ -24,8 +24,8 @@ rule        wants / merge (``C'`` the aligned chunk, ``Q`` the row's plan)
 
 With latency 0 (every chunk merged at the step it was asked for) the rules are the paper's executors: OL executes
 ``h`` actions per chunk, EMA blends the H − 1 overlapping actions, AC (:meth:`AdaptiveChunkingRule.paper`) compares
-the queue head with the new head and appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their fields are the executor's parameters, and
-each default is written once, here.
+the queue head with the new head and appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their fields
+are the executor's parameters, and each default is written once, here.
 """
 
 from __future__ import annotations
