@@ -21,7 +21,7 @@ from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 ACTION_MIN = -torch.arange(1.0, ACTION_DIM + 1)  # -1 ... -7
 ACTION_MAX = torch.arange(2.0, ACTION_DIM + 2)  # 2 ... 8
-_VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup", "attempt")
+_VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup", "platform", "attempt")
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ from eval_libero.run.records import RESULTS_FILE, read_results
 from eval_libero.run.runner import EnvSettings, plan_episodes, run_episodes
 from eval_libero.sim.env import LiberoSpatialEnv
 
-_VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup", "attempt")
+_VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup", "platform", "attempt")
 
 
 @pytest.fixture(scope="module")

@@ -47,7 +47,7 @@ from eval_libero.sim.env import LiberoSpatialEnv
 pytestmark = pytest.mark.serial  # a local Ray cluster wants the machine's cores (scripts/run_tests.sh)
 
 _WAIT_FOR_KILL_S = 300.0  # a deadline, not a sleep: Ray start-up on a loaded 2-core box took over 60 s
-_VOLATILE_FIELDS = ("wall_s", "latency_p50_ms", "latency_p95_ms", "setup", "attempt")
+_VOLATILE_FIELDS = ("wall_s", "latency_p50_ms", "latency_p95_ms", "setup", "platform", "attempt")
 """Record fields measured in wall time: they differ between any two runs."""
 
 
