@@ -403,8 +403,9 @@ def _completeness(study: Study) -> list[str]:
     ]
     if partial:
         lines.append(f"  Partly run: {'; '.join(partial)}.")
-    if _platforms(study):
-        lines.append(_platforms(study))
+    platforms = _platforms(study)
+    if platforms:
+        lines.append(platforms)
     return lines
 
 
