@@ -1,15 +1,15 @@
 # sgac-vla: `make demo` (the main job) and `make test` (the test suite) each create .venv (Python 3.12) if missing.
 VENV := .venv
 PLUGIN := plugins/lerobot_env_sgac_libero
-STAMP := $(VENV)/.installed-$(shell cat pyproject.toml $(PLUGIN)/pyproject.toml | cksum | cut -d' ' -f1)
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml $(PLUGIN)/pyproject.toml constraints.txt | cksum | cut -d' ' -f1)
 
 .PHONY: demo test lint venv
 venv: $(STAMP)
 
-$(STAMP): pyproject.toml $(PLUGIN)/pyproject.toml
+$(STAMP): pyproject.toml $(PLUGIN)/pyproject.toml constraints.txt
 	@test -x $(VENV)/bin/python || $$(scripts/python312.sh) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q --upgrade pip
-	$(VENV)/bin/python -m pip install -e '.[all,dev]' -e ./$(PLUGIN)   # the plugin: LeRobot's --env.type=libero_moving
+	$(VENV)/bin/python -m pip install -c constraints.txt -e '.[all,dev]' -e ./$(PLUGIN)   # the plugin: LeRobot's --env.type=libero_moving; the pins: constraints.txt
 	@rm -f $(VENV)/.installed-* && touch $@
 
 demo: $(STAMP)
