@@ -83,5 +83,5 @@ def test_import_without_lerobot_transformers():
         "import sys; sys.modules['lerobot'] = None; sys.modules['transformers'] = None; "
         "sys.modules['libero'] = None; import sgac_vla, sgac_vla.executors; print('ok')"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
     assert out.stdout.strip() == "ok"

@@ -64,7 +64,8 @@ def test_sigkill_mid_run_then_rerun_gives_each_episode_once(tmp_path: Path) -> N
     proc.wait()
     partial = len(read_results(results))
     assert 2 <= partial < 8
-    subprocess.run(argv, cwd=REPO, env=_env(), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run(argv, cwd=REPO, env=_env(), check=True, timeout=600,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     keys = [r["key"] for r in read_results(results)]
     assert len(keys) == 8 and len(set(keys)) == 8
     lines = results.read_bytes().splitlines()
@@ -79,7 +80,8 @@ def test_results_identical_for_one_and_two_workers(tmp_path: Path) -> None:
         out = tmp_path / f"w{workers}"
         flags = ("--methods", "cl", "--P", "3", "--episodes", "2", "--workers", str(workers))
         argv = _argv(out, config, "scripted", *flags)
-        subprocess.run(argv, cwd=REPO, env=_env(), check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        subprocess.run(argv, cwd=REPO, env=_env(), check=True, timeout=600,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         records = read_results(out / RESULTS_FILE)
         runs[workers] = {r["key"]: {k: v for k, v in r.items() if k not in _VOLATILE} for r in records}
     assert len(runs[1]) == 2

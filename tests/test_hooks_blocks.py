@@ -185,5 +185,5 @@ def test_block_with_an_unusable_output_raises() -> None:
 
 def test_blocks_module_imports_without_transformers() -> None:
     code = "import sys, sgac_vla.hooks, sgac_vla.hooks.blocks; print('transformers' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300)
     assert out.stdout.strip() == "False"
