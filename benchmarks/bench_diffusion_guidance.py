@@ -39,8 +39,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from sgac_vla.denoising.observation_batches import repeat_rows
-from sgac_vla.denoising.sgac_policy import SGACPolicy
+from sgac_vla.diffusion.observation_batches import repeat_rows
+from sgac_vla.diffusion.sgac_policy import SGACPolicy
 from sgac_vla.executors import PAPER_AC, BidirectionalDecoding, ClosedLoop
 from sgac_vla.testing.lerobot_policies import (
     BENCHMARK_PI0_SIZES,

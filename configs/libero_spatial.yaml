@@ -52,7 +52,12 @@ moving_target:
   start: first_step                   # or: grasp (start once the bowl is lifted 2 cm)
   bounds: {x_min: -0.20, x_max: 0.10, y_min: 0.00, y_max: 0.32}   # reachable table area (world, m)
 
+noise:                 # BID's temporally correlated action noise on the executed actions (--noise)
+  levels: [0.0]        # strengths sigma; 0 = none
+  correlation: 0.9     # rho: how much of the previous chunk's noise each new chunk keeps
+
 run:                   # defaults of the command-line flags when this config is given
+  benchmark: libero_spatial   # or: pusht (configs/pusht.yaml)
   methods: [cl, ol, ema, bid, ac, sg, sg+ac]   # guided methods are skipped for a policy without a model
   tasks: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
   episodes: 50         # init states per task

@@ -40,6 +40,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
 from eval_libero.config import QUICK_RUN, load_config, render_settings
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.reporting.summary import (
@@ -68,13 +69,13 @@ from eval_libero.run.records import (
 )
 from eval_libero.run.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
 from eval_libero.run.shutdown import RunInterrupted, exit_code, stop_on_signals
-from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
+from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds
 from eval_libero.sim.tasks import NUM_TASKS
 from sgac_vla.execution import Latency
 
 __all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
 
-_RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds", "first_init")
+_RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds", "first_init", "noise")
 
 
 def _split(values: Sequence[str] | None) -> list[str] | None:
@@ -93,14 +94,24 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=f"methods: {', '.join(METHOD_NAMES)}. P is the plate speed in cm/s (0 = static benchmark).",
     )
     parser.add_argument(
+        "--benchmark",
+        choices=BENCHMARK_NAMES,
+        help="libero_spatial (default; run.benchmark) or pusht (Diffusion Policy's Push-T, BID's moving block)",
+    )
+    parser.add_argument(
         "--policy",
-        default="default",
-        help="'default' (built-in), 'moving' (built-in, trained with a moving plate), 'camera' (built-in SmolVLA "
-        "on both cameras), 'scripted', a LeRobot checkpoint directory, or 'py:module:factory'",
+        help="'default' (built-in LIBERO policy; the default on libero_spatial), 'moving' (built-in, trained with a "
+        "moving plate), 'camera' (built-in SmolVLA on both cameras), 'pusht' (built-in Push-T policy; the default "
+        "on pusht), 'scripted', a LeRobot checkpoint directory, or 'py:module:factory'",
     )
     parser.add_argument("--methods", nargs="+", help="methods to evaluate (space or comma separated)")
-    parser.add_argument("--P", nargs="+", help="perturbation levels: plate speeds in cm/s, each >= 0")
-    parser.add_argument("--tasks", nargs="+", help=f"task indices in [0, {NUM_TASKS}) or 'all'")
+    parser.add_argument(
+        "--P", nargs="+", help="move levels, each >= 0: LIBERO's plate speed in cm/s, Push-T's block px per step"
+    )
+    parser.add_argument(
+        "--noise", nargs="+", help="strengths of BID's correlated action noise on executed actions (0: none)"
+    )
+    parser.add_argument("--tasks", nargs="+", help=f"task indices (LIBERO: [0, {NUM_TASKS}), Push-T: 0) or 'all'")
     parser.add_argument("--episodes", type=int, help="init states per task (episode index = init state index)")
     parser.add_argument(
         "--first-init", type=int, help="first init state (default 0): the run covers first-init … first-init+episodes−1"
@@ -381,9 +392,16 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
     config = load_config(args.config)
     where = f"--config {args.config}" if args.config else "the built-in config"
     run = config["run"]
-    flags = {name: getattr(args, name) for name in _RUN_FLAGS}
+    bench = get_benchmark(args.benchmark or run["benchmark"])
+    if args.policy is None:
+        args.policy = bench.default_policy
+    flags = {name: getattr(args, name, None) for name in _RUN_FLAGS}
     quick = args.config is None and all(v is None for v in flags.values())
-    defaults = QUICK_RUN if quick else {**run, "levels": config["moving_target"]["levels"]}
+    defaults = (
+        {**QUICK_RUN, **bench.quick_defaults} if quick
+        else {**run, "levels": config["moving_target"]["levels"], "noise": config["noise"]["levels"],
+              **(bench.run_defaults if args.config is None else {})}
+    )
     out = Path(args.out or defaults["out"])
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r}: exists and is not a folder")
@@ -409,6 +427,7 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
     except Exception as exc:  # noqa: BLE001 - any load failure is the checkpoint's: name it, run nothing
         detail = " ".join(f"{type(exc).__name__}: {exc}".split())
         raise ValueError(f"--policy {args.policy!r}: cannot load the policy: {detail}") from None
+    bench.check_convention(source.convention, args.policy)
     horizon = source.chunk_horizon(shared)
     names = _split(flags["methods"]) or list(defaults["methods"])
     if flags["methods"] is None:
@@ -433,40 +452,34 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
     check_methods(methods, source)
     _check_horizon(methods, horizon, args.policy, where)
     levels = _floats(_split(flags["P"]), "--P") if flags["P"] else [float(v) for v in defaults["levels"]]
+    level_flag = "--P" if flags["P"] else "the default levels"
     for level in levels:
         if not level >= 0 or level == float("inf"):
-            raise ValueError(f"--P: perturbation level must be a finite plate speed >= 0 cm/s, got {level!r}")
-    top = max_plate_speed(Bounds(**config["moving_target"]["bounds"]))
-    for level in levels:
-        if level > top:
-            name = "--P" if flags["P"] else "the default levels"
-            raise ValueError(
-                f"{name}: plate speed {level:g} cm/s exceeds {top:g} cm/s, the most the plate bounds "
-                f"(moving_target.bounds) hold in one {CONTROL_PERIOD_S * 1000:g} ms control step"
-            )
+            raise ValueError(f"--P: perturbation level must be a finite move level >= 0 ({bench.move_unit}), "
+                             f"got {level!r}")
+    noise = _floats(_split(flags["noise"]), "--noise") if flags["noise"] else [float(v) for v in
+                                                                              defaults.get("noise", [0.0])]
+    for sigma in noise:
+        if not sigma >= 0 or sigma == float("inf"):
+            raise ValueError(f"--noise: the noise strength must be a finite number >= 0, got {sigma!r}")
     task_args = _split(flags["tasks"])
     default_tasks = defaults["tasks"]
     if task_args == ["all"] or (not task_args and default_tasks == "all"):
-        tasks = list(range(NUM_TASKS))
+        tasks = list(range(bench.num_tasks))
     else:
         tasks = _ints(task_args, "--tasks") if task_args else [int(t) for t in default_tasks]
     for task in tasks:
-        if not 0 <= task < NUM_TASKS:
-            raise ValueError(f"--tasks: task index must lie in [0, {NUM_TASKS}), got {task}")
+        if not 0 <= task < bench.num_tasks:
+            raise ValueError(f"--tasks: task index must lie in [0, {bench.num_tasks}) for {bench.title}, got {task}")
     episodes = flags["episodes"] if flags["episodes"] is not None else int(defaults["episodes"])
-    if episodes < 1 or episodes > 50:
-        raise ValueError(f"--episodes: must lie in [1, 50] (LIBERO has 50 init states per task), got {episodes}")
     first_init = flags["first_init"] if flags["first_init"] is not None else run["first_init"]
-    if first_init < 0 or first_init + episodes > 50:
-        raise ValueError(
-            f"--first-init {first_init} with --episodes {episodes}: init states must lie in [0, 50) "
-            "(LIBERO has 50 per task)"
-        )
+    bench.check_inits(first_init, episodes)
     seeds = _ints(_split(flags["seeds"]), "--seeds") if flags["seeds"] else [int(s) for s in defaults["seeds"]]
     for seed in seeds:
         if seed < 0:
             raise ValueError(f"--seeds: base seeds must be integers >= 0, got {seed}")
     levels, tasks, seeds = _unique(levels, "--P"), _unique(tasks, "--tasks"), _unique(seeds, "--seeds")
+    noise = _unique(noise, "--noise")
     workers = args.workers if args.workers is not None else int(defaults.get("workers", run["workers"]))
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
@@ -488,7 +501,11 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
         bounds=Bounds(**mt["bounds"]),
         convention=source.convention,
         render=render_settings(render),
+        benchmark=bench.name,
+        noise_correlation=float(config["noise"]["correlation"]),
     )
+    for level in levels:
+        bench.check_level(level, level_flag, settings)
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
     realtime = _realtime_settings(args, env_cfg["realtime"], where)
@@ -516,7 +533,8 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
     for file in resume_from or ():
         if not Path(file).is_file():
             raise ValueError(f"--resume-from: no records file {file!r}")
-    planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime)
+    planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime, noise=noise,
+                            benchmark=bench.name)
     setup = run_setup(source, settings, planned, envs)
     lock.acquire()  # the resume check and everything after it run under the folder's lock
     try:
@@ -529,6 +547,8 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
         "horizon": horizon,
         "methods": methods,
         "levels": levels,
+        "noise": noise,
+        "benchmark": bench.name,
         "tasks": tasks,
         "episodes": episodes,
         "first_init": first_init,
@@ -547,9 +567,11 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
     }
 
 
-def _write_outputs(out: Path, records: list[dict[str, Any]], sweeps: Sequence[tuple[str, str]] = ()) -> str:
+def _write_outputs(
+    out: Path, records: list[dict[str, Any]], sweeps: Sequence[tuple[str, str]] = (), unit: str = "cm/s"
+) -> str:
     cells = summarize(records)
-    table = markdown_table(cells)
+    table = markdown_table(cells, unit)
     (out / "summary.md").write_text(table + "\n", encoding="utf-8")
     (out / "summary_by_task.md").write_text(task_table(records) + "\n", encoding="utf-8")
     plot_success_vs_level(cells, out / "success_vs_P.png")
@@ -604,7 +626,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 plan = prepare_run(args)
                 episodes = plan_episodes(
                     plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"],
-                    plan["first_init"], realtime=plan["settings"].realtime,
+                    plan["first_init"], realtime=plan["settings"].realtime, noise=plan["noise"],
+                    benchmark=plan["benchmark"],
                 )
             except (ValueError, TypeError) as exc:
                 parser.error(str(exc))
@@ -629,7 +652,7 @@ def _stopped(stop: RunInterrupted, plan: dict[str, Any] | None, episodes: Sequen
         warnings.simplefilter("ignore", ResultsFileWarning)
         records = [r for r in read_results(out / RESULTS_FILE) if r["key"] in wanted]
     if records:
-        _write_outputs(out, records, plan["sweeps"])
+        _write_outputs(out, records, plan["sweeps"], get_benchmark(plan["benchmark"]).move_unit)
     print(
         f"sgac-eval: stopped by {stop.name}; {len(records)} of {len(wanted)} planned episodes are recorded in "
         f"{out / RESULTS_FILE}" + (f" and summarised in {out / 'summary.md'}" if records else "")
@@ -646,7 +669,9 @@ def _run(args: argparse.Namespace, plan: dict[str, Any], episodes: Sequence[Any]
     run_config = {
         "policy": plan["source"].describe(),
         "methods": [{"name": m.name, "params": dict(m.params)} for m in plan["methods"]],
-        "P_cm_s": plan["levels"],
+        "benchmark": plan["benchmark"],
+        "P_cm_s" if plan["benchmark"] == "libero_spatial" else "P": plan["levels"],
+        "noise": plan["noise"],
         "tasks": plan["tasks"],
         "episodes": plan["episodes"],
         "first_init": plan["first_init"],
@@ -685,7 +710,7 @@ def _run(args: argparse.Namespace, plan: dict[str, Any], episodes: Sequence[Any]
             envs_per_worker=plan["envs_per_worker"],
             **common,
         )
-    table = _write_outputs(out, records, plan["sweeps"])
+    table = _write_outputs(out, records, plan["sweeps"], get_benchmark(plan["benchmark"]).move_unit)
     print(table)
     lines, all_failed = error_report(records)
     for line in lines:

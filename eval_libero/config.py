@@ -23,7 +23,11 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
                    :mod:`eval_libero.run.realtime`
 ``moving_target``  ``levels`` (P in cm/s, at most :func:`~eval_libero.sim.moving_target.max_plate_speed` of the
                    bounds: 600 cm/s by default), ``start`` (``first_step`` | ``grasp``), ``bounds`` (x/y min/max, m)
-``run``            ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
+``noise``          ``levels`` (σ of BID's temporally correlated action noise, :mod:`eval_libero.benchmarks.noise`;
+                   ``[0.0]``: none), ``correlation`` (ρ in [0, 1], 0.9 as BID's)
+``run``            ``benchmark`` (``libero_spatial`` | ``pusht``, :mod:`eval_libero.benchmarks.base`; with the
+                   built-in config a benchmark's own defaults replace LIBERO's tasks, levels and episodes),
+                   ``methods``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``out``: the defaults of the
                    corresponding command-line flags; ``max_attempts`` (attempts in all of an episode that keeps
                    ending in an error: resumes retry it until then), ``first_init`` (the first init state: a run
                    covers init states ``first_init … first_init + episodes − 1``), ``envs_per_worker`` (environments
@@ -43,10 +47,10 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
 from eval_libero.run.arms import DEFAULT_METHOD_PARAMS, METHOD_NAMES
 from eval_libero.sim.conventions import CONVENTIONS
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
-from eval_libero.sim.tasks import NUM_INIT_STATES, NUM_TASKS
 
 __all__ = ["CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "load_config", "merge_config"]
 
@@ -73,7 +77,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "start": "first_step",
         "bounds": {"x_min": -0.20, "x_max": 0.10, "y_min": 0.00, "y_max": 0.32},
     },
+    "noise": {"levels": [0.0], "correlation": 0.9},
     "run": {
+        "benchmark": "libero_spatial",
         "methods": ["cl", "ol", "ema", "bid", "ac", "sg", "sg+ac"],
         "tasks": list(range(10)),
         "episodes": 50,
@@ -158,7 +164,7 @@ def _list_of(item: Callable[[Any], bool], what: str) -> Callable[[Any], str | No
 def _tasks(v: Any) -> str | None:
     if v == "all":
         return None
-    return _list_of(lambda t: _is_int(t) and 0 <= t < NUM_TASKS, f"task indices in [0, {NUM_TASKS})")(v)
+    return _list_of(lambda t: _is_int(t) and t >= 0, "task indices >= 0")(v)
 
 
 def _method_latencies(v: Any) -> str | None:
@@ -230,15 +236,18 @@ CHECKS: dict[str, Callable[[Any], str | None]] = {
     "moving_target.bounds.x_max": lambda v: None if _is_number(v) else "must be a finite number (m)",
     "moving_target.bounds.y_min": lambda v: None if _is_number(v) else "must be a finite number (m)",
     "moving_target.bounds.y_max": lambda v: None if _is_number(v) else "must be a finite number (m)",
+    "noise.levels": _list_of(lambda x: _is_number(x) and x >= 0, "finite noise strengths >= 0"),
+    "noise.correlation": lambda v: None if _is_number(v) and 0 <= v <= 1 else "must be a number in [0, 1]",
+    "run.benchmark": _one_of(*BENCHMARK_NAMES),
     "run.methods": _list_of(lambda m: m in METHOD_NAMES, f"method names ({', '.join(METHOD_NAMES)})"),
     "run.tasks": _tasks,
-    "run.episodes": lambda v: None if _is_int(v) and 1 <= v <= NUM_INIT_STATES else "must be an int in [1, 50]",
+    "run.episodes": _int_at_least(1),
     "run.seeds": _list_of(lambda x: _is_int(x) and x >= 0, "ints >= 0"),
     "run.workers": _int_at_least(1),
     "run.out": lambda v: None if isinstance(v, str) and v.strip() else "must be a folder path",
     "run.max_attempts": _int_at_least(1),
     "run.envs_per_worker": _int_at_least(1),
-    "run.first_init": lambda v: None if _is_int(v) and 0 <= v < NUM_INIT_STATES else "must be an int in [0, 50)",
+    "run.first_init": _int_at_least(0),
 }
 """Per dotted config key, a check returning ``None`` (valid) or what the value must be."""
 
@@ -261,6 +270,19 @@ def check_config(config: Mapping[str, Any], where: str = "config") -> None:
     b = config["moving_target"]["bounds"]
     if not (b["x_min"] < b["x_max"] and b["y_min"] < b["y_max"]):
         raise ValueError(f"{where}: moving_target.bounds must have x_min < x_max and y_min < y_max, got {dict(b)}")
+    bench = get_benchmark(config["run"]["benchmark"], f"{where}: run.benchmark")
+    run = config["run"]
+    tasks = run["tasks"]
+    if tasks != "all" and any(t >= bench.num_tasks for t in tasks):
+        raise ValueError(f"{where}: run.tasks must be task indices in [0, {bench.num_tasks}) for {bench.title}, "
+                         f"got {tasks!r}")
+    top_init = bench.num_init_states
+    if top_init is not None and run["episodes"] > top_init:
+        raise ValueError(f"{where}: run.episodes must be an int in [1, {top_init}], got {run['episodes']!r}")
+    if top_init is not None and run["first_init"] >= top_init:
+        raise ValueError(f"{where}: run.first_init must be an int in [0, {top_init}), got {run['first_init']!r}")
+    if bench.name != "libero_spatial":
+        return
     top = max_plate_speed(Bounds(**b))
     fast = [p for p in config["moving_target"]["levels"] if p > top]
     if fast:

@@ -56,6 +56,7 @@ __all__ = [
     "DEFAULT_POLICY_DIR",
     "BUILTIN_POLICY_DIRS",
     "CAMERA_POLICY_DIR",
+    "PUSHT_POLICY_DIR",
     "MOVING_POLICY_DIR",
     "CheckpointConfigError",
     "EpisodePolicy",
@@ -76,9 +77,11 @@ MOVING_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "moving_policy"
 """The second built-in policy (``--policy moving``): the same model, trained on demonstrations recorded while the
 plate moves (docs/default_policy.md)."""
 CAMERA_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "camera_policy"
+PUSHT_POLICY_DIR = Path(__file__).resolve().parent / "assets" / "pusht_policy"
+"""The built-in Push-T policy (``--policy pusht``, ``--benchmark pusht``; docs/pusht_policy.md)."""
 """The built-in camera policy (``--policy camera``): LeRobot's SmolVLA trained here on the camera demonstrations
 (docs/camera_policy.md); it carries its VLM description (``vlm/``) and its env settings (``sgac_env.json``)."""
-BUILTIN_POLICY_DIRS = {"moving": MOVING_POLICY_DIR, "camera": CAMERA_POLICY_DIR}
+BUILTIN_POLICY_DIRS = {"moving": MOVING_POLICY_DIR, "camera": CAMERA_POLICY_DIR, "pusht": PUSHT_POLICY_DIR}
 """The ``--policy`` names of the built-in checkpoints besides ``default`` (which falls back to the scripted expert
 while none is shipped)."""
 ENV_DEFAULTS_FILE = "sgac_env.json"
@@ -314,7 +317,7 @@ class _LeRobotPolicy(EpisodePolicy):
     """A LeRobot checkpoint on env observations, through the chunk source :class:`SGACPolicy` uses.
 
     ``observe`` preprocesses the env observation into a LeRobot batch and hands it to
-    :class:`~sgac_vla.denoising.source.LeRobotChunks`, which records it for a live guidance (so the SG past
+    :class:`~sgac_vla.diffusion.source.LeRobotChunks`, which records it for a live guidance (so the SG past
     window carries it too) and queues it into a DiffusionPolicy's own observation window; chunks are
     postprocessed to env units (float32), so executors compare and blend actions in the env's action space.
 
@@ -331,7 +334,7 @@ class _LeRobotPolicy(EpisodePolicy):
         postprocess: Callable[..., Any],
         convention: Convention = "lowdim",
     ) -> None:
-        from sgac_vla.denoising.source import LeRobotChunks
+        from sgac_vla.diffusion.source import LeRobotChunks
 
         self.model = policy
         self.action_stats = action_stats_of(postprocess)
@@ -773,8 +776,8 @@ def resolve_policy(
     """Turn a ``--policy`` value into a :class:`PolicySource`; raises ``ValueError`` naming a bad value.
 
     Args:
-        spec: ``None``/``"default"``, ``"moving"``, ``"camera"``, ``"scripted"``, a checkpoint directory, or
-            ``"py:module:factory"``.
+        spec: ``None``/``"default"``, ``"moving"``, ``"camera"``, ``"pusht"``, ``"scripted"``, a checkpoint
+            directory, or ``"py:module:factory"``.
         horizon: chunk length H for the scripted expert.
         device: torch device for checkpoint policies (default: CUDA when available).
         options: keyword arguments for a plugin factory.
@@ -812,8 +815,8 @@ def resolve_policy(
     path = Path(spec)
     if not path.exists():
         raise ValueError(
-            f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'moving', 'camera', 'scripted', a "
-            "LeRobot checkpoint directory or 'py:module:factory')"
+            f"--policy {spec!r}: no such checkpoint directory (expected 'default', 'moving', 'camera', 'pusht', "
+            "'scripted', a LeRobot checkpoint directory or 'py:module:factory')"
         )
     try:
         return LeRobotSource(

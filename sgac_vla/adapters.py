@@ -6,9 +6,9 @@ needs neither LeRobot nor transformers):
 =============  ==============================================================  ===============================
 method         models                                                          module
 =============  ==============================================================  ===============================
-``velocity``   LeRobot flow-matching policies: ``PI0Policy``, ``PI05Policy``,   ``sgac_vla.denoising``
+``velocity``   LeRobot flow-matching policies: ``PI0Policy``, ``PI05Policy``,   ``sgac_vla.diffusion``
                ``SmolVLAPolicy``
-``epsilon``    LeRobot ``DiffusionPolicy`` (DDPM / DDIM)                        ``sgac_vla.denoising``
+``epsilon``    LeRobot ``DiffusionPolicy`` (DDPM / DDIM)                        ``sgac_vla.diffusion``
 ``activation`` transformer stacks (HF decoders, OpenVLA-OFT, PEFT, or           ``sgac_vla.hooks``
                ``blocks=``): activation steering with forward hooks
 =============  ==============================================================  ===============================
@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from sgac_vla.denoising.base import lerobot_class, supported_names
+from sgac_vla.diffusion.base import lerobot_class, supported_names
 from sgac_vla.guidance import DEFAULT_W, check_weight
 from sgac_vla.handle import GuidanceHandle
 
@@ -92,8 +92,8 @@ def _has_blocks(model: Any, options: dict[str, Any]) -> bool:
 
 
 for _name, _target in (
-    ("velocity", "sgac_vla.denoising.velocity:apply_velocity_guidance"),
-    ("epsilon", "sgac_vla.denoising.epsilon:apply_epsilon_guidance"),
+    ("velocity", "sgac_vla.diffusion.velocity:apply_velocity_guidance"),
+    ("epsilon", "sgac_vla.diffusion.epsilon:apply_epsilon_guidance"),
 ):
     register_adapter(
         _name, kinds=(f"LeRobot {supported_names(_name)}",), matches=_is_lerobot(_name), target=_target, priority=20

@@ -12,7 +12,7 @@ A configuration has two typed parts, validated when built (bad input fails befor
     run.remove()                                 # the model is exactly as before
 
 ``source`` is a :class:`ChunkSource`: it sees every control step's observation (``observe``) and returns
-chunks when the executor asks. :class:`~sgac_vla.denoising.sgac_policy.SGACPolicy` (deployment, the server)
+chunks when the executor asks. :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` (deployment, the server)
 and the harness's LeRobot policies use the same LeRobot source, so the past a guided chunk sees is the
 observation Δt control steps back in all three.
 

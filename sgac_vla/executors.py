@@ -278,7 +278,7 @@ class AdaptiveChunking(ChunkExecutor):
             (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`: scale without offset, compare k actions, the
             gripper from the newest chunk, a keep retains m actions, n confirming samples — ``policy`` then
             returns ``(B, n, H, D)`` —, a probe after k denoising steps — ``policy`` then takes ``probe=``, as
-            :class:`~sgac_vla.denoising.source.LeRobotChunks` over a DiffusionPolicy does —, a keep that appends
+            :class:`~sgac_vla.diffusion.source.LeRobotChunks` over a DiffusionPolicy does —, a keep that appends
             nothing, a keep that blends like EMA, a query only every m steps); at their paper values (``None`` /
             1 / ``True``) the paper's AC.
     """

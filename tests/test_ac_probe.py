@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sgac_vla.denoising.probe import probed_generate_actions
+from sgac_vla.diffusion.probe import probed_generate_actions
 from sgac_vla.execution import AdaptiveChunkingRule, Probe, RowState
 
 
@@ -74,7 +74,7 @@ def test_the_rule_asks_its_comparison_and_refuses_what_it_cannot_do() -> None:
 
 
 def test_adaptive_chunking_with_a_probe_over_lerobot_chunks_spends_less_on_keeps() -> None:
-    from sgac_vla.denoising.source import LeRobotChunks
+    from sgac_vla.diffusion.source import LeRobotChunks
     from sgac_vla.executors import AdaptiveChunking
 
     policy, inputs, _ = _policy_and_inputs(rows=1)

@@ -87,7 +87,7 @@ def test_the_engine_refuses_a_non_finite_action_and_sends_nothing_for_it(
     checkpoint: Path, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     """A policy that emits NaN on its 3rd chunk: that chunk's actions are refused (never reach the bus)."""
-    from sgac_vla.denoising import sgac_policy
+    from sgac_vla.diffusion import sgac_policy
 
     calls = {"n": 0}
     original = sgac_policy.SGACPolicy.select_action

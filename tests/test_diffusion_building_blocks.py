@@ -10,8 +10,8 @@ import pytest
 import torch
 from lerobot_fixtures import KINDS, tiny_policy
 
-from sgac_vla.denoising.observation_batches import snapshot, stack_rows, tile_rows
-from sgac_vla.denoising.recording import CallRecorder
+from sgac_vla.diffusion.observation_batches import snapshot, stack_rows, tile_rows
+from sgac_vla.diffusion.recording import CallRecorder
 from sgac_vla.history import ObservationHistory
 from sgac_vla.testing.lerobot_policies import count_parameters, make_batch
 
@@ -92,7 +92,7 @@ def test_snapshot_copies_tensors_and_drops_training_targets() -> None:
 def test_kv_cache_rows_and_concatenation() -> None:
     from transformers.cache_utils import DynamicCache
 
-    from sgac_vla.denoising.kv_cache import cache_rows, cache_signature, concat_caches
+    from sgac_vla.diffusion.kv_cache import cache_rows, cache_signature, concat_caches
 
     def cache(rows: int, value: float) -> Any:
         layer = torch.full((rows, 2, 5, 4), value)
@@ -133,7 +133,7 @@ def test_recorder_records_outside_calls_once() -> None:
 
 def test_importing_the_package_does_not_import_lerobot() -> None:
     code = (
-        "import sys, sgac_vla.denoising as d; assert 'lerobot' not in sys.modules; print(sorted(d.__all__))"
+        "import sys, sgac_vla.diffusion as d; assert 'lerobot' not in sys.modules; print(sorted(d.__all__))"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr

@@ -9,7 +9,7 @@ import torch
 from lerobot_fixtures import tiny_policy
 
 from sgac_vla import apply_self_guidance
-from sgac_vla.denoising.sgac_policy import SGACPolicy
+from sgac_vla.diffusion.sgac_policy import SGACPolicy
 from sgac_vla.testing.lerobot_policies import make_batch
 
 

@@ -253,7 +253,7 @@ def test_weak_model_with_another_horizon_is_rejected(dp: Any) -> None:
 
 
 def test_unsupported_policy_type_is_rejected() -> None:
-    from sgac_vla.denoising.epsilon import apply_epsilon_guidance
+    from sgac_vla.diffusion.epsilon import apply_epsilon_guidance
 
     with pytest.raises(TypeError, match="DiffusionPolicy"):
         apply_epsilon_guidance(torch.nn.Linear(2, 2), w=1.0)
@@ -298,7 +298,7 @@ def test_guiding_an_already_guided_policy_is_rejected(dp: Any) -> None:
 # ------------------------------------------------------------------------------------ registered negatives
 def test_registered_negatives_of_each_kind_run_through_epsilon_guidance(dp: Any) -> None:
     from sgac_vla import ObservationNegative, TimestepNegative, register_negative
-    from sgac_vla.denoising.observation_batches import snapshot
+    from sgac_vla.diffusion.observation_batches import snapshot
     from sgac_vla.guidance import NEGATIVES
 
     class HalvedState(ObservationNegative):

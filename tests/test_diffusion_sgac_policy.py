@@ -13,7 +13,7 @@ from gymnasium import spaces
 from lerobot_fixtures import tiny_policy
 from torch import Tensor
 
-from sgac_vla.denoising.sgac_policy import SGACPolicy
+from sgac_vla.diffusion.sgac_policy import SGACPolicy
 from sgac_vla.executors import PAPER_AC, AdaptiveChunking, BidirectionalDecoding
 from sgac_vla.testing.lerobot_policies import TOKEN_MASK_KEY, TOKENS_KEY, make_batch
 

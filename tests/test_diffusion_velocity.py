@@ -12,7 +12,7 @@ from lerobot_fixtures import FLOW_KINDS, tiny_policy
 from torch import Tensor
 
 from sgac_vla import apply_self_guidance
-from sgac_vla.denoising.observation_batches import snapshot
+from sgac_vla.diffusion.observation_batches import snapshot
 from sgac_vla.guidance import NoisedObservation
 from sgac_vla.testing.lerobot_policies import make_batch, make_tiny_pi0
 
@@ -416,7 +416,7 @@ def test_weak_model_of_another_type_is_rejected(pi0: Any, pi05: Any) -> None:
 
 
 def test_unsupported_policy_type_is_rejected() -> None:
-    from sgac_vla.denoising.velocity import apply_velocity_guidance
+    from sgac_vla.diffusion.velocity import apply_velocity_guidance
 
     with pytest.raises(TypeError, match="PI0Policy"):
         apply_velocity_guidance(torch.nn.Linear(2, 2), w=1.0)

@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from eval_libero.benchmarks.noise import ChunkNoise
 from eval_libero.benchmarks.pusht.demos import record, shard_name
 from eval_libero.benchmarks.pusht.env import (
     DP_BLOCK_KEYPOINTS,
     GOAL_POSE,
-    ChunkNoise,
     Perturbation,
     PushTEnv,
     block_keypoints,

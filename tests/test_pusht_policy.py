@@ -14,7 +14,7 @@ from eval_libero.benchmarks.pusht import dataset as pusht_dataset
 from eval_libero.benchmarks.pusht.policy import POLICY_DIR, evaluate_open_loop, load_policy
 
 DEMOS = Path(__file__).resolve().parents[1] / "data" / "pusht_demos_v1"
-WEIGHTS_SHA256 = "45199bb8dd42da37ec51304bf2b8c537d8fb407f6ba7c876f235f270c320f341"
+WEIGHTS_SHA256 = "f9b77807c511b7b00e6339b74ac4881a50f195aa5758cf9d029847060269c29b"
 WEAK_WEIGHTS_SHA256 = "0cbe9bd8424019931f8b2bcb57c9025932dfcf9ac809f33c7c2b4d41ca8fc841"
 MAX_BYTES = 10 * 2**20
 

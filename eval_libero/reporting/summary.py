@@ -59,6 +59,8 @@ class Cell:
     mean_steps: float
     mean_model_calls: float
     mean_replans: float
+    mean_max_coverage: float | None = None
+    """Push-T: the mean over trials of the episode's maximum coverage (``None`` for a benchmark without one)."""
 
     @property
     def rate(self) -> float:
@@ -72,10 +74,11 @@ class Cell:
 def _method_name(record: Mapping[str, Any], labels: Mapping[str, int]) -> str:
     """``name`` when one parameter set of that name is present, else ``name{params}``."""
     name = str(record["method"])
+    noise = f" noise={float(record['noise']):g}" if record.get("noise") else ""
     if labels.get(name, 0) <= 1:
-        return name
+        return name + noise
     params = ",".join(f"{k}={v}" for k, v in sorted(record["params"].items()))
-    return f"{name}({params})"
+    return f"{name}({params}){noise}"
 
 
 def _distinct(records: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
@@ -110,6 +113,7 @@ def summarize(records: Iterable[Mapping[str, Any]]) -> list[Cell]:
     for (method, level), group in groups.items():
         ran = [r for r in group if _ran(r)]
         n = len(ran)
+        covered = [float(r["max_coverage"]) for r in ran if "max_coverage" in r]
         cells.append(
             Cell(
                 method=method,
@@ -120,18 +124,21 @@ def summarize(records: Iterable[Mapping[str, Any]]) -> list[Cell]:
                 mean_steps=sum(r["steps"] for r in ran) / n if n else math.nan,
                 mean_model_calls=sum(r["model_calls"] for r in ran) / n if n else math.nan,
                 mean_replans=sum(r["replans"] for r in ran) / n if n else math.nan,
+                mean_max_coverage=sum(covered) / len(covered) if covered else None,
             )
         )
     order = {name: i for i, name in enumerate(dict.fromkeys(c.method for c in cells))}
     return sorted(cells, key=lambda c: (order[c.method], c.P))
 
 
-def markdown_table(cells: Sequence[Cell]) -> str:
-    """Markdown table: one row per method, one column per P (cm/s), ``rate % [low, high] (n)`` in each."""
+def markdown_table(cells: Sequence[Cell], unit: str = "cm/s") -> str:
+    """Markdown table: one row per method, one column per P (in ``unit``), ``rate % [low, high] (n)`` in each,
+    and the mean max coverage where the records have one (Push-T)."""
     methods = list(dict.fromkeys(c.method for c in cells))
     levels = sorted({c.P for c in cells})
     by = {(c.method, c.P): c for c in cells}
-    head = "| method | " + " | ".join(f"P={p:g} cm/s" for p in levels) + " |"
+    short = "px/step" if unit == "px per control step" else unit
+    head = "| method | " + " | ".join(f"P={p:g} {short}" for p in levels) + " |"
     rule = "|---|" + "---|" * len(levels)
     lines = [head, rule]
     for m in methods:
@@ -146,12 +153,15 @@ def markdown_table(cells: Sequence[Cell]) -> str:
                 row.append(f"– (n=0{err})")
                 continue
             lo, hi = c.interval
-            row.append(f"{100 * c.rate:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] (n={c.trials}{err})")
+            cover = "" if c.mean_max_coverage is None else f"; coverage {c.mean_max_coverage:.3f}"
+            row.append(f"{100 * c.rate:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}] (n={c.trials}{err}{cover})")
         lines.append(f"| {m} | " + " | ".join(row) + " |")
     lines.append("")
     lines.append(
         "Success rate with its 95 % Wilson interval over n episodes that reached an outcome; episodes that ended "
-        "in an error (err) are not counted as failures. P is the plate speed."
+        "in an error (err) are not counted as failures. "
+        + ("P is the plate speed." if unit == "cm/s" else f"P is the move level in {unit}; coverage is the mean over "
+           "episodes of the maximum coverage of the goal.")
     )
     return "\n".join(lines)
 

@@ -38,7 +38,7 @@ import traceback
 import weakref
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,12 +47,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from eval_libero.benchmarks.base import BenchmarkEnv, get_benchmark
+from eval_libero.benchmarks.noise import ExecutionNoise
 from eval_libero.policies import FLOW_POLICY_TYPES, EpisodePolicy, LeRobotSource, PolicySource
 from eval_libero.run.arms import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.realtime import realtime_fields
-from eval_libero.sim.env import LiberoSpatialEnv
-from eval_libero.sim.moving_target import MovingTarget, heading_from_seed
 from eval_libero.sim.video import video_name, write_video
 from sgac_vla.execution import ChunkDriver
 
@@ -66,7 +66,6 @@ __all__ = [
     "latency_percentiles",
     "run_loop",
     "trace_fields",
-    "world_state",
 ]
 
 _UNLOADED = object()
@@ -108,6 +107,8 @@ def base_record(episode: Episode) -> dict[str, Any]:
     }
     if episode.realtime is not None:  # a real-time episode's tag (completed by realtime_fields when it ran)
         record["realtime"] = dict(episode.realtime)
+    if episode.noise:  # the noise perturbation's strength σ (absent: none, as every record before it existed)
+        record["noise"] = episode.noise
     return record
 
 
@@ -122,29 +123,15 @@ TRACE_DIGITS = 3
 """Decimals of the similarities in a record's trace."""
 
 
-def world_state(env: LiberoSpatialEnv, action: Tensor) -> tuple[int, int | None, int | None]:
-    """What a trace keeps of one step besides the executor's own: the executed gripper command's sign (±1, 0), the
-    hand–bowl and bowl–plate distances in mm (the task's goal is the black bowl on the plate; ``None`` when the
-    simulator does not report a position)."""
-    raw = env.raw_obs
-    gripper = float(action[-1])
-    sign = 1 if gripper > 0 else -1 if gripper < 0 else 0
-
-    def mm(a: str, b: str) -> int | None:
-        if a not in raw or b not in raw:
-            return None
-        return round(1000 * float(np.linalg.norm(np.asarray(raw[a]) - np.asarray(raw[b]))))
-
-    return sign, mm("robot0_eef_pos", "akita_black_bowl_1_pos"), mm("akita_black_bowl_1_pos", "plate_1_pos")
-
-
-def trace_fields(trace: Sequence[Any], world: Sequence[tuple[int, int | None, int | None]] = ()) -> dict[str, Any]:
+def trace_fields(trace: Sequence[Any], world: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
     """A record's compact per-step ``trace`` and its per-episode summaries, from the driver's trace (one row) and
-    the per-step :func:`world_state` (observed before each action ran).
+    the per-step world fields of the benchmark (:meth:`~eval_libero.benchmarks.base.BenchmarkEnv.world`, observed
+    before each action ran).
 
     ``trace``: ``replanned`` (bools), ``similarity`` (AC's, rounded; ``None`` where not measured), ``age`` (the
-    executed action's age in control steps, ``None`` for the idle action), and when the world was recorded
-    ``gripper`` (±1), ``hand_bowl_mm`` and ``bowl_plate_mm``. Summaries: ``replan_rate`` (replans per step),
+    executed action's age in control steps, ``None`` for the idle action), and when the world was recorded one
+    array per world field, in the benchmark's order (LIBERO: ``gripper`` (±1), ``hand_bowl_mm`` and
+    ``bowl_plate_mm``; Push-T: ``coverage``). Summaries: ``replan_rate`` (replans per step),
     ``age_mean`` and ``age_max`` (over the steps that ran a planned action; ``None`` without one).
     """
     sims = [float(t.similarity[0]) for t in trace]
@@ -155,9 +142,8 @@ def trace_fields(trace: Sequence[Any], world: Sequence[tuple[int, int | None, in
         "age": ages,
     }
     if world:
-        out["gripper"] = [w[0] for w in world]
-        out["hand_bowl_mm"] = [w[1] for w in world]
-        out["bowl_plate_mm"] = [w[2] for w in world]
+        for name in world[0]:
+            out[name] = [w[name] for w in world]
     known = [a for a in ages if a is not None]
     return {
         "trace": out,
@@ -175,14 +161,18 @@ def close_record(
     frames: list[np.ndarray] | None,
     latencies: Sequence[float],
     start: float,
-    world: Sequence[tuple[int, int | None, int | None]] = (),
+    world: Sequence[Mapping[str, Any]] = (),
+    outcome: Mapping[str, Any] | None = None,
 ) -> None:
     """Fill in what an episode's driver, video and timing give its record.
 
     ``driver``: the episode's driver (``None`` when the episode failed before building it); ``frames``: the video
     frames (written to ``settings.video_dir``); ``latencies``: model-call wall times in seconds; ``start``: the
-    episode's ``time.perf_counter()`` start; ``world``: per step, :func:`world_state` (for the trace).
+    episode's ``time.perf_counter()`` start; ``world``: per step, the benchmark's world fields (for the trace);
+    ``outcome``: the benchmark's outcome fields (e.g. Push-T's coverage), added to the record.
     """
+    if outcome:
+        record.update(outcome)
     if driver is not None:
         trace = driver.trace
         record["steps"] = len(trace)
@@ -387,7 +377,7 @@ class _DiffusionRows(_StackedRows):
     """A LeRobot DiffusionPolicy over N rows: the window from an N-row history, one call for the asking rows."""
 
     def __init__(self, shared: Any, n: int) -> None:
-        from sgac_vla.denoising.observation_batches import stack_cameras
+        from sgac_vla.diffusion.observation_batches import stack_cameras
         from sgac_vla.history import ObservationHistory
 
         super().__init__(shared, n)
@@ -411,7 +401,7 @@ class _DiffusionRows(_StackedRows):
         so it needs no padding — which would cost N times the samples. A probed call (AC's ``probe``) runs its one
         row alone too: the early stop is that row's. :attr:`last_evals` is then each row's denoiser evaluations.
         """
-        from sgac_vla.denoising.observation_batches import repeat_rows
+        from sgac_vla.diffusion.observation_batches import repeat_rows
 
         window = self._history.window()
         alone = copies > 0 or probe is not None
@@ -435,7 +425,7 @@ class _DiffusionRows(_StackedRows):
                 if handle is not None:
                     raise ValueError("ac's probe is not available with guidance (sg+ac): the guided sampler has no "
                                      "early stop")
-                from sgac_vla.denoising.probe import probed_generate_actions
+                from sgac_vla.diffusion.probe import probed_generate_actions
 
                 chunk, _ = probed_generate_actions(
                     model.diffusion, inputs, noise, probe, lambda x: self._post(x).to(torch.float32)
@@ -499,7 +489,7 @@ class _FlowRows(_StackedRows):
         return super()._stack([self._pad(r) for r in rows])
 
     def _records(self, handle: Any) -> bool:
-        from sgac_vla.denoising.base import LeRobotGuidanceHandle
+        from sgac_vla.diffusion.base import LeRobotGuidanceHandle
 
         return isinstance(handle, LeRobotGuidanceHandle)
 
@@ -515,7 +505,7 @@ class _FlowRows(_StackedRows):
 
     def _call(self, model: Any, slots: Sequence[_Slot], copies: int) -> Tensor:
         """``(copies · rows, H, D)``, sample-major: all N rows for a chunk call, the one asking row for samples."""
-        from sgac_vla.denoising.observation_batches import repeat_rows
+        from sgac_vla.diffusion.observation_batches import repeat_rows
 
         if self._batch is None:
             raise RuntimeError("commit() the control step's observations before asking for chunks")
@@ -561,7 +551,7 @@ def _count_evals(slot: _Slot, evals: float | None) -> None:
 @dataclass
 class _Slot:
     index: int
-    env: LiberoSpatialEnv | None = None
+    env: BenchmarkEnv | None = None
     policy: EpisodePolicy | None = None
     episode: Episode | None = None
     driver: ChunkDriver | None = None
@@ -573,7 +563,9 @@ class _Slot:
     done: bool = False
     latencies: list[float] = field(default_factory=list)
     frames: list[np.ndarray] | None = None
-    world: list[tuple[int, int | None, int | None]] = field(default_factory=list)
+    world: list[dict[str, Any]] = field(default_factory=list)
+    noise: ExecutionNoise | None = None
+    chunk: np.ndarray | None = None  # the last chunk(s) delivered to this row, (n, H, D): what noise is drawn on
     started: float = 0.0
 
 
@@ -600,6 +592,7 @@ class EpisodeLoop:
             raise ValueError(f"envs per worker must be an int >= 1, got {n!r}")
         self.source = source
         self.settings = settings
+        self.benchmark = get_benchmark(settings.benchmark, "benchmark")
         self.n = n
         self.loads = 0
         self._shared = shared
@@ -637,9 +630,10 @@ class EpisodeLoop:
         """Slots running an episode."""
         return self.n - self.free
 
-    def environment(self, slot: int = 0) -> LiberoSpatialEnv | None:
-        """The environment slot ``slot`` holds (kept between episodes of one task), or ``None``."""
-        return self._slots[slot].env
+    def environment(self, slot: int = 0) -> Any:
+        """The benchmark's own environment slot ``slot`` holds (kept between episodes of one task), or ``None``."""
+        env = self._slots[slot].env
+        return None if env is None else env.native
 
     def accepts(self, episode: Episode) -> bool:
         """Whether ``episode`` may start now: a free slot, and it belongs to the current wave (guided arms run
@@ -711,20 +705,17 @@ class EpisodeLoop:
                     slot.env.close()
                     slot.env, slot.policy = None, None
                 mode = "camera" if s.video_dir is not None else self.source.obs_mode
-                slot.env = LiberoSpatialEnv(
-                    episode.task, mode, s.image_size, s.max_steps, s.num_wait_steps, convention=s.convention,
-                    render=s.render,
-                )
-                slot.policy = self.source.bind_shared(slot.env, self._shared)
+                slot.env = self.benchmark.make_env(episode.task, mode, s)
+                slot.policy = self.source.bind_shared(slot.env.native, self._shared)
                 rows.bound(slot)
             assert slot.env is not None and slot.policy is not None
             torch.manual_seed(episode.seed)
             slot.generator = torch.Generator().manual_seed(episode.seed)
             self._prepare(episode.method, slot)
-            target = None
-            if episode.P > 0:
-                target = MovingTarget(episode.P, heading_from_seed(episode.seed), start=s.start, bounds=s.bounds)
-            slot.obs = slot.env.reset(episode.init, seed=episode.seed % (2**31), target=target)
+            slot.noise, slot.chunk = None, None
+            if episode.noise > 0:
+                slot.noise = ExecutionNoise(episode.noise, s.noise_correlation, episode.seed)
+            slot.obs = slot.env.reset(episode.init, episode.seed % (2**31), episode.P)
             rows.start(slot)
         except Exception as exc:  # noqa: BLE001 - the episode's failure is data
             self._fail(slot, exc)
@@ -749,7 +740,11 @@ class EpisodeLoop:
         record = slot.record
         episode = slot.episode
         assert episode is not None
-        close_record(record, episode, slot.driver, self.settings, slot.frames, slot.latencies, slot.started, slot.world)
+        outcome = None
+        if slot.env is not None and slot.driver is not None and record.get("error") is None:
+            outcome = slot.env.outcome()
+        close_record(record, episode, slot.driver, self.settings, slot.frames, slot.latencies, slot.started, slot.world,
+                     outcome)
         if self.n > 1:
             record["envs_per_worker"] = self.n  # batched numbers differ from N = 1 in floating-point rounding
         slot.episode, slot.driver, slot.record, slot.done = None, None, {}, False
@@ -852,21 +847,41 @@ class EpisodeLoop:
                 slot.latencies[-1] += elapsed
             slot.driver.deliver(None if slot.driver.batch_size is None else [0], chunk,
                                 latency_ms=1000.0 * slot.latencies[-1], weak=weak)
+            if slot.noise is not None:
+                arr = chunk.detach().cpu().numpy()
+                slot.chunk = arr.reshape(-1, arr.shape[-2], arr.shape[-1])
         except Exception as exc:  # noqa: BLE001
             self._fail(slot, exc)
 
     def _act(self, slot: _Slot) -> None:
         assert slot.driver is not None and slot.env is not None
         try:
-            action = slot.driver.act()
-            slot.world.append(world_state(slot.env, action[0]))
-            result = slot.env.step(action[0].detach().cpu().numpy())
+            action = slot.driver.act()[0].detach().cpu().numpy()
+            if slot.noise is not None:  # BID's correlated noise on what the robot executes, not on what it plans
+                action = self._noisy(slot, action)
+            slot.world.append(slot.env.world(action))
+            result = slot.env.step(action)
             slot.obs = result.obs
             if result.done:
                 slot.record["success"] = bool(result.success)
                 slot.done = True
         except Exception as exc:  # noqa: BLE001
             self._fail(slot, exc)
+
+    @staticmethod
+    def _noisy(slot: _Slot, action: np.ndarray) -> np.ndarray:
+        """``action`` plus the episode's execution noise: at a replan a fresh draw on the predicted chunk it came
+        from (of several samples, the one whose action at the executed age is nearest), from that action on."""
+        assert slot.noise is not None and slot.driver is not None
+        last = slot.driver.trace[-1]
+        replanned = bool(last.replanned[0])
+        base = None
+        if replanned and slot.chunk is not None:
+            age = 0 if math.isnan(float(last.age[0])) else int(last.age[0])
+            age = min(age, slot.chunk.shape[1] - 1)
+            nearest = int(np.argmin(np.linalg.norm(slot.chunk[:, age] - action[None], axis=-1)))
+            base = slot.chunk[nearest, age:]
+        return slot.noise(action, replanned, base)
 
     # ------------------------------------------------------------------ drivers
     def run(self, episodes: Iterable[Episode]) -> Iterator[dict[str, Any]]:

@@ -25,12 +25,13 @@ from typing import Any
 
 import numpy as np
 
+from eval_libero.benchmarks.base import DEFAULT_BENCHMARK, get_benchmark
 from eval_libero.run.arms import MethodSpec
 from eval_libero.run.realtime import RealtimeSettings
 from eval_libero.sim.conventions import CONVENTION_DEFAULTS, Convention, check_convention
 from eval_libero.sim.moving_target import Bounds, StartRule
 from eval_libero.sim.render import PARITY, RenderSettings
-from eval_libero.sim.tasks import NUM_INIT_STATES, NUM_WAIT_STEPS, check_task
+from eval_libero.sim.tasks import NUM_WAIT_STEPS
 
 __all__ = [
     "EnvSettings",
@@ -67,6 +68,9 @@ class EnvSettings:
         realtime: the real-time mode's settings (:mod:`eval_libero.run.realtime`), ``None``: the world pauses while
             the policy computes (today's harness).
         render: the cameras' optional render passes (:mod:`eval_libero.sim.render`; default LIBERO's own scene).
+        benchmark: the benchmark's name (:mod:`eval_libero.benchmarks.base`); LIBERO-Spatial by default.
+        noise_correlation: ρ of the ``noise`` perturbation (:mod:`eval_libero.benchmarks.noise`; its strengths σ
+            are an episode's ``noise``), in [0, 1].
     """
 
     max_steps: int = None  # type: ignore[assignment]  # resolved in __post_init__
@@ -78,14 +82,22 @@ class EnvSettings:
     convention: Convention = "lowdim"
     realtime: RealtimeSettings | None = None
     render: RenderSettings = PARITY
+    benchmark: str = DEFAULT_BENCHMARK
+    noise_correlation: float = 0.9
 
     def __post_init__(self) -> None:
+        bench = get_benchmark(self.benchmark, "benchmark")
         defaults = CONVENTION_DEFAULTS[check_convention(self.convention, "convention")]
+        bench.check_convention(self.convention, f"with the {self.convention!r} convention")
         if self.max_steps is None:
             object.__setattr__(self, "max_steps", defaults.max_steps)
         if self.image_size is None:
             object.__setattr__(self, "image_size", defaults.render_size)
-        _check_int(self.max_steps, "max_steps", 1)
+        if self.max_steps is not None or defaults.max_steps is not None:  # None: the benchmark's, per episode
+            _check_int(self.max_steps, "max_steps", 1)
+        rho = self.noise_correlation
+        if isinstance(rho, bool) or not isinstance(rho, (int, float)) or not 0.0 <= rho <= 1.0:
+            raise ValueError(f"noise_correlation must be a number in [0, 1], got {rho!r}")
         _check_int(self.num_wait_steps, "num_wait_steps", 0)
         _check_int(self.image_size, "image_size", 8)
         if self.start not in _START_RULES:
@@ -102,7 +114,9 @@ class EnvSettings:
     def outcome_fields(self) -> dict[str, Any]:
         """The settings that change an episode's outcome, as plain data (all but ``video_dir``; ``convention``
         only when it is not ``lowdim``, ``realtime`` only when it is on and ``render`` only when it is not LIBERO's
-        own scene — the settings of every run recorded before they existed — so their setups still match)."""
+        own scene, ``benchmark`` only when it is not LIBERO-Spatial and ``noise_correlation`` only when it is not 0.9 —
+        the settings of every run recorded before they existed — so their setups still match; then the
+        benchmark's :meth:`~eval_libero.benchmarks.base.Benchmark.outcome_settings`)."""
         out = {f.name: _plain(getattr(self, f.name)) for f in fields(self) if f.name != "video_dir"}
         if out["convention"] == "lowdim":
             del out["convention"]
@@ -110,7 +124,11 @@ class EnvSettings:
             del out["realtime"]
         if self.render.is_parity:
             del out["render"]
-        return out
+        if out["benchmark"] == DEFAULT_BENCHMARK:
+            del out["benchmark"]
+        if out["noise_correlation"] == 0.9:
+            del out["noise_correlation"]
+        return get_benchmark(self.benchmark).outcome_settings(out)
 
 
 def _plain(value: Any) -> Any:
@@ -126,7 +144,8 @@ def _plain(value: Any) -> Any:
 @dataclass(frozen=True)
 class Episode:
     """One episode to run: its identity fields (``realtime``: its method's real-time tag,
-    :meth:`~eval_libero.run.realtime.RealtimeSettings.tag`, or ``None`` when the world pauses for the policy)."""
+    :meth:`~eval_libero.run.realtime.RealtimeSettings.tag`, or ``None`` when the world pauses for the policy;
+    ``noise``: the strength σ of the ``noise`` perturbation, 0 for none)."""
 
     method: MethodSpec
     P: float
@@ -134,10 +153,11 @@ class Episode:
     init: int
     seed: int
     realtime: Mapping[str, Any] | None = None
+    noise: float = 0.0
 
     @property
     def key(self) -> str:
-        return episode_key(self.method.label, self.P, self.task, self.init, self.seed, self.realtime)
+        return episode_key(self.method.label, self.P, self.task, self.init, self.seed, self.realtime, self.noise)
 
 
 def episode_key(  # noqa: PLR0913
@@ -147,12 +167,16 @@ def episode_key(  # noqa: PLR0913
     init: int,
     seed: int,
     realtime: Mapping[str, Any] | None = None,
+    noise: float = 0.0,
 ) -> str:
     """The identity string of an episode (stable across runs and processes); a real-time episode's ends with
-    ``{"realtime": tag}``, so runs at different latencies never share a key."""
+    ``{"realtime": tag}``, so runs at different latencies never share a key, and a noisy one's with
+    ``{"noise": σ}`` (a key without either is the key of every episode recorded before they existed)."""
     parts: list[Any] = [method_label, float(P), int(task), int(init), int(seed)]
     if realtime is not None:
         parts.append({"realtime": dict(realtime)})
+    if noise:
+        parts.append({"noise": float(noise)})
     return json.dumps(parts, sort_keys=True)
 
 
@@ -173,6 +197,8 @@ def plan_episodes(
     seeds: Sequence[int],
     first_init: int = 0,
     realtime: RealtimeSettings | None = None,
+    noise: Sequence[float] = (0.0,),
+    benchmark: str = DEFAULT_BENCHMARK,
 ) -> list[Episode]:
     """All episodes of a run, each once, ordered task-major (workers then reuse their environments).
 
@@ -184,30 +210,42 @@ def plan_episodes(
         seeds: base seeds (ints >= 0; repeats are dropped).
         first_init: the first init state (int >= 0), e.g. 10 for a held-out range.
         realtime: the run's real-time settings (each episode then carries its method's tag in its key).
+        noise: strengths σ of the ``noise`` perturbation (finite, >= 0; 0: none; repeats are dropped).
+        benchmark: the benchmark's name (its tasks, init states and move unit).
     """
+    bench = get_benchmark(benchmark, "benchmark")
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes (init states per task) must be an int >= 1, got {episodes!r}")
     _check_int(first_init, "first_init (the first init state)", 0)
-    if first_init + episodes > NUM_INIT_STATES:
+    top = bench.num_init_states
+    if top is not None and first_init + episodes > top:
         raise ValueError(
-            f"init states {first_init}…{first_init + episodes - 1} exceed LIBERO's {NUM_INIT_STATES} per task"
+            f"init states {first_init}…{first_init + episodes - 1} exceed {bench.title}'s {top} per task"
         )
     for level in levels:
         if isinstance(level, bool) or not isinstance(level, (int, float)) or not math.isfinite(level) or level < 0:
-            raise ValueError(f"perturbation level P must be a finite number >= 0 (cm/s), got {level!r}")
+            raise ValueError(f"perturbation level P must be a finite number >= 0 ({bench.move_unit}), got {level!r}")
+    for sigma in noise:
+        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
+            raise ValueError(f"noise strength must be a finite number >= 0, got {sigma!r}")
+    for task in tasks:
+        if isinstance(task, bool) or not isinstance(task, (int, np.integer)) or not 0 <= task < bench.num_tasks:
+            raise ValueError(f"task must be an int in [0, {bench.num_tasks}) for {bench.title}, got {task!r}")
     for base in seeds:
         _check_int(base, "base seed", 0)
     specs = list({spec.label: spec for spec in methods}.values())  # one spec per label, in first-seen order
     out: dict[str, Episode] = {}
-    for task in dict.fromkeys(check_task(t) for t in tasks):
+    for task in dict.fromkeys(int(t) for t in tasks):
         for init in range(first_init, first_init + episodes):
             for base in dict.fromkeys(int(s) for s in seeds):
                 seed = episode_seed(base, task, init)
                 for level in dict.fromkeys(float(v) for v in levels):
-                    for spec in specs:
-                        tag = None if realtime is None else realtime.tag(spec.name)
-                        episode = Episode(method=spec, P=level, task=task, init=init, seed=seed, realtime=tag)
-                        out.setdefault(episode.key, episode)
+                    for sigma in dict.fromkeys(float(v) for v in noise):
+                        for spec in specs:
+                            tag = None if realtime is None else realtime.tag(spec.name)
+                            episode = Episode(method=spec, P=level, task=task, init=init, seed=seed, realtime=tag,
+                                              noise=sigma)
+                            out.setdefault(episode.key, episode)
     return list(out.values())
 
 

@@ -20,7 +20,7 @@ field              JSON type                           range
 ``key``            string                              non-empty
 ``method``         string                              non-empty
 ``params``         object                              any
-``P``              number (not a boolean)              finite, >= 0 (plate speed, cm/s)
+``P``              number (not a boolean)              finite, >= 0 (move level: LIBERO cm/s, Push-T px/step)
 ``task``           integer                             >= 0
 ``init``           integer                             >= 0
 ``seed``           integer                             >= 0
@@ -35,12 +35,14 @@ Optional fields, checked when present: ``error`` (string or null), ``traceback``
 ``latency_p50_ms`` / ``latency_p95_ms`` (number >= 0 or null, ms), ``call_latency_ms`` (list of numbers >= 0,
 ms), ``video`` / ``video_error`` (string), ``envs_per_worker`` (integer >= 1), ``trace`` (object: ``replanned``
 a list of booleans, ``similarity`` a list of numbers or nulls, ``age`` a list of integers >= 0 or nulls, ``gripper``
-a list of -1 / 0 / 1, ``hand_bowl_mm`` / ``bowl_plate_mm`` lists of integers >= 0 or nulls), ``replan_rate``
-(number >= 0), ``denoiser_evals`` (integer >= 0: denoiser evaluations, rows × denoising steps), ``age_mean``
-(number >= 0 or null), ``age_max`` (integer >= 0 or null) and ``realtime`` (object:
-``model`` and ``idle`` strings, ``latency_ms`` a number >= 0 or null, ``delay_steps`` an integer >= 0 or null,
-``calls``, ``max_delay_steps`` and ``idle_steps`` integers >= 0). Other fields are allowed (a newer harness may add
-some) and left unchecked. Integers are JSON integers: ``3.0`` is not an integer, ``true`` is not a number.
+a list of -1 / 0 / 1, ``hand_bowl_mm`` / ``bowl_plate_mm`` lists of integers >= 0 or nulls, Push-T's ``coverage``
+a list of numbers in [0, 1]), ``noise`` (number >= 0: the noise perturbation's σ), Push-T's ``max_coverage`` /
+``final_coverage`` (numbers in [0, 1]), ``replan_rate`` (number >= 0), ``denoiser_evals`` (integer >= 0: denoiser
+evaluations, rows × denoising steps), ``age_mean`` (number >= 0 or null), ``age_max`` (integer >= 0 or null) and
+``realtime`` (object: ``model`` and ``idle`` strings, ``latency_ms`` a number >= 0 or null, ``delay_steps`` an
+integer >= 0 or null, ``calls``, ``max_delay_steps`` and ``idle_steps`` integers >= 0). Other fields are allowed (a
+newer harness may add some) and left unchecked. Integers are JSON integers: ``3.0`` is not an integer, ``true`` is
+not a number.
 """
 
 from __future__ import annotations
@@ -76,6 +78,10 @@ def _integer(minimum: int) -> Check:
 
 def _number(minimum: float) -> Check:
     return lambda v: None if _is_number(v) and v >= minimum else f"a finite number >= {minimum:g}"
+
+
+def _unit(v: Any) -> str | None:
+    return None if _is_number(v) and 0.0 <= v <= 1.0 else "a number in [0, 1]"
 
 
 def _boolean(v: Any) -> str | None:
@@ -156,8 +162,12 @@ OPTIONAL_FIELDS: dict[str, Check] = {
             "gripper": _list_of(_integer(-1)),
             "hand_bowl_mm": _list_of(_or_null(_integer(0))),
             "bowl_plate_mm": _list_of(_or_null(_integer(0))),
+            "coverage": _list_of(_unit),
         }
     ),
+    "noise": _number(0.0),
+    "max_coverage": _unit,
+    "final_coverage": _unit,
     "replan_rate": _number(0.0),
     "denoiser_evals": _integer(0),
     "age_mean": _or_null(_number(0.0)),

@@ -30,12 +30,17 @@ convention    observation (per control step)
               unbatched. ``full_image`` / ``wrist_image`` (256, 256, 3) uint8 rotated 180° (so OFT's own resize to
               224 runs once), ``state`` (8,) float64 = eef pos + ``quat2axisangle(quat)`` + gripper qpos, ``task``
               (the instruction string). Render 256 px, at most 220 steps.
+``pusht``     not LIBERO's: the Push-T benchmark's (:mod:`eval_libero.benchmarks.pusht`), Diffusion Policy's low-dim
+              Push-T split as ``lerobot/pusht_keypoints``: ``observation.environment_state`` (18,) = 9 block
+              keypoints (x, y px), ``observation.state`` (2,) = the agent's position (px), numpy, unbatched.
+              At most 300 steps, 400 under ``move`` (BID's).
 ============  =====================================================================================================
 
 Every convention also carries ``task_index`` (int) except ``lerobot``, whose dict holds nothing LeRobot's eval
 loop would not hand over. A checkpoint's convention is detected from its ``input_features``
 (:func:`detect_convention`): LeRobot's LIBERO image keys (after the ``rename_map``) or an 8-d state without an
-environment state select ``lerobot`` (``lerobot_objects`` when that state is 23-d); anything else ``lowdim``.
+environment state select ``lerobot`` (``lerobot_objects`` when that state is 23-d), Push-T's 18 + 2 ``pusht``;
+anything else ``lowdim``. A benchmark names the conventions it provides (:mod:`eval_libero.benchmarks.base`).
 :func:`check_features` then refuses, before any episode, a checkpoint whose inputs the chosen convention does not
 provide (naming the feature and the shapes).
 """
@@ -68,8 +73,8 @@ __all__ = [
     "provided_features",
 ]
 
-Convention = Literal["lowdim", "lerobot", "lerobot_objects", "oft"]
-CONVENTIONS: tuple[Convention, ...] = ("lowdim", "lerobot", "lerobot_objects", "oft")
+Convention = Literal["lowdim", "lerobot", "lerobot_objects", "oft", "pusht"]
+CONVENTIONS: tuple[Convention, ...] = ("lowdim", "lerobot", "lerobot_objects", "oft", "pusht")
 LEROBOT_CONVENTIONS: tuple[Convention, ...] = ("lerobot", "lerobot_objects")
 """The conventions built by LeRobot's own LIBERO observation path (:class:`LeRobotObservation`)."""
 
@@ -81,6 +86,11 @@ LEROBOT_OBJECTS_STATE_DIM = LEROBOT_STATE_DIM + 3 * len(OBJECT_NAMES)
 """``lerobot_objects``' state: LeRobot's 8 values and the five objects' positions (23)."""
 LOWDIM_STATE_DIM = 9
 LOWDIM_ENV_STATE_DIM = 45
+PUSHT_KEYPOINTS_DIM = 18
+"""Push-T's ``observation.environment_state``: Diffusion Policy's 9 block keypoints (x, y px), as
+``lerobot/pusht_keypoints`` (:mod:`eval_libero.benchmarks.pusht`)."""
+PUSHT_AGENT_DIM = 2
+"""Push-T's ``observation.state``: the agent's position (x, y px)."""
 LOWDIM_IMAGE_KEYS: tuple[str, str] = ("observation.images.agentview", "observation.images.wrist")
 LIBERO_SUITE = "libero_spatial"
 
@@ -91,12 +101,13 @@ class ConventionDefaults:
 
     Attributes:
         render_size: camera height = width in pixels.
-        max_steps: control steps per episode after the wait steps.
+        max_steps: control steps per episode after the wait steps (``None``: the benchmark's per episode, Push-T's
+            300, or 400 under ``move`` as BID's evaluation).
         renders: the convention always renders both cameras (``lowdim`` renders only for image policies).
     """
 
     render_size: int
-    max_steps: int
+    max_steps: int | None
     renders: bool
 
 
@@ -105,6 +116,7 @@ CONVENTION_DEFAULTS: dict[str, ConventionDefaults] = {
     "lerobot": ConventionDefaults(render_size=360, max_steps=280, renders=True),
     "lerobot_objects": ConventionDefaults(render_size=360, max_steps=280, renders=True),
     "oft": ConventionDefaults(render_size=256, max_steps=220, renders=True),
+    "pusht": ConventionDefaults(render_size=96, max_steps=None, renders=False),
 }
 """LeRobot: ``LiberoEnv`` config (360 px) and ``TASK_SUITE_MAX_STEPS["libero_spatial"]`` (280); OFT:
 ``GenerateConfig.env_img_res`` (256) and ``TASK_MAX_STEPS["libero_spatial"]`` (220)."""
@@ -137,11 +149,16 @@ def _env_side(input_features: Mapping[str, Any], rename_map: Mapping[str, str] |
 def detect_convention(input_features: Mapping[str, Any], rename_map: Mapping[str, str] | None = None) -> Convention:
     """The convention a checkpoint expects, from its input features (after ``rename_map``).
 
-    ``lerobot`` when it reads ``observation.images.image`` / ``.image2``, or an 8-d ``observation.state`` and no
+    ``pusht`` when it reads Push-T's 18-d keypoints and 2-d agent position; ``lerobot`` when it reads
+    ``observation.images.image`` / ``.image2``, or an 8-d ``observation.state`` and no
     ``observation.environment_state`` (a state-only LeRobot LIBERO policy); otherwise ``lowdim``. ``oft`` is never
     detected: OpenVLA-OFT checkpoints are not LeRobot checkpoints (a plugin declares it).
     """
     env = _env_side(input_features, rename_map)
+    if env.get("observation.environment_state") == (PUSHT_KEYPOINTS_DIM,) and env.get("observation.state") == (
+        PUSHT_AGENT_DIM,
+    ):
+        return "pusht"
     if any(key in env for key in LEROBOT_IMAGE_KEYS):
         return "lerobot_objects" if env.get("observation.state") == (LEROBOT_OBJECTS_STATE_DIM,) else "lerobot"
     state = env.get("observation.state")
@@ -163,6 +180,8 @@ def provided_features(convention: Convention, camera: bool = True) -> dict[str, 
         if camera:
             out.update({key: None for key in LOWDIM_IMAGE_KEYS})
         return out
+    if convention == "pusht":
+        return {"observation.environment_state": (PUSHT_KEYPOINTS_DIM,), "observation.state": (PUSHT_AGENT_DIM,)}
     raise ValueError(
         "convention 'oft' hands OpenVLA-OFT's inputs (full_image, wrist_image, state) to a py:module:factory "
         "plugin; a LeRobot checkpoint needs 'lerobot' or 'lowdim'"

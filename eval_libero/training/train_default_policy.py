@@ -72,6 +72,9 @@ class TrainSettings:
         down_dims: channel widths of the 1-D UNet's levels (LeRobot's ``DiffusionConfig.down_dims``).
         snapshot_every: also keep a copy of the checkpoint every this many steps in ``out/snapshots/step_NNNNNN``
             (early snapshots are the "weak" checkpoints of BID and AutoGuidance); ``None`` keeps none.
+        init_from: a checkpoint folder of the same config whose ``model.safetensors`` initialises the weights (and
+            their average) instead of the seeded random ones: a second training stage with its own schedule.
+            Read with safetensors (no code runs); every tensor name and shape must match. ``None``: from scratch.
     """
 
     steps: int = 30000
@@ -87,9 +90,12 @@ class TrainSettings:
     ema_decay: float = 0.999
     snapshot_every: int | None = None
     down_dims: tuple[int, ...] = DOWN_DIMS
+    init_from: str | None = None
 
     def __post_init__(self) -> None:
         check_loop_settings(self)
+        if self.init_from is not None and not (Path(self.init_from) / "model.safetensors").is_file():
+            raise ValueError(f"--init-from {self.init_from!r}: no model.safetensors in that folder")
         dims = self.down_dims
         if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d < 8 for d in dims):
             raise ValueError(f"down_dims must be a non-empty tuple of ints >= 8, got {dims!r}")
@@ -296,6 +302,7 @@ def train_diffusion(
         starts, ends, drop_n_last_frames=config.drop_n_last_frames, shuffle=True, seed=settings.seed
     )
     policy = DiffusionPolicy(config).to(config.device)
+    init = None if settings.init_from is None else load_initial_weights(policy, settings.init_from)
     policy.train()
     pre, post = make_pre_post_processors(config, dataset_stats=stats)
     optimizer = config.get_optimizer_preset().build(policy.get_optim_params())
@@ -305,6 +312,7 @@ def train_diffusion(
         "settings": asdict(settings),
         "datasets": datasets,
         "parameters": sum(p.numel() for p in policy.parameters()),
+        **({"init_from": init} if init is not None else {}),
         "loss": [],
     }
     return run_training(
@@ -337,6 +345,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def load_initial_weights(policy: Any, folder: str | Path) -> dict[str, str]:
+    """Load ``folder/model.safetensors`` into ``policy`` (strict: the same tensor names and shapes); returns what
+    the training log records of it (folder and the file's SHA-256).
+
+    Raises:
+        ValueError: a tensor is missing, extra or of another shape (naming the first few and the file).
+    """
+    import hashlib
+
+    from safetensors.torch import load_file
+
+    path = Path(folder) / "model.safetensors"
+    weights = load_file(str(path), device="cpu")
+    own = policy.state_dict()
+    missing = sorted(set(own) - set(weights))
+    extra = sorted(set(weights) - set(own))
+    shapes = sorted(k for k in set(own) & set(weights) if tuple(own[k].shape) != tuple(weights[k].shape))
+    if missing or extra or shapes:
+        raise ValueError(
+            f"--init-from {str(folder)!r}: {path} does not fit this config (missing {missing[:3]}, extra "
+            f"{extra[:3]}, other shape {shapes[:3]})"
+        )
+    policy.load_state_dict(weights, strict=True)
+    return {"folder": str(folder), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+
 def add_train_arguments(parser: argparse.ArgumentParser, defaults: TrainSettings, down_dims: Sequence[int]) -> None:
     """The training flags every built-in policy's trainer takes (``--out``, ``--steps``... ``--resume``), with the
     defaults of ``defaults``."""
@@ -355,6 +389,8 @@ def add_train_arguments(parser: argparse.ArgumentParser, defaults: TrainSettings
     parser.add_argument("--down-dims", type=int, nargs="+", default=list(down_dims), help="UNet channel widths")
     parser.add_argument("--snapshot-every", type=int, default=defaults.snapshot_every,
                         help="keep out/snapshots/step_N every N steps")
+    parser.add_argument("--init-from", default=None,
+                        help="checkpoint folder whose model.safetensors initialises the weights (a second stage)")
     parser.add_argument("--resume", action="store_true", help=f"continue from OUT/{STATE_FILE} (same settings)")
 
 

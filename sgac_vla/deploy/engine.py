@@ -15,7 +15,7 @@ while the command line is parsed, before the policy loads or the robot connects,
 
 How it runs. LeRobot builds the rollout as for ``sync`` (the checkpoint, its processors, the robot); the engine,
 :class:`SGACInferenceEngine`, is LeRobot's :class:`~lerobot.inference.SyncInferenceEngine` around an
-:class:`~sgac_vla.denoising.sgac_policy.SGACPolicy`: every control tick runs LeRobot's preprocessing, then the
+:class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy`: every control tick runs LeRobot's preprocessing, then the
 executor's ``select_action`` (the shipped AC by default: a guided chunk every 2nd step, blended into the plan), then
 LeRobot's postprocessing. Per action handed to the robot, in this order:
 
@@ -47,11 +47,11 @@ from typing import Any, ClassVar
 import torch
 from lerobot.inference import InferenceEngineConfig, SyncInferenceEngine
 
-from sgac_vla.denoising.sgac_policy import SGACPolicy
 from sgac_vla.deploy.flags import DeployFlags
 from sgac_vla.deploy.guidance_trace import guidance_summary
 from sgac_vla.deploy.safety import NonFiniteAction, check_finite, clamp_from_postprocessor
 from sgac_vla.deploy.timing import ControlTimer, time_policy_calls
+from sgac_vla.diffusion.sgac_policy import SGACPolicy
 from sgac_vla.patching import PatchSet
 
 __all__ = [
@@ -143,7 +143,7 @@ class SGACInferenceEngine(SyncInferenceEngine):
         fps: the control rate (Hz) the timer reports against.
 
     Attributes:
-        sgac: the :class:`~sgac_vla.denoising.sgac_policy.SGACPolicy` LeRobot's engine calls.
+        sgac: the :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` LeRobot's engine calls.
         clamp: the action clamp (counters, events).
         timer: control ticks and policy-call latencies.
         refused: actions refused as non-finite (none of them was sent).

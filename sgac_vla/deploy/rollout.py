@@ -14,7 +14,7 @@ The guidance and executor flags are read into one :class:`~sgac_vla.composition.
 How it runs: LeRobot builds the rollout context as usual (policy from ``--policy.path``, its processors, the
 robot, the inference engine). :func:`install_sgac` then
 
-1. wraps the loaded policy in :class:`~sgac_vla.denoising.sgac_policy.SGACPolicy` (guidance in place +
+1. wraps the loaded policy in :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` (guidance in place +
    executor) and rebuilds the inference engine around it. Sync engine: ``select_action`` runs the executor
    (AC by default) on guided chunks every control step. RTC engine: RTC's own action queue executes the
    chunks (it *is* the executor there), each chunk guided; ``--sgac.executor`` must stay ``ac`` (its
@@ -60,12 +60,12 @@ from lerobot.utils.import_utils import register_third_party_plugins
 from lerobot.utils.process import ProcessSignalHandler
 from lerobot.utils.utils import init_logging
 
-from sgac_vla.denoising.sgac_policy import SGACPolicy
 from sgac_vla.deploy.flags import DeployFlags
 from sgac_vla.deploy.guidance_trace import guidance_summary
 from sgac_vla.deploy.safety import ActionClamp, clamp_from_postprocessor
 from sgac_vla.deploy.steps import ActionClampStep, ControlTickStep, with_steps
 from sgac_vla.deploy.timing import ControlTimer, TimingReport, time_policy_calls
+from sgac_vla.diffusion.sgac_policy import SGACPolicy
 from sgac_vla.patching import PatchSet
 
 __all__ = ["SGACDeployConfig", "SGACRolloutConfig", "Deployment", "install_sgac", "run_rollout", "main"]

@@ -401,7 +401,7 @@ class AdaptiveChunkingRule(Rule):
       a sample that merely disagrees by noise no longer replaces the plan with an outlier;
     * ``probe = k``: each call asks the sampler to stop after k denoising steps when the clean-sample prediction
       there agrees with the plan (a :class:`Probe` from :meth:`request`, answered by :meth:`agrees`; the sampler
-      is :func:`sgac_vla.denoising.probe.probed_generate_actions`): a keep then costs k of the K denoiser
+      is :func:`sgac_vla.diffusion.probe.probed_generate_actions`): a keep then costs k of the K denoiser
       evaluations and appends that prediction's far end; a disagreement finishes the same sample (K in all) and
       merges it as above. ``k >= K`` is the rule without a probe. Latency 0 only (the probe compares with the
       plan at the step it was asked), one sample per step (not with ``confirm``);

@@ -29,7 +29,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from sgac_vla.denoising.base import lerobot_class
+from sgac_vla.diffusion.base import lerobot_class
 
 __all__ = [
     "BENCHMARK_PI0_SIZES",

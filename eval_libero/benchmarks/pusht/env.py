@@ -33,7 +33,8 @@ Perturbations (:class:`Perturbation`):
   which in pymunk multiplies every velocity by 0**dt = 0 each physics step, so an untouched block stays where
   the drift puts it.
 * ``noise`` with strength σ and correlation ρ (default 0.9): BID's ``NoiseGenerator``, reimplemented as
-  :class:`ChunkNoise` — the harness calls it once per predicted chunk and adds its output to the executed actions.
+  :class:`~eval_libero.benchmarks.noise.ChunkNoise` (shared by every benchmark) — drawn once per executed chunk
+  and added to the executed actions.
 
 Determinism: the scene is rebuilt at every reset and pymunk is deterministic, so the same seed and the same
 actions reproduce every observation and coverage bit for bit (tested). Cost on one core (the machine's other core
@@ -56,6 +57,8 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 from gym_pusht.envs.pusht import PushTEnv as _GymPushTEnv  # noqa: E402
 
+from eval_libero.benchmarks.noise import ChunkNoise  # noqa: E402
+
 __all__ = [
     "DP_BLOCK_KEYPOINTS",
     "GOAL_POSE",
@@ -63,7 +66,6 @@ __all__ = [
     "MAX_STEPS_PERTURBED",
     "OBS_DIM",
     "SUCCESS_COVERAGE",
-    "ChunkNoise",
     "Perturbation",
     "PushTEnv",
     "StepResult",
@@ -197,66 +199,6 @@ class Perturbation:
     def default_max_steps(self) -> int:
         """BID's episode limit: 400 control steps under ``move`` (``eval_bid.py``), else DP's 300."""
         return MAX_STEPS_PERTURBED if self.kind == "move" and self.active else MAX_STEPS
-
-
-class ChunkNoise:
-    """BID's temporally correlated action noise (``NoiseGenerator``), one draw per predicted chunk.
-
-    For a predicted chunk ``a`` (H, D): draw per action dimension a magnitude m ~ U[0.5, 1.5) and a sign
-    s ∈ {−1, +1} (both constant along the chunk); the raw step noise is ``σ · s · m · (a[t+1] − a[t])`` for
-    t < H − 1 (the chunk's own step-to-step differences, so the noise is in the action's units and vanishes where
-    the policy stands still); it is mixed with the previous chunk's step noise, ``ρ · previous + (1 − ρ) · raw``
-    (the first chunk after :meth:`reset` uses the raw draw), and accumulated along the chunk:
-    ``noise[t] = Σ_{j ≤ t} step[j]``. Entries 0 … H−2 are exactly BID's ``noise_cum`` (BID adds its first
-    n_action entries to the executed actions); the extra last entry ``noise[H−1]`` repeats the last step once
-    more, so the output has the chunk's shape. A previous step noise of another length is cut or padded with its
-    last row before mixing. σ = 0 (or H < 2) gives zeros and draws nothing.
-
-    Invariants: the output is linear in σ for a given draw; with ρ the lag-1 correlation of successive chunks'
-    step noise (for identical chunks) is ρ.
-    """
-
-    def __init__(self, strength: float, correlation: float = 0.9) -> None:
-        if strength < 0.0 or not 0.0 <= correlation <= 1.0:
-            raise ValueError(f"need strength >= 0 and correlation in [0, 1], got {strength}, {correlation}")
-        self.strength = float(strength)
-        self.correlation = float(correlation)
-        self._previous: np.ndarray | None = None
-
-    def reset(self) -> None:
-        """Forget the previous chunk's draw (call at every episode start)."""
-        self._previous = None
-
-    def __call__(self, chunk: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Noise for one predicted chunk.
-
-        Args:
-            chunk: (H, D) predicted absolute actions (px for Push-T).
-            rng: the episode's generator (the only source of randomness).
-
-        Returns:
-            (H, D) float64 noise to add to the executed actions, same units as ``chunk``.
-        """
-        chunk = np.asarray(chunk, dtype=np.float64)
-        if chunk.ndim != 2:
-            raise ValueError(f"chunk must be (H, D), got shape {chunk.shape}")
-        horizon, dim = chunk.shape
-        if self.strength == 0.0 or horizon < 2:
-            return np.zeros_like(chunk)
-        magnitude = rng.random(dim) + 0.5
-        sign = rng.choice(np.array([-1.0, 1.0]), size=dim)
-        step = self.strength * sign * magnitude * np.diff(chunk, axis=0)
-        if self._previous is not None:
-            previous = self._previous[: horizon - 1]
-            if len(previous) < horizon - 1:
-                pad = np.repeat(previous[-1:], horizon - 1 - len(previous), axis=0)
-                previous = np.concatenate([previous, pad], axis=0)
-            step = self.correlation * previous + (1.0 - self.correlation) * step
-        self._previous = step
-        noise = np.empty_like(chunk)
-        noise[:-1] = np.cumsum(step, axis=0)
-        noise[-1] = noise[-2] + step[-1]
-        return noise
 
 
 class StepResult(NamedTuple):

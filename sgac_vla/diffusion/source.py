@@ -1,4 +1,4 @@
-"""The chunk source over a LeRobot policy that :class:`~sgac_vla.denoising.sgac_policy.SGACPolicy` and the
+"""The chunk source over a LeRobot policy that :class:`~sgac_vla.diffusion.sgac_policy.SGACPolicy` and the
 harness's LeRobot checkpoints share (a :class:`~sgac_vla.composition.ChunkSource`).
 
 Per control step, ``observe(batch)`` gets one observation batch (LeRobot layout, B rows, preprocessed):
@@ -22,8 +22,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from sgac_vla.denoising.base import LeRobotGuidanceHandle, lerobot_class, supported_names
-from sgac_vla.denoising.observation_batches import batch_size, repeat_rows, stack_cameras
+from sgac_vla.diffusion.base import LeRobotGuidanceHandle, lerobot_class, supported_names
+from sgac_vla.diffusion.observation_batches import batch_size, repeat_rows, stack_cameras
 
 __all__ = ["LeRobotChunks"]
 
@@ -138,7 +138,7 @@ class LeRobotChunks:
             if self._handle() is not None:
                 raise ValueError("probe= (AC's early stop) is not available with guidance yet: the guided sampler "
                                  "has no early stop")
-            from sgac_vla.denoising.probe import probed_generate_actions
+            from sgac_vla.diffusion.probe import probed_generate_actions
 
             config = model.config
             shape = (batch_size(inputs), int(config.horizon), int(config.action_feature.shape[0]))

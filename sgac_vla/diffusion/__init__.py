@@ -1,4 +1,8 @@
-"""Self-guidance for LeRobot's denoising policies (diffusion ε and flow-matching velocities), and the SGAC wrapper.
+"""Self-guidance for LeRobot's generative policies (diffusion ε and flow-matching velocities), and the SGAC wrapper.
+
+The package is named as the design card names it, ``sgac_vla.diffusion``; flow matching is at home here too: π0's
+Euler steps integrate a velocity field along a noise-to-action path as a DDIM sampler walks ε along its
+schedule, and self-guidance is the same extrapolation of either (:func:`sgac_vla.guidance.guide`).
 
 ==================================  =========================================================================
 :func:`apply_velocity_guidance`     π0 / π0.5 / SmolVLA (flow matching): guided velocity at every Euler step
@@ -25,19 +29,19 @@ __all__ = [
 ]
 
 _WHERE = {
-    "apply_velocity_guidance": "sgac_vla.denoising.velocity",
-    "VelocityGuidanceHandle": "sgac_vla.denoising.velocity",
-    "apply_epsilon_guidance": "sgac_vla.denoising.epsilon",
-    "EpsilonGuidanceHandle": "sgac_vla.denoising.epsilon",
-    "SGACPolicy": "sgac_vla.denoising.sgac_policy",
-    "LeRobotChunks": "sgac_vla.denoising.source",
+    "apply_velocity_guidance": "sgac_vla.diffusion.velocity",
+    "VelocityGuidanceHandle": "sgac_vla.diffusion.velocity",
+    "apply_epsilon_guidance": "sgac_vla.diffusion.epsilon",
+    "EpsilonGuidanceHandle": "sgac_vla.diffusion.epsilon",
+    "SGACPolicy": "sgac_vla.diffusion.sgac_policy",
+    "LeRobotChunks": "sgac_vla.diffusion.source",
 }
 
 
 def __getattr__(name: str) -> Any:
     if name in _WHERE:
         return getattr(importlib.import_module(_WHERE[name]), name)
-    raise AttributeError(f"module 'sgac_vla.denoising' has no attribute {name!r}")
+    raise AttributeError(f"module 'sgac_vla.diffusion' has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:

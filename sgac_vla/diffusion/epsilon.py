@@ -16,7 +16,7 @@ noisier timestep t̃ (``"timestep"``, clipped to the last training timestep) or 
 Observations are recorded at ``select_action`` and ``predict_action_chunk`` (outside calls only). Per-step
 observations (state (B, D)) form windows; a batch that already carries windows (state (B, n_obs_steps, D), the
 offline ``predict_action_chunk`` use) is taken as the window itself, and the window recorded Δt calls
-earlier is the past (``reset(rows=...)``: see :mod:`sgac_vla.denoising.base`). The first call after apply /
+earlier is the past (``reset(rows=...)``: see :mod:`sgac_vla.diffusion.base`). The first call after apply /
 reset is exactly unguided; the prior noise and DDPM's
 per-step noise are drawn for B rows from the same generator as in unguided sampling, so ``w = 0`` is
 bit-identical.
@@ -30,8 +30,8 @@ from typing import Any, Unpack
 import torch
 from torch import Tensor
 
-from sgac_vla.denoising.base import LeRobotGuidanceHandle, LeRobotGuidanceOptions, lerobot_class, read_options
-from sgac_vla.denoising.observation_batches import batch_size, repeat_rows, stack_cameras, stack_rows, tile_rows
+from sgac_vla.diffusion.base import LeRobotGuidanceHandle, LeRobotGuidanceOptions, lerobot_class, read_options
+from sgac_vla.diffusion.observation_batches import batch_size, repeat_rows, stack_cameras, stack_rows, tile_rows
 from sgac_vla.guidance import DEFAULT_W, ModelNegative, ObservationNegative, TimestepNegative, guide
 from sgac_vla.history import ObservationHistory
 from sgac_vla.patching import PatchSet
@@ -201,7 +201,7 @@ def apply_epsilon_guidance(
             is guided either way).
         w: guidance weight, finite and ≥ 0.
         layers: must be ``None`` (layer selection belongs to ``method="activation"``).
-        **options: see :class:`~sgac_vla.denoising.base.LeRobotGuidanceOptions`; ``mode`` only
+        **options: see :class:`~sgac_vla.diffusion.base.LeRobotGuidanceOptions`; ``mode`` only
             ``"batched"`` (the UNet has no prefix cache to reuse); for ``"weak"`` a DiffusionPolicy with the
             same inputs and horizon; ``schedule`` varies ``w`` over the scheduler's steps.
 

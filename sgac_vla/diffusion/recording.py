@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any
 
-from sgac_vla.denoising.observation_batches import snapshot
+from sgac_vla.diffusion.observation_batches import snapshot
 from sgac_vla.history import ObservationHistory
 
 __all__ = ["CallRecorder"]

@@ -29,8 +29,8 @@ from typing import Any, TypedDict
 import torch
 from torch import Tensor
 
-from sgac_vla.denoising.branches import check_weak_model, reject_layers, resolve_branch
-from sgac_vla.denoising.recording import CallRecorder
+from sgac_vla.diffusion.branches import check_weak_model, reject_layers, resolve_branch
+from sgac_vla.diffusion.recording import CallRecorder
 from sgac_vla.guidance import NegativeBranch, check_negative, check_schedule, schedule_factor
 from sgac_vla.handle import GuidanceHandle, GuidanceTrace
 from sgac_vla.history import ObservationHistory, rows_mask
@@ -274,7 +274,7 @@ class LeRobotGuidanceHandle(GuidanceHandle):
 
     def merge_rows(self, plain: Tensor | None, guided: Tensor) -> Tensor:
         """``guided`` with the rows without a past taken from ``plain`` (bit for bit); a call of k copies per
-        recorded row (BID's samples, sample-major as :func:`~sgac_vla.denoising.observation_batches.tile_rows`)
+        recorded row (BID's samples, sample-major as :func:`~sgac_vla.diffusion.observation_batches.tile_rows`)
         repeats the rows' mask block-wise."""
         if plain is None or self._plain_rows is None:
             return guided

@@ -22,7 +22,7 @@ How one call runs (``B`` rows):
 
 History contract: every observation passing through ``select_action`` or ``predict_action_chunk`` is recorded;
 the first call after apply / ``handle.reset()`` / ``policy.reset()`` has no past and runs exactly unguided
-(``handle.reset(rows=...)``: those rows only, see :mod:`sgac_vla.denoising.base`),
+(``handle.reset(rows=...)``: those rows only, see :mod:`sgac_vla.diffusion.base`),
 and a guided call draws the same random numbers as the unguided one, so ``w = 0`` is bit-identical to the
 plain policy.
 """
@@ -36,15 +36,15 @@ from typing import Any, Literal, Unpack
 import torch
 from torch import Tensor
 
-from sgac_vla.denoising.base import (
+from sgac_vla.diffusion.base import (
     LeRobotGuidanceHandle,
     LeRobotGuidanceOptions,
     lerobot_class,
     read_options,
     supported_names,
 )
-from sgac_vla.denoising.kv_cache import cache_rows, cache_signature, concat_caches, repeat_cache
-from sgac_vla.denoising.observation_batches import batch_size, repeat_rows, signature, stack_rows, tile_rows
+from sgac_vla.diffusion.kv_cache import cache_rows, cache_signature, concat_caches, repeat_cache
+from sgac_vla.diffusion.observation_batches import batch_size, repeat_rows, signature, stack_rows, tile_rows
 from sgac_vla.guidance import (
     DEFAULT_W,
     ModelNegative,
@@ -465,7 +465,7 @@ def apply_velocity_guidance(
         model: a ``PI0Policy``, ``PI05Policy`` or ``SmolVLAPolicy``.
         w: guidance weight, finite and ≥ 0.
         layers: must be ``None``: layer selection belongs to activation steering (``method="activation"``).
-        **options: see :class:`~sgac_vla.denoising.base.LeRobotGuidanceOptions` (``negative``, ``delta_t``,
+        **options: see :class:`~sgac_vla.diffusion.base.LeRobotGuidanceOptions` (``negative``, ``delta_t``,
             ``mode="batched"|"cached"``, ``scale``, ``seed``, ``alpha``, ``keys``, ``weak_model``, ``schedule``:
             ``w`` over the Euler steps, progress p = 1 − t at flow time t).
 

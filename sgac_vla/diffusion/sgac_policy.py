@@ -10,7 +10,7 @@ it drops into LeRobot's loops (``lerobot_eval``'s rollout, the rollout engines, 
 unchanged.
 
 It is the :class:`~sgac_vla.composition.Composition` of an :class:`~sgac_vla.composition.SGACConfig` over
-the shared :class:`~sgac_vla.denoising.source.LeRobotChunks` source (the harness runs its LeRobot checkpoints
+the shared :class:`~sgac_vla.diffusion.source.LeRobotChunks` source (the harness runs its LeRobot checkpoints
 through the same source). ``select_action(batch)`` → ``Composition.step`` → (B, D) action; every control
 step's observation is recorded for self-guidance, also under executors that do not sample every step (open
 loop, BID), so s_{t−Δt} is always the observation Δt control steps back. ``predict_action_chunk(batch,
@@ -26,8 +26,8 @@ import torch
 from torch import Tensor, nn
 
 from sgac_vla.composition import Composition, ExecutorConfig, GuidanceConfig, SGACConfig
-from sgac_vla.denoising.base import lerobot_class, supported_names
-from sgac_vla.denoising.source import LeRobotChunks
+from sgac_vla.diffusion.base import lerobot_class, supported_names
+from sgac_vla.diffusion.source import LeRobotChunks
 from sgac_vla.executors import ChunkExecutor
 from sgac_vla.guidance import DEFAULT_W
 from sgac_vla.handle import GuidanceHandle
