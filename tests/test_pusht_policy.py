@@ -133,3 +133,17 @@ def test_training_resumes_bit_for_bit(
     for key in a["policy"]:
         assert torch.equal(a["policy"][key], b["policy"][key]), key
     assert [e["loss"] for e in a["log"]["loss"]] == [e["loss"] for e in b["log"]["loss"]]
+
+
+def test_a_second_stage_starts_from_a_checkpoint_of_the_same_shape_only(tmp_path: Path) -> None:
+    from safetensors.torch import save_file
+
+    from eval_libero.training.train_default_policy import load_initial_weights
+
+    source = torch.nn.Linear(3, 2)
+    save_file(source.state_dict(), str(tmp_path / "model.safetensors"))
+    target = torch.nn.Linear(3, 2)
+    info = load_initial_weights(target, tmp_path)
+    assert torch.equal(target.weight, source.weight) and len(info["sha256"]) == 64
+    with pytest.raises(ValueError, match=r"does not fit this config \(missing \[\], extra \[\], other shape \['bias'"):
+        load_initial_weights(torch.nn.Linear(3, 4), tmp_path)
