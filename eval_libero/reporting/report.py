@@ -44,7 +44,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eval_libero.reporting.stats import PairedComparison, paired_comparison
+from eval_libero.reporting.stats import (
+    PairedComparison,
+    PairedMean,
+    mean_interval,
+    paired_comparison,
+    paired_mean_difference,
+)
 from eval_libero.reporting.summary import wilson_interval
 from eval_libero.reporting.traces import PHASES, TRACE_FILE, phase_stats, plot_phases, read_traces, write_traces
 from eval_libero.run.lock import write_atomic
@@ -57,7 +63,7 @@ PAGE = Path("docs/RESULTS.md")
 KEPT_FIELDS = (
     "key", "method", "params", "P", "task", "init", "seed", "success", "error", "steps", "model_calls", "replans",
     "attempt", "setup", "realtime", "replan_rate", "age_mean", "age_max",
-    "denoiser_evals", "platform",
+    "denoiser_evals", "platform", "noise", "max_coverage", "final_coverage",
 )
 """Record fields kept in ``results.jsonl`` (the per-step ``trace`` goes to ``traces.jsonl.gz`` beside it,
 :mod:`eval_libero.reporting.traces`; tracebacks and videos stay under runs/)."""
@@ -145,6 +151,28 @@ class Study:
             for r in self.records
             if arm.matches(r) and float(r["P"]) == float(level) and r.get("error") is None
         }
+
+    def values(self, label: str, level: float, metric: str) -> dict[tuple[Any, ...], float]:
+        """Episode id → the record's ``metric`` (e.g. ``max_coverage``) for an arm at P, over episodes that reached
+        an outcome and carry it."""
+        arm = self.arm(label)
+        return {
+            episode_id(r): float(r[metric])
+            for r in self.records
+            if arm.matches(r) and float(r["P"]) == float(level) and r.get("error") is None and metric in r
+        }
+
+    @property
+    def metric(self) -> str | None:
+        """The study's continuous outcome besides success (``"max_coverage"`` for Push-T), or ``None``."""
+        return self.spec.get("metric")
+
+    @property
+    def move_unit(self) -> str:
+        """The unit of the study's P: its benchmark's (LIBERO's cm/s unless ``benchmark`` says otherwise)."""
+        from eval_libero.benchmarks.base import DEFAULT_BENCHMARK, get_benchmark
+
+        return get_benchmark(self.spec.get("benchmark", DEFAULT_BENCHMARK)).move_unit
 
     def errors(self, label: str, level: float) -> int:
         arm = self.arm(label)
@@ -418,14 +446,22 @@ def _plan_line(study: Study) -> str:
     span = _span(s["inits"])
     return (
         f"Plan: tasks {s['tasks'] if len(s['tasks']) < 10 else 'all 10'}, init states {span}, seeds {s['seeds']}, "
-        f"P ∈ {{{', '.join(f'{p:g}' for p in s['P'])}}} cm/s; {study.planned_per_cell} episodes per cell"
+        f"P ∈ {{{', '.join(f'{p:g}' for p in s['P'])}}} {study.move_unit}; {study.planned_per_cell} episodes per cell"
         + "".join(f"; {arm.label}: init states {_span(list(arm.inits))}, {study.planned(arm.label)} per cell"
                   for arm in study.arms if arm.inits is not None)
         + ". "
         f"Reproduce: `python -m eval_libero.reporting.report run {study.name}`, which runs "
-        + "; ".join(f"`sgac-eval {' '.join(args)}`" for args in s["commands"])
+        + _commands_text(s["commands"])
         + "."
     )
+
+
+def _commands_text(commands: Sequence[Sequence[str]], shown: int = 8) -> str:
+    """The study's ``sgac-eval`` commands; beyond ``shown`` of them the first two and how many follow."""
+    text = [f"`sgac-eval {' '.join(args)}`" for args in commands]
+    if len(text) <= shown:
+        return "; ".join(text)
+    return "; ".join(text[:2]) + f"; and {len(text) - 2} more of the same shape (in order, in study.json)"
 
 
 def _words(verdicts: Mapping[str, Sequence[str]]) -> str:
@@ -455,10 +491,93 @@ def _findings(studies: Mapping[str, Study], study: Study, labels: Sequence[str],
     return lines
 
 
+def _mean_cell(values: Sequence[float]) -> str:
+    mean, low, high = mean_interval(list(values))
+    if not values:
+        return "–"
+    if math.isnan(low):
+        return f"{mean:.3f} (n={len(values)})"
+    return f"{mean:.3f} [{low:.3f}, {high:.3f}] (n={len(values)})"
+
+
+def _mean_diff(c: PairedMean) -> str:
+    if c.n == 0:
+        return "–"
+    lo, hi = c.interval
+    if math.isnan(lo):
+        return f"{c.delta:+.3f} (n={c.n})"
+    return f"{c.delta:+.3f} [{lo:+.3f}, {hi:+.3f}] p={c.p_value:.2g} (n={c.n})"
+
+
+def _metric_section(studies: Mapping[str, Study], study: Study, levels: Sequence[float]) -> list[str]:
+    """A continuous outcome (``metric``): each arm's mean with its t interval, the published numbers quoted beside
+    them (``published``: ``source`` and ``rows``, label → one value per P or null), and the paired differences to
+    each reference with their t intervals."""
+    metric = study.metric
+    assert metric is not None
+    name = metric.replace("_", " ")
+    out = [f"Mean {name} (of each episode; Push-T's success is coverage ≥ 0.95), 95 % t interval, episodes:", ""]
+    out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
+    out.append("|---|" + "---|" * len(levels))
+    for arm in study.arms:
+        row = [_mean_cell(list(study.values(arm.label, p, metric).values())) for p in levels]
+        out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    published = study.spec.get("published")
+    if published:
+        for label, values in published["rows"].items():
+            row = ["–" if v is None else f"{v:.3f}" for v in values]
+            out.append(f"| *{label}* | " + " | ".join(row) + " |")
+        out += ["", f"Rows in italics are quoted, not measured here: {published['source']}."]
+    if metric == "max_coverage":  # what Diffusion Policy's and BID's runners print as the score
+        out += ["", "The score Diffusion Policy's and BID's runners print, mean of min(1, max coverage / 0.95):", ""]
+        out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
+        out.append("|---|" + "---|" * len(levels))
+        for arm in study.arms:
+            row = []
+            for p in levels:
+                values = list(study.values(arm.label, p, metric).values())
+                row.append(f"{sum(min(1.0, v / 0.95) for v in values) / len(values):.3f}" if values else "–")
+            out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    for ref in study.spec.get("references", []):
+        ref_study = _reference(studies, study, ref)
+        out += ["", f"Paired difference in {name} to **{ref}** on the same episodes, 95 % t interval, paired t p:", ""]
+        out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
+        out.append("|---|" + "---|" * len(levels))
+        for arm in study.arms:
+            if arm.label == ref:
+                continue
+            row = [
+                _mean_diff(paired_mean_difference(study.values(arm.label, p, metric), ref_study.values(ref, p, metric)))
+                for p in levels
+            ]
+            out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    lines = []
+    for ref in study.spec.get("references", []):
+        ref_study = _reference(studies, study, ref)
+        for p in levels:
+            verdicts: dict[str, list[str]] = {"better": [], "worse": [], "no detectable difference": []}
+            for arm in study.arms:
+                if arm.label == ref:
+                    continue
+                c = paired_mean_difference(study.values(arm.label, p, metric), ref_study.values(ref, p, metric))
+                if c.n < 2:
+                    continue
+                lo, hi = c.interval
+                verdict = "better" if lo > 0 else "worse" if hi < 0 else "no detectable difference"
+                verdicts[verdict].append(f"{arm.label} ({c.delta:+.3f})")
+            if any(verdicts.values()):
+                lines.append(f"- P={p:g}, against {ref}: " + _words(verdicts) + ".")
+    if lines:
+        out += ["", f"In words (generated from the paired differences in {name} above):", ""] + lines
+    return out + [""]
+
+
 def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
     levels = [float(p) for p in study.spec["P"]]
     out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
     out += _check_lines(studies, study)
+    if study.metric is not None:
+        out += _metric_section(studies, study, levels)
     out += ["Success rate, 95 % Wilson interval, successes/episodes:", ""]
     out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
     out.append("|---|" + "---|" * len(levels))

@@ -21,6 +21,12 @@ and the quantities reported are
   1/2, so ``p = min(1, 2 · P[Bin(a_only + r_only, 1/2) ≤ min(a_only, r_only)])``.
 
 Invariants: swapping A and R negates Δ and mirrors the interval; with no discordant pair Δ = 0 and p = 1.
+
+A continuous outcome (Push-T's coverage in [0, 1]) is compared the same way, pair by pair
+(:func:`paired_mean_difference`): the mean of the n paired differences ``d_i = a_i − r_i``, its 95 % Student t
+interval ``mean ± t(0.975, n − 1) · sd / √n`` and the two-sided paired t p-value (deterministic; with n = 300 and
+differences bounded in [−1, 1] the t approximation is accurate). :func:`mean_interval` is one method's own mean
+with the same t interval.
 """
 
 from __future__ import annotations
@@ -30,7 +36,15 @@ from dataclasses import dataclass
 
 from eval_libero.reporting.summary import wilson_interval
 
-__all__ = ["PairedComparison", "mcnemar_exact_p", "newcombe_paired_interval", "paired_comparison"]
+__all__ = [
+    "PairedComparison",
+    "PairedMean",
+    "mcnemar_exact_p",
+    "mean_interval",
+    "newcombe_paired_interval",
+    "paired_comparison",
+    "paired_mean_difference",
+]
 
 
 def mcnemar_exact_p(a_only: int, r_only: int) -> float:
@@ -102,3 +116,48 @@ def paired_comparison(a: dict[object, bool], r: dict[object, bool]) -> PairedCom
     a_only = sum(1 for k in common if a[k] and not r[k])
     r_only = sum(1 for k in common if r[k] and not a[k])
     return PairedComparison(both=both, a_only=a_only, r_only=r_only, neither=len(common) - both - a_only - r_only)
+
+
+def mean_interval(values: list[float]) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean of ``values`` and its 95 % Student t interval (NaN bounds for n < 2, all NaN
+    for n = 0)."""
+    from scipy import stats
+
+    n = len(values)
+    if n == 0:
+        return math.nan, math.nan, math.nan
+    mean = math.fsum(values) / n
+    if n < 2:
+        return mean, math.nan, math.nan
+    sd = math.sqrt(math.fsum((v - mean) ** 2 for v in values) / (n - 1))
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    return mean, mean - half, mean + half
+
+
+@dataclass(frozen=True)
+class PairedMean:
+    """Mean paired difference A − R of a continuous outcome on ``n`` common episodes, its 95 % t interval and the
+    paired t p-value (NaN where undefined: n < 2, or p when every difference is equal)."""
+
+    n: int
+    delta: float
+    interval: tuple[float, float]
+    p_value: float
+
+
+def paired_mean_difference(a: dict[object, float], r: dict[object, float]) -> PairedMean:
+    """Compare values ``a`` and ``r`` (episode id → outcome) on the ids both contain (see the module docstring)."""
+    from scipy import stats
+
+    common = sorted(a.keys() & r.keys(), key=repr)
+    diffs = [float(a[k]) - float(r[k]) for k in common]
+    mean, low, high = mean_interval(diffs)
+    p = math.nan
+    if len(diffs) >= 2:
+        sd = math.sqrt(math.fsum((d - mean) ** 2 for d in diffs) / (len(diffs) - 1))
+        if sd > 0:
+            t = mean / (sd / math.sqrt(len(diffs)))
+            p = float(2 * stats.t.sf(abs(t), len(diffs) - 1))
+        else:
+            p = 1.0 if mean == 0 else 0.0
+    return PairedMean(n=len(diffs), delta=mean, interval=(low, high), p_value=p)

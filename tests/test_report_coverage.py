@@ -1,0 +1,52 @@
+"""The page's continuous outcome (Push-T's coverage): per-arm means, paired differences, quoted numbers."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from eval_libero.reporting.report import load_studies, render_page
+from eval_libero.reporting.stats import mean_interval, paired_mean_difference
+
+
+def test_paired_mean_difference_pairs_by_episode_and_is_antisymmetric() -> None:
+    a = {1: 0.9, 2: 0.5, 3: 0.7, 4: 0.2}
+    r = {1: 0.8, 2: 0.5, 3: 0.4, 5: 1.0}  # episode 4 / 5 unpaired: left out
+    c = paired_mean_difference(a, r)
+    assert c.n == 3 and c.delta == pytest.approx((0.1 + 0.0 + 0.3) / 3)
+    back = paired_mean_difference(r, a)
+    assert back.delta == pytest.approx(-c.delta) and back.interval == pytest.approx((-c.interval[1], -c.interval[0]))
+    assert back.p_value == pytest.approx(c.p_value) and 0 < c.p_value < 1
+    mean, low, high = mean_interval([0.2, 0.4, 0.6])
+    assert mean == pytest.approx(0.4) and low < mean < high and math.isclose(high - mean, mean - low)
+    assert paired_mean_difference({1: 0.5}, {1: 0.5}).n == 1 and math.isnan(mean_interval([])[0])
+
+
+def test_a_coverage_study_renders_means_quoted_rows_and_paired_differences(tmp_path: Path) -> None:
+    folder = tmp_path / "toy"
+    folder.mkdir()
+    spec = {
+        "title": "toy Push-T", "kind": "table", "benchmark": "pusht", "metric": "max_coverage", "P": [1],
+        "tasks": [0], "inits": [100, 101, 102], "seeds": [0], "references": ["ol"],
+        "arms": [{"label": "ol", "method": "ol"}, {"label": "cl", "method": "cl"}],
+        "published": {"source": "a paper", "rows": {"Vanilla (paper)": [0.322]}}, "commands": [["--methods", "ol"]],
+    }
+    (folder / "study.json").write_text(json.dumps(spec))
+    lines = []
+    for method, covers in (("ol", (0.5, 0.6, 0.7)), ("cl", (0.6, 0.8, 0.7))):
+        for init, cover in zip((100, 101, 102), covers, strict=True):
+            lines.append(json.dumps({
+                "key": f"{method}-{init}", "method": method, "params": {}, "P": 1.0, "task": 0, "init": init,
+                "seed": init, "success": False, "steps": 400, "model_calls": 50, "replans": 50, "error": None,
+                "max_coverage": cover, "final_coverage": cover / 2,
+            }))
+    (folder / "results.jsonl").write_text("\n".join(lines) + "\n")
+    page = render_page(load_studies(tmp_path), page_dir=tmp_path, plots=False)
+    assert "P ∈ {1} px per control step" in page
+    assert "| ol | 0.600 [0.352, 0.848] (n=3) |" in page
+    assert "| *Vanilla (paper)* | 0.322 |" in page and "quoted, not measured here: a paper" in page
+    assert "| cl | +0.100 [" in page and "(n=3) |" in page
+    assert "| cl | 0.737 |" in page  # DP's score: mean of min(1, coverage / 0.95)
