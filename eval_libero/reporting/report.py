@@ -54,6 +54,7 @@ from eval_libero.reporting.stats import (
 from eval_libero.reporting.summary import wilson_interval
 from eval_libero.reporting.traces import PHASES, TRACE_FILE, phase_stats, plot_phases, read_traces, write_traces
 from eval_libero.run.lock import write_atomic
+from eval_libero.run.records import parse_line
 from eval_libero.run.schema import RecordError, check_record
 
 __all__ = ["KEPT_FIELDS", "Study", "export_records", "load_study", "main", "render_page"]
@@ -211,15 +212,12 @@ def _read_jsonl(path: Path, *, torn_tail: bool = False) -> list[dict[str, Any]]:
     for number, raw in enumerate(lines, start=1):
         if not raw.strip():
             continue
-        try:
-            record = json.loads(raw.decode("utf-8"))
-        except UnicodeDecodeError as exc:
-            raise RecordError(f"not UTF-8 text ({exc.reason} at byte {exc.start})", str(path), number) from None
-        except (json.JSONDecodeError, RecursionError) as exc:
-            if torn_tail and number == len(lines):  # no newline after it: still being written
-                continue
-            raise RecordError(f"not a JSON record ({exc})", str(path), number) from None
-        records[_identity(check_record(record, str(path), number))] = record
+        record, reason = parse_line(raw)  # the run folders' parser: one reading of every results file
+        if record is None:
+            if torn_tail and number == len(lines) and reason.startswith("not a complete JSON"):
+                continue  # no newline after it: still being written
+            raise RecordError(reason, str(path), number)
+        records[_identity(record)] = record
     return list(records.values())
 
 

@@ -69,6 +69,7 @@ __all__ = [
     "check_resume",
     "platform_id",
     "platform_info",
+    "parse_line",
     "read_history",
     "read_results",
     "record_episodes",
@@ -95,9 +96,15 @@ class SetupMismatchError(ValueError):
 
 
 # ---------------------------------------------------------------------------------------------- reading
-def _parse(line: bytes) -> tuple[dict[str, Any] | None, str]:
-    """``(record, "")`` or ``(None, reason)`` for one raw line."""
+def parse_line(line: bytes) -> tuple[dict[str, Any] | None, str]:
+    """``(record, "")`` or ``(None, reason)`` for one raw line of a results file: the one parser of every reader
+    (a run folder's, which skips bad lines, and a study's, :mod:`eval_libero.reporting.report`, which refuses them).
+
+    A line is UTF-8 JSON (a byte-order mark before it is allowed and ignored, as JSON's RFC 8259 permits a
+    parser to) holding one record the schema accepts; NUL bytes and surrounding whitespace are stripped first."""
     text = line.strip(_STRIP)
+    if text.startswith(b"\xef\xbb\xbf"):
+        text = text[3:]
     try:
         value = json.loads(text)
     except UnicodeDecodeError:
@@ -122,7 +129,7 @@ def read_history(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     for number, line in enumerate(file.read_bytes().split(b"\n"), start=1):
         if not line.strip(b" \t\r"):
             continue
-        record, reason = _parse(line)
+        record, reason = parse_line(line)
         if record is None:
             warnings.warn(f"{file}:{number}: skipped a line that is {reason}", ResultsFileWarning, stacklevel=2)
             continue
@@ -156,7 +163,7 @@ def repair_tail(path: str | os.PathLike[str]) -> None:
     if not data or data.endswith(b"\n"):
         return
     cut = data.rfind(b"\n") + 1
-    record, _ = _parse(data[cut:])
+    record, _ = parse_line(data[cut:])
     with file.open("r+b") as stream:
         if record is not None:
             stream.seek(0, os.SEEK_END)
