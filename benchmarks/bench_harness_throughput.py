@@ -24,7 +24,7 @@ import torch
 from eval_libero.policies import PluginSource
 from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop
-from eval_libero.run.runner import EnvSettings, Episode
+from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.sim.tasks import NOOP_ACTION, NUM_WAIT_STEPS
 
 

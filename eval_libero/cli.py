@@ -53,6 +53,7 @@ from eval_libero.reporting.summary import (
 )
 from eval_libero.run.arms import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_methods, method_spec
 from eval_libero.run.lock import OutputLock, refuse_symlink, write_atomic
+from eval_libero.run.planning import EnvSettings, plan_episodes, settings_dict
 from eval_libero.run.ray_backend import RayOptions, run_episodes_ray
 from eval_libero.run.realtime import RealtimeSettings, check_realtime
 from eval_libero.run.records import (
@@ -67,7 +68,7 @@ from eval_libero.run.records import (
     run_setup,
     seed_records,
 )
-from eval_libero.run.runner import EnvSettings, plan_episodes, run_episodes, settings_dict
+from eval_libero.run.runner import run_episodes
 from eval_libero.run.shutdown import RunInterrupted, exit_code, stop_on_signals
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds
 from eval_libero.sim.tasks import NUM_TASKS

@@ -50,9 +50,12 @@ from typing import Any
 from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
 from eval_libero.run.arms import DEFAULT_METHOD_PARAMS, METHOD_NAMES
 from eval_libero.sim.conventions import CONVENTIONS
+from eval_libero.sim.env_defaults import check_env_defaults, check_image_size, check_render
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
 
-__all__ = ["CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "load_config", "merge_config"]
+__all__ = [
+    "CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "check_env_defaults", "load_config", "merge_config",
+]
 
 DEFAULT_CONFIG: dict[str, Any] = {
     "policy": {
@@ -172,35 +175,6 @@ def _method_latencies(v: Any) -> str | None:
     return None if ok else f"must be a mapping of method name ({', '.join(METHOD_NAMES)}) to a latency in ms >= 0"
 
 
-def _render(v: Any) -> str | None:
-    from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
-
-    if isinstance(v, str):
-        return None if v in RENDER_PRESETS else f"must be one of {', '.join(RENDER_PRESETS)} or a mapping"
-    if not isinstance(v, Mapping):
-        return f"must be one of {', '.join(RENDER_PRESETS)} or a mapping of reflections / shadows / msaa / mesh_cells"
-    try:
-        RenderSettings(**v)
-    except (TypeError, ValueError) as exc:
-        return f"must be a mapping of reflections / shadows / msaa (true / false) and mesh_cells (null / int) ({exc})"
-    return None
-
-
-def check_env_defaults(values: Any, where: str) -> dict[str, Any]:
-    """A policy's env defaults (``render``, ``image_size``: :meth:`~eval_libero.policies.PolicySource.env_defaults`)
-    checked as the config's ``env.*`` keys are; raises ``ValueError`` naming ``where``, the key and the value."""
-    if not isinstance(values, Mapping):
-        raise ValueError(f"{where}: must be a mapping of render / image_size, got {values!r}")
-    unknown = sorted(set(values) - {"render", "image_size"})
-    if unknown:
-        raise ValueError(f"{where}: unknown key {unknown[0]!r} (expected render, image_size)")
-    for key, value in values.items():
-        problem = CHECKS[f"env.{key}"](value)
-        if problem or value is None:
-            raise ValueError(f"{where}: {key} {problem or 'must not be null'}, got {value!r}")
-    return dict(values)
-
-
 def render_settings(value: str | Mapping[str, Any]) -> Any:
     """``env.render`` (a preset name or a mapping) as :class:`~eval_libero.sim.render.RenderSettings`."""
     from eval_libero.sim.render import RENDER_PRESETS, RenderSettings
@@ -223,8 +197,8 @@ CHECKS: dict[str, Callable[[Any], str | None]] = {
     "policy.rename_map": _rename_map,
     "env.max_steps": _optional(_int_at_least(1)),
     "env.num_wait_steps": _int_at_least(0),
-    "env.image_size": _optional(_int_at_least(8)),
-    "env.render": _optional(_render),
+    "env.image_size": _optional(check_image_size),
+    "env.render": _optional(check_render),
     "env.realtime.enabled": lambda v: None if isinstance(v, bool) else "must be true or false",
     "env.realtime.latency_ms": lambda v: None if _is_number(v) and v >= 0 else "must be a number of ms >= 0",
     "env.realtime.model": _one_of("fixed", "measured"),

@@ -49,7 +49,9 @@ from eval_libero.sim.conventions import (
     detect_convention,
 )
 from eval_libero.sim.env import LiberoSpatialEnv, ObsMode
+from eval_libero.sim.env_defaults import check_env_defaults
 from eval_libero.sim.tasks import ACTION_DIM
+from sgac_vla.diffusion.base import policy_types
 from sgac_vla.executors import ActionStats
 
 __all__ = [
@@ -91,11 +93,12 @@ BUNDLED_VLM_SUBDIR = "vlm"
 """A checkpoint's own VLM description (``SmolVLMConfig`` and processor) beside its weights."""
 WEAK_SUBDIR = "weak"
 """Sub-folder of a checkpoint holding its weak model (BID's / AutoGuidance's), when it ships one."""
-RTC_POLICY_TYPES = ("pi0", "pi05", "smolvla")
+RTC_POLICY_TYPES = policy_types(rtc=True)
 """LeRobot policy types with real-time chunking (``predict_action_chunk(batch, inference_delay=k,
-prev_chunk_left_over=...)``)."""
-FLOW_POLICY_TYPES = ("pi0", "pi05", "smolvla")
-"""LeRobot's flow-matching policies: the harness stacks N environments' rows into one ``predict_action_chunk``."""
+prev_chunk_left_over=...)``), from the library's table (:data:`sgac_vla.diffusion.base.LEROBOT_POLICIES`)."""
+FLOW_POLICY_TYPES = policy_types("velocity")
+"""LeRobot's flow-matching policies (the library's velocity-guided families): the harness stacks N environments'
+rows into one ``predict_action_chunk``."""
 _CHECKPOINT_FILES = ("*.json", "*.safetensors", "*.bin", "*.pt", "*.pth", "*.model")
 """The checkpoint files whose bytes identify a policy (config, weights, processors, tokenizers)."""
 _NOT_IDENTITY = frozenset({"train_log.json"})
@@ -504,8 +507,6 @@ class LeRobotSource(PolicySource):
         naming the file and key."""
         import json
 
-        from eval_libero.config import check_env_defaults
-
         file = Path(self.path) / ENV_DEFAULTS_FILE
         if not file.is_file():
             return {}
@@ -537,7 +538,7 @@ class LeRobotSource(PolicySource):
     def stacks_rows(self) -> bool:
         """Whether several environments per worker share one batched call (a DiffusionPolicy or a π0-family
         checkpoint), guided methods included."""
-        return self.policy_type in ("diffusion", *FLOW_POLICY_TYPES)
+        return self.policy_type in policy_types()
 
     @property
     def has_ddim_sampler(self) -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -10,11 +11,10 @@ import pytest
 
 from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
 from eval_libero.benchmarks.noise import ChunkNoise, ExecutionNoise
-from eval_libero.cli import main
+from eval_libero.cli import build_parser, main, prepare_run
 from eval_libero.run.arms import method_spec
 from eval_libero.run.planning import EnvSettings, episode_key, plan_episodes
-from eval_libero.run.records import SETUP_FILE
-from eval_libero.run.runner import RESULTS_FILE, read_results
+from eval_libero.run.records import RESULTS_FILE, SETUP_FILE, read_results
 from eval_libero.run.schema import check_record
 
 
@@ -126,10 +126,9 @@ def test_noise_changes_the_executed_actions_not_the_unperturbed_episode(tmp_path
         (["--benchmark", "pusht", "--first-init", "-1"], "--first-init"),
     ],
 )
-def test_bad_benchmark_arguments_fail_before_any_episode(tmp_path: Path, capsys, argv: list[str], message: str) -> None:
+def test_bad_benchmark_arguments_are_refused_while_preparing(tmp_path: Path, argv: list[str], message: str) -> None:
     out = tmp_path / "bad"
-    with pytest.raises(SystemExit) as exc:
-        main([*argv, "--methods", "ol", "--P", "0", "--episodes", "1", "--out", str(out), "--no-progress"])
-    assert exc.value.code == 2
-    assert message in capsys.readouterr().err
+    args = build_parser().parse_args([*argv, "--methods", "ol", "--P", "0", "--episodes", "1", "--out", str(out)])
+    with pytest.raises(ValueError, match=re.escape(message)):
+        prepare_run(args)
     assert not (out / RESULTS_FILE).exists()

@@ -16,7 +16,9 @@ import torch
 from eval_libero.cli import main
 from eval_libero.policies import LeRobotSource, ScriptedSource, action_stats_of
 from eval_libero.run.arms import PAPER_AC_PARAMS, build_method, method_spec
-from eval_libero.run.runner import RESULTS_FILE, EnvSettings, plan_episodes, read_results, run_episodes
+from eval_libero.run.planning import EnvSettings, plan_episodes
+from eval_libero.run.records import RESULTS_FILE, read_results
+from eval_libero.run.runner import run_episodes
 from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 ACTION_MIN = -torch.arange(1.0, ACTION_DIM + 1)  # -1 ... -7

@@ -14,8 +14,9 @@ import pytest
 from eval_libero.policies import LeRobotSource, ScriptedSource
 from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop, batch_order, run_loop
+from eval_libero.run.planning import EnvSettings, plan_episodes
 from eval_libero.run.records import RESULTS_FILE, read_results
-from eval_libero.run.runner import EnvSettings, plan_episodes, run_episodes
+from eval_libero.run.runner import run_episodes
 from eval_libero.sim.env import LiberoSpatialEnv
 
 _VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback", "setup", "platform", "attempt")

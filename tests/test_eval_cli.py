@@ -9,7 +9,7 @@ import pytest
 
 from eval_libero.cli import main
 from eval_libero.config import DEFAULT_CONFIG, load_config
-from eval_libero.run.runner import RESULTS_FILE, read_results
+from eval_libero.run.records import RESULTS_FILE, read_results
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -148,7 +148,7 @@ def test_a_float_parameter_given_as_an_int_is_the_same_method_with_the_same_key(
 def test_the_main_job_plan_is_the_quick_run_with_guided_methods_for_the_built_in_policy(tmp_path: Path) -> None:
     from eval_libero.cli import build_parser, prepare_run
     from eval_libero.config import QUICK_RUN
-    from eval_libero.run.runner import plan_episodes
+    from eval_libero.run.planning import plan_episodes
 
     plan = prepare_run(build_parser().parse_args(["--out", str(tmp_path / "quick")]))  # --out: not a run flag
     assert plan["source"].guidable, "the built-in policy is a LeRobot checkpoint with a model"

@@ -293,7 +293,7 @@ make_oft_probe.convention = "oft"  # type: ignore[attr-defined]
 @pytest.mark.slow
 def test_a_plugin_declaring_oft_gets_ofts_inputs_through_sgac_eval(tmp_path) -> None:
     from eval_libero.cli import main
-    from eval_libero.run.runner import RESULTS_FILE, read_results
+    from eval_libero.run.records import RESULTS_FILE, read_results
 
     SEEN_BY_THE_OFT_PROBE.clear()
     config = tmp_path / "oft.yaml"

@@ -143,8 +143,8 @@ def test_the_camera_policy_runs_both_guidances_on_stacked_rows(tmp_path: Path) -
     run setup says the rows were stacked."""
     from eval_libero.policies import CAMERA_POLICY_DIR, LeRobotSource
     from eval_libero.run.loop import run_loop
+    from eval_libero.run.planning import EnvSettings, plan_episodes
     from eval_libero.run.records import run_setup
-    from eval_libero.run.runner import EnvSettings, plan_episodes
     from eval_libero.sim.render import LOWPOLY
 
     source = LeRobotSource(str(CAMERA_POLICY_DIR), device="cpu")

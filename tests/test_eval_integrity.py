@@ -26,6 +26,7 @@ from hypothesis import strategies as st
 from eval_libero.cli import main
 from eval_libero.policies import LeRobotSource, ScriptedSource
 from eval_libero.run.arms import method_spec
+from eval_libero.run.planning import EnvSettings, Episode, plan_episodes
 from eval_libero.run.records import (
     RESULTS_FILE,
     SETUP_FILE,
@@ -35,7 +36,6 @@ from eval_libero.run.records import (
     record_episodes,
     run_setup,
 )
-from eval_libero.run.runner import EnvSettings, Episode, plan_episodes
 
 TESTS = Path(__file__).resolve().parent
 REPO = TESTS.parent

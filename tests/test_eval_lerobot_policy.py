@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from eval_libero.cli import main
-from eval_libero.run.runner import RESULTS_FILE, read_results
+from eval_libero.run.records import RESULTS_FILE, read_results
 from eval_libero.sim.tasks import ACTION_DIM, ENV_STATE_DIM, STATE_DIM
 
 

@@ -27,6 +27,7 @@ from torch import Tensor
 from eval_libero.cli import main
 from eval_libero.policies import EpisodePolicy, ScriptedSource
 from eval_libero.run.arms import method_spec
+from eval_libero.run.planning import EnvSettings, plan_episodes
 from eval_libero.run.ray_backend import (
     RayOptions,
     RaySweepStats,
@@ -35,13 +36,8 @@ from eval_libero.run.ray_backend import (
     run_episodes_ray,
     schedule_on_ray,
 )
-from eval_libero.run.runner import (
-    RESULTS_FILE,
-    EnvSettings,
-    plan_episodes,
-    read_results,
-    run_episodes,
-)
+from eval_libero.run.records import RESULTS_FILE, read_results
+from eval_libero.run.runner import run_episodes
 from eval_libero.sim.env import LiberoSpatialEnv
 
 pytestmark = pytest.mark.serial  # a local Ray cluster wants the machine's cores (scripts/run_tests.sh)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from eval_libero.run.runner import RESULTS_FILE, ResultsFileWarning, _repair_tail, read_results
+from eval_libero.run.records import RESULTS_FILE, ResultsFileWarning, read_results
+from eval_libero.run.records import repair_tail as _repair_tail
 
 REPO = Path(__file__).resolve().parents[1]
 _VOLATILE = ("wall_s", "latency_p50_ms", "latency_p95_ms", "traceback")

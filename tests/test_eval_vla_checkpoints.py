@@ -15,7 +15,7 @@ import pytest
 from vla_checkpoints import KINDS, build_libero_checkpoint, loading, offline_hub_cache, write_hub_cache
 
 from eval_libero.cli import main
-from eval_libero.run.runner import RESULTS_FILE, read_results
+from eval_libero.run.records import RESULTS_FILE, read_results
 
 pytestmark = pytest.mark.slow
 

@@ -50,3 +50,27 @@ def test_a_coverage_study_renders_means_quoted_rows_and_paired_differences(tmp_p
     assert "| *Vanilla (paper)* | 0.322 |" in page and "quoted, not measured here: a paper" in page
     assert "| cl | +0.100 [" in page and "(n=3) |" in page
     assert "| cl | 0.737 |" in page  # DP's score: mean of min(1, coverage / 0.95)
+
+
+def test_coverage_curves_average_the_committed_traces_holding_an_early_end(tmp_path: Path) -> None:
+    from eval_libero.reporting.report import coverage_curves, load_study
+    from eval_libero.reporting.traces import TRACE_FILE, write_traces
+
+    folder = tmp_path / "curves"
+    folder.mkdir()
+    spec = {"title": "t", "kind": "table", "benchmark": "pusht", "metric": "max_coverage", "P": [0], "tasks": [0],
+            "inits": [0, 1], "seeds": [0], "arms": [{"label": "ol", "method": "ol"}], "commands": []}
+    (folder / "study.json").write_text(json.dumps(spec))
+    base = {"method": "ol", "params": {}, "P": 0.0, "task": 0, "seed": 0, "model_calls": 1, "replans": 1,
+            "error": None, "final_coverage": 0.5}
+    records = [{**base, "key": "a", "init": 0, "success": True, "steps": 2, "max_coverage": 0.96},
+               {**base, "key": "b", "init": 1, "success": False, "steps": 4, "max_coverage": 0.4}]
+    (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    write_traces(folder / TRACE_FILE, {
+        json.dumps([None, "a"]): {"replanned": [True, False], "similarity": [None, None], "age": [0, 1],
+                                  "coverage": [0.5, 0.96]},
+        json.dumps([None, "b"]): {"replanned": [True] * 4, "similarity": [None] * 4, "age": [0] * 4,
+                                  "coverage": [0.1, 0.2, 0.3, 0.4]},
+    })
+    curve, n = coverage_curves(load_study(folder), "ol", 0.0)
+    assert n == 2 and curve == pytest.approx([0.3, 0.58, 0.63, 0.68])

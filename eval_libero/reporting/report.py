@@ -903,6 +903,48 @@ def _plot_table(study: Study, page_dir: Path) -> list[str]:
     return [os.path.relpath(_save(plt, fig, study.folder / "success_vs_P.png"), page_dir)]
 
 
+def coverage_curves(study: Study, label: str, level: float) -> tuple[list[float], int]:
+    """The arm's mean coverage after each control step at P, over its episodes with a committed ``coverage`` trace
+    (an episode that ended early — success — keeps its last coverage to the longest episode's end); and how many
+    episodes that is."""
+    arm = study.arm(label)
+    curves = []
+    for r in study.records:
+        if arm.matches(r) and float(r["P"]) == float(level) and r.get("error") is None:
+            trace = study.traces.get(_identity(r)) or {}
+            if trace.get("coverage"):
+                curves.append([float(v) for v in trace["coverage"]])
+    if not curves:
+        return [], 0
+    length = max(len(c) for c in curves)
+    padded = [c + [c[-1]] * (length - len(c)) for c in curves]
+    return [sum(col) / len(padded) for col in zip(*padded, strict=True)], len(curves)
+
+
+def _plot_coverage(study: Study, page_dir: Path) -> list[str]:
+    """One panel per P: each arm's mean coverage curve over the control steps (from the committed traces)."""
+    from eval_libero.reporting.summary import _pyplot, _save
+
+    levels = [float(p) for p in study.spec["P"]]
+    panels = [(p, [(a.label, *coverage_curves(study, a.label, p)) for a in study.arms]) for p in levels]
+    panels = [(p, [c for c in curves if c[2]]) for p, curves in panels]
+    panels = [(p, curves) for p, curves in panels if curves]
+    if not panels:
+        return []
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), dpi=110, squeeze=False)
+    for ax, (p, curves) in zip(axes[0], panels, strict=True):
+        for label, curve, n in curves:
+            ax.plot(range(len(curve)), curve, label=f"{label} (n={n})", linewidth=1.2)
+        ax.set_title(f"P = {p:g} {study.move_unit}", fontsize=9)
+        ax.set_xlabel("control step")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("mean coverage of the goal")
+    axes[0][-1].legend(fontsize=6, loc="lower right")
+    return [os.path.relpath(_save(plt, fig, study.folder / "coverage_curves.png"), page_dir)]
+
+
 def _reference_bands(studies: Mapping[str, Study], study: Study) -> list[tuple[str, float, float, float, str]]:
     """(label, rate, Wilson low, Wilson high, colour) of each of the study's ``references`` at each P, over the
     episodes the study's arms ran only (a reference from another study, e.g. main's OL, is cut to those episodes)."""
@@ -1032,6 +1074,13 @@ def render_page(studies: Mapping[str, Study], page_dir: Path = PAGE.parent, plot
                 if plots:
                     _plot_table(study, page_dir)
                 out += [f"![{study.name}]({os.path.relpath(study.folder / 'success_vs_P.png', page_dir)})", ""]
+                if study.metric == "max_coverage" and any(t.get("coverage") for t in study.traces.values()):
+                    if plots:
+                        _plot_coverage(study, page_dir)
+                    curve = os.path.relpath(study.folder / "coverage_curves.png", page_dir)
+                    out += ["Mean coverage over the control steps (each arm's episodes with a committed trace; an "
+                            "episode that succeeded keeps its final coverage):", "",
+                            f"![{study.name} coverage]({curve})", ""]
         else:
             if plots and study.records:
                 _plot_sweep(study, page_dir, studies)

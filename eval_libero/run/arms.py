@@ -70,8 +70,8 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+from eval_libero.core import GUIDED_METHODS, METHOD_NAMES
 from eval_libero.policies import EpisodePolicy, PolicySource
-from eval_libero.run.names import GUIDED_METHODS, METHOD_NAMES
 from eval_libero.run.realtime import RealtimeSettings, idle_rule
 from sgac_vla import Composition, SGACConfig
 from sgac_vla.execution import PAPER_AC, ChunkDriver, RTCRule

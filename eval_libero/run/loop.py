@@ -53,7 +53,7 @@ from eval_libero.policies import FLOW_POLICY_TYPES, EpisodePolicy, LeRobotSource
 from eval_libero.run.arms import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.realtime import realtime_fields
-from eval_libero.sim.video import video_name, write_video
+from eval_libero.sim.video import write_video
 from sgac_vla.execution import ChunkDriver
 
 __all__ = [
@@ -66,9 +66,15 @@ __all__ = [
     "latency_percentiles",
     "run_loop",
     "trace_fields",
+    "video_name",
 ]
 
 _UNLOADED = object()
+
+
+def video_name(episode: Episode) -> str:
+    """File name of an episode's video: method, P, task, init, seed."""
+    return f"{episode.method.name}_P{episode.P:g}_task{episode.task}_init{episode.init}_seed{episode.seed}.mp4"
 
 
 def latency_percentiles(latencies_s: Sequence[float]) -> tuple[float, float]:

@@ -1,13 +1,13 @@
 """Planning a run: the episodes it holds, their identity and seeds, and the settings they share.
 
-An episode is identified by (method + parameters, P, task, init index, seed): :func:`episode_key` turns that into
-the string stored with its record. :func:`plan_episodes` lists a run's episodes task-major (workers then rebuild
-environments rarely) with **every episode once**: repeated levels, tasks, seeds or methods in the request, and
-two base seeds that derive the same episode seed, collapse to one episode, so ``n`` in every table counts
-distinct episodes.
+An episode is identified by (method + parameters, P, task, init index, seed):
+:func:`eval_libero.core.episode_key` turns that into the string stored with its record. :func:`plan_episodes`
+lists a run's episodes task-major (workers then rebuild environments rarely) with **every episode once**: repeated
+levels, tasks, seeds or methods in the request, and two base seeds that derive the same episode seed, collapse to
+one episode, so ``n`` in every table counts distinct episodes.
 
-Episode seeds are derived from (base seed, task, init) alone (:func:`episode_seed`), never from the run order or
-the worker count.
+Episode seeds are derived from (base seed, task, init) alone (:func:`eval_libero.core.episode_seed`), never from
+the run order or the worker count.
 
 :class:`EnvSettings` holds the environment and perturbation settings every episode of a run shares; they are
 validated on construction (a bad value raises ``ValueError`` naming the setting), so no episode starts with them.
@@ -17,7 +17,6 @@ into the run's *setup* by :func:`eval_libero.run.records.run_setup`.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -26,6 +25,8 @@ from typing import Any
 import numpy as np
 
 from eval_libero.benchmarks.base import DEFAULT_BENCHMARK, get_benchmark
+from eval_libero.core import check_int as _check_int
+from eval_libero.core import episode_key, episode_seed
 from eval_libero.run.arms import MethodSpec
 from eval_libero.run.realtime import RealtimeSettings
 from eval_libero.sim.conventions import CONVENTION_DEFAULTS, Convention, check_convention
@@ -33,21 +34,9 @@ from eval_libero.sim.moving_target import Bounds, StartRule
 from eval_libero.sim.render import PARITY, RenderSettings
 from eval_libero.sim.tasks import NUM_WAIT_STEPS
 
-__all__ = [
-    "EnvSettings",
-    "Episode",
-    "episode_key",
-    "episode_seed",
-    "plan_episodes",
-    "settings_dict",
-]
+__all__ = ["EnvSettings", "Episode", "plan_episodes", "settings_dict"]
 
 _START_RULES = ("first_step", "grasp")
-
-
-def _check_int(value: Any, name: str, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -158,35 +147,6 @@ class Episode:
     @property
     def key(self) -> str:
         return episode_key(self.method.label, self.P, self.task, self.init, self.seed, self.realtime, self.noise)
-
-
-def episode_key(  # noqa: PLR0913
-    method_label: str,
-    P: float,  # noqa: N803 - P is the paper's name
-    task: int,
-    init: int,
-    seed: int,
-    realtime: Mapping[str, Any] | None = None,
-    noise: float = 0.0,
-) -> str:
-    """The identity string of an episode (stable across runs and processes); a real-time episode's ends with
-    ``{"realtime": tag}``, so runs at different latencies never share a key, and a noisy one's with
-    ``{"noise": σ}`` (a key without either is the key of every episode recorded before they existed)."""
-    parts: list[Any] = [method_label, float(P), int(task), int(init), int(seed)]
-    if realtime is not None:
-        parts.append({"realtime": dict(realtime)})
-    if noise:
-        parts.append({"noise": float(noise)})
-    return json.dumps(parts, sort_keys=True)
-
-
-def episode_seed(base_seed: int, task: int, init: int) -> int:
-    """The per-episode seed derived from a ``--seeds`` value: independent of run order and worker count.
-
-    Raises ``ValueError`` for a base seed that is not an int >= 0.
-    """
-    _check_int(base_seed, "base seed", 0)
-    return int(np.random.SeedSequence([int(base_seed), int(task), int(init)]).generate_state(1)[0])
 
 
 def plan_episodes(

@@ -404,7 +404,7 @@ def run_episodes_ray(
     order.
 
     Args:
-        episodes: from :func:`eval_libero.run.runner.plan_episodes`.
+        episodes: from :func:`eval_libero.run.planning.plan_episodes`.
         source: the resolved ``--policy`` (pickled to the actors, which bind it to their own environments).
         out_dir: output folder (created).
         settings: environment/perturbation settings.

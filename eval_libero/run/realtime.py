@@ -35,7 +35,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from eval_libero.run.names import METHOD_NAMES
+from eval_libero.core import METHOD_NAMES
 from eval_libero.sim.tasks import NOOP_ACTION
 from sgac_vla.execution import LATENCY_MODELS, ChunkDriver, IdleRule, Latency, delay_steps
 

@@ -25,47 +25,11 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 from eval_libero.policies import PolicySource
-from eval_libero.run.loop import error_record, latency_percentiles
-from eval_libero.run.planning import EnvSettings, Episode, episode_key, episode_seed, plan_episodes, settings_dict
+from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.pool import run_parallel, run_serial
-from eval_libero.run.records import (
-    MAX_ATTEMPTS,
-    RESULTS_FILE,
-    SETUP_FILE,
-    ResultsFileWarning,
-    SetupMismatchError,
-    read_history,
-    read_results,
-    record_episodes,
-    repair_tail,
-    run_setup,
-)
-from eval_libero.sim.video import video_name, write_video
+from eval_libero.run.records import MAX_ATTEMPTS, record_episodes, run_setup
 
-__all__ = [
-    "MAX_ATTEMPTS",
-    "RESULTS_FILE",
-    "SETUP_FILE",
-    "EnvSettings",
-    "Episode",
-    "ResultsFileWarning",
-    "SetupMismatchError",
-    "episode_key",
-    "episode_seed",
-    "error_record",
-    "latency_percentiles",
-    "plan_episodes",
-    "read_history",
-    "read_results",
-    "record_episodes",
-    "run_episodes",
-    "run_setup",
-    "settings_dict",
-    "video_name",
-    "write_video",
-]
-
-_repair_tail = repair_tail  # the name older tests and scripts import
+__all__ = ["run_episodes"]
 
 
 def run_episodes(

@@ -8,14 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from eval_libero.run.planning import Episode
-
-__all__ = ["video_name", "write_video"]
-
-
-def video_name(episode: Episode) -> str:
-    """File name of an episode's video: method, P, task, init, seed."""
-    return f"{episode.method.name}_P{episode.P:g}_task{episode.task}_init{episode.init}_seed{episode.seed}.mp4"
+__all__ = ["write_video"]
 
 
 def write_video(frames: Sequence[np.ndarray], path: str | os.PathLike[str], fps: int = 20) -> Path:

@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.run.runner import episode_seed
+from eval_libero.core import episode_seed
 from eval_libero.sim.conventions import LEROBOT_IMAGE_KEYS, lowdim_observation
 from eval_libero.sim.env import LiberoSpatialEnv
 from eval_libero.sim.moving_target import MovingTarget, heading_from_seed

@@ -76,7 +76,7 @@ def generate_demos(
         per_task: init states per task, in [1, 50].
         tasks: LIBERO-Spatial task indices.
         workers: recording processes (each gets a round-robin share of the tasks).
-        seed: base episode seed (as in :func:`eval_libero.run.runner.episode_seed`).
+        seed: base episode seed (as in :func:`eval_libero.core.episode_seed`).
         first_init: first init state (``first_init + per_task`` must not exceed 50); with ``sampled``, the first
             sampled placement index.
         sampled: sample object placements (seeded) instead of LIBERO's fixed init states, which then all stay held

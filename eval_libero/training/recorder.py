@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from eval_libero.run.runner import episode_seed
+from eval_libero.core import episode_seed
 from eval_libero.sim.env import LiberoSpatialEnv
 from eval_libero.sim.expert import ScriptedExpert
 from eval_libero.sim.moving_target import MovingTarget, heading_from_seed
@@ -129,7 +129,7 @@ def record_demos(
         tasks: LIBERO-Spatial task indices.
         episodes: init states per task.
         levels: plate speeds P in cm/s (the plate heading comes from the episode seed).
-        seed: base seed (episode seeds as in :func:`eval_libero.run.runner.episode_seed`).
+        seed: base seed (episode seeds as in :func:`eval_libero.core.episode_seed`).
         cameras: also store agentview and wrist images (rendering is slow on CPU).
         image_size: camera size in pixels.
         keep_failures: keep episodes the expert failed.

@@ -40,6 +40,7 @@ __all__ = [
     "LeRobotClass",
     "LEROBOT_POLICIES",
     "lerobot_class",
+    "policy_types",
     "LeRobotGuidanceOptions",
     "read_options",
     "LeRobotGuidanceHandle",
@@ -54,11 +55,15 @@ class LeRobotClass:
         module: the LeRobot module defining it.
         name: the class name.
         adapter: the ``apply_self_guidance`` method that guides it (``"velocity"`` or ``"epsilon"``).
+        type: its config's ``type`` (LeRobot's registry name, as in a checkpoint's ``config.json``).
+        rtc: LeRobot's real-time chunking runs on it (``predict_action_chunk(inference_delay=...)``).
     """
 
     module: str
     name: str
     adapter: str
+    type: str
+    rtc: bool = False
 
     def resolve(self) -> type | None:
         """The class, if its module is imported (else no instance of it can exist)."""
@@ -67,11 +72,20 @@ class LeRobotClass:
 
 
 LEROBOT_POLICIES: tuple[LeRobotClass, ...] = (
-    LeRobotClass("lerobot.policies.pi05.modeling_pi05", "PI05Policy", "velocity"),
-    LeRobotClass("lerobot.policies.pi0.modeling_pi0", "PI0Policy", "velocity"),
-    LeRobotClass("lerobot.policies.smolvla.modeling_smolvla", "SmolVLAPolicy", "velocity"),
-    LeRobotClass("lerobot.policies.diffusion.modeling_diffusion", "DiffusionPolicy", "epsilon"),
+    LeRobotClass("lerobot.policies.pi05.modeling_pi05", "PI05Policy", "velocity", "pi05", rtc=True),
+    LeRobotClass("lerobot.policies.pi0.modeling_pi0", "PI0Policy", "velocity", "pi0", rtc=True),
+    LeRobotClass("lerobot.policies.smolvla.modeling_smolvla", "SmolVLAPolicy", "velocity", "smolvla", rtc=True),
+    LeRobotClass("lerobot.policies.diffusion.modeling_diffusion", "DiffusionPolicy", "epsilon", "diffusion"),
 )
+"""The one table of LeRobot policy families, for the library and the harness (:func:`policy_types`)."""
+
+
+def policy_types(adapter: str | None = None, rtc: bool | None = None) -> tuple[str, ...]:
+    """Config ``type`` names of :data:`LEROBOT_POLICIES` (of ``adapter``'s and / or ``rtc``'s, if given): e.g.
+    ``policy_types("velocity")`` = the flow-matching families ``("pi05", "pi0", "smolvla")``."""
+    return tuple(
+        e.type for e in LEROBOT_POLICIES if (adapter is None or e.adapter == adapter) and (rtc is None or e.rtc == rtc)
+    )
 
 
 def lerobot_class(policy: Any, adapter: str | None = None) -> LeRobotClass | None:
