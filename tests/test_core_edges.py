@@ -1,4 +1,4 @@
-"""Library edges found by hostile input (issue 16, finding 6), each written as the user's call."""
+"""Library edges found by a hostile-input probe of the public API, each written as the user's call."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""NaN observations on the guided LeRobot paths (issue 16, finding 6), written as the user's calls."""
+"""NaN observations on the guided LeRobot paths (found by a hostile-input probe), written as the user's calls."""
 
 from __future__ import annotations
 

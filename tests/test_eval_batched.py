@@ -1,4 +1,4 @@
-"""Batched evaluation (issue 13): N environments per worker in lockstep, one batched policy call per step.
+"""Batched evaluation: N environments per worker in lockstep, one batched policy call per step.
 
 A tiny random DiffusionPolicy checkpoint in the harness's low-dim layout (real LeRobot classes, saved with its
 processors) keeps the episodes short and cheap.

@@ -18,7 +18,7 @@ from eval_libero.sim.render import LOWPOLY
 WEIGHTS_SHA256 = "3a145291ecef36370dfde880bb136ca5c5becc264ee79cad9728dcd298051bb3"
 WEAK_WEIGHTS_SHA256 = "ee7e3dfb2f477ba63fbc18f4743b380d8d8252008e2587a41dce35b5791d8e56"
 MAX_FOLDER_BYTES = 30 * 1024 * 1024
-"""Issue 26's budget for the shipped checkpoint with its processors (and here its weak model)."""
+"""The size budget of the shipped camera checkpoint with its processors (and here its weak model)."""
 
 
 def test_camera_policy_folder_is_intact_small_and_a_smolvla_on_both_cameras() -> None:

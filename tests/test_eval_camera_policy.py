@@ -1,4 +1,4 @@
-"""The camera policy of issue 26: LeRobot's SmolVLA built from scratch with a tokenizer made here, trained by
+"""The built-in camera policy: LeRobot's SmolVLA built from scratch with a tokenizer made here, trained by
 LeRobot's own pieces on camera demonstrations, resumable bit for bit."""
 
 from __future__ import annotations

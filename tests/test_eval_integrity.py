@@ -1,10 +1,10 @@
-"""Run integrity (issue 16): a results file never reports what did not run; bad settings fail before any episode.
+"""Run integrity: a results file never reports what did not run; bad settings fail before any episode.
 
 One test (or a few) per finding, each written as the user's command:
 1. duplicated flags do not inflate n;  2. resuming into a folder of another setup is refused, naming what differs;
 3. ``results.jsonl`` survives any bytes;  4. setup errors stop the run before the first episode, episode errors are
 retried on resume (bounded) and counted apart;  5. every bad value is named with its flag or key and file.
-Plus issue 12's "policy loaded once per worker" and the SIGKILL fault-injection test.
+Plus "the policy is loaded once per worker" and the SIGKILL fault-injection test.
 """
 
 from __future__ import annotations
@@ -276,7 +276,7 @@ def test_5_a_negative_seed_names_the_flag(tmp_path: Path, capsys) -> None:
     assert "--seeds: base seeds must be integers >= 0, got -1" in err
 
 
-# ---------------------------------------------------------------------------------------------- loads (issue 12)
+# ---------------------------------------------------------------------------------------------- loads, once per worker
 def test_the_policy_is_loaded_once_for_a_run_over_several_tasks(tmp_path: Path) -> None:
     log = tmp_path / "loads.log"
     config = _config(tmp_path, f"env: {{max_steps: 2}}\npolicy: {{options: {{log: '{log}'}}}}\n")

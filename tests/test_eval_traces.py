@@ -1,4 +1,4 @@
-"""Every record carries a compact per-step trace (issue 25): executed actions' ages, replans, AC's similarity, the
+"""Every record carries a compact per-step trace: executed actions' ages, replans, AC's similarity, the
 gripper command and the hand–bowl / bowl–plate distances, with per-episode summaries."""
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""Issue 27's smaller findings: physical bounds refused before any work, clean SIGINT / SIGTERM, every real
-scalar type as a guidance weight, conflicting guidance on one model refused."""
+"""Hardening against hostile or careless input: physical bounds refused before any work, clean SIGINT / SIGTERM,
+every real scalar type as a guidance weight, conflicting guidance on one model refused, local files that could run
+code or be overwritten, one reader of results files."""
 
 from __future__ import annotations
 

@@ -3,7 +3,8 @@
 Imports are read from the source (module-level and function-level alike; ``if TYPE_CHECKING:`` blocks are not
 imports at run time). Layers of ``eval_libero`` (low to high): ``core``; ``sim``; the benchmark environments
 (``benchmarks`` without the Push-T tools that train and record); ``policies``; ``run``; ``config`` (the YAML front
-end over the methods' defaults), ``reporting``, ``training`` and the Push-T tools; ``cli``. ``sgac_vla`` (the library) imports nothing of ``eval_libero``.
+end over the methods' defaults), ``reporting``, ``training`` and the Push-T tools; ``cli``. ``sgac_vla`` (the
+library) imports nothing of ``eval_libero``.
 """
 
 from __future__ import annotations

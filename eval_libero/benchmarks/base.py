@@ -114,6 +114,8 @@ class Benchmark(ABC):
     move_unit: ClassVar[str]
     """The unit of the ``move`` level P."""
     action_dim: ClassVar[int]
+    control_hz: ClassVar[int]
+    """Control steps per second of simulated time (an episode video's frame rate)."""
     run_defaults: ClassVar[dict[str, Any]] = {}
     """What replaces the built-in config's LIBERO run defaults (``tasks``, ``levels``, ``episodes``...) when this
     benchmark runs without a ``--config``."""

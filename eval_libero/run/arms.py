@@ -182,6 +182,12 @@ class MethodSpec:
         return guidance is not None and guidance.negative == "weak"
 
     @property
+    def samples_weak_model(self) -> bool:
+        """The arm's executor draws samples of a weaker checkpoint beside the strong ones (BID's forward
+        contrast)."""
+        return self.executor_name == "bid"
+
+    @property
     def rtc(self) -> bool:
         """The arm runs OL's chunks by real-time chunking (:class:`~sgac_vla.execution.rules.RTCRule`)."""
         return self.name == "rtc"
@@ -422,7 +428,7 @@ def build_method(spec: MethodSpec, policy: EpisodePolicy) -> Composition:
     weak_path = weak_checkpoint_for(spec, policy.weak_checkpoint)  # raises for ag without one
     weak_model = load_weak_model(weak_path) if spec.uses_weak_model and weak_path is not None else None
     weak = None
-    if spec.executor_name == "bid" and weak_path is not None:
+    if spec.samples_weak_model and weak_path is not None:
         bid_weak = load_weak_model(weak_path)
         num_samples = int(spec.params["num_samples"])
         weak = lambda obs: policy.sample_with(bid_weak, obs, num_samples)  # noqa: E731

@@ -189,7 +189,8 @@ def close_record(
             record.update(realtime_fields(driver, settings.realtime, episode.method.name))
     if frames:
         try:
-            video = write_video(frames, Path(str(settings.video_dir)) / video_name(episode))
+            fps = get_benchmark(settings.benchmark).control_hz  # real time: one frame per control step
+            video = write_video(frames, Path(str(settings.video_dir)) / video_name(episode), fps=fps)
             record["video"] = str(video)
         except Exception as exc:  # noqa: BLE001 - a failed video must not lose the episode's result
             record["video_error"] = f"{type(exc).__name__}: {exc}"
@@ -734,7 +735,7 @@ class EpisodeLoop:
         assert slot.policy is not None
         slot.driver = arm_driver(spec, slot.policy, self.settings.realtime)
         slot.rtc_options = spec.rtc_options() if spec.rtc else {}
-        path = weak_checkpoint_for(spec, self.source.weak_checkpoint()) if spec.executor_name == "bid" else None
+        path = weak_checkpoint_for(spec, self.source.weak_checkpoint()) if spec.samples_weak_model else None
         slot.weak_model = None if path is None else self._weak_model(path)
 
     def _fail(self, slot: _Slot, exc: BaseException) -> None:

@@ -1,4 +1,4 @@
-"""The camera policy of issue 26: LeRobot's ``SmolVLAPolicy`` built from scratch, with a tokenizer made here.
+"""The built-in camera policy: LeRobot's ``SmolVLAPolicy`` built from scratch, with a tokenizer made here.
 
 SmolVLA was chosen by measured training cost (``benchmarks/bench_vla_training.py``: 4.1× cheaper per step than PI0
 and PI05 at the same size, docs/camera_policy.md). No weights or tokenizers come from a hub: SmolVLA reads its

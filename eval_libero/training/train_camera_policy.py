@@ -1,4 +1,4 @@
-"""Train the camera policy (issue 26): LeRobot's ``SmolVLAPolicy`` from scratch on the camera demonstrations, on CPU.
+"""Train the built-in camera policy: LeRobot's ``SmolVLAPolicy`` from scratch on the camera demonstrations, on CPU.
 
 LeRobot's own pieces: the policy class, its processors from ``make_pre_post_processors`` (SmolVLA's newline and
 tokenizer steps over the tokenizer made here, mean-std normalisation of state and actions from the data's

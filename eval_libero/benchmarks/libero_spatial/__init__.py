@@ -89,6 +89,7 @@ class LiberoSpatial(Benchmark):
     conventions = ("lowdim", "lerobot", "lerobot_objects", "oft")
     default_policy = "default"
     move_unit = "cm/s"
+    control_hz = 20
     action_dim = 7
 
     def check_level(self, P: float, where: str = "--P", settings: EnvSettings | None = None) -> float:  # noqa: N803

@@ -105,6 +105,7 @@ class PushT(Benchmark):
     conventions = ("pusht",)
     default_policy = "pusht"
     move_unit = "px per control step"
+    control_hz = 10
     action_dim = 2
     run_defaults = {"tasks": [0], "levels": [0.0, 1.0, 2.0, 3.0], "episodes": 100}  # noqa: RUF012
     quick_defaults = {"tasks": [0], "levels": [0.0, 2.0], "episodes": 3}  # noqa: RUF012
