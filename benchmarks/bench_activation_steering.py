@@ -10,8 +10,9 @@ One process, one torch thread, the same model and observations for every variant
 Variants run in interleaved rounds (the order rotates every round): in each round every variant is installed,
 called once untimed (which also fills cached mode's store) and once timed, then removed. ``ratio`` is the
 median over rounds of the variant's time divided by ``no hooks``' time in the same round (paired, so drift
-of a shared machine cancels); ``median ms`` is the median time. Targets (issue 4):
-``w=0`` ≤ 1.03×, ``cached`` ≤ 1.05×. Results are printed as a table and written as JSON.
+of a shared machine cancels); ``median ms`` is the median time. Targets (set with the
+benchmark, commit 3fec6b1, 2026-12-14): ``w=0`` ≤ 1.03×, ``cached`` ≤ 1.05×. Results are printed as a table and
+written as JSON.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_activation_steering.py --out runs/bench.json
 """

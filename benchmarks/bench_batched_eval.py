@@ -6,7 +6,7 @@ states × P, seed 7) with the built-in policy (the shipped LeRobot DiffusionPoli
 time, episodes per hour, the speed-up against N = 1, the share of the wall time spent in policy calls, and the
 success rate with its 95 % Wilson interval (same episodes, so the rates of two N should lie within each other's
 intervals: records depend on N only through floating-point batching). N = 1 is the loop every backend runs.
-Target (issue 13): ≥ 1.8× episodes per hour for ``sg+ac`` at the best N.
+Target (set with the benchmark, commit 0f160ef, 2026-12-15): ≥ 1.8× episodes per hour for ``sg+ac`` at the best N.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_batched_eval.py --episodes 4 --max-steps 100
 

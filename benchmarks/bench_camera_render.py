@@ -1,10 +1,10 @@
 """Camera rendering cost: control steps per second of LIBERO-Spatial with both cameras, by render setting.
 
-Issue 26 needs camera episodes that this CPU can afford. Each variant runs the same task and init state for
-``--steps`` control steps with a constant no-op action after a reset, in one process, alternating variants
-``--repeats`` times (the best repeat of each counts: other processes only slow a repeat down). The variants change
-the MuJoCo model's visual options of the scene the offscreen renderer draws (``env.render`` in a run's config,
-:mod:`eval_libero.sim.render`; ``fast`` is ``env.render: fast``):
+The camera policy (docs/camera_policy.md) needs camera episodes that this CPU can afford. Each variant runs the same
+task and init state for ``--steps`` control steps with a constant no-op action after a reset, in one process,
+alternating variants ``--repeats`` times (the best repeat of each counts: other processes only slow a repeat down).
+The variants change the MuJoCo model's visual options of the scene the offscreen renderer draws (``env.render`` in a
+run's config, :mod:`eval_libero.sim.render`; ``fast`` is ``env.render: fast``):
 
 ==============  =======================================================================================
 ``lowdim``      no cameras at all (the physics and observation cost alone)
@@ -28,11 +28,12 @@ scene twice. What is left is the visual meshes: hiding geom group 1 (the 82 visu
 gives 21 steps/s, so the cost is per triangle, not per pixel — which is why the rate hardly depends on the
 resolution.
 
-Session 11, the same command with ``--repeats 2 --variants lowdim default fast lowpoly`` while a study ran on the
-other core: lowdim 28.9 steps/s; default 2.36; fast 3.90 (1.65×); **lowpoly 9.35 (3.95×)**. ``lowpoly`` keeps 17 % of
-the visual triangles (293 104 → ~49 000). What remains of a lowpoly step: ~35 ms of physics and observables, and per
-camera ~50 ms split between ``mjr_render`` (scene submission) and ``mjr_readPixels`` (where llvmpipe rasterises);
-a hard reset costs ~5 s with cameras (1.8 s of it creating the render context, which uploads the full meshes).
+Commit 2ee1e9e (2026-12-18), the same command with ``--repeats 2 --variants lowdim default fast lowpoly`` while a
+study ran on the other core: lowdim 28.9 steps/s; default 2.36; fast 3.90 (1.65×); **lowpoly 9.35 (3.95×)**.
+``lowpoly`` keeps 17 % of the visual triangles (293 104 → ~49 000). What remains of a lowpoly step: ~35 ms of physics
+and observables, and per camera ~50 ms split between ``mjr_render`` (scene submission) and ``mjr_readPixels`` (where
+llvmpipe rasterises); a hard reset costs ~5 s with cameras (1.8 s of it creating the render context, which uploads the
+full meshes).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Training cost per step of LeRobot's π0-family policies at a CPU-trainable size: which one issue 26 trains.
+"""Training cost per step of LeRobot's π0-family policies at a CPU-trainable size: which one the camera policy trains
+(docs/camera_policy.md).
 
 Builds LeRobot's own ``SmolVLAPolicy``, ``PI0Policy`` and ``PI05Policy`` from scratch at comparable sizes (random
 weights, no hub: SmolVLA's VLM is described by a local tiny ``SmolVLMConfig``; π0's Gemma/SigLIP sizes are swapped
@@ -13,8 +14,8 @@ block down)::
 
 Prints parameters, ms per step, samples/s and the ratio to SmolVLA; writes JSON (``--out``).
 
-Measured (session 11, ``--steps 3 --repeats 2``, two background jobs on the 2 cores): SmolVLA 4 767 648 parameters
-1 263 ms/step; PI0 6 003 744, 5 196 ms (4.11×); PI05 6 427 808, 5 214 ms (4.13×).
+Measured (commit 2ee1e9e, 2026-12-18, ``--steps 3 --repeats 2``, two background jobs on the 2 cores): SmolVLA
+4 767 648 parameters 1 263 ms/step; PI0 6 003 744, 5 196 ms (4.11×); PI05 6 427 808, 5 214 ms (4.13×).
 """
 
 from __future__ import annotations

@@ -346,11 +346,17 @@ def _realtime_settings(args: argparse.Namespace, section: Mapping[str, Any], whe
 
 
 def _check_latency_bound(
-    realtime: RealtimeSettings, methods: Sequence[MethodSpec], max_steps: int, flag: bool, where: str
+    realtime: RealtimeSettings,
+    methods: Sequence[MethodSpec],
+    max_steps: int,
+    flag: bool,
+    where: str,
+    period_ms: float = CONTROL_PERIOD_S * 1000.0,
 ) -> None:
-    """Refuse a fixed latency no shorter than an episode (``max_steps`` control steps of 50 ms): no chunk would
-    arrive before the episode ends. (A latency of H or more steps, every action stale, is ``check_realtime``'s.)"""
-    episode_ms = max_steps * CONTROL_PERIOD_S * 1000.0
+    """Refuse a fixed latency no shorter than an episode (``max_steps`` control steps of ``period_ms``, LIBERO's
+    50 ms by default): no chunk would arrive before the episode ends. (A latency of H or more steps, every action
+    stale, is ``check_realtime``'s.)"""
+    episode_ms = max_steps * period_ms
     for spec in methods:
         ms = realtime.latency_ms_for(spec.name)
         if ms is None or ms < episode_ms:
@@ -361,7 +367,7 @@ def _check_latency_bound(
             name = "--latency-ms" if flag else f"{where}: env.realtime.latency_ms"
         raise ValueError(
             f"{name}: a latency of {ms:g} ms must be shorter than an episode ({max_steps} control steps × "
-            f"{CONTROL_PERIOD_S * 1000:g} ms = {episode_ms:g} ms; env.max_steps), or no chunk arrives before it ends"
+            f"{period_ms:g} ms = {episode_ms:g} ms; env.max_steps), or no chunk arrives before it ends"
         )
 
 
@@ -522,14 +528,20 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
             f"{where}: methods.{probed[0]}.probe compares a partial sample with the plan at the step it was asked; "
             "it needs latency 0 (no --realtime)"
         )
+    if realtime is not None and realtime.idle not in bench.idle_actions:
+        raise ValueError(
+            f"{where}: env.realtime.idle = {realtime.idle!r} does not hold the {bench.title} robot still (its actions "
+            f"are absolute targets: a zero action drives it to the origin); use one of {', '.join(bench.idle_actions)}"
+        )
     if realtime is not None:  # batched rows run in real time too (eval_libero.batched wraps each row's executor)
         settings = replace(settings, realtime=realtime)
         try:
-            check_realtime(realtime, [m.name for m in methods], horizon)
+            check_realtime(realtime, [m.name for m in methods], horizon, 1000.0 / bench.control_hz)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
         flag = getattr(args, "latency_ms", None) is not None
-        _check_latency_bound(realtime, methods, settings.max_steps, flag, where)
+        steps = settings.max_steps if settings.max_steps is not None else bench.shortest_episode
+        _check_latency_bound(realtime, methods, steps, flag, where, 1000.0 / bench.control_hz)
     resume_from = getattr(args, "resume_from", None)  # argparse: a list of files (nargs="+") or None
     for file in resume_from or ():
         if not Path(file).is_file():

@@ -4,8 +4,8 @@
 
 Compared per episode key: ``success``, ``steps``, ``model_calls``, ``replans``, ``error``, the real-time fields and
 the per-step replan flags of the trace (when both records have one). Exits 1 when an episode is missing on one side
-or any field differs (each difference is printed), else prints the count and exits 0. How issue 24's "records do
-not change" was checked: the same plan run before and after the engine rewrite.
+or any field differs (each difference is printed), else prints the count and exits 0. How the "records do not
+change" check of the one-engine rewrite (commit 6c7a1f5, 2026-12-18) was done: the same plan run before and after it.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# The fixed plan of issue 24's "records do not change" check, into OUT/{n1,n8,rt1,rt8}: every method at P = 1 on
-# tasks 0 and 3 (init states 0-1, seed 0) with 1 and 8 environments per worker, and --realtime --latency-ms 100 for
-# ol, ol+prefetch, ema and ac. Run it on two commits, then compare each folder pair with
+# The fixed plan of the one-engine rewrite's (6c7a1f5) "records do not change" check, into OUT/{n1,n8,rt1,rt8}: every
+# method at P = 1 on tasks 0 and 3 (init states 0-1, seed 0) with 1 and 8 environments per worker, and --realtime
+# --latency-ms 100 for ol, ol+prefetch, ema and ac. Run it on two commits, then compare each folder pair with
 #   .venv/bin/python scripts/compare_records.py BEFORE/n1/results.jsonl AFTER/n1/results.jsonl
 # About 15 CPU-minutes per folder on this machine (the two N run in parallel: one core each).
 set -euo pipefail

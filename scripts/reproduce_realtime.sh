@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The real-time table (docs/results/realtime, issue 17): ol cl ema bid ac sg sg+ac at P = 1 cm/s on all 10 tasks x
-# init states 10-19, L in {0, 100, 300} ms, the built-in policy. Hours of CPU; resumable: rerun to continue.
+# The real-time table (docs/results/realtime, planned 2026-12-15): ol cl ema bid ac sg sg+ac at P = 1 cm/s on all 10
+# tasks x init states 10-19, L in {0, 100, 300} ms, the built-in policy. Hours of CPU; resumable: rerun to continue.
 #
 #   scripts/reproduce_realtime.sh                          # the study: runs/studies/realtime/<k>, then the export
 #   STUDY=/tmp/rt/realtime RUNS=/tmp/rt/runs TASKS="0" FIRST_INIT=0 EPISODES=1 MAX_STEPS=40 \

@@ -124,6 +124,7 @@ def test_noise_changes_the_executed_actions_not_the_unperturbed_episode(tmp_path
         (["--benchmark", "pusht", "--tasks", "1"], "task index must lie in [0, 1) for Push-T"),
         (["--benchmark", "pusht", "--noise", "-1"], "--noise"),
         (["--benchmark", "pusht", "--first-init", "-1"], "--first-init"),
+        (["--benchmark", "pusht", "--realtime", "--latency-ms", "100"], "env.realtime.idle = 'still' does not hold"),
     ],
 )
 def test_bad_benchmark_arguments_are_refused_while_preparing(tmp_path: Path, argv: list[str], message: str) -> None:
@@ -132,3 +133,29 @@ def test_bad_benchmark_arguments_are_refused_while_preparing(tmp_path: Path, arg
     with pytest.raises(ValueError, match=re.escape(message)):
         prepare_run(args)
     assert not (out / RESULTS_FILE).exists()
+
+
+def test_pusht_runs_in_real_time_on_its_own_control_period(tmp_path: Path) -> None:
+    """Push-T's control step is 100 ms (LIBERO's 50): a 150 ms call spans 2 of its steps; the idle action repeats
+    the last target."""
+    config = tmp_path / "rt.yaml"
+    config.write_text("run: {benchmark: pusht, tasks: [0]}\nenv: {max_steps: 20, realtime: {idle: repeat}}\n")
+    out = tmp_path / "rt"
+    assert main(["--config", str(config), "--methods", "cl", "--P", "0", "--episodes", "1", "--realtime",
+                 "--latency-ms", "150", "--out", str(out), "--no-progress"]) == 0
+    (record,) = read_results(out / RESULTS_FILE)
+    assert record["error"] is None and record["realtime"]["delay_steps"] == 2 and record["steps"] == 20
+
+
+def test_the_libero_plate_heading_comes_from_the_full_episode_seed() -> None:
+    """Episode seeds are 32-bit; the simulator takes 31 bits, the plate's heading the whole seed (as every record
+    before the interface)."""
+    from eval_libero.sim.moving_target import heading_from_seed
+
+    seed = 3_831_201_730  # >= 2**31
+    env = get_benchmark("libero_spatial").make_env(0, "lowdim", EnvSettings(max_steps=2))
+    try:
+        env.reset(1, seed, 1.0)
+        assert env.native.target.heading == heading_from_seed(seed) != heading_from_seed(seed % 2**31)
+    finally:
+        env.close()

@@ -69,8 +69,9 @@ class BenchmarkEnv(ABC):
 
     @abstractmethod
     def reset(self, init: int, seed: int, P: float) -> dict[str, Any]:  # noqa: N803 - P is the paper's name
-        """Start the episode of init state ``init``; ``seed`` (in [0, 2**31)) seeds whatever the benchmark draws
-        (LIBERO: the plate's heading); ``P`` is the ``move`` level (0: no motion). Returns the first observation."""
+        """Start the episode of init state ``init``; ``seed`` (the episode's, an int >= 0) seeds whatever the
+        benchmark draws (LIBERO: the plate's heading, and the simulator with ``seed % 2**31``); ``P`` is the ``move``
+        level (0: no motion). Returns the first observation."""
 
     @abstractmethod
     def step(self, action: np.ndarray) -> EnvStep:
@@ -80,6 +81,14 @@ class BenchmarkEnv(ABC):
     def world(self, action: np.ndarray) -> dict[str, Any]:
         """Before ``action`` runs: the per-step fields a record's trace keeps of the world (JSON scalars; the same
         keys at every step)."""
+
+    holds: bool = False
+    """The environment has its own hold action before a row's first action (:meth:`hold_action`)."""
+
+    def hold_action(self) -> np.ndarray:
+        """The action that keeps the robot where it is now, for the real-time idle before the first action (only
+        when :attr:`holds`)."""
+        raise NotImplementedError(f"{type(self).__name__} has no hold action")
 
     def outcome(self) -> dict[str, Any]:
         """After the episode: the record fields the benchmark adds to ``success`` (e.g. Push-T's coverage)."""
@@ -115,7 +124,14 @@ class Benchmark(ABC):
     """The unit of the ``move`` level P."""
     action_dim: ClassVar[int]
     control_hz: ClassVar[int]
-    """Control steps per second of simulated time (an episode video's frame rate)."""
+    """Control steps per second of simulated time (the real-time mode's control period, an episode video's frame
+    rate)."""
+    idle_actions: ClassVar[tuple[str, ...]]
+    """The real-time idle rules (``env.realtime.idle``) that hold this benchmark's robot still: ``still`` (a zero
+    action) is safe for delta actions only, ``repeat`` (the last action) for absolute targets."""
+    shortest_episode: ClassVar[int | None] = None
+    """Control steps of its shortest episode when ``env.max_steps`` is null and the benchmark sets the limit per
+    episode (Push-T: 300, 400 under move); ``None``: the settings always carry one."""
     run_defaults: ClassVar[dict[str, Any]] = {}
     """What replaces the built-in config's LIBERO run defaults (``tasks``, ``levels``, ``episodes``...) when this
     benchmark runs without a ``--config``."""

@@ -64,11 +64,11 @@ for a policy without action statistics.
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from eval_libero.core import GUIDED_METHODS, METHOD_NAMES
 from eval_libero.policies import EpisodePolicy, PolicySource
@@ -77,6 +77,9 @@ from sgac_vla import Composition, SGACConfig
 from sgac_vla.execution import PAPER_AC, ChunkDriver, RTCRule
 from sgac_vla.executors import ActionStats, executor_defaults
 from sgac_vla.guidance import DEFAULT_W, PastObservation, check_schedule, check_weight
+
+if TYPE_CHECKING:
+    from torch import Tensor
 
 __all__ = [
     "DEFAULT_METHOD_PARAMS",
@@ -398,14 +401,19 @@ def method_config(spec: MethodSpec, policy: EpisodePolicy, weak_model: Any = Non
 
 
 def arm_driver(
-    spec: MethodSpec, policy: EpisodePolicy, realtime: RealtimeSettings | None = None
+    spec: MethodSpec,
+    policy: EpisodePolicy,
+    realtime: RealtimeSettings | None = None,
+    period_ms: float | None = None,
+    first_hold: Callable[[], Tensor] | None = None,
 ) -> ChunkDriver:
     """The driver that runs ``spec``'s chunks for one environment bound to ``policy``.
 
     Its rule is the arm's executor's (AC compares in ``policy``'s statistics under ``stats: checkpoint``; OL / BID
     ask early under ``prefetch``; ``rtc`` is :class:`~sgac_vla.execution.rules.RTCRule` on OL's ``h``). Calls take
     ``realtime``'s latency for the arm (a :class:`~eval_libero.run.realtime.RealtimeSettings`, or ``None``: no time),
-    and a row with an empty plan runs ``realtime``'s idle action.
+    and a row with an empty plan runs ``realtime``'s idle action; ``period_ms``: the benchmark's control period
+    (``None``: LIBERO's 50 ms); ``first_hold``: the benchmark's hold action before a row's first action.
     """
     config = method_config(spec, policy)
     if spec.rtc:
@@ -415,7 +423,8 @@ def arm_driver(
         rule = config.executor.rule(**({"prefetch": True} if spec.params.get("prefetch") else {}))
     if realtime is None:
         return ChunkDriver(rule)
-    return ChunkDriver(rule, latency=realtime.latency(spec.name), idle=idle_rule(realtime.idle))
+    latency = realtime.latency(spec.name) if period_ms is None else realtime.latency(spec.name, period_ms)
+    return ChunkDriver(rule, latency=latency, idle=idle_rule(realtime.idle, first_hold))
 
 
 def build_method(spec: MethodSpec, policy: EpisodePolicy) -> Composition:

@@ -186,7 +186,8 @@ def close_record(
         record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
         record.update(trace_fields(trace, world))
         if settings.realtime is not None:
-            record.update(realtime_fields(driver, settings.realtime, episode.method.name))
+            period_ms = 1000.0 / get_benchmark(settings.benchmark).control_hz
+            record.update(realtime_fields(driver, settings.realtime, episode.method.name, period_ms=period_ms))
     if frames:
         try:
             fps = get_benchmark(settings.benchmark).control_hz  # real time: one frame per control step
@@ -722,7 +723,7 @@ class EpisodeLoop:
             slot.noise, slot.chunk = None, None
             if episode.noise > 0:
                 slot.noise = ExecutionNoise(episode.noise, s.noise_correlation, episode.seed)
-            slot.obs = slot.env.reset(episode.init, episode.seed % (2**31), episode.P)
+            slot.obs = slot.env.reset(episode.init, episode.seed, episode.P)
             rows.start(slot)
         except Exception as exc:  # noqa: BLE001 - the episode's failure is data
             self._fail(slot, exc)
@@ -733,7 +734,11 @@ class EpisodeLoop:
             raise ValueError("method 'rtc' passes each row's own RTC arguments to its call: run it with "
                              "--envs-per-worker 1")
         assert slot.policy is not None
-        slot.driver = arm_driver(spec, slot.policy, self.settings.realtime)
+        env = slot.env
+        hold = None
+        if env is not None and env.holds:
+            hold = lambda: torch.as_tensor(env.hold_action(), dtype=torch.float32)  # noqa: E731
+        slot.driver = arm_driver(spec, slot.policy, self.settings.realtime, 1000.0 / self.benchmark.control_hz, hold)
         slot.rtc_options = spec.rtc_options() if spec.rtc else {}
         path = weak_checkpoint_for(spec, self.source.weak_checkpoint()) if spec.samples_weak_model else None
         slot.weak_model = None if path is None else self._weak_model(path)

@@ -28,7 +28,7 @@ and ``call_latency_ms`` (L of every call, ms).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -37,7 +37,7 @@ from torch import Tensor
 
 from eval_libero.core import METHOD_NAMES
 from eval_libero.sim.tasks import NOOP_ACTION
-from sgac_vla.execution import LATENCY_MODELS, ChunkDriver, IdleRule, Latency, delay_steps
+from sgac_vla.execution import CONTROL_PERIOD_MS, LATENCY_MODELS, ChunkDriver, IdleRule, Latency, delay_steps
 
 __all__ = [
     "IDLE_RULES",
@@ -95,10 +95,11 @@ class RealtimeSettings:
             return None
         return float(self.method_latency_ms.get(method, self.latency_ms))
 
-    def latency(self, method: str) -> Latency:
-        """The latency model of ``method``'s calls."""
+    def latency(self, method: str, period_ms: float = CONTROL_PERIOD_MS) -> Latency:
+        """The latency model of ``method``'s calls, on a control period of ``period_ms`` (LIBERO's 50 ms by
+        default; the benchmark's, e.g. Push-T's 100 ms)."""
         ms = self.latency_ms_for(method)
-        return Latency(model="measured") if ms is None else Latency(ms)
+        return Latency(model="measured", period_ms=period_ms) if ms is None else Latency(ms, period_ms=period_ms)
 
     def tag(self, method: str) -> dict[str, Any]:
         """What identifies ``method``'s episodes in this mode (part of their key and of their records)."""
@@ -114,15 +115,17 @@ class RealtimeSettings:
         }
 
 
-def idle_rule(name: IdleName) -> IdleRule:
-    """The idle action of a row whose queue is empty: ``still`` / ``repeat`` (see the module docstring)."""
+def idle_rule(name: IdleName, first: Callable[[], Tensor] | None = None) -> IdleRule:
+    """The idle action of a row whose queue is empty: ``still`` / ``repeat`` (see the module docstring); before the
+    row's first action, ``first()`` when given (a benchmark's hold, e.g. Push-T's agent position), else LIBERO's
+    no-op."""
     noop = torch.as_tensor(NOOP_ACTION, dtype=torch.float32)
     if name not in IDLE_RULES:
         raise ValueError(f"realtime idle must be 'still' or 'repeat', got {name!r}")
 
     def idle(last: Tensor | None) -> Tensor:
         if last is None:
-            return noop.clone()
+            return first() if first is not None else noop.clone()
         if name == "repeat":
             return last
         out = torch.zeros_like(last)
@@ -132,8 +135,11 @@ def idle_rule(name: IdleName) -> IdleRule:
     return idle
 
 
-def realtime_fields(driver: ChunkDriver, settings: RealtimeSettings, method: str, row: int = 0) -> dict[str, Any]:
-    """The record fields of a real-time episode (row ``row`` of the driver's batch)."""
+def realtime_fields(
+    driver: ChunkDriver, settings: RealtimeSettings, method: str, row: int = 0, period_ms: float = CONTROL_PERIOD_MS
+) -> dict[str, Any]:
+    """The record fields of a real-time episode (row ``row`` of the driver's batch; ``period_ms``: the benchmark's
+    control period)."""
     calls = [c for c in driver.calls if row in c.rows]
     per_call, delays = [c.latency_ms for c in calls], [c.delay_steps for c in calls]
     idle = driver.idle_steps
@@ -142,7 +148,7 @@ def realtime_fields(driver: ChunkDriver, settings: RealtimeSettings, method: str
     return {
         "realtime": {
             **tag,
-            "delay_steps": None if fixed is None else delay_steps(fixed),
+            "delay_steps": None if fixed is None else delay_steps(fixed, period_ms),
             "calls": len(per_call),
             "max_delay_steps": max(delays, default=0),
             "idle_steps": idle[row] if row < len(idle) else 0,
@@ -151,7 +157,9 @@ def realtime_fields(driver: ChunkDriver, settings: RealtimeSettings, method: str
     }
 
 
-def check_realtime(settings: RealtimeSettings | None, methods: Sequence[str], horizon: int | None) -> None:
+def check_realtime(
+    settings: RealtimeSettings | None, methods: Sequence[str], horizon: int | None, period_ms: float = CONTROL_PERIOD_MS
+) -> None:
     """Refuse, before any episode, a fixed latency under which a whole chunk of H actions would be stale.
 
     Raises ``ValueError`` naming the setting, the method and the numbers.
@@ -162,10 +170,10 @@ def check_realtime(settings: RealtimeSettings | None, methods: Sequence[str], ho
         ms = settings.latency_ms_for(method)
         if ms is None:
             continue
-        k = delay_steps(ms)
+        k = delay_steps(ms, period_ms)
         if k >= horizon:
             key = "method_latency_ms." + method if method in settings.method_latency_ms else "latency_ms"
             raise ValueError(
-                f"env.realtime.{key} = {ms:g} ms spans k = {k} control steps of 50 ms, so every action of "
+                f"env.realtime.{key} = {ms:g} ms spans k = {k} control steps of {period_ms:g} ms, so every action of "
                 f"{method}'s H = {horizon} chunks would be stale (k must be < H)"
             )

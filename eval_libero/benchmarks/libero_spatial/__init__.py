@@ -50,7 +50,7 @@ class LiberoSpatialBenchmarkEnv(BenchmarkEnv):
         target = None
         if P > 0:
             target = MovingTarget(P, heading_from_seed(seed), start=s.start, bounds=s.bounds)
-        return self.env.reset(init, seed=seed, target=target)
+        return self.env.reset(init, seed=seed % (2**31), target=target)  # the simulator takes 31-bit seeds
 
     def step(self, action: np.ndarray) -> EnvStep:
         result = self.env.step(action)
@@ -90,6 +90,7 @@ class LiberoSpatial(Benchmark):
     default_policy = "default"
     move_unit = "cm/s"
     control_hz = 20
+    idle_actions = ("still", "repeat")
     action_dim = 7
 
     def check_level(self, P: float, where: str = "--P", settings: EnvSettings | None = None) -> float:  # noqa: N803

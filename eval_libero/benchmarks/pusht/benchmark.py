@@ -79,6 +79,13 @@ class PushTBenchmarkEnv(BenchmarkEnv):
         assert self._env is not None, "reset() first"
         return {"coverage": round(float(self._env.coverage), TRACE_DIGITS)}
 
+    holds = True
+
+    def hold_action(self) -> np.ndarray:
+        """The agent's current position (2,) px: a target there holds it still (an absolute action)."""
+        assert self._env is not None, "reset() first"
+        return self._env.agent_pos.astype(np.float32)
+
     def outcome(self) -> dict[str, Any]:
         assert self._env is not None, "reset() first"
         return {
@@ -106,7 +113,9 @@ class PushT(Benchmark):
     default_policy = "pusht"
     move_unit = "px per control step"
     control_hz = 10
+    idle_actions = ("repeat",)
     action_dim = 2
+    shortest_episode = 300
     run_defaults = {"tasks": [0], "levels": [0.0, 1.0, 2.0, 3.0], "episodes": 100}  # noqa: RUF012
     quick_defaults = {"tasks": [0], "levels": [0.0, 2.0], "episodes": 3}  # noqa: RUF012
 
