@@ -728,6 +728,8 @@ def _traces_section(study: Study, plots: bool, page_dir: Path) -> list[str]:
     age and AC's mean similarity by phase (:mod:`eval_libero.reporting.traces`), and the phase plot."""
     if not study.traces:
         return []
+    if study.spec.get("benchmark", "libero_spatial") != "libero_spatial":
+        return _plain_traces_section(study)
     rows, plotted = [], []
     for arm in study.arms:
         for level in (float(p) for p in study.spec["P"]):
@@ -771,6 +773,45 @@ def _traces_section(study: Study, plots: bool, page_dir: Path) -> list[str]:
     ]
 
 
+def _plain_traces_section(study: Study) -> list[str]:
+    """For a benchmark without LIBERO's grasp phases: per arm and P, replans per step (by outcome), the executed
+    actions' mean and largest age, and the mean similarity the rule measured, from the committed traces."""
+    rows = []
+    for arm in study.arms:
+        for level in (float(p) for p in study.spec["P"]):
+            wins, losses = _arm_traces(study, arm.label, level)
+            traces = [*wins, *losses]
+            if not traces:
+                continue
+
+            def rate(group: list[dict[str, Any]]) -> float:
+                steps = sum(len(t["replanned"]) for t in group)
+                return sum(sum(t["replanned"]) for t in group) / steps if steps else math.nan
+
+            ages = [a for t in traces for a in t["age"] if a is not None]
+            sims = [v for t in traces for v in t["similarity"] if v is not None]
+            rows.append(
+                f"| {arm.label} | {level:g} | {len(wins)}/{len(losses)} | {_num(rate(wins))} / {_num(rate(losses))} | "
+                f"{_num(sum(ages) / len(ages) if ages else math.nan, 1)} | {max(ages) if ages else '–'} | "
+                f"{_num(sum(sims) / len(sims) if sims else math.nan, 3)} |"
+            )
+    if not rows:
+        return []
+    return [
+        "### Inside the episodes: replans, freshness and similarity",
+        "",
+        "From the committed per-step traces (`traces.jsonl.gz`). A replan with a similarity is the rule rejecting its "
+        "plan; one without is its schedule. Age: control steps between the observation an executed action was "
+        "predicted from and its execution.",
+        "",
+        "| arm | P | traced successes/failures | replans per step (success / failure) | mean age | largest age | "
+        "mean similarity |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+
+
 def _compute_section(study: Study) -> list[str]:
     """Per arm and P, the model compute per control step: denoiser evaluations (rows × denoising steps, counted by
     the harness, ``denoiser_evals``) over control steps, and its ratio to closed loop's (``cl`` of the study)."""
@@ -792,7 +833,7 @@ def _compute_section(study: Study) -> list[str]:
         "",
         "Denoiser evaluations (one per row and denoising step; a guided call's current and past rows count twice, "
         "BID's weak samples count) per control step, over the episodes that counted them; `× CL` is the ratio to "
-        "closed loop's at the same P (10 per step for the built-in policy's DDIM-10).",
+        "closed loop's at the same P (10 per step for the built-in LIBERO policy's DDIM-10).",
         "",
         "| arm | P | episodes | evaluations per step | × CL |",
         "|---|---|---|---|---|",
