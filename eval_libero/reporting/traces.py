@@ -2,7 +2,7 @@
 
 A study folder holds ``results.jsonl`` (one line per episode, diffable, what the tables cite) and
 ``traces.jsonl.gz``: one line per episode that recorded a trace, ``{"id": [setup, key], "trace": {...}}``, sorted
-by id, with the per-step arrays of :func:`eval_libero.run.loop.trace_fields` (``replanned``, ``similarity``,
+by id, with the per-step arrays of :func:`eval_libero.run.records.trace_fields` (``replanned``, ``similarity``,
 ``age``, ``gripper``, ``hand_bowl_mm``, ``bowl_plate_mm``). The file is written deterministically (gzip
 ``mtime = 0``), so rewriting unchanged traces changes no byte, and every trace is checked against the record
 schema's ``trace`` field; a trace whose episode has no record is refused.

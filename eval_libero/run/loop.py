@@ -22,11 +22,11 @@ episodes of that arm run; episodes of another arm wait until the wave drains. A 
 rows of a wave start together (synchronous waves). Several guided rows need a LeRobot DiffusionPolicy or π0-family
 checkpoint.
 
-Records (see :mod:`eval_libero.run.records`): :func:`base_record` fields, completed by :func:`close_record` from the
-slot's driver (steps, model calls, replans, AC's trace, the real-time fields), its video and its call times. An
-episode never raises: an exception — a policy crash, a diverged simulation — becomes the record's ``error`` and
-``traceback``. Determinism: the environment is rebuilt from the init state, the plate's heading and torch's RNG
-are seeded from the episode seed.
+Records (:mod:`eval_libero.run.records`): :func:`~eval_libero.run.records.base_record` fields, completed by
+:func:`~eval_libero.run.records.close_record` from the slot's driver (steps, model calls, replans, AC's trace, the
+real-time fields), its video and its call times. An episode never raises: an exception — a policy crash, a diverged
+simulation — becomes the record's ``error`` and ``traceback``. Determinism: the environment is rebuilt from the
+init state, the plate's heading and torch's RNG are seeded from the episode seed.
 """
 
 from __future__ import annotations
@@ -38,9 +38,8 @@ import traceback
 import weakref
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -52,37 +51,17 @@ from eval_libero.benchmarks.noise import ExecutionNoise
 from eval_libero.policies import FLOW_POLICY_TYPES, EpisodePolicy, LeRobotSource, PolicySource
 from eval_libero.run.arms import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
 from eval_libero.run.planning import EnvSettings, Episode
-from eval_libero.run.realtime import realtime_fields
-from eval_libero.sim.video import write_video
+from eval_libero.run.records import base_record, close_record
 from sgac_vla.execution import ChunkDriver
 
 __all__ = [
     "EpisodeLoop",
     "SharedEpisodeLoop",
-    "base_record",
     "batch_order",
-    "close_record",
-    "error_record",
-    "latency_percentiles",
     "run_loop",
-    "trace_fields",
-    "video_name",
 ]
 
 _UNLOADED = object()
-
-
-def video_name(episode: Episode) -> str:
-    """File name of an episode's video: method, P, task, init, seed."""
-    return f"{episode.method.name}_P{episode.P:g}_task{episode.task}_init{episode.init}_seed{episode.seed}.mp4"
-
-
-def latency_percentiles(latencies_s: Sequence[float]) -> tuple[float, float]:
-    """p50 and p95 of model-call latencies, in milliseconds (NaN when there were no calls)."""
-    if not latencies_s:
-        return math.nan, math.nan
-    ms = np.asarray(latencies_s, dtype=np.float64) * 1000.0
-    return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
 
 
 def batch_order(episodes: Iterable[Episode]) -> list[Episode]:
@@ -92,113 +71,6 @@ def batch_order(episodes: Iterable[Episode]) -> list[Episode]:
         episodes,
         key=lambda e: (e.method.guided, e.method.label if e.method.guided else "", e.task, e.init, e.seed, e.P),
     )
-
-
-# ---------------------------------------------------------------------------------------------- records
-def base_record(episode: Episode) -> dict[str, Any]:
-    """The fields every record has before its episode runs (identity, and a not-yet-successful outcome)."""
-    record: dict[str, Any] = {
-        "key": episode.key,
-        "method": episode.method.name,
-        "params": dict(episode.method.params),
-        "P": episode.P,
-        "task": episode.task,
-        "init": episode.init,
-        "seed": episode.seed,
-        "success": False,
-        "steps": 0,
-        "model_calls": 0,
-        "replans": 0,
-        "error": None,
-    }
-    if episode.realtime is not None:  # a real-time episode's tag (completed by realtime_fields when it ran)
-        record["realtime"] = dict(episode.realtime)
-    if episode.noise:  # the noise perturbation's strength σ (absent: none, as every record before it existed)
-        record["noise"] = episode.noise
-    return record
-
-
-def error_record(episode: Episode, error: str) -> dict[str, Any]:
-    """The record of an episode that could not run: every field of a finished one, ``error`` = ``error``."""
-    record = base_record(episode)
-    record.update(error=error, latency_p50_ms=None, latency_p95_ms=None, wall_s=0.0)
-    return record
-
-
-TRACE_DIGITS = 3
-"""Decimals of the similarities in a record's trace."""
-
-
-def trace_fields(trace: Sequence[Any], world: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
-    """A record's compact per-step ``trace`` and its per-episode summaries, from the driver's trace (one row) and
-    the per-step world fields of the benchmark (:meth:`~eval_libero.benchmarks.base.BenchmarkEnv.world`, observed
-    before each action ran).
-
-    ``trace``: ``replanned`` (bools), ``similarity`` (AC's, rounded; ``None`` where not measured), ``age`` (the
-    executed action's age in control steps, ``None`` for the idle action), and when the world was recorded one
-    array per world field, in the benchmark's order (LIBERO: ``gripper`` (±1), ``hand_bowl_mm`` and
-    ``bowl_plate_mm``; Push-T: ``coverage``). Summaries: ``replan_rate`` (replans per step),
-    ``age_mean`` and ``age_max`` (over the steps that ran a planned action; ``None`` without one).
-    """
-    sims = [float(t.similarity[0]) for t in trace]
-    ages = [None if t.age is None or math.isnan(float(t.age[0])) else int(t.age[0]) for t in trace]
-    out: dict[str, Any] = {
-        "replanned": [bool(t.replanned[0]) for t in trace],
-        "similarity": [None if math.isnan(v) else round(v, TRACE_DIGITS) for v in sims],
-        "age": ages,
-    }
-    if world:
-        for name in world[0]:
-            out[name] = [w[name] for w in world]
-    known = [a for a in ages if a is not None]
-    return {
-        "trace": out,
-        "replan_rate": round(sum(out["replanned"]) / len(trace), 4) if trace else 0.0,
-        "age_mean": round(sum(known) / len(known), 3) if known else None,
-        "age_max": max(known) if known else None,
-    }
-
-
-def close_record(
-    record: dict[str, Any],
-    episode: Episode,
-    driver: ChunkDriver | None,
-    settings: EnvSettings,
-    frames: list[np.ndarray] | None,
-    latencies: Sequence[float],
-    start: float,
-    world: Sequence[Mapping[str, Any]] = (),
-    outcome: Mapping[str, Any] | None = None,
-) -> None:
-    """Fill in what an episode's driver, video and timing give its record.
-
-    ``driver``: the episode's driver (``None`` when the episode failed before building it); ``frames``: the video
-    frames (written to ``settings.video_dir``); ``latencies``: model-call wall times in seconds; ``start``: the
-    episode's ``time.perf_counter()`` start; ``world``: per step, the benchmark's world fields (for the trace);
-    ``outcome``: the benchmark's outcome fields (e.g. Push-T's coverage), added to the record.
-    """
-    if outcome:
-        record.update(outcome)
-    if driver is not None:
-        trace = driver.trace
-        record["steps"] = len(trace)
-        record["model_calls"] = driver.num_queries
-        record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
-        record.update(trace_fields(trace, world))
-        if settings.realtime is not None:
-            period_ms = 1000.0 / get_benchmark(settings.benchmark).control_hz
-            record.update(realtime_fields(driver, settings.realtime, episode.method.name, period_ms=period_ms))
-    if frames:
-        try:
-            fps = get_benchmark(settings.benchmark).control_hz  # real time: one frame per control step
-            video = write_video(frames, Path(str(settings.video_dir)) / video_name(episode), fps=fps)
-            record["video"] = str(video)
-        except Exception as exc:  # noqa: BLE001 - a failed video must not lose the episode's result
-            record["video_error"] = f"{type(exc).__name__}: {exc}"
-    p50, p95 = latency_percentiles(latencies)
-    record["latency_p50_ms"] = None if math.isnan(p50) else p50
-    record["latency_p95_ms"] = None if math.isnan(p95) else p95
-    record["wall_s"] = time.perf_counter() - start
 
 
 # ---------------------------------------------------------------------------------------------- models
@@ -896,19 +768,36 @@ class EpisodeLoop:
         return slot.noise(action, replanned, base)
 
     # ------------------------------------------------------------------ drivers
+    def fill(self, pending: deque[Episode], more: Callable[[], Episode | None] | None = None) -> None:
+        """The one wave scheduler of every feeder: admit episodes from the front of ``pending``, in order, while
+        they may start (:meth:`accepts`); when nothing runs and the front one may not (it belongs to another
+        wave), the installed guidance is removed and it starts a new wave. ``more`` tops ``pending`` up after each
+        admission (``None`` when it has no more)."""
+
+        def take() -> Episode:
+            episode = pending.popleft()
+            if not pending and more is not None:
+                following = more()
+                if following is not None:
+                    pending.append(following)
+            return episode
+
+        while pending and self.accepts(pending[0]):
+            self.admit(take())
+        if pending and not self.running:
+            self._set_wave(None)
+            self.admit(take())
+
     def run(self, episodes: Iterable[Episode]) -> Iterator[dict[str, Any]]:
         """Run ``episodes``, taken in order and only when a slot is free (an episode of another wave waits
         until the running wave drains); yields records in completion order."""
         source = iter(episodes)
-        head = next(source, None)
-        while head is not None or self.running:
-            while head is not None and self.accepts(head):
-                self.admit(head)
-                head = next(source, None)
-            if head is not None and not self.running:
-                self._set_wave(None)
-                self.admit(head)
-                head = next(source, None)
+        pending: deque[Episode] = deque()
+        first = next(source, None)
+        if first is not None:
+            pending.append(first)
+        while pending or self.running:
+            self.fill(pending, lambda: next(source, None))
             yield from self.step()
 
     def run_one(self, episode: Episode) -> dict[str, Any]:
@@ -964,11 +853,7 @@ class SharedEpisodeLoop:
                 with self._cond:
                     while not self._pending and not loop.running:
                         self._cond.wait()
-                    while self._pending and loop.accepts(self._pending[0]):
-                        loop.admit(self._pending.popleft())
-                    if self._pending and not loop.running:
-                        loop._set_wave(None)
-                        loop.admit(self._pending.popleft())
+                    loop.fill(self._pending)
                 done = loop.step()
                 if done:
                     with self._cond:

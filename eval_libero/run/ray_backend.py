@@ -42,9 +42,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from eval_libero.policies import PolicySource
-from eval_libero.run.loop import SharedEpisodeLoop, batch_order, error_record
+from eval_libero.run.loop import SharedEpisodeLoop, batch_order
 from eval_libero.run.planning import EnvSettings, Episode
-from eval_libero.run.records import MAX_ATTEMPTS, record_episodes, run_setup
+from eval_libero.run.records import MAX_ATTEMPTS, error_record, record_episodes, run_setup
 
 __all__ = [
     "RayOptions",

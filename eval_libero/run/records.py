@@ -44,7 +44,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
+import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import closing
@@ -53,20 +55,29 @@ from typing import Any
 
 import numpy as np
 
+from eval_libero.benchmarks.base import get_benchmark
 from eval_libero.policies import FLOW_POLICY_TYPES, PolicySource, files_sha256
 from eval_libero.run.lock import refuse_symlink, write_atomic
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.progress import Progress
+from eval_libero.run.realtime import realtime_fields
 from eval_libero.run.schema import check_record, record_problem
+from eval_libero.sim.video import write_video
+from sgac_vla.execution import ChunkDriver
 
 __all__ = [
     "MAX_ATTEMPTS",
+    "TRACE_DIGITS",
     "RESULTS_FILE",
     "SETUP_FILE",
     "ResultsFileWarning",
     "ResultsWriter",
+    "base_record",
     "SetupMismatchError",
     "check_resume",
+    "close_record",
+    "error_record",
+    "latency_percentiles",
     "platform_id",
     "platform_info",
     "parse_line",
@@ -77,6 +88,8 @@ __all__ = [
     "run_setup",
     "seed_records",
     "setup_id",
+    "trace_fields",
+    "video_name",
 ]
 
 RESULTS_FILE = "results.jsonl"
@@ -93,6 +106,127 @@ class ResultsFileWarning(UserWarning):
 
 class SetupMismatchError(ValueError):
     """The output folder holds records of another setup (the message names what differs)."""
+
+
+# ---------------------------------------------------------------------------------------------- record fields
+def video_name(episode: Episode) -> str:
+    """File name of an episode's video: method, P, task, init, seed."""
+    return f"{episode.method.name}_P{episode.P:g}_task{episode.task}_init{episode.init}_seed{episode.seed}.mp4"
+
+
+def latency_percentiles(latencies_s: Sequence[float]) -> tuple[float, float]:
+    """p50 and p95 of model-call latencies, in milliseconds (NaN when there were no calls)."""
+    if not latencies_s:
+        return math.nan, math.nan
+    ms = np.asarray(latencies_s, dtype=np.float64) * 1000.0
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
+
+
+def base_record(episode: Episode) -> dict[str, Any]:
+    """The fields every record has before its episode runs (identity, and a not-yet-successful outcome)."""
+    record: dict[str, Any] = {
+        "key": episode.key,
+        "method": episode.method.name,
+        "params": dict(episode.method.params),
+        "P": episode.P,
+        "task": episode.task,
+        "init": episode.init,
+        "seed": episode.seed,
+        "success": False,
+        "steps": 0,
+        "model_calls": 0,
+        "replans": 0,
+        "error": None,
+    }
+    if episode.realtime is not None:  # a real-time episode's tag (completed by realtime_fields when it ran)
+        record["realtime"] = dict(episode.realtime)
+    if episode.noise:  # the noise perturbation's strength σ (absent: none, as every record before it existed)
+        record["noise"] = episode.noise
+    return record
+
+
+def error_record(episode: Episode, error: str) -> dict[str, Any]:
+    """The record of an episode that could not run: every field of a finished one, ``error`` = ``error``."""
+    record = base_record(episode)
+    record.update(error=error, latency_p50_ms=None, latency_p95_ms=None, wall_s=0.0)
+    return record
+
+
+TRACE_DIGITS = 3
+"""Decimals of the similarities in a record's trace."""
+
+
+def trace_fields(trace: Sequence[Any], world: Sequence[Mapping[str, Any]] = ()) -> dict[str, Any]:
+    """A record's compact per-step ``trace`` and its per-episode summaries, from the driver's trace (one row) and
+    the per-step world fields of the benchmark (:meth:`~eval_libero.benchmarks.base.BenchmarkEnv.world`, observed
+    before each action ran).
+
+    ``trace``: ``replanned`` (bools), ``similarity`` (AC's, rounded; ``None`` where not measured), ``age`` (the
+    executed action's age in control steps, ``None`` for the idle action), and when the world was recorded one
+    array per world field, in the benchmark's order (LIBERO: ``gripper`` (±1), ``hand_bowl_mm`` and
+    ``bowl_plate_mm``; Push-T: ``coverage``). Summaries: ``replan_rate`` (replans per step),
+    ``age_mean`` and ``age_max`` (over the steps that ran a planned action; ``None`` without one).
+    """
+    sims = [float(t.similarity[0]) for t in trace]
+    ages = [None if t.age is None or math.isnan(float(t.age[0])) else int(t.age[0]) for t in trace]
+    out: dict[str, Any] = {
+        "replanned": [bool(t.replanned[0]) for t in trace],
+        "similarity": [None if math.isnan(v) else round(v, TRACE_DIGITS) for v in sims],
+        "age": ages,
+    }
+    if world:
+        for name in world[0]:
+            out[name] = [w[name] for w in world]
+    known = [a for a in ages if a is not None]
+    return {
+        "trace": out,
+        "replan_rate": round(sum(out["replanned"]) / len(trace), 4) if trace else 0.0,
+        "age_mean": round(sum(known) / len(known), 3) if known else None,
+        "age_max": max(known) if known else None,
+    }
+
+
+def close_record(
+    record: dict[str, Any],
+    episode: Episode,
+    driver: ChunkDriver | None,
+    settings: EnvSettings,
+    frames: list[np.ndarray] | None,
+    latencies: Sequence[float],
+    start: float,
+    world: Sequence[Mapping[str, Any]] = (),
+    outcome: Mapping[str, Any] | None = None,
+) -> None:
+    """Fill in what an episode's driver, video and timing give its record.
+
+    ``driver``: the episode's driver (``None`` when the episode failed before building it); ``frames``: the video
+    frames (written to ``settings.video_dir``); ``latencies``: model-call wall times in seconds; ``start``: the
+    episode's ``time.perf_counter()`` start; ``world``: per step, the benchmark's world fields (for the trace);
+    ``outcome``: the benchmark's outcome fields (e.g. Push-T's coverage), added to the record.
+    """
+    if outcome:
+        record.update(outcome)
+    if driver is not None:
+        trace = driver.trace
+        record["steps"] = len(trace)
+        record["model_calls"] = driver.num_queries
+        record["replans"] = int(sum(int(t.replanned[0]) for t in trace))
+        record.update(trace_fields(trace, world))
+        if settings.realtime is not None:
+            period_ms = 1000.0 / get_benchmark(settings.benchmark).control_hz
+            record.update(realtime_fields(driver, settings.realtime, episode.method.name, period_ms=period_ms))
+    if frames:
+        try:
+            fps = get_benchmark(settings.benchmark).control_hz  # real time: one frame per control step
+            video = write_video(frames, Path(str(settings.video_dir)) / video_name(episode), fps=fps)
+            record["video"] = str(video)
+        except Exception as exc:  # noqa: BLE001 - a failed video must not lose the episode's result
+            record["video_error"] = f"{type(exc).__name__}: {exc}"
+    p50, p95 = latency_percentiles(latencies)
+    record["latency_p50_ms"] = None if math.isnan(p50) else p50
+    record["latency_p95_ms"] = None if math.isnan(p95) else p95
+    record["wall_s"] = time.perf_counter() - start
+
 
 
 # ---------------------------------------------------------------------------------------------- reading
