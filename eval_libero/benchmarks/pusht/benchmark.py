@@ -13,6 +13,9 @@ the observation convention ``pusht`` (``observation.environment_state`` = 9 bloc
   ``min(1, max_coverage / 0.95)``), and ``success`` = coverage ≥ 0.95 (the episode stops there).
 * Actions (2,) are the agent's absolute target in px, not clipped (as DP); a non-finite action is refused by the
   environment and ends the episode as an error.
+* Real time (``--realtime``): a control step is 100 ms (10 Hz), so a call of L ms spans ⌈L / 100⌉ steps; the idle
+  action repeats the last target (``env.realtime.idle: repeat``; ``still``, a zero target, is refused) and before
+  the first action holds the agent where it is (:meth:`PushTBenchmarkEnv.hold_action`).
 """
 
 from __future__ import annotations
