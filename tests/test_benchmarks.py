@@ -100,12 +100,12 @@ def test_pusht_runs_every_method_through_the_shared_harness_and_resumes(tmp_path
 def test_noise_changes_the_executed_actions_not_the_unperturbed_episode(tmp_path: Path) -> None:
     out = tmp_path / "noise"
     config = _short_pusht(tmp_path, 40)
-    argv = ["--methods", "cl", "ol", "--P", "0", "--noise", "0", "2", "--episodes", "1", "--config", str(config),
-            "--out", str(out), "--no-progress"]
+    argv = ["--methods", "cl", "ol", "ema", "--P", "0", "--noise", "0", "2", "--episodes", "1", "--config",
+            str(config), "--out", str(out), "--no-progress"]
     assert main(argv) == 0
     by = {(r["method"], r.get("noise", 0.0)): r for r in read_results(out / RESULTS_FILE)}
-    assert set(by) == {("cl", 0.0), ("cl", 2.0), ("ol", 0.0), ("ol", 2.0)}
-    for method in ("cl", "ol"):
+    assert set(by) == {(m, s) for m in ("cl", "ol", "ema") for s in (0.0, 2.0)}
+    for method in ("cl", "ol", "ema"):  # EMA blends every step (no replan): it draws at every query too
         clean, noisy = by[(method, 0.0)], by[(method, 2.0)]
         assert "noise" not in clean and noisy["noise"] == 2.0 and noisy["key"].endswith('{"noise": 2.0}]')
         assert noisy["trace"]["coverage"] != clean["trace"]["coverage"]

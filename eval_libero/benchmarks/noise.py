@@ -1,15 +1,15 @@
 """BID's temporally correlated action noise, a perturbation kind every benchmark shares (``--noise σ``).
 
-Bidirectional Decoding's ``NoiseGenerator`` (``YuejiangLIU/bid_diffusion``), reimplemented: one draw per chunk the
-robot starts executing, added to the actions executed from it. How the harness applies it
-(:class:`ExecutionNoise`): the executor sees the policy's clean chunks (its similarities, merges and BID's
-selection are unchanged); each time it adopts new actions (a replan) a fresh draw is made on the predicted chunk
-the executed action came from (the whole predicted future from that action on, so the draw's scale is the chunk's
-own step-to-step motion even when the rule keeps one action), and the action executed ``k`` steps after that
-replan gets the draw's entry ``k`` (the draw's last entry once past its end). So closed loop (a replan every step)
-executes ``a + noise[0]`` every step, as BID's closed loop with ``n_action = 1``; open loop with h = 8 executes
-``a[k] + noise[k]``, k < 8, as BID's ``noise_cum``; a rule that keeps its queue (AC's keep) continues the current
-draw.
+Bidirectional Decoding's ``NoiseGenerator`` (``YuejiangLIU/bid_diffusion``), reimplemented. BID's runner draws once
+per policy query on the predicted chunk (``disruptor.step(action_pred)``) and adds the draw's first entries to the
+actions it executes. The harness does the same through the executor (:class:`ExecutionNoise`): the executor sees the
+policy's clean chunks (its similarities, merges and BID's selection are unchanged); at every step that merged a
+fresh chunk a new draw is made on that chunk (its whole predicted future from the action executed now, so the
+draw's scale is the chunk's own step-to-step motion even when the rule keeps one action), and the action executed
+``k`` steps after that query gets the draw's entry ``k`` (the draw's last entry once past its end). So closed loop
+(a query every step) executes ``a + noise[0]`` every step, as BID's closed loop with ``n_action = 1``; open loop
+with h = 8 executes ``a[k] + noise[k]``, k < 8, as BID's ``noise_cum``; EMA and AC, which query every step, draw
+every step.
 """
 
 from __future__ import annotations
@@ -95,18 +95,18 @@ class ExecutionNoise:
         self._draw: np.ndarray | None = None
         self._index = 0
 
-    def __call__(self, action: np.ndarray, replanned: bool, plan: np.ndarray | None) -> np.ndarray:
+    def __call__(self, action: np.ndarray, fresh: bool, plan: np.ndarray | None) -> np.ndarray:
         """The executed action: ``action`` (D,) plus the current draw's next entry.
 
         Args:
             action: the executor's action for this step (env units).
-            replanned: the executor adopted new actions at this step (a fresh draw is made on ``plan``).
+            fresh: a new chunk was merged at this step (a fresh draw is made on ``plan``).
             plan: ``(T, D)``: the predicted chunk from the executed action on (``None`` or one action: no motion to
                 scale by, so the draw is zero).
         """
         if self.chunk_noise.strength == 0.0:
             return action
-        if replanned or self._draw is None:
+        if fresh or self._draw is None:
             chunk = np.asarray(plan if plan is not None else action[None], dtype=np.float64)
             if chunk.shape[0] < 2:  # a one-action plan has no step to scale the noise by: hold the last draw's
                 chunk = np.concatenate([chunk, chunk], axis=0)

@@ -754,18 +754,25 @@ class EpisodeLoop:
 
     @staticmethod
     def _noisy(slot: _Slot, action: np.ndarray) -> np.ndarray:
-        """``action`` plus the episode's execution noise: at a replan a fresh draw on the predicted chunk it came
-        from (of several samples, the one whose action at the executed age is nearest), from that action on."""
+        """``action`` plus the episode's execution noise: at every step that merged a fresh chunk (a query, as BID
+        draws per query) a fresh draw on that chunk from the action it executes now — the executed action's own
+        position when the rule replanned onto it (of several samples, the one nearest the executed action), else
+        the chunk's first action that is not stale (its delay); otherwise the current draw's next entry."""
         assert slot.noise is not None and slot.driver is not None
         last = slot.driver.trace[-1]
-        replanned = bool(last.replanned[0])
+        queried = bool(last.queried[0])
         base = None
-        if replanned and slot.chunk is not None:
-            age = 0 if math.isnan(float(last.age[0])) else int(last.age[0])
-            age = min(age, slot.chunk.shape[1] - 1)
-            nearest = int(np.argmin(np.linalg.norm(slot.chunk[:, age] - action[None], axis=-1)))
-            base = slot.chunk[nearest, age:]
-        return slot.noise(action, replanned, base)
+        if queried and slot.chunk is not None:
+            horizon = slot.chunk.shape[1]
+            if bool(last.replanned[0]):
+                age = 0 if math.isnan(float(last.age[0])) else int(last.age[0])
+                start = min(age, horizon - 1)
+                nearest = int(np.argmin(np.linalg.norm(slot.chunk[:, start] - action[None], axis=-1)))
+            else:  # merged but kept or blended (AC's keep, EMA): the draw follows the new chunk from now on
+                start = min(slot.driver.calls[-1].delay_steps if slot.driver.calls else 0, horizon - 1)
+                nearest = 0
+            base = slot.chunk[nearest, start:]
+        return slot.noise(action, queried, base)
 
     # ------------------------------------------------------------------ drivers
     def fill(self, pending: deque[Episode], more: Callable[[], Episode | None] | None = None) -> None:
