@@ -292,13 +292,12 @@ def env_choice(env_cfg: Mapping[str, Any], source: PolicySource) -> tuple[int | 
 def _check_batchable(source: PolicySource, methods: Sequence[MethodSpec], policy: str) -> None:
     """Guided methods share one model among a worker's rows only for LeRobot DiffusionPolicy and π0-family
     checkpoints (their rows stack into one call)."""
-    from eval_libero.policies import LeRobotSource
 
     if any(m.rtc for m in methods):
         raise ValueError("--envs-per-worker > 1 with method rtc: each RTC call carries its row's own delay and "
                          "leftover, so it runs one environment per worker (use --envs-per-worker 1)")
     guided = [m.name for m in methods if m.guided]
-    stacked = isinstance(source, LeRobotSource) and source.stacks_rows
+    stacked = source.row_family is not None
     if guided and not stacked:
         raise ValueError(
             f"--envs-per-worker > 1 with guided methods {guided} needs a LeRobot DiffusionPolicy or π0 / π0.5 / "

@@ -51,7 +51,7 @@ from eval_libero.sim.conventions import (
 from eval_libero.sim.env import LiberoSpatialEnv, ObsMode
 from eval_libero.sim.env_defaults import check_env_defaults
 from eval_libero.sim.tasks import ACTION_DIM
-from sgac_vla.diffusion.base import policy_types
+from sgac_vla.diffusion.base import adapter_of_type, policy_types
 from sgac_vla.executors import ActionStats
 
 __all__ = [
@@ -170,6 +170,14 @@ class PolicySource(ABC):
     obs_mode: ObsMode = "lowdim"
     convention: Convention = "lowdim"
     """The observation layout the policy reads (:mod:`eval_libero.sim.conventions`)."""
+
+    @property
+    def row_family(self) -> str | None:
+        """How several environments' rows share one model call: ``"epsilon"`` (a LeRobot DiffusionPolicy: N rows
+        through its denoiser), ``"velocity"`` (π0 / π0.5 / SmolVLA: N rows in one ``predict_action_chunk``), or
+        ``None`` (one call per asking row); guided methods batch only with a family. The library's table
+        (:data:`sgac_vla.diffusion.base.LEROBOT_POLICIES`) says which checkpoint is which."""
+        return None
 
     @abstractmethod
     def bind(self, env: LiberoSpatialEnv) -> EpisodePolicy:
@@ -535,10 +543,8 @@ class LeRobotSource(PolicySource):
         return kind if isinstance(kind, str) else None
 
     @property
-    def stacks_rows(self) -> bool:
-        """Whether several environments per worker share one batched call (a DiffusionPolicy or a π0-family
-        checkpoint), guided methods included."""
-        return self.policy_type in policy_types()
+    def row_family(self) -> str | None:  # type: ignore[override]
+        return adapter_of_type(self.policy_type)
 
     @property
     def has_ddim_sampler(self) -> bool:

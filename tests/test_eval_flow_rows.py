@@ -164,7 +164,7 @@ def test_several_envs_per_worker_with_guidance_need_a_stacking_checkpoint() -> N
     from eval_libero.policies import CAMERA_POLICY_DIR, LeRobotSource, ScriptedSource
 
     camera = LeRobotSource(str(CAMERA_POLICY_DIR), device="cpu")
-    assert camera.stacks_rows
+    assert camera.row_family == "velocity"
     _check_batchable(camera, [method_spec("sg"), method_spec("ag"), method_spec("cl")], "camera")  # accepted
     with pytest.raises(ValueError, match=r"guided methods \['sg'\] needs a LeRobot DiffusionPolicy or π0 / π0.5 / "
                                          r"SmolVLA checkpoint; policy 'scripted' is not one"):

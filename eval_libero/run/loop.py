@@ -48,7 +48,7 @@ from torch import Tensor
 
 from eval_libero.benchmarks.base import BenchmarkEnv, get_benchmark
 from eval_libero.benchmarks.noise import ExecutionNoise
-from eval_libero.policies import FLOW_POLICY_TYPES, EpisodePolicy, LeRobotSource, PolicySource
+from eval_libero.policies import EpisodePolicy, PolicySource
 from eval_libero.run.arms import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.records import base_record, close_record
@@ -419,6 +419,10 @@ class _FlowRows(_StackedRows):
         return self._split(slots, copies)
 
 
+_ROW_BATCHERS: dict[str | None, type[_Rows]] = {"epsilon": _DiffusionRows, "velocity": _FlowRows}
+"""A source's :attr:`~eval_libero.policies.PolicySource.row_family` → the rows that batch it."""
+
+
 def _count_evals(slot: _Slot, evals: float | None) -> None:
     """Add a call's denoiser evaluations (per row) to the slot's record (``denoiser_evals``). A batched call's
     evaluations are shared equally by the N rows it ran: exact per row for an unguided call; for a guided call
@@ -492,13 +496,10 @@ class EpisodeLoop:
             self.loads += 1
         if self._rows is None:
             shared = self._shared
-            kind = self.source.policy_type if isinstance(self.source, LeRobotSource) else None
-            if kind == "diffusion":
-                self._rows = _DiffusionRows(shared, self.n)
-            elif kind in FLOW_POLICY_TYPES and self.n > 1:
-                self._rows = _FlowRows(shared, self.n)
-            else:
-                self._rows = _Rows()
+            batcher = _ROW_BATCHERS.get(self.source.row_family)  # the source says how its rows share a call
+            if batcher is _FlowRows and self.n == 1:
+                batcher = None  # one π0-family row: its own call (RTC's per-row arguments need it)
+            self._rows = _Rows() if batcher is None else batcher(shared, self.n)
 
     @property
     def free(self) -> int:

@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from eval_libero.benchmarks.base import get_benchmark
-from eval_libero.policies import FLOW_POLICY_TYPES, PolicySource, files_sha256
+from eval_libero.policies import PolicySource, files_sha256
 from eval_libero.run.lock import refuse_symlink, write_atomic
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.progress import Progress
@@ -360,7 +360,7 @@ def run_setup(
     setup: dict[str, Any] = {"policy": source.identity(), "env": settings.outcome_fields(), "weak_checkpoints": weak}
     if envs_per_worker > 1:
         setup["run"] = {"envs_per_worker": int(envs_per_worker)}
-        if getattr(source, "policy_type", None) in FLOW_POLICY_TYPES:
+        if source.row_family == "velocity":
             setup["run"]["rows"] = "stacked"  # π0-family rows share one call (each row's noise its own generator's)
     return setup
 

@@ -39,6 +39,7 @@ from sgac_vla.patching import PatchSet
 __all__ = [
     "LeRobotClass",
     "LEROBOT_POLICIES",
+    "adapter_of_type",
     "lerobot_class",
     "policy_types",
     "LeRobotGuidanceOptions",
@@ -86,6 +87,11 @@ def policy_types(adapter: str | None = None, rtc: bool | None = None) -> tuple[s
     return tuple(
         e.type for e in LEROBOT_POLICIES if (adapter is None or e.adapter == adapter) and (rtc is None or e.rtc == rtc)
     )
+
+
+def adapter_of_type(policy_type: str | None) -> str | None:
+    """The guidance adapter (``"velocity"`` / ``"epsilon"``) of a LeRobot config ``type``, or ``None``."""
+    return next((e.adapter for e in LEROBOT_POLICIES if e.type == policy_type), None)
 
 
 def lerobot_class(policy: Any, adapter: str | None = None) -> LeRobotClass | None:
