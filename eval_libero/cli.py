@@ -74,7 +74,7 @@ from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds
 from eval_libero.sim.tasks import NUM_TASKS
 from sgac_vla.execution import Latency
 
-__all__ = ["build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
+__all__ = ["ac_trace_record", "build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
 
 _RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds", "first_init", "noise")
 
@@ -589,11 +589,17 @@ def _write_outputs(
     plot_success_vs_level(cells, out / "success_vs_P.png")
     if sweeps:
         plot_sweeps(records, sweeps, out / "sweeps.png")
-    traced = [r for r in records if r.get("trace") and r["trace"]["replanned"]]
-    if traced:
-        # the most perturbed AC episode shows replanning best
-        plot_ac_trace(max(traced, key=lambda r: (r["P"], -r["task"], -r["init"])), out / "ac_trace.png")
+    shown = ac_trace_record(records)
+    if shown is not None:
+        plot_ac_trace(shown, out / "ac_trace.png")
     return table
+
+
+def ac_trace_record(records: Sequence[Mapping[str, Any]]) -> Mapping[str, Any] | None:
+    """The episode ``ac_trace.png`` shows: of those whose rule measured a similarity (AC's), the most perturbed
+    (highest P, then the lowest task and init state); ``None`` when no rule measured one (no AC method ran)."""
+    traced = [r for r in records if r.get("trace") and any(v is not None for v in r["trace"]["similarity"])]
+    return max(traced, key=lambda r: (r["P"], -r["task"], -r["init"])) if traced else None
 
 
 def error_report(records: Sequence[dict[str, Any]]) -> tuple[list[str], bool]:

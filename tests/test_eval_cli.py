@@ -157,3 +157,15 @@ def test_the_main_job_plan_is_the_quick_run_with_guided_methods_for_the_built_in
     assert plan["workers"] == QUICK_RUN["workers"] == 2
     episodes = plan_episodes(plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"])
     assert len(episodes) == 7 * 2 * 3 * 3
+
+
+def test_the_ac_trace_plot_shows_an_episode_whose_rule_measured_a_similarity() -> None:
+    from eval_libero.cli import ac_trace_record
+
+    def record(method: str, P: float, sims: list) -> dict:
+        return {"method": method, "P": P, "task": 0, "init": 0, "trace": {"replanned": [True] * len(sims),
+                                                                         "similarity": sims}}
+
+    ol, ac = record("ol", 2.0, [None, None]), record("ac", 0.0, [None, 0.98])
+    assert ac_trace_record([ol, ac]) is ac  # not the more perturbed open-loop episode, which measured nothing
+    assert ac_trace_record([ol]) is None
