@@ -36,7 +36,7 @@ import json
 import sys
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +74,7 @@ from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds
 from eval_libero.sim.tasks import NUM_TASKS
 from sgac_vla.execution import Latency
 
-__all__ = ["ac_trace_record", "build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
+__all__ = ["RunPlan", "ac_trace_record", "build_parser", "error_report", "main", "parse_sweep", "prepare_run"]
 
 _RUN_FLAGS = ("methods", "P", "tasks", "episodes", "seeds", "first_init", "noise")
 
@@ -370,7 +370,58 @@ def _check_latency_bound(
         )
 
 
-def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
+@dataclass
+class RunPlan:
+    """Everything a run needs, validated before any episode (what :func:`prepare_run` returns).
+
+    Attributes:
+        source: the resolved ``--policy``; shared: its loaded model (``source.load_shared()``), handed to the
+            backend once (:meth:`take_shared`); horizon: the policy's chunk length H (``None``: unknown).
+        methods, levels, noise, benchmark, tasks, episodes, first_init, seeds: the plan's axes.
+        workers, envs_per_worker, ray: the backend (``ray``: :class:`~eval_libero.run.ray_backend.RayOptions` for
+            ``--backend ray``, else ``None``).
+        out, settings, setup, max_attempts, config, sweeps, resume_from, lock: the output folder, the shared
+            env settings, the run's setup, retries, the merged config, the swept ``(method, param)`` pairs,
+            ``--resume-from`` files and the folder's held :class:`~eval_libero.run.lock.OutputLock`.
+    """
+
+    source: PolicySource
+    shared: Any
+    horizon: int | None
+    methods: list[MethodSpec]
+    levels: list[float]
+    noise: list[float]
+    benchmark: str
+    tasks: list[int]
+    episodes: int
+    first_init: int
+    seeds: list[int]
+    workers: int
+    envs_per_worker: int
+    ray: RayOptions | None
+    out: Path
+    settings: EnvSettings
+    setup: dict[str, Any]
+    max_attempts: int
+    config: dict[str, Any]
+    sweeps: list[tuple[str, str]]
+    resume_from: list[str] | None
+    lock: OutputLock
+
+    def take_shared(self) -> Any:
+        """The loaded model, once (the plan then holds none: a backend that loads its own frees it)."""
+        shared, self.shared = self.shared, None
+        return shared
+
+    def planned(self) -> list[Any]:
+        """The run's episodes (:func:`~eval_libero.run.planning.plan_episodes` of the plan's axes)."""
+        return plan_episodes(
+            self.methods, self.levels, self.tasks, self.episodes, self.seeds, self.first_init,
+            realtime=self.settings.realtime, noise=self.noise, benchmark=self.benchmark,
+        )
+
+
+def prepare_run(args: argparse.Namespace) -> RunPlan:
     """Validate everything and build the run (no episode runs here). Raises ``ValueError`` naming a bad value.
 
     The returned plan's ``lock`` (:class:`~eval_libero.run.lock.OutputLock`) holds ``--out`` from before the resume
@@ -379,11 +430,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
     :class:`~eval_libero.run.lock.OutputLockedError` (a ``ValueError``) naming the holder.
 
     Loads the policy once (a checkpoint that cannot load is refused here, not in every episode) and checks the
-    output folder against the run's setup. Returns a dict with ``source``, ``shared`` (the loaded model, see
-    :meth:`~eval_libero.policies.PolicySource.load_shared`), ``horizon``, ``methods`` (:class:`MethodSpec` list),
-    ``levels``, ``tasks``, ``episodes``, ``seeds``, ``workers``, ``ray``
-    (:class:`~eval_libero.run.ray_backend.RayOptions` for ``--backend ray``, else ``None``), ``out``, ``settings``,
-    ``setup``, ``max_attempts``, ``config``, ``sweeps`` and ``lock``.
+    output folder against the run's setup. Returns the :class:`RunPlan`.
     """
     held: list[OutputLock] = []
     try:
@@ -394,7 +441,7 @@ def prepare_run(args: argparse.Namespace) -> dict[str, Any]:
         raise
 
 
-def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, Any]:
+def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
     config = load_config(args.config)
     where = f"--config {args.config}" if args.config else "the built-in config"
     run = config["run"]
@@ -553,30 +600,30 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> dict[str, 
         check_resume(out, setup)
     except SetupMismatchError as exc:
         raise ValueError(f"--out {str(out)!r}: {exc}") from None
-    return {
-        "source": source,
-        "shared": shared,
-        "horizon": horizon,
-        "methods": methods,
-        "levels": levels,
-        "noise": noise,
-        "benchmark": bench.name,
-        "tasks": tasks,
-        "episodes": episodes,
-        "first_init": first_init,
-        "seeds": seeds,
-        "workers": workers,
-        "envs_per_worker": envs,
-        "ray": ray_options,
-        "out": out,
-        "settings": settings,
-        "setup": setup,
-        "max_attempts": run["max_attempts"],
-        "config": config,
-        "sweeps": [parse_sweep(text)[:2] for text in sweeps],
-        "resume_from": resume_from,
-        "lock": lock,
-    }
+    return RunPlan(
+        source=source,
+        shared=shared,
+        horizon=horizon,
+        methods=methods,
+        levels=levels,
+        noise=noise,
+        benchmark=bench.name,
+        tasks=tasks,
+        episodes=episodes,
+        first_init=first_init,
+        seeds=seeds,
+        workers=workers,
+        envs_per_worker=envs,
+        ray=ray_options,
+        out=out,
+        settings=settings,
+        setup=setup,
+        max_attempts=run["max_attempts"],
+        config=config,
+        sweeps=[parse_sweep(text)[:2] for text in sweeps],
+        resume_from=resume_from,
+        lock=lock,
+    )
 
 
 def _write_outputs(
@@ -636,17 +683,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     parser = build_parser()
     args = parser.parse_args(argv)
-    plan: dict[str, Any] | None = None
+    plan: RunPlan | None = None
     episodes: list[Any] = []
     with stop_on_signals():
         try:
             try:
                 plan = prepare_run(args)
-                episodes = plan_episodes(
-                    plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"],
-                    plan["first_init"], realtime=plan["settings"].realtime, noise=plan["noise"],
-                    benchmark=plan["benchmark"],
-                )
+                episodes = plan.planned()
             except (ValueError, TypeError) as exc:
                 parser.error(str(exc))
             return _run(args, plan, episodes)
@@ -654,23 +697,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _stopped(stop, plan, episodes)
         finally:
             if plan is not None:
-                plan["lock"].release()
+                plan.lock.release()
 
 
-def _stopped(stop: RunInterrupted, plan: dict[str, Any] | None, episodes: Sequence[Any]) -> int:
+def _stopped(stop: RunInterrupted, plan: RunPlan | None, episodes: Sequence[Any]) -> int:
     """After SIGINT / SIGTERM (the run has unwound: workers terminated, results closed): ``summary.md`` and the
     other outputs for the planned episodes recorded so far, one line on stderr; returns ``128 + signal``."""
     code = exit_code(stop.signum)
     if plan is None:
         print(f"sgac-eval: stopped by {stop.name} before any episode ran", file=sys.stderr)
         return code
-    out: Path = plan["out"]
+    out: Path = plan.out
     wanted = {e.key for e in episodes}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ResultsFileWarning)
         records = [r for r in read_results(out / RESULTS_FILE) if r["key"] in wanted]
     if records:
-        _write_outputs(out, records, plan["sweeps"], get_benchmark(plan["benchmark"]).move_unit)
+        _write_outputs(out, records, plan.sweeps, get_benchmark(plan.benchmark).move_unit)
     print(
         f"sgac-eval: stopped by {stop.name}; {len(records)} of {len(wanted)} planned episodes are recorded in "
         f"{out / RESULTS_FILE}" + (f" and summarised in {out / 'summary.md'}" if records else "")
@@ -680,62 +723,62 @@ def _stopped(stop: RunInterrupted, plan: dict[str, Any] | None, episodes: Sequen
     return code
 
 
-def _run(args: argparse.Namespace, plan: dict[str, Any], episodes: Sequence[Any]) -> int:
+def _run(args: argparse.Namespace, plan: RunPlan, episodes: Sequence[Any]) -> int:
     """Run the prepared plan (the folder's lock held) and write its outputs; returns the exit status."""
-    out: Path = plan["out"]
+    out: Path = plan.out
     out.mkdir(parents=True, exist_ok=True)
     run_config = {
-        "policy": plan["source"].describe(),
-        "methods": [{"name": m.name, "params": dict(m.params)} for m in plan["methods"]],
-        "benchmark": plan["benchmark"],
-        "P_cm_s" if plan["benchmark"] == "libero_spatial" else "P": plan["levels"],
-        "noise": plan["noise"],
-        "tasks": plan["tasks"],
-        "episodes": plan["episodes"],
-        "first_init": plan["first_init"],
-        "seeds": plan["seeds"],
-        "envs_per_worker": plan["envs_per_worker"],
-        "settings": settings_dict(plan["settings"]),
-        "sweeps": [f"{m}.{p}" for m, p in plan["sweeps"]],
+        "policy": plan.source.describe(),
+        "methods": [{"name": m.name, "params": dict(m.params)} for m in plan.methods],
+        "benchmark": plan.benchmark,
+        "P_cm_s" if plan.benchmark == "libero_spatial" else "P": plan.levels,
+        "noise": plan.noise,
+        "tasks": plan.tasks,
+        "episodes": plan.episodes,
+        "first_init": plan.first_init,
+        "seeds": plan.seeds,
+        "envs_per_worker": plan.envs_per_worker,
+        "settings": settings_dict(plan.settings),
+        "sweeps": [f"{m}.{p}" for m, p in plan.sweeps],
         "platform": {"id": platform_id(), **platform_info()},
     }
     write_atomic(out / "run_config.json", json.dumps(run_config, indent=2, default=str) + "\n")
-    for file in plan["resume_from"] or ():  # in order: a key the folder already has is skipped
-        seeded = seed_records(out, file, plan["setup"], [e.key for e in episodes])
+    for file in plan.resume_from or ():  # in order: a key the folder already has is skipped
+        seeded = seed_records(out, file, plan.setup, [e.key for e in episodes])
         print(f"sgac-eval: seeded {out / 'results.jsonl'} with {seeded} record(s) from {file}")
-    common = {"setup": plan["setup"], "max_attempts": plan["max_attempts"]}
-    if plan["ray"] is not None:
-        plan.pop("shared")  # the actors load their own
+    common = {"setup": plan.setup, "max_attempts": plan.max_attempts}
+    if plan.ray is not None:
+        plan.take_shared()  # the actors load their own
         records = run_episodes_ray(
             episodes,
-            plan["source"],
+            plan.source,
             out,
-            settings=plan["settings"],
-            options=plan["ray"],
+            settings=plan.settings,
+            options=plan.ray,
             progress=not args.no_progress,
-            envs_per_worker=plan["envs_per_worker"],
+            envs_per_worker=plan.envs_per_worker,
             **common,
         )
     else:
         records = run_episodes(
             episodes,
-            plan["source"],
+            plan.source,
             out,
-            settings=plan["settings"],
-            workers=plan["workers"],
+            settings=plan.settings,
+            workers=plan.workers,
             progress=not args.no_progress,
-            shared=plan.pop("shared"),
-            envs_per_worker=plan["envs_per_worker"],
+            shared=plan.take_shared(),
+            envs_per_worker=plan.envs_per_worker,
             **common,
         )
-    table = _write_outputs(out, records, plan["sweeps"], get_benchmark(plan["benchmark"]).move_unit)
+    table = _write_outputs(out, records, plan.sweeps, get_benchmark(plan.benchmark).move_unit)
     print(table)
     lines, all_failed = error_report(records)
     for line in lines:
         print(line, file=sys.stderr)
     if lines:
         print(f"sgac-eval: errors are in 'error' of {out / 'results.jsonl'}; a rerun with the same --out retries "
-              f"them (at most {plan['max_attempts']} attempts per episode)", file=sys.stderr)
+              f"them (at most {plan.max_attempts} attempts per episode)", file=sys.stderr)
     print(f"results: {out / 'results.jsonl'}; table: {out / 'summary.md'}; plots: {out}/*.png")
     return 1 if all_failed else 0
 

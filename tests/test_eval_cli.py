@@ -151,11 +151,11 @@ def test_the_main_job_plan_is_the_quick_run_with_guided_methods_for_the_built_in
     from eval_libero.run.planning import plan_episodes
 
     plan = prepare_run(build_parser().parse_args(["--out", str(tmp_path / "quick")]))  # --out: not a run flag
-    assert plan["source"].guidable, "the built-in policy is a LeRobot checkpoint with a model"
-    assert [m.name for m in plan["methods"]] == [*QUICK_RUN["methods"], "sg", "sg+ac"]
-    assert (plan["levels"], plan["tasks"], plan["episodes"]) == (QUICK_RUN["levels"], QUICK_RUN["tasks"], 3)
-    assert plan["workers"] == QUICK_RUN["workers"] == 2
-    episodes = plan_episodes(plan["methods"], plan["levels"], plan["tasks"], plan["episodes"], plan["seeds"])
+    assert plan.source.guidable, "the built-in policy is a LeRobot checkpoint with a model"
+    assert [m.name for m in plan.methods] == [*QUICK_RUN["methods"], "sg", "sg+ac"]
+    assert (plan.levels, plan.tasks, plan.episodes) == (QUICK_RUN["levels"], QUICK_RUN["tasks"], 3)
+    assert plan.workers == QUICK_RUN["workers"] == 2
+    episodes = plan_episodes(plan.methods, plan.levels, plan.tasks, plan.episodes, plan.seeds)
     assert len(episodes) == 7 * 2 * 3 * 3
 
 

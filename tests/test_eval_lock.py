@@ -60,8 +60,8 @@ def test_the_resume_check_runs_under_the_lock_and_the_plan_releases_it(
 
     monkeypatch.setattr(cli, "check_resume", check)
     plan = cli.prepare_run(cli.build_parser().parse_args([*_ARGS, "--out", str(out)]))
-    assert seen == [True] and plan["lock"].held
-    plan["lock"].release()
+    assert seen == [True] and plan.lock.held
+    plan.lock.release()
     OutputLock(out).acquire().release()
 
 

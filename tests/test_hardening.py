@@ -58,8 +58,8 @@ def test_the_plate_speed_bound_follows_the_configured_bounds(
 
 def test_the_fastest_speed_the_scene_holds_is_accepted(tmp_path: Path) -> None:
     plan = cli.prepare_run(cli.build_parser().parse_args([*_ARGS, "--P", "600", "--out", str(tmp_path / "r")]))
-    plan["lock"].release()
-    assert plan["levels"] == [600.0]
+    plan.lock.release()
+    assert plan.levels == [600.0]
 
 
 def test_a_moving_target_faster_than_its_bounds_is_refused() -> None:
