@@ -38,11 +38,11 @@ def _worker(source: PolicySource, settings: EnvSettings, n: int, tasks: Any, res
     ignore_sigint()  # a Ctrl-C reaches the whole process group; the parent terminates its workers
     torch.set_num_threads(1)
     parent = os.getppid()
-    results.cancel_join_thread()  # a dead parent must not keep this process waiting to flush
     loop = EpisodeLoop(source, settings, n)
     try:
         for record in loop.run(iter(tasks.get, None)):
             if os.getppid() != parent:
+                results.cancel_join_thread()  # a dead parent must not keep this process waiting to flush
                 return
             results.put(("record", record))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises it
@@ -50,6 +50,9 @@ def _worker(source: PolicySource, settings: EnvSettings, n: int, tasks: Any, res
     finally:
         loop.close()
         results.put(("done", None))
+        if os.getppid() == parent:  # flush before exiting: a message still in the feeder thread would be lost
+            results.close()
+            results.join_thread()
 
 
 def run_parallel(
@@ -75,6 +78,8 @@ def run_parallel(
                 dead = [p.exitcode for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
                 if dead:
                     raise RuntimeError(f"a worker process died (exit code {dead[0]})") from None
+                if all(not p.is_alive() for p in procs):  # every worker exited and nothing is left to read
+                    break
                 continue
             if kind == "record":
                 yield value
