@@ -115,7 +115,8 @@ def test_chunk_noise() -> None:
     rng = np.random.default_rng(0)
     chunk = np.cumsum(rng.normal(0, 5, size=(16, 2)), axis=0) + 256
     assert np.all(ChunkNoise(0.0)(chunk, rng) == 0)
-    assert np.all(PushTEnv("noise:0").noisy_chunk(chunk, rng) == chunk)
+    with pytest.raises(ValueError, match="action noise is sgac-eval's --noise"):
+        PushTEnv("noise:1")
 
     # first draw: BID's formula, σ · sign · U[0.5, 1.5) · diff, accumulated; last entry extrapolated
     gen = ChunkNoise(1.5)
@@ -138,8 +139,7 @@ def test_chunk_noise() -> None:
     gen.reset()
     assert gen._previous is None
 
-    env = PushTEnv("noise:1:0.5")
-    assert env.noise is not None and env.noise.correlation == 0.5 and env.max_steps == 300
+    assert PushTEnv("move:1").max_steps == 400 and PushTEnv().max_steps == 300  # BID's limit under move
 
 
 @pytest.fixture(scope="module")

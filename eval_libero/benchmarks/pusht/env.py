@@ -32,9 +32,8 @@ Perturbations (:class:`Perturbation`):
   of the image, whatever the contacts. The teleport leaves velocities alone; the scene has ``damping = 0``,
   which in pymunk multiplies every velocity by 0**dt = 0 each physics step, so an untouched block stays where
   the drift puts it.
-* ``noise`` with strength σ and correlation ρ (default 0.9): BID's ``NoiseGenerator``, reimplemented as
-  :class:`~eval_libero.benchmarks.noise.ChunkNoise` (shared by every benchmark) — drawn once per executed chunk
-  and added to the executed actions.
+BID's other perturbation, correlated action noise, acts on the executed actions, not on the scene: the harness
+applies it on every benchmark (:mod:`eval_libero.benchmarks.noise`, ``sgac-eval --noise``).
 
 Determinism: the scene is rebuilt at every reset and pymunk is deterministic, so the same seed and the same
 actions reproduce every observation and coverage bit for bit (tested). Cost on one core (the machine's other core
@@ -56,8 +55,6 @@ import numpy as np
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 from gym_pusht.envs.pusht import PushTEnv as _GymPushTEnv  # noqa: E402
-
-from eval_libero.benchmarks.noise import ChunkNoise  # noqa: E402
 
 __all__ = [
     "DP_BLOCK_KEYPOINTS",
@@ -163,32 +160,28 @@ def dp_initial_state(seed: int) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Perturbation:
-    """A named perturbation: ``none``, ``move`` (level = P px per control step on each axis) or ``noise``
-    (level = σ, BID's noise strength; ``correlation`` = ρ). ``parse("move:1")``, ``parse("noise:1:0.9")``."""
+    """The scene's perturbation: ``none`` or ``move`` (level = P px per control step on each axis).
+    ``parse("move:1")``. (Action noise is the harness's, on every benchmark: :mod:`eval_libero.benchmarks.noise`.)"""
 
-    kind: Literal["none", "move", "noise"] = "none"
+    kind: Literal["none", "move"] = "none"
     level: float = 0.0
-    correlation: float = 0.9
 
     def __post_init__(self) -> None:
-        if self.kind not in ("none", "move", "noise"):
-            raise ValueError(f"unknown perturbation kind {self.kind!r}: none, move or noise")
+        if self.kind not in ("none", "move"):
+            raise ValueError(f"unknown perturbation kind {self.kind!r}: none or move (action noise is sgac-eval's "
+                             "--noise)")
         if not (self.level >= 0.0 and math.isfinite(self.level)):
             raise ValueError(f"perturbation level must be finite and >= 0, got {self.level}")
-        if not 0.0 <= self.correlation <= 1.0:
-            raise ValueError(f"correlation must lie in [0, 1], got {self.correlation}")
 
     @classmethod
     def parse(cls, spec: str) -> Perturbation:
-        """``"none"``, ``"move:P"``, ``"noise:S"`` or ``"noise:S:RHO"``."""
+        """``"none"`` or ``"move:P"``."""
         kind, *rest = spec.split(":")
         if kind == "none" and not rest:
             return cls()
         if kind == "move" and len(rest) == 1:
             return cls("move", float(rest[0]))
-        if kind == "noise" and len(rest) in (1, 2):
-            return cls("noise", float(rest[0]), float(rest[1]) if len(rest) == 2 else 0.9)
-        raise ValueError(f"bad perturbation {spec!r}: none, move:P, noise:S or noise:S:RHO")
+        raise ValueError(f"bad perturbation {spec!r}: none or move:P (action noise is sgac-eval's --noise)")
 
     @property
     def active(self) -> bool:
@@ -234,9 +227,6 @@ class PushTEnv:
             raise ValueError(f"initial_state must be 'dp' or 'gym', got {initial_state!r}")
         self.initial_state = initial_state
         self._env = _GymPushTEnv(obs_type="state", render_mode="rgb_array")
-        self.noise: ChunkNoise | None = None
-        if self.perturbation.kind == "noise" and self.perturbation.active:
-            self.noise = ChunkNoise(self.perturbation.level, self.perturbation.correlation)
         self._move = self.perturbation.level if self.perturbation.kind == "move" else 0.0
         self.steps = 0
         self.coverage = 0.0
@@ -251,8 +241,6 @@ class PushTEnv:
             self._env.reset(seed=self.seed, options={"reset_to_state": dp_initial_state(self.seed)})
         else:
             self._env.reset(seed=self.seed)
-        if self.noise is not None:
-            self.noise.reset()
         self.steps = 0
         self.coverage = float(self._env._get_coverage())
         return self.observation()
@@ -293,11 +281,6 @@ class PushTEnv:
     def done(self) -> bool:
         """Success, or ``max_steps`` control steps taken."""
         return self.success or self.steps >= self.max_steps
-
-    def noisy_chunk(self, chunk: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """``chunk`` (H, 2) plus this env's :class:`ChunkNoise` (unchanged, as float64, without ``noise``)."""
-        chunk = np.asarray(chunk, dtype=np.float64)
-        return chunk if self.noise is None else chunk + self.noise(chunk, rng)
 
     # -- state -----------------------------------------------------------------------------------------------------
 
