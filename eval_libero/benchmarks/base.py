@@ -83,12 +83,13 @@ class BenchmarkEnv(ABC):
         keys at every step)."""
 
     holds: bool = False
-    """The environment has its own hold action before a row's first action (:meth:`hold_action`)."""
+    """The environment has its own hold action before a row's first action (:meth:`hold_action`); the loop asks
+    for it only then, since it is known only after a reset."""
 
-    def hold_action(self) -> np.ndarray:
-        """The action that keeps the robot where it is now, for the real-time idle before the first action (only
-        when :attr:`holds`)."""
-        raise NotImplementedError(f"{type(self).__name__} has no hold action")
+    def hold_action(self) -> np.ndarray | None:
+        """The action that keeps the robot where it is now, for the real-time idle before the first action
+        (``None``: the benchmark has none; the idle rule's own is used, e.g. LIBERO's zero motion)."""
+        return None
 
     def outcome(self) -> dict[str, Any]:
         """After the episode: the record fields the benchmark adds to ``success`` (e.g. Push-T's coverage)."""
