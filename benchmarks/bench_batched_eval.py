@@ -31,9 +31,9 @@ from pathlib import Path
 
 import torch
 
+from eval_libero.methods import method_spec
 from eval_libero.policies import FLOW_POLICY_TYPES, default_policy_source, resolve_policy
 from eval_libero.reporting.summary import wilson_interval
-from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop, _Rows, batch_order
 from eval_libero.run.planning import EnvSettings, plan_episodes
 

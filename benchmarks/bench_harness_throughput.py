@@ -21,8 +21,8 @@ from pathlib import Path
 
 import torch
 
+from eval_libero.methods import method_spec
 from eval_libero.policies import PluginSource
-from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.sim.tasks import NOOP_ACTION, NUM_WAIT_STEPS

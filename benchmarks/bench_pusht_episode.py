@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 from eval_libero.benchmarks.pusht.env import PushTEnv
+from eval_libero.methods import method_spec
 from eval_libero.policies import resolve_policy
-from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop
 from eval_libero.run.planning import EnvSettings, Episode
 

@@ -13,7 +13,7 @@ policy:
                        # (LeRobot LIBERO keys observation.images.image/.image2 or an 8-d state -> lerobot)
   rename_map: {}       # environment key -> policy key, as lerobot-eval --rename_map
 
-methods:               # parameters of each method (see eval_libero/run/arms.py)
+methods:               # parameters of each method (see eval_libero/methods/)
   ol: {h: null}                                    # open loop: execute h actions per chunk (null: the checkpoint's
                                                    # n_action_steps, 8 = H/2 for the built-in policy; else 8)
   cl: {}                                           # closed loop: replan every step

@@ -42,6 +42,7 @@ from typing import Any
 
 from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
 from eval_libero.config import QUICK_RUN, load_config, render_settings
+from eval_libero.methods import METHODS, Method, check_names, method_spec
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.reporting.summary import (
     markdown_table,
@@ -51,7 +52,7 @@ from eval_libero.reporting.summary import (
     summarize,
     task_table,
 )
-from eval_libero.run.arms import GUIDED_METHODS, METHOD_NAMES, MethodSpec, check_methods, method_spec
+from eval_libero.run.arms import check_methods
 from eval_libero.run.lock import OutputLock, refuse_symlink, write_atomic
 from eval_libero.run.planning import EnvSettings, plan_episodes, settings_dict
 from eval_libero.run.ray_backend import RayOptions, run_episodes_ray
@@ -92,7 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="sgac-eval",
         description="Moving-target LIBERO-Spatial evaluation of chunk policies with SG/AC and baselines.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog=f"methods: {', '.join(METHOD_NAMES)}. P is the plate speed in cm/s (0 = static benchmark).",
+        epilog=f"methods: {', '.join(METHODS)}. P is the plate speed in cm/s (0 = static benchmark).",
     )
     parser.add_argument(
         "--benchmark",
@@ -239,7 +240,7 @@ def parse_sweep(text: str) -> tuple[str, str, list[Any]]:
     return method, param, parsed
 
 
-def _apply_sweeps(methods: list[MethodSpec], sweeps: Sequence[str], config: dict[str, Any]) -> list[MethodSpec]:
+def _apply_sweeps(methods: list[Method], sweeps: Sequence[str], config: dict[str, Any]) -> list[Method]:
     """Replace each swept method's spec by one spec per value (in the method's place in the list)."""
     out = list(methods)
     seen: set[str] = set()
@@ -248,8 +249,7 @@ def _apply_sweeps(methods: list[MethodSpec], sweeps: Sequence[str], config: dict
         if name in seen:
             raise ValueError(f"--sweep {text!r}: method {name!r} is swept twice; sweep one parameter per method")
         seen.add(name)
-        if name not in METHOD_NAMES:
-            raise ValueError(f"--sweep {text!r}: unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
+        check_names([name], f"--sweep {text!r}")
         base = dict(config["methods"].get(name) or {})
         variants = []
         for value in values:
@@ -274,9 +274,9 @@ def _unique(values: Sequence[Any], flag: str) -> list[Any]:
     return out
 
 
-def check_method_horizon(spec: MethodSpec, horizon: int) -> None:
+def check_method_horizon(spec: Method, horizon: int) -> None:
     """Raise ``ValueError`` when ``spec``'s executor parameters do not fit chunks of length ``horizon``."""
-    spec.config().executor.check_horizon(horizon)
+    spec.rule().check_horizon(horizon)
 
 
 def env_choice(env_cfg: Mapping[str, Any], source: PolicySource) -> tuple[int | None, str | Mapping[str, Any]]:
@@ -289,7 +289,7 @@ def env_choice(env_cfg: Mapping[str, Any], source: PolicySource) -> tuple[int | 
     return image_size, render
 
 
-def _check_batchable(source: PolicySource, methods: Sequence[MethodSpec], policy: str) -> None:
+def _check_batchable(source: PolicySource, methods: Sequence[Method], policy: str) -> None:
     """Guided methods share one model among a worker's rows only for LeRobot DiffusionPolicy and π0-family
     checkpoints (their rows stack into one call)."""
 
@@ -305,7 +305,7 @@ def _check_batchable(source: PolicySource, methods: Sequence[MethodSpec], policy
         )
 
 
-def _check_horizon(methods: Sequence[MethodSpec], horizon: int | None, policy: str, where: str) -> None:
+def _check_horizon(methods: Sequence[Method], horizon: int | None, policy: str, where: str) -> None:
     """Executor parameters against the policy's chunk length H (when it is known before the first call)."""
     if horizon is None:
         return
@@ -346,7 +346,7 @@ def _realtime_settings(args: argparse.Namespace, section: Mapping[str, Any], whe
 
 def _check_latency_bound(
     realtime: RealtimeSettings,
-    methods: Sequence[MethodSpec],
+    methods: Sequence[Method],
     max_steps: int,
     flag: bool,
     where: str,
@@ -388,7 +388,7 @@ class RunPlan:
     source: PolicySource
     shared: Any
     horizon: int | None
-    methods: list[MethodSpec]
+    methods: list[Method]
     levels: list[float]
     noise: list[float]
     benchmark: str
@@ -487,14 +487,12 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         if source.guidable and quick:
             names = [*names, "sg", "sg+ac"]
         elif not source.guidable:
-            dropped = [n for n in names if n in GUIDED_METHODS]
+            dropped = [n for n in names if n in METHODS and METHODS[n].guided]
             if dropped:
                 print(f"sgac-eval: policy has no model to guide; skipping {dropped}", file=sys.stderr)
-            names = [n for n in names if n not in GUIDED_METHODS]
-    for name in names:
-        if name not in METHOD_NAMES:
-            raise ValueError(f"--methods: unknown method {name!r}; choose from {', '.join(METHOD_NAMES)}")
-    methods: list[MethodSpec] = []
+            names = [n for n in names if n not in dropped]
+    check_names(names, "--methods")
+    methods: list[Method] = []
     for name in _unique(names, "--methods"):
         try:
             methods.append(method_spec(name, config["methods"].get(name), n_action_steps=source.n_action_steps()))
@@ -562,18 +560,8 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
     realtime = _realtime_settings(args, env_cfg["realtime"], where)
-    early = [m.name for m in methods if m.params.get("prefetch")]
-    if early and realtime is None:
-        raise ValueError(
-            f"{where}: methods.{early[0]}.prefetch = true only changes when a real-time call starts; it needs "
-            "--realtime (env.realtime.enabled)"
-        )
-    probed = [m.name for m in methods if m.params.get("probe") is not None]
-    if probed and realtime is not None:
-        raise ValueError(
-            f"{where}: methods.{probed[0]}.probe compares a partial sample with the plan at the step it was asked; "
-            "it needs latency 0 (no --realtime)"
-        )
+    for method in methods:
+        method.check_schedule(realtime is not None, where)
     if realtime is not None and realtime.idle not in bench.idle_actions:
         raise ValueError(
             f"{where}: env.realtime.idle = {realtime.idle!r} does not hold the {bench.title} robot still (its actions "

@@ -9,7 +9,7 @@ Sections (every key optional; unknown keys are errors so a typo cannot silently 
                    layout, ``lowdim`` | ``lerobot`` | ``lerobot_objects`` | ``oft``; ``null``: detected from the
                    checkpoint's input features, see :mod:`eval_libero.sim.conventions`), ``rename_map``
                    (environment key → policy key, as ``lerobot-eval --rename_map``)
-``methods``        per method name, its parameters (see :data:`eval_libero.run.arms.DEFAULT_METHOD_PARAMS`)
+``methods``        per method name, its parameters (see :func:`eval_libero.methods.default_params`)
 ``env``            ``max_steps``, ``num_wait_steps`` (10), ``image_size``; ``null`` max steps / image size take
                    the convention's parity defaults (lowdim 220 / 128 px, lerobot 280 / 360 px, oft 220 / 256 px);
                    (a checkpoint's ``sgac_env.json`` supplies its own ``image_size`` and ``render`` where they are
@@ -48,7 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
-from eval_libero.run.arms import DEFAULT_METHOD_PARAMS, METHOD_NAMES
+from eval_libero.methods import METHODS, default_params
 from eval_libero.sim.conventions import CONVENTIONS
 from eval_libero.sim.env_defaults import check_env_defaults, check_image_size, check_render
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
@@ -67,7 +67,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "convention": None,
         "rename_map": {},
     },
-    "methods": copy.deepcopy(DEFAULT_METHOD_PARAMS),
+    "methods": default_params(),
     "env": {
         "max_steps": None,
         "num_wait_steps": 10,
@@ -171,8 +171,8 @@ def _tasks(v: Any) -> str | None:
 
 
 def _method_latencies(v: Any) -> str | None:
-    ok = isinstance(v, Mapping) and all(k in METHOD_NAMES and _is_number(x) and x >= 0 for k, x in v.items())
-    return None if ok else f"must be a mapping of method name ({', '.join(METHOD_NAMES)}) to a latency in ms >= 0"
+    ok = isinstance(v, Mapping) and all(k in METHODS and _is_number(x) and x >= 0 for k, x in v.items())
+    return None if ok else f"must be a mapping of method name ({', '.join(METHODS)}) to a latency in ms >= 0"
 
 
 def render_settings(value: str | Mapping[str, Any]) -> Any:
@@ -213,7 +213,7 @@ CHECKS: dict[str, Callable[[Any], str | None]] = {
     "noise.levels": _list_of(lambda x: _is_number(x) and x >= 0, "finite noise strengths >= 0"),
     "noise.correlation": lambda v: None if _is_number(v) and 0 <= v <= 1 else "must be a number in [0, 1]",
     "run.benchmark": _one_of(*BENCHMARK_NAMES),
-    "run.methods": _list_of(lambda m: m in METHOD_NAMES, f"method names ({', '.join(METHOD_NAMES)})"),
+    "run.methods": _list_of(lambda m: m in METHODS, f"method names ({', '.join(METHODS)})"),
     "run.tasks": _tasks,
     "run.episodes": _int_at_least(1),
     "run.seeds": _list_of(lambda x: _is_int(x) and x >= 0, "ints >= 0"),
@@ -235,7 +235,7 @@ def _get(config: Mapping[str, Any], dotted: str) -> Any:
 
 def check_config(config: Mapping[str, Any], where: str = "config") -> None:
     """Check every value of a merged config (:data:`CHECKS`); raises ``ValueError`` naming ``where``, the key
-    and the value. Method parameters are checked by :func:`eval_libero.run.arms.method_spec` when a run is built."""
+    and the value. Method parameters are checked by :func:`eval_libero.methods.method_spec` when a run is built."""
     for key, check in CHECKS.items():
         value = _get(config, key)
         problem = check(value)
@@ -291,9 +291,9 @@ def load_config(path: str | os.PathLike[str] | None = None) -> dict[str, Any]:
     methods = data.get("methods") or {}
     if not isinstance(methods, Mapping):
         raise ValueError(f"--config {str(path)!r}: methods must be a mapping of method name to parameters")
-    unknown = [m for m in methods if m not in METHOD_NAMES]
+    unknown = [m for m in methods if m not in METHODS]
     if unknown:
-        raise ValueError(f"--config {str(path)!r}: unknown methods {unknown}; choose from {', '.join(METHOD_NAMES)}")
+        raise ValueError(f"--config {str(path)!r}: unknown methods {unknown}; choose from {', '.join(METHODS)}")
     for name, params in methods.items():
         if params is not None and not isinstance(params, Mapping):
             raise ValueError(f"--config {str(path)!r}: methods.{name} must be a mapping of parameters, got {params!r}")

@@ -1,13 +1,11 @@
 """The harness's lowest layer: names and identities every other layer shares, importing nothing of the harness.
 
-* :data:`METHOD_NAMES` / :data:`GUIDED_METHODS`: what ``--methods`` takes (:mod:`eval_libero.run.arms` turns each
-  name into a typed configuration);
 * :func:`episode_key`: an episode's identity string, the key of its record;
 * :func:`episode_seed`: the per-episode seed derived from a base seed, the task and the init state alone, never from
   the run order or the worker count.
 
-Layers (each imports only from those below it): ``core`` < ``sim`` < ``benchmarks`` < ``policies`` < ``run`` <
-``config``, ``reporting``, ``training`` < ``cli`` (``tests/test_layers.py``).
+Layers (each imports only from those below it): ``core`` < ``sim`` < ``benchmarks`` < ``policies`` < ``methods`` <
+``run`` < ``config``, ``reporting``, ``training`` < ``cli`` (``tests/test_layers.py``).
 """
 
 from __future__ import annotations
@@ -18,12 +16,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["GUIDED_METHODS", "METHOD_NAMES", "check_int", "episode_key", "episode_seed"]
-
-METHOD_NAMES: tuple[str, ...] = ("ol", "cl", "ema", "bid", "sg", "ac", "sg+ac", "ag", "rtc")
-GUIDED_METHODS = frozenset({"sg", "sg+ac", "ag"})
-"""The arms whose configuration guides the model (:attr:`~eval_libero.run.arms.MethodSpec.guided` says so per arm)."""
-
+__all__ = ["check_int", "episode_key", "episode_seed"]
 
 def check_int(value: Any, name: str, minimum: int) -> None:
     """Refuse ``value`` unless it is an int (not a bool) >= ``minimum``, naming ``name``."""

@@ -12,7 +12,7 @@ import pytest
 from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
 from eval_libero.benchmarks.noise import ChunkNoise, ExecutionNoise
 from eval_libero.cli import build_parser, main, prepare_run
-from eval_libero.run.arms import method_spec
+from eval_libero.methods import method_spec
 from eval_libero.run.planning import EnvSettings, episode_key, plan_episodes
 from eval_libero.run.records import RESULTS_FILE, SETUP_FILE, read_results
 from eval_libero.run.schema import check_record

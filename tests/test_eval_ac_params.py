@@ -14,8 +14,9 @@ import pytest
 import torch
 
 from eval_libero.cli import main
+from eval_libero.methods import PAPER_AC_PARAMS, method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource, action_stats_of
-from eval_libero.run.arms import PAPER_AC_PARAMS, build_method, method_spec
+from eval_libero.run.arms import build_method
 from eval_libero.run.planning import EnvSettings, plan_episodes
 from eval_libero.run.records import RESULTS_FILE, read_results
 from eval_libero.run.runner import run_episodes

@@ -11,8 +11,8 @@ from typing import Any
 
 import pytest
 
+from eval_libero.methods import method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource
-from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop, batch_order, run_loop
 from eval_libero.run.planning import EnvSettings, plan_episodes
 from eval_libero.run.records import RESULTS_FILE, read_results

@@ -138,7 +138,7 @@ def test_parse_sweep_reads_numbers_and_names() -> None:
 def test_a_float_parameter_given_as_an_int_is_the_same_method_with_the_same_key() -> None:
     """``--sweep sg.w=0.5,1,2`` parses ``1`` as an int; its arm must be the default SG (w = 1.0), whose records
     exist already, not a second method with another episode key."""
-    from eval_libero.run.arms import method_spec
+    from eval_libero.methods import method_spec
 
     assert method_spec("sg", {"w": 1}) == method_spec("sg")
     assert method_spec("sg", {"w": 1}).label == method_spec("sg", {"w": 1.0}).label

@@ -222,7 +222,8 @@ def test_a_renamed_checkpoint_reads_lerobots_keys_through_its_rename_step(tmp_pa
     assert tuple(policy(obs).shape) == (1, 10, 7)
 
     # self-guidance on the same policy: the recorded past (s_{t-1}) carries the tokens too
-    from eval_libero.run.arms import build_method, method_spec
+    from eval_libero.methods import method_spec
+    from eval_libero.run.arms import build_method
 
     run = build_method(method_spec("sg"), policy)
     try:
@@ -237,7 +238,7 @@ def test_a_renamed_checkpoint_reads_lerobots_keys_through_its_rename_step(tmp_pa
 
 
 def test_activation_kind_is_a_method_parameter_and_default_labels_do_not_change() -> None:
-    from eval_libero.run.arms import method_spec
+    from eval_libero.methods import method_spec
 
     plain = method_spec("sg")
     assert plain.params["kind"] == "auto" and plain.params["layers"] is None

@@ -15,7 +15,7 @@ from typing import Any
 import pytest
 import torch
 
-from eval_libero.run.arms import method_spec
+from eval_libero.methods import method_spec
 from eval_libero.run.loop import _FlowRows, _Slot
 from sgac_vla.testing import lerobot_policies as tp
 

@@ -24,8 +24,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from eval_libero.cli import main
+from eval_libero.methods import method_spec
 from eval_libero.policies import LeRobotSource, ScriptedSource
-from eval_libero.run.arms import method_spec
 from eval_libero.run.planning import EnvSettings, Episode, plan_episodes
 from eval_libero.run.records import (
     RESULTS_FILE,

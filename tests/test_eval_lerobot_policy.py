@@ -57,8 +57,9 @@ def test_checkpoint_policy_runs_plain_and_self_guided(checkpoint: Path, tmp_path
 def test_bid_and_autoguidance_use_a_weak_checkpoint(checkpoint: Path, tmp_path: Path) -> None:
     import numpy as np
 
+    from eval_libero.methods import method_spec
     from eval_libero.policies import LeRobotSource
-    from eval_libero.run.arms import build_method, method_spec
+    from eval_libero.run.arms import build_method
 
     policy = LeRobotSource(str(checkpoint), device="cpu").bind(None)  # type: ignore[arg-type]
     obs = {
@@ -92,7 +93,7 @@ def test_bid_and_autoguidance_use_a_weak_checkpoint(checkpoint: Path, tmp_path: 
 
 
 def test_a_weak_checkpoint_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:
-    from eval_libero.run.arms import method_spec
+    from eval_libero.methods import method_spec
 
     with pytest.raises(ValueError, match="methods.bid.weak_checkpoint '/no/such/dir' is not a LeRobot checkpoint"):
         method_spec("bid", {"weak_checkpoint": "/no/such/dir"})

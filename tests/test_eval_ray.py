@@ -25,8 +25,8 @@ import pytest
 from torch import Tensor
 
 from eval_libero.cli import main
+from eval_libero.methods import method_spec
 from eval_libero.policies import EpisodePolicy, ScriptedSource
-from eval_libero.run.arms import method_spec
 from eval_libero.run.planning import EnvSettings, plan_episodes
 from eval_libero.run.ray_backend import (
     RayOptions,

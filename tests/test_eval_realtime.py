@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from eval_libero.cli import main
+from eval_libero.methods import method_spec
 from eval_libero.policies import ScriptedSource
-from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop, run_loop
 from eval_libero.run.planning import EnvSettings, plan_episodes
 from eval_libero.run.realtime import RealtimeSettings, check_realtime, idle_rule

@@ -8,9 +8,10 @@ import math
 import pytest
 
 from eval_libero.core import episode_key, episode_seed
+from eval_libero.methods import method_spec
 from eval_libero.policies import ScriptedSource, resolve_policy
 from eval_libero.reporting.summary import markdown_table, summarize, sweep_points, task_table, wilson_interval
-from eval_libero.run.arms import check_methods, method_spec
+from eval_libero.run.arms import check_methods
 from eval_libero.run.planning import plan_episodes
 
 

@@ -3,8 +3,8 @@ gripper command and the hand–bowl / bowl–plate distances, with per-episode s
 
 from __future__ import annotations
 
+from eval_libero.methods import method_spec
 from eval_libero.policies import ScriptedSource
-from eval_libero.run.arms import method_spec
 from eval_libero.run.loop import EpisodeLoop
 from eval_libero.run.planning import EnvSettings, plan_episodes
 from eval_libero.run.schema import check_record

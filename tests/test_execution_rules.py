@@ -290,7 +290,8 @@ def test_a_world_only_past_takes_the_given_keys_from_the_past_and_the_rest_from_
 
 
 def test_harness_arms_take_acs_options_and_a_world_only_negative() -> None:
-    from eval_libero.run.arms import arm_driver, method_spec
+    from eval_libero.methods import method_spec
+    from eval_libero.run.arms import arm_driver
 
     plain = method_spec("sg+ac")
     assert "window" not in plain.params and "keys" not in plain.params  # at their defaults: today's keys

@@ -2,7 +2,7 @@
 
 Imports are read from the source (module-level and function-level alike; ``if TYPE_CHECKING:`` blocks are not
 imports at run time). Layers of ``eval_libero`` (low to high): ``core``; ``sim``; the benchmark environments
-(``benchmarks`` without the Push-T tools that train and record); ``policies``; ``run``; ``config`` (the YAML front
+(``benchmarks`` without the Push-T tools that train and record); ``policies``; ``methods``; ``run``; ``config`` (the YAML front
 end over the methods' defaults), ``reporting``, ``training`` and the Push-T tools; ``cli``. ``sgac_vla`` (the
 library) imports nothing of ``eval_libero``.
 """
@@ -65,10 +65,10 @@ def _layer(module: str) -> int:
         return 0
     top = parts[1]
     if top == "benchmarks" and len(parts) > 3 and parts[2] == "pusht" and parts[3] in TOOLS:
-        return 5
+        return 6
     return {
-        "core": 0, "sim": 1, "benchmarks": 2, "constant_policy": 2, "policies": 3, "run": 4, "config": 5,
-        "reporting": 5, "training": 5, "cli": 6,
+        "core": 0, "sim": 1, "benchmarks": 2, "constant_policy": 2, "policies": 3, "methods": 4, "run": 5, "config": 6,
+        "reporting": 6, "training": 6, "cli": 7,
     }[top]
 
 

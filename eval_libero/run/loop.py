@@ -38,7 +38,7 @@ import traceback
 import weakref
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,11 +48,12 @@ from torch import Tensor
 
 from eval_libero.benchmarks.base import BenchmarkEnv, get_benchmark
 from eval_libero.benchmarks.noise import ExecutionNoise
+from eval_libero.methods import Method
 from eval_libero.policies import EpisodePolicy, PolicySource
-from eval_libero.run.arms import MethodSpec, arm_driver, load_weak_model, weak_checkpoint_for
+from eval_libero.run.arms import arm_driver, load_weak_model, weak_checkpoint_for
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.records import base_record, close_record
-from sgac_vla.execution import ChunkDriver
+from sgac_vla.execution import ChunkDriver, drive_many
 
 __all__ = [
     "EpisodeLoop",
@@ -453,6 +454,23 @@ class _Slot:
     started: float = 0.0
 
 
+class _SlotSource:
+    """The running slots as a :class:`~sgac_vla.execution.RowSource` (row ``i``: ``live[i]``)."""
+
+    def __init__(self, rows: _Rows, live: Sequence[_Slot]) -> None:
+        self.rows, self.live = rows, live
+
+    def batches(self, copies: int) -> bool:
+        return self.rows.batches(copies)
+
+    def chunks(self, rows: Sequence[int], copies: int, request: Mapping[str, Any]) -> list[Tensor]:
+        return self.rows.chunks([self.live[i] for i in rows], copies, dict(request))
+
+    def weak(self, row: int, copies: int) -> Tensor | None:
+        slot = self.live[row]
+        return None if slot.weak_model is None else self.rows.weak(slot, slot.weak_model, copies)
+
+
 class EpisodeLoop:
     """N environment slots of one worker, stepped in lockstep (see the module docstring).
 
@@ -482,7 +500,7 @@ class EpisodeLoop:
         self._shared = shared
         self._rows: _Rows | None = None
         self._slots = [_Slot(index=i) for i in range(n)]
-        self._wave: MethodSpec | None = None  # the guided arm installed on the model
+        self._wave: Method | None = None  # the guided arm installed on the model
         self._wave_steps = 0  # control steps since the running rows of the wave started
         self._handle: Any = None
         self._weak: dict[str, Any] = {}
@@ -534,7 +552,7 @@ class EpisodeLoop:
             self._weak[path] = load_weak_model(path)
         return self._weak[path]
 
-    def _set_wave(self, spec: MethodSpec | None) -> None:
+    def _set_wave(self, spec: Method | None) -> None:
         if self._handle is not None:
             self._handle.remove()
             self._handle, self._wave = None, None
@@ -601,7 +619,7 @@ class EpisodeLoop:
         except Exception as exc:  # noqa: BLE001 - the episode's failure is data
             self._fail(slot, exc)
 
-    def _prepare(self, spec: MethodSpec, slot: _Slot) -> None:
+    def _prepare(self, spec: Method, slot: _Slot) -> None:
         """The slot's driver for ``spec`` (its rule, the run's latency) and BID's weak model."""
         if spec.rtc and self.n > 1:
             raise ValueError("method 'rtc' passes each row's own RTC arguments to its call: run it with "
@@ -651,9 +669,6 @@ class EpisodeLoop:
         if live:
             assert rows is not None
             self._call(rows, live)
-            for slot in live:
-                if not slot.done:
-                    self._act(slot)
             done += self._ended(live)
             self._wave_steps += 1
         if self.running == 0:
@@ -686,62 +701,39 @@ class EpisodeLoop:
         return done
 
     def _call(self, rows: _Rows, live: list[_Slot]) -> None:
-        """One call for the rows that want a chunk (or one per row), delivered to their drivers."""
-        asking: dict[tuple[int, bool], list[_Slot]] = {}
+        """The step's calls and actions for the running slots (:func:`sgac_vla.execution.drive_many`: one call for
+        the rows that ask alike when the rows batch, else one per row), then each slot's environment step."""
+
+        def on_call(indices: Sequence[int], seconds: float, weak: bool) -> None:
+            self.call_seconds += seconds
+            self.calls += 1
+            for i in indices:
+                slot = live[i]
+                if weak:
+                    slot.latencies[-1] += seconds  # BID's weak samples belong to the same query as the strong ones
+                else:
+                    slot.latencies.append(seconds)
+                _count_evals(slot, rows.last_evals)
+
+        drivers = []
         for slot in live:
             assert slot.driver is not None
-            try:
-                need = slot.driver.wants()
-            except Exception as exc:  # noqa: BLE001
-                self._fail(slot, exc)
+            drivers.append(slot.driver)
+        outcomes = drive_many(drivers, _SlotSource(rows, live), on_call)
+        for slot, outcome in zip(live, outcomes, strict=True):
+            if outcome.error is not None:
+                self._fail(slot, outcome.error)
                 continue
-            if need is None or bool(need[0]):
-                copies = int(slot.driver.rule.num_samples) if slot.driver.rule.sampled else 0  # type: ignore[attr-defined]
-                asking.setdefault((copies, bool(slot.driver.rule.requests)), []).append(slot)
-        for (copies, requests), group in asking.items():
-            batched = rows.batches(copies) and not requests  # a row whose rule passes arguments gets its own call
-            calls = [group] if batched else [[slot] for slot in group]  # one call, or one per row
-            for call in calls:
-                request = call[0].driver.request(0) if call[0].driver.rule.requests else {}  # type: ignore[union-attr]
-                start = time.perf_counter()
-                try:
-                    chunks = rows.chunks(call, copies, request)
-                except Exception as exc:  # noqa: BLE001 - the call failed for every row in it
-                    for slot in call:
-                        self._fail(slot, exc)
-                    continue
-                elapsed = time.perf_counter() - start
-                self.call_seconds += elapsed
-                self.calls += 1
-                for slot, chunk in zip(call, chunks, strict=True):
-                    slot.latencies.append(elapsed)
-                    _count_evals(slot, rows.last_evals)
-                    self._deliver(rows, slot, chunk, copies)
-
-    def _deliver(self, rows: _Rows, slot: _Slot, chunk: Tensor, copies: int) -> None:
-        assert slot.driver is not None
-        try:
-            weak = None
-            if slot.weak_model is not None:  # BID's weak samples belong to the same query as the strong ones
-                start = time.perf_counter()
-                weak = rows.weak(slot, slot.weak_model, copies)
-                _count_evals(slot, rows.last_evals)
-                elapsed = time.perf_counter() - start
-                self.call_seconds += elapsed
-                self.calls += 1
-                slot.latencies[-1] += elapsed
-            slot.driver.deliver(None if slot.driver.batch_size is None else [0], chunk,
-                                latency_ms=1000.0 * slot.latencies[-1], weak=weak)
-            if slot.noise is not None:
-                arr = chunk.detach().cpu().numpy()
+            if outcome.chunk is not None and slot.noise is not None:
+                arr = outcome.chunk.detach().cpu().numpy()
                 slot.chunk = arr.reshape(-1, arr.shape[-2], arr.shape[-1])
-        except Exception as exc:  # noqa: BLE001
-            self._fail(slot, exc)
+            if not slot.done:
+                assert outcome.action is not None
+                self._act(slot, outcome.action[0].detach().cpu().numpy())
 
-    def _act(self, slot: _Slot) -> None:
-        assert slot.driver is not None and slot.env is not None
+    def _act(self, slot: _Slot, action: np.ndarray) -> None:
+        assert slot.env is not None
         try:
-            action = slot.driver.act()[0].detach().cpu().numpy()
             if slot.noise is not None:  # BID's correlated noise on what the robot executes, not on what it plans
                 action = self._noisy(slot, action)
             slot.world.append(slot.env.world(action))

@@ -27,7 +27,7 @@ import numpy as np
 from eval_libero.benchmarks.base import DEFAULT_BENCHMARK, get_benchmark
 from eval_libero.core import check_int as _check_int
 from eval_libero.core import episode_key, episode_seed
-from eval_libero.run.arms import MethodSpec
+from eval_libero.methods import Method
 from eval_libero.run.realtime import RealtimeSettings
 from eval_libero.sim.conventions import CONVENTION_DEFAULTS, Convention, check_convention
 from eval_libero.sim.moving_target import Bounds, StartRule
@@ -136,7 +136,7 @@ class Episode:
     :meth:`~eval_libero.run.realtime.RealtimeSettings.tag`, or ``None`` when the world pauses for the policy;
     ``noise``: the strength σ of the ``noise`` perturbation, 0 for none)."""
 
-    method: MethodSpec
+    method: Method
     P: float
     task: int
     init: int
@@ -150,7 +150,7 @@ class Episode:
 
 
 def plan_episodes(
-    methods: Sequence[MethodSpec],
+    methods: Sequence[Method],
     levels: Sequence[float],
     tasks: Sequence[int],
     episodes: int,

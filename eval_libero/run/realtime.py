@@ -35,7 +35,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from eval_libero.core import METHOD_NAMES
+from eval_libero.methods import METHODS
 from eval_libero.sim.tasks import NOOP_ACTION
 from sgac_vla.execution import CONTROL_PERIOD_MS, LATENCY_MODELS, ChunkDriver, IdleRule, Latency, delay_steps
 
@@ -77,8 +77,8 @@ class RealtimeSettings:
             raise ValueError(f"realtime method_latency_ms must be a mapping, got {self.method_latency_ms!r}")
         per_method = {}
         for name, ms in self.method_latency_ms.items():
-            if name not in METHOD_NAMES:
-                raise ValueError(f"realtime method_latency_ms: unknown method {name!r}; choose from {METHOD_NAMES}")
+            if name not in METHODS:
+                raise ValueError(f"realtime method_latency_ms: unknown method {name!r}; choose from {tuple(METHODS)}")
             try:
                 per_method[name] = Latency(ms).ms
             except ValueError:

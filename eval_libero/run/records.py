@@ -354,7 +354,7 @@ def run_setup(
     """
     weak: dict[str, str] = {}
     for episode in episodes:
-        path = episode.method.params.get("weak_checkpoint")
+        path = episode.method.weak_checkpoint_param
         if path is not None and str(path) not in weak:
             weak[str(path)] = files_sha256(str(path))
     setup: dict[str, Any] = {"policy": source.identity(), "env": settings.outcome_fields(), "weak_checkpoints": weak}

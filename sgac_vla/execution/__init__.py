@@ -5,6 +5,8 @@
 * :mod:`sgac_vla.execution.driver` — :class:`ChunkDriver`: per-row plans and in-flight calls,
   ``wants() -> (B,) bool``, ``deliver(rows, chunks, latency_ms)``, ``act() -> (B, D)``; latency 0 is the
   synchronous case of the same code. :func:`drive_step` is the loop over a callable chunk source.
+* :mod:`sgac_vla.execution.many` — :func:`drive_many`: one step of many one-row drivers whose rows a
+  :class:`RowSource` serves with batched calls (the harness's episode loop).
 * :mod:`sgac_vla.execution.latency` — :class:`Latency` (fixed or measured) and k = ⌈L / Δ⌉.
 
 Everything that runs a policy step by step — :mod:`sgac_vla.executors`' conveniences, :class:`~sgac_vla.Composition`,
@@ -13,6 +15,7 @@ the harness's episode loop, the deploy client's merge — goes through these.
 
 from sgac_vla.execution.driver import ChunkDriver, IdleRule, StepTrace, drive_step
 from sgac_vla.execution.latency import CONTROL_PERIOD_MS, LATENCY_MODELS, CallRecord, Latency, delay_steps
+from sgac_vla.execution.many import RowOutcome, RowSource, drive_many
 from sgac_vla.execution.rules import (
     DEFAULT_AC,
     DEFAULT_TAU,
@@ -54,10 +57,13 @@ __all__ = [
     "OpenLoopRule",
     "Probe",
     "RTCRule",
+    "RowOutcome",
+    "RowSource",
     "RowState",
     "Rule",
     "StepTrace",
     "TemporalEnsembleRule",
     "delay_steps",
+    "drive_many",
     "drive_step",
 ]
