@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from eval_libero.reporting import report
+from eval_libero.reporting import merge, render
 from eval_libero.reporting.traces import PLACE_MM, TRACE_FILE, phase_stats, phases, read_traces, write_traces
 from eval_libero.run.schema import RecordError
 
@@ -66,29 +66,29 @@ def test_export_moves_traces_to_a_deterministic_gzip_and_the_records_keep_their_
         _record("ac", 0, True, _trace()), _record("ol", 0, False, _trace(replan_every=8)), _record("ac", 1, True, None)
     ]
     (run / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
-    assert report.export_records([run], study) == 3
+    assert merge.export_records([run], study) == 3
     kept = [json.loads(line) for line in (study / "results.jsonl").read_text().splitlines()]
     assert all("trace" not in r for r in kept) and all(r["replan_rate"] == 0.33 for r in kept)
     first = (study / TRACE_FILE).read_bytes()
     assert gzip.decompress(first).count(b"\n") == 2  # the record without a trace has none
-    report.export_records([run], study)
+    merge.export_records([run], study)
     assert (study / TRACE_FILE).read_bytes() == first, "rewriting the same traces must not change a byte"
-    loaded = report.load_study(study)
-    assert len(loaded.traces) == 2 and loaded.traces[report._identity(records[0])] == _trace()
+    loaded = merge.load_study(study)
+    assert len(loaded.traces) == 2 and loaded.traces[merge.record_identity(records[0])] == _trace()
 
     # a run seeded from the committed records (they hold no trace) keeps the committed traces
     seeded = tmp_path / "seeded"
     seeded.mkdir()
     (seeded / "results.jsonl").write_text((study / "results.jsonl").read_text())
-    report.export_records([seeded], study)
+    merge.export_records([seeded], study)
     assert (study / TRACE_FILE).read_bytes() == first
 
     # a rerun of an episode without a trace drops the stale one; the committed record of the other episodes stays
     (run / "results.jsonl").write_text(json.dumps(_record("ac", 0, False, None)) + "\n")
-    report.export_records([run], study)
+    merge.export_records([run], study)
     assert len(read_traces(study / TRACE_FILE)) == 1
 
-    page = report.render_page(report.load_studies(tmp_path / "results"), tmp_path, plots=True)
+    page = render.render_page(merge.load_studies(tmp_path / "results"), tmp_path, plots=True)
     assert "replans per step" in page and "| ol | 1 | 0/1 |" in page
     assert (study / "phases.png").is_file()
 
@@ -98,7 +98,7 @@ def test_a_malformed_or_orphaned_trace_is_refused_naming_the_file(tmp_path: Path
     (study / "results.jsonl").write_text(json.dumps(_record("ac", 0, True, None)) + "\n")
     write_traces(study / TRACE_FILE, {json.dumps([None, "other"]): _trace()})
     with pytest.raises(ValueError, match="traces have no record"):
-        report.load_study(study)
+        merge.load_study(study)
     (study / TRACE_FILE).write_bytes(gzip.compress(b'{"id": [null, "k"], "trace": {"replanned": "yes"}}\n'))
     with pytest.raises(RecordError, match=rf"{TRACE_FILE}:1: .*trace must be"):
         read_traces(study / TRACE_FILE)

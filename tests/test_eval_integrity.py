@@ -371,7 +371,7 @@ def test_a_fresh_folder_resumes_from_the_committed_trimmed_records_and_runs_only
     """``--resume-from``: a fresh clone has the study's committed records but no run folder; the episodes those
     records hold are seeded, not run again (a trimmed record has no ``wall_s``), records of another setup are
     ignored, and the rest runs."""
-    from eval_libero.reporting.report import export_records
+    from eval_libero.reporting.merge import export_records
 
     argv = ["--policy", "scripted", "--methods", "cl", "--tasks", "0", "--P", "0", "--seeds", "1"]
     assert _run(tmp_path, *argv, "--episodes", "2") == 0

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from eval_libero.reporting import report
+from eval_libero.reporting import merge, render, report, runner
 from eval_libero.reporting.stats import mcnemar_exact_p, newcombe_paired_interval, paired_comparison
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,7 +85,7 @@ def test_page_reports_paired_differences_errors_and_incomplete_cells(tmp_path: P
     records += [_record("sg+ac", 0, 0, i, True) for i in range(10, 13)]
     records += [_record("sg+ac", 0, 0, 13, False, error="RuntimeError: boom")]
     _study(tmp_path / "results" / "main", records)
-    page = report.render_page(report.load_studies(tmp_path / "results"), tmp_path, plots=False)
+    page = render.render_page(merge.load_studies(tmp_path / "results"), tmp_path, plots=False)
     assert "| ol | 50 % [15, 85] (2/4) | 50 % [15, 85] (2/4) |" in page
     assert "| cl | 100 % [51, 100] (4/4) | 100 % [51, 100] (4/4) |" in page
     assert "(3/3), 1 err" in page  # the error is counted apart, not as a failure
@@ -102,14 +102,14 @@ def test_an_arm_planned_on_fewer_init_states_is_complete_at_its_own_n(tmp_path: 
     arms = [{"label": "ol", "method": "ol"}, {"label": "cl", "method": "cl"},
             {"label": "sg+ac", "method": "sg+ac", "inits": [10, 11]}]
     _study(tmp_path / "results" / "main", records, arms=arms)
-    page = report.render_page(report.load_studies(tmp_path / "results"), tmp_path, plots=False)
+    page = render.render_page(merge.load_studies(tmp_path / "results"), tmp_path, plots=False)
     assert "20 of 20 planned episodes have an outcome (complete); 6 of 6 cells complete" in page
     assert "sg+ac: init states 10–11, 2 per cell" in page
     arms[2]["inits"] = [10, 20]  # not the study's init states
     (tmp_path / "results" / "main" / "study.json").write_text(json.dumps({
         **json.loads((tmp_path / "results" / "main" / "study.json").read_text()), "arms": arms}))
     with pytest.raises(ValueError, match=r"arm 'sg\+ac': inits must be a non-empty list of the study's init"):
-        report.load_studies(tmp_path / "results")
+        merge.load_studies(tmp_path / "results")
 
 
 def test_a_record_matching_two_arms_and_a_bad_plan_are_refused(tmp_path: Path) -> None:
@@ -117,12 +117,12 @@ def test_a_record_matching_two_arms_and_a_bad_plan_are_refused(tmp_path: Path) -
                                                                     "params": {"delta_t": 1}}]
     _study(tmp_path / "r" / "s", [_record("sg", 1, 0, 10, True, w=1.0, delta_t=1)], arms=arms)
     with pytest.raises(ValueError, match="matches arms"):
-        report.load_studies(tmp_path / "r")
+        merge.load_studies(tmp_path / "r")
     bad = tmp_path / "b" / "s"
     bad.mkdir(parents=True)
     (bad / "study.json").write_text(json.dumps({"title": "x"}))
     with pytest.raises(ValueError, match="missing key 'kind'"):
-        report.load_study(bad)
+        merge.load_study(bad)
 
 
 def test_export_trims_records_keeps_the_current_one_per_key_and_skips_a_torn_line(tmp_path: Path) -> None:
@@ -131,13 +131,13 @@ def test_export_trims_records_keeps_the_current_one_per_key_and_skips_a_torn_lin
     first, second = _record("ol", 0, 0, 10, False), _record("ol", 0, 0, 10, True)
     (run / "results.jsonl").write_text(json.dumps(first) + "\n" + json.dumps(second) + "\n" + '{"key": [')
     study = _study(tmp_path / "results" / "main", [])
-    assert report.export_records([run], study) == 1
+    assert merge.export_records([run], study) == 1
     (kept,) = [json.loads(line) for line in (study / "results.jsonl").read_text().splitlines()]
-    assert kept["success"] is True and "trace" not in kept and set(kept) <= set(report.KEPT_FIELDS)
+    assert kept["success"] is True and "trace" not in kept and set(kept) <= set(merge.KEPT_FIELDS)
     other = tmp_path / "other"  # the same episode key from another run setup (another policy) is kept apart
     other.mkdir()
     (other / "results.jsonl").write_text(json.dumps({**first, "setup": "b"}) + "\n")
-    assert report.export_records([run, other], study) == 2
+    assert merge.export_records([run, other], study) == 2
 
 
 def test_export_merges_into_the_committed_records_and_never_drops_one(tmp_path: Path) -> None:
@@ -146,7 +146,7 @@ def test_export_merges_into_the_committed_records_and_never_drops_one(tmp_path: 
     run.mkdir()
     (run / "results.jsonl").write_text(json.dumps(_record("ol", 0, 0, 11, True)) + "\n"
                                        + json.dumps(_record("ol", 0, 0, 12, True)) + "\n")
-    assert report.export_records([run], study) == 3
+    assert merge.export_records([run], study) == 3
     by_init = {r["init"]: r["success"] for r in map(json.loads, (study / "results.jsonl").read_text().splitlines())}
     assert by_init == {10: True, 11: True, 12: True}  # kept, replaced by the run's record, added
 
@@ -162,9 +162,9 @@ def test_export_keeps_each_records_platform_and_the_page_says_which_ran_them(tmp
     run.mkdir()
     (run / "results.jsonl").write_text(json.dumps({**_record("ol", 0, 0, 11, True), "platform": platform_id()}) + "\n")
     (run / "run_config.json").write_text(json.dumps({"platform": {"id": platform_id(), **info}}))
-    assert report.export_records([run], study) == 2
-    assert json.loads((study / report.PLATFORM_FILE).read_text()) == {platform_id(): info}
-    page = report.render_page(report.load_studies(tmp_path / "results"), tmp_path, plots=False)
+    assert merge.export_records([run], study) == 2
+    assert json.loads((study / merge.PLATFORM_FILE).read_text()) == {platform_id(): info}
+    page = render.render_page(merge.load_studies(tmp_path / "results"), tmp_path, plots=False)
     assert f"Records by platform: `{platform_id()}` ({info['cpu']}, torch {info['torch']}" in page
     assert "not recorded (written before records carried it): 1." in page
 
@@ -196,10 +196,10 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
         groups=[{"title": "ol", "param": "realtime.latency_ms", "arms": ["ol L=0", "ol L=100"]}],
         check_against={"study": "main", "where": {"realtime.latency_ms": 0.0}, "text": "L = 0 against main"},
     )
-    studies = report.load_studies(results)
+    studies = merge.load_studies(results)
     assert len(studies["rt"].outcomes("ol L=0", 1.0)) == 4  # main's ol records only, not rt's own L = 0 ones
     assert len(studies["rt"].outcomes("ol L=100", 1.0)) == 4
-    page = report.render_page(studies, tmp_path, plots=True)
+    page = render.render_page(studies, tmp_path, plots=True)
     assert "| ol L=100 | 1 | 50 % [15, 85] (2/4) | -25 [" in page  # paired with main's ol on the 4 episodes
     assert "L = 0 against main: 2 episodes are in both; 2 have the same outcome and 1 the same" in page
     assert (results / "rt" / "sweeps.png").is_file()
@@ -210,7 +210,7 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
                     "arms": [{"label": "ol L=0", "method": "ol", "from": "nowhere"}]})
     )
     with pytest.raises(ValueError, match="takes its records from 'nowhere'"):
-        report.load_studies(results)
+        merge.load_studies(results)
 
 
 def test_a_table_study_shows_its_reproduction_check_against_the_study_it_pairs_with(tmp_path: Path) -> None:
@@ -222,7 +222,7 @@ def test_a_table_study_shows_its_reproduction_check_against_the_study_it_pairs_w
     _study(results / "report", [*rerun, _record("cl", 1, 0, 10, True)], P=[1], main=False,
            references=["ol"], arms=[{"label": "ol", "method": "ol", "from": "main"}, {"label": "cl", "method": "cl"}],
            check_against={"study": "main", "where": {"method": "ol"}, "text": "OL rerun"})
-    page = report.render_page(report.load_studies(results), tmp_path, plots=False)
+    page = render.render_page(merge.load_studies(results), tmp_path, plots=False)
     assert "Check — OL rerun: 2 episodes are in both; 2 have the same outcome and 1 the same" in page
 
 
@@ -241,7 +241,7 @@ def test_the_matrix_pairs_each_method_with_the_reference_in_the_same_column(tmp_
     _study(tmp_path / "r" / "rt", records, kind="sweep", P=[1], references=["ol L=0"], arms=arms, matrix=matrix,
            groups=[{"title": m, "param": "realtime.latency_ms", "arms": [f"{m} L=0", f"{m} L=100"]} for m in
                    ("ol", "cl")])
-    page = report.render_page(report.load_studies(tmp_path / "r"), tmp_path, plots=False)
+    page = render.render_page(merge.load_studies(tmp_path / "r"), tmp_path, plots=False)
     assert "| ol | 100 % [51, 100] (4/4) | 50 % [15, 85] (2/4) |" in page
     assert "| cl | 25 % [5, 70] (1/4) | 100 % [51, 100] (4/4) |" in page
     assert "| cl | -75 [" in page and "| +50 [" in page  # cl vs ol at L=0, and at L=100: not vs ol L=0 (+0)
@@ -249,12 +249,12 @@ def test_the_matrix_pairs_each_method_with_the_reference_in_the_same_column(tmp_
     bad = {**matrix, "rows": ["ol", "sg"]}
     _study(tmp_path / "b" / "rt", records, kind="sweep", P=[1], arms=arms, matrix=bad, groups=[])
     with pytest.raises(ValueError, match=r"matrix names arms it does not have: \['sg L=0', 'sg L=100'\]"):
-        report.render_page(report.load_studies(tmp_path / "b"), tmp_path, plots=False)
+        render.render_page(merge.load_studies(tmp_path / "b"), tmp_path, plots=False)
 
 
 def test_committed_results_page_is_generated_from_the_committed_records() -> None:
-    studies = report.load_studies(REPO / "docs" / "results")
-    expected = report.render_page(studies, REPO / "docs", plots=False)
+    studies = merge.load_studies(REPO / "docs" / "results")
+    expected = render.render_page(studies, REPO / "docs", plots=False)
     current = (REPO / "docs" / "RESULTS.md").read_text(encoding="utf-8")
     assert current == expected, (
         "docs/RESULTS.md is out of date with docs/results/: run `python -m eval_libero.reporting.report`"
@@ -269,9 +269,9 @@ def test_run_seeds_each_command_from_the_study_and_its_reference_study(tmp_path:
     _study(results / "inv", [_record("sg", 1, 0, 10, True)], kind="sweep", reference_study="main",
            commands=[["--methods", "sg"], ["--methods", "ac"]])
     calls: list[list[str]] = []
-    monkeypatch.setattr(report.subprocess, "call", lambda args: calls.append(args) or 0)
+    monkeypatch.setattr(runner.subprocess, "call", lambda args: calls.append(args) or 0)
     monkeypatch.chdir(tmp_path)
-    assert report._run_study("inv", None, results) == 0
+    assert runner.run_study("inv", None, results) == 0
     assert len(calls) == 2
     for args in calls:
         i = args.index("--resume-from")
@@ -293,7 +293,7 @@ def _rendered_figures(results: Path, tmp_path: Path, monkeypatch: pytest.MonkeyP
     with monkeypatch.context() as m, warnings.catch_warnings():
         m.setattr(plt, "close", lambda fig: (figures.append(fig), real_close(fig)))
         warnings.simplefilter("error")
-        report.render_page(report.load_studies(results), tmp_path, plots=True)
+        render.render_page(merge.load_studies(results), tmp_path, plots=True)
     return figures
 
 

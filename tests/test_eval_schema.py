@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval_libero.reporting import report
+from eval_libero.reporting import merge, report
 from eval_libero.run.records import ResultsFileWarning, ResultsWriter, read_results
 from eval_libero.run.schema import RecordError, check_record, record_problem
 
@@ -75,7 +75,7 @@ def test_export_refuses_a_string_success_naming_the_file_and_line(tmp_path: Path
     run.mkdir()
     (run / "results.jsonl").write_text(json.dumps(_record(10)) + "\n" + json.dumps(_record(11, success="false")) + "\n")
     with pytest.raises(RecordError, match=r"run/results.jsonl:2: malformed record: success must be true or false"):
-        report.export_records([run], study)
+        merge.export_records([run], study)
     assert (study / "results.jsonl").read_bytes() == before  # nothing exported
     with pytest.raises(SystemExit) as exited:
         report.main(["--results", str(tmp_path / "results"), "export", "main", "--from", str(run)])
@@ -101,7 +101,7 @@ def test_export_still_skips_the_torn_last_line_of_a_running_sgac_eval(tmp_path: 
     run = tmp_path / "run"
     run.mkdir()
     (run / "results.jsonl").write_text(json.dumps(_record(10)) + "\n" + json.dumps(_record(11))[:30])
-    assert report.export_records([run], study) == 1
+    assert merge.export_records([run], study) == 1
 
 
 def test_the_page_and_check_refuse_a_committed_malformed_record(
@@ -116,7 +116,7 @@ def test_the_page_and_check_refuse_a_committed_malformed_record(
     assert exited.value.code == 2
     assert "main/results.jsonl:2: malformed record: success must be true or false" in capsys.readouterr().err
     with pytest.raises(RecordError, match=":2: "):
-        report.load_studies(results)
+        merge.load_studies(results)
     assert not page.exists()
 
 

@@ -295,7 +295,8 @@ def _study(results: Path, name: str, **spec: object) -> Path:
 
 
 def test_report_run_refuses_a_study_that_loads_a_py_policy_or_reaches_outside_its_results(tmp_path: Path) -> None:
-    from eval_libero.reporting.report import check_study_is_safe, main
+    from eval_libero.reporting.report import main
+    from eval_libero.reporting.runner import check_study_is_safe
 
     results = tmp_path / "results"
     marker = tmp_path / "ran"
@@ -324,7 +325,7 @@ def test_the_run_folder_and_study_readers_read_every_file_alike(tmp_path: Path) 
     study; a line that is no record is skipped by the first (with a warning) and refused by the second, naming it."""
     import warnings
 
-    from eval_libero.reporting.report import _read_jsonl
+    from eval_libero.reporting.merge import read_records
     from eval_libero.run.schema import RecordError
 
     base = {"method": "cl", "params": {}, "P": 0.0, "task": 0, "init": 0, "seed": 1, "success": True, "steps": 3,
@@ -332,11 +333,11 @@ def test_the_run_folder_and_study_readers_read_every_file_alike(tmp_path: Path) 
     first, second = json.dumps({**base, "key": "a"}).encode(), json.dumps({**base, "key": "b"}).encode()
     path = tmp_path / RESULTS_FILE
     path.write_bytes(b"\xef\xbb\xbf" + first + b"\r\n\x00" + second + b"\n")
-    assert [r["key"] for r in read_results(path)] == [r["key"] for r in _read_jsonl(path)] == ["a", "b"]
+    assert [r["key"] for r in read_results(path)] == [r["key"] for r in read_records(path)] == ["a", "b"]
     path.write_bytes(first + b"\n" + b'{"key": "c", "success": "false"}\n' + second + b"\n")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert [r["key"] for r in read_results(path)] == ["a", "b"]
     assert any(f"{path}:2:" in str(w.message) for w in caught)
     with pytest.raises(RecordError, match=rf"{path}:2: malformed record: a record without"):
-        _read_jsonl(path)
+        read_records(path)

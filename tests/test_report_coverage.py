@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from eval_libero.reporting.report import load_studies, render_page
+from eval_libero.reporting.merge import load_studies
+from eval_libero.reporting.render import render_page
 from eval_libero.reporting.stats import mean_interval, paired_mean_difference
 
 
@@ -53,7 +54,8 @@ def test_a_coverage_study_renders_means_quoted_rows_and_paired_differences(tmp_p
 
 
 def test_coverage_curves_average_the_committed_traces_holding_an_early_end(tmp_path: Path) -> None:
-    from eval_libero.reporting.report import coverage_curves, load_study
+    from eval_libero.reporting.merge import load_study
+    from eval_libero.reporting.plots import coverage_curves
     from eval_libero.reporting.traces import TRACE_FILE, write_traces
 
     folder = tmp_path / "curves"
