@@ -1,5 +1,5 @@
 """The results page's modules: each imports, and the page's text is rendered, without importing matplotlib (only a
-drawn figure needs it)."""
+drawn figure needs it); the paper's quoted tables and claims are one consistent table."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 MODULES = ("study", "merge", "render", "plots", "runner", "report")
@@ -32,3 +34,13 @@ def test_the_reporting_modules_and_the_page_text_do_not_import_matplotlib(tmp_pa
     assert done.returncode == 0, done.stderr
     assert all(f"`{name}`" in done.stdout for name in STUDIES)  # both studies are on the page
     assert not list((tmp_path / "results").glob("*/*.png"))  # and no figure was drawn
+
+
+def test_every_paper_claim_is_under_a_quoted_table_and_every_table_has_claims() -> None:
+    from eval_libero.reporting.render import PAPER_CLAIMS, PAPER_TABLES, PaperTable
+
+    names = [t.name for t in PAPER_TABLES]
+    assert len(set(names)) == len(names)
+    assert {c.table for c in PAPER_CLAIMS} == set(names)
+    with pytest.raises(ValueError, match="paper table 'T', row 'x': 1 values for 2 levels"):
+        PaperTable("T", "", (0, 1), (("x", (0.5,)),), False, "")

@@ -7,7 +7,7 @@ to each reference (Newcombe interval, exact McNemar p; :mod:`eval_libero.reporti
 "worse": the paired interval excludes 0). Sweeps add their groups and ``matrix``; studies with committed traces
 their replans, freshness and similarity (:mod:`eval_libero.reporting.traces`); every study its model compute per
 control step. The page ends with the paper's published numbers and claims, which are data in one place
-(:data:`PAPER_TABLES`, :data:`PAPER_SENSITIVITY`), checked on the main study's paired episodes.
+(:data:`PAPER_TABLES`, :data:`PAPER_CLAIMS`, :data:`PAPER_SENSITIVITY`), checked on the main study's paired episodes.
 
 Invariant: no number on the page is typed by hand except the quoted published ones, and the text does not depend on
 whether the figures (:mod:`eval_libero.reporting.plots`) are drawn.
@@ -36,27 +36,18 @@ from eval_libero.reporting.study import FROM_STUDY, Arm, Study, episode_id, reco
 from eval_libero.reporting.summary import wilson_interval
 from eval_libero.reporting.traces import PHASES, TRACE_FILE, phase_stats, plot_phases
 
-__all__ = ["PAGE", "PAPER_SENSITIVITY", "PAPER_TABLES", "Claim", "PaperTable", "render_page"]
+__all__ = ["PAGE", "PAPER_CLAIMS", "PAPER_SENSITIVITY", "PAPER_TABLES", "Claim", "PaperTable", "render_page"]
 
 PAGE = Path("docs/RESULTS.md")
 """The page (the CLI's ``--page`` default); plots are linked relative to its folder."""
 
 
 @dataclass(frozen=True)
-class Claim:
-    """One of the paper's claims, checked on the main study's paired episodes: arm ``arm`` against arm ``against``
-    (labels of the main study's arms; a claim whose arms the main study lacks is left off the page)."""
-
-    arm: str
-    against: str
-    text: str
-    """The claim in words, e.g. ``"SG + AC beats vanilla"``."""
-
-
-@dataclass(frozen=True)
 class PaperTable:
-    """One of the paper's tables: its numbers, quoted on the page, and its claims, checked on this harness."""
+    """One of the paper's tables, its numbers quoted on the page; its claims are :data:`PAPER_CLAIMS`."""
 
+    name: str
+    """What the claims call it, e.g. ``"Table 1"``."""
     quoting: str
     """What the table is, up to its numbers."""
     levels: tuple[float, ...]
@@ -67,12 +58,12 @@ class PaperTable:
     """Quote each value as a percentage with its P; else as fractions (3 decimals) followed by the P once."""
     checking: str
     """How its claims are checked here, after its numbers."""
-    claims: tuple[Claim, ...]
 
     def __post_init__(self) -> None:
         for name, values in self.rows:
             if len(values) != len(self.levels):
-                raise ValueError(f"paper table row {name!r}: {len(values)} values for {len(self.levels)} levels")
+                raise ValueError(f"paper table {self.name!r}, row {name!r}: {len(values)} values for "
+                                 f"{len(self.levels)} levels")
 
     def paragraph(self) -> str:
         """The page's paragraph: :attr:`quoting`, the rows' numbers, :attr:`checking`."""
@@ -86,8 +77,22 @@ class PaperTable:
         return self.quoting + "; ".join(f"{name} {quote(values)}" for name, values in self.rows) + self.checking
 
 
+@dataclass(frozen=True)
+class Claim:
+    """One of the paper's claims, checked on the main study's paired episodes: arm ``arm`` against arm ``against``
+    (labels of the main study's arms; a claim whose arms the main study lacks is left off the page)."""
+
+    table: str
+    """The :attr:`PaperTable.name` of the table the claim is drawn from."""
+    arm: str
+    against: str
+    text: str
+    """The claim in words, e.g. ``"SG + AC beats vanilla"``."""
+
+
 PAPER_TABLES: tuple[PaperTable, ...] = (
     PaperTable(  # So et al., Table 1 (Push-T, mean ± s.d. over 3 seeds × 100 episodes; the means quoted)
+        name="Table 1",
         quoting="The paper's Table 1 (Push-T, a moving T-block, mean ± s.d. over 3 × 100 episodes), quoted: ",
         levels=(0, 1, 2, 3),
         rows=(
@@ -99,14 +104,9 @@ PAPER_TABLES: tuple[PaperTable, ...] = (
         percent=False,
         checking=". Its claims, checked on this harness's paired episodes (\"better\"/\"worse\": the 95 % interval of "
         "the paired difference excludes 0; in brackets the difference and its interval, percentage points):",
-        claims=(
-            Claim("sg+ac", "ol", "SG + AC beats vanilla"),
-            Claim("bid", "ol", "BID beats vanilla"),
-            Claim("ema", "ol", "EMA is not better than vanilla"),
-            Claim("sg+ac", "bid", "SG + AC beats BID"),
-        ),
     ),
     PaperTable(  # So et al., the LIBERO table (pi0 and OpenVLA-OFT on moving-target LIBERO)
+        name="LIBERO",
         quoting="The paper's LIBERO table (π0 and OpenVLA-OFT on moving-target LIBERO, quoted; the paper prints the "
         "same numbers for both models): ",
         levels=(1, 5),
@@ -118,14 +118,20 @@ PAPER_TABLES: tuple[PaperTable, ...] = (
         percent=True,
         checking=". Its claims, checked here with the built-in DiffusionPolicy (another policy; P is this harness's "
         "plate speed in cm/s, and the paper's LIBERO scale may differ):",
-        claims=(
-            Claim("cl", "ol", "closed loop is worse than open loop"),
-            Claim("sg+ac", "ol", "SG + AC beats open loop"),
-            Claim("sg+ac", "cl", "SG + AC beats closed loop"),
-        ),
     ),
 )
-"""The paper's tables the page quotes and whose claims it checks, in page order."""
+"""The paper's tables the page quotes, in page order."""
+
+PAPER_CLAIMS: tuple[Claim, ...] = (
+    Claim("Table 1", "sg+ac", "ol", "SG + AC beats vanilla"),
+    Claim("Table 1", "bid", "ol", "BID beats vanilla"),
+    Claim("Table 1", "ema", "ol", "EMA is not better than vanilla"),
+    Claim("Table 1", "sg+ac", "bid", "SG + AC beats BID"),
+    Claim("LIBERO", "cl", "ol", "closed loop is worse than open loop"),
+    Claim("LIBERO", "sg+ac", "ol", "SG + AC beats open loop"),
+    Claim("LIBERO", "sg+ac", "cl", "SG + AC beats closed loop"),
+)
+"""The paper's claims the page checks, each under its table, in page order."""
 
 PAPER_SENSITIVITY = (
     "The paper's sensitivity claim (its sensitivity figure: EMA's best λ varies, AC is robust to τ), on the "
@@ -688,9 +694,9 @@ def _sensitivity_lines(studies: Mapping[str, Study]) -> list[str]:
 
 
 def _paper_section(studies: Mapping[str, Study]) -> list[str]:
-    """Each of :data:`PAPER_TABLES`: its quoted numbers, then its claims checked on the main study (the table study
-    with ``"main": true``); then the paper's sensitivity claim (:data:`PAPER_SENSITIVITY`) where a study measures
-    it."""
+    """Each of :data:`PAPER_TABLES`: its quoted numbers, then its claims (:data:`PAPER_CLAIMS`) checked on the main
+    study (the table study with ``"main": true``); then the paper's sensitivity claim (:data:`PAPER_SENSITIVITY`)
+    where a study measures it."""
     main = next((s for s in studies.values() if s.spec["kind"] == "table" and s.spec.get("main")), None)
     out = ["## Against the paper", ""]
     for i, table in enumerate(PAPER_TABLES):
@@ -699,7 +705,8 @@ def _paper_section(studies: Mapping[str, Study]) -> list[str]:
         out += [table.paragraph(), ""]
         if main is None:
             return out + ["No main study has records yet.", ""]
-        out += _claims_table(main, table.claims, [float(p) for p in main.spec["P"]])
+        claims = [c for c in PAPER_CLAIMS if c.table == table.name]
+        out += _claims_table(main, claims, [float(p) for p in main.spec["P"]])
     sens = _sensitivity_lines(studies)
     if sens:
         out += ["", PAPER_SENSITIVITY, "", *sens]
