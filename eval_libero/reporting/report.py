@@ -2,7 +2,8 @@
 
 The command line, and nothing else: ``python -m eval_libero.reporting.report`` rewrites docs/RESULTS.md (and the plots
 next to each study's records) from the study folders alone (:mod:`eval_libero.reporting.study` for what a study folder
-holds); no number in the page is typed by hand. ``--check`` exits 1 when the committed page differs from what the
+holds); no number in the page is typed by hand but the paper's, quoted
+(:data:`eval_libero.reporting.render.PAPER_TABLES`). ``--check`` exits 1 when the committed page differs from what the
 data gives (a test runs it). ``run STUDY`` runs (or resumes) the study's ``sgac-eval`` commands into
 ``runs/studies/STUDY/<k>`` and merges their records into the study folder (:mod:`eval_libero.reporting.runner`);
 ``export STUDY --from DIR ...`` only merges (:func:`eval_libero.reporting.merge.export_records`). A merge never drops
