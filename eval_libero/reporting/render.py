@@ -140,6 +140,10 @@ PAPER_SENSITIVITY = (
 """The lead of the sensitivity lines (the arms compared are each study's ``sensitivity`` entries)."""
 
 
+COMPUTE_REFERENCE = "cl"
+"""The arm label the compute table divides by (``× CL``: closed loop, one call per control step), where a study has
+an arm of that label."""
+
 def _pct(x: float) -> str:
     return "–" if math.isnan(x) else f"{100 * x:.0f} %"
 
@@ -642,7 +646,7 @@ def _compute_section(study: Study) -> list[str]:
     labels = {a.label for a in study.arms}
     for (label, level), (n, evals, steps) in per.items():
         rate = evals / max(1, steps)
-        ref = per.get(("cl", level)) if "cl" in labels else None
+        ref = per.get((COMPUTE_REFERENCE, level)) if COMPUTE_REFERENCE in labels else None
         ratio = "–" if ref is None else f"{rate / (ref[1] / max(1, ref[2])):.2f}"
         out.append(f"| {label} | {level:g} | {n} | {rate:.2f} | {ratio} |")
     return [*out, ""]

@@ -232,7 +232,7 @@ def close_record(
 # ---------------------------------------------------------------------------------------------- reading
 def parse_line(line: bytes) -> tuple[dict[str, Any] | None, str]:
     """``(record, "")`` or ``(None, reason)`` for one raw line of a results file: the one parser of every reader
-    (a run folder's, which skips bad lines, and a study's, :mod:`eval_libero.reporting.report`, which refuses them).
+    (a run folder's, which skips bad lines, and a study's, :mod:`eval_libero.reporting.merge`, which refuses them).
 
     A line is UTF-8 JSON (a byte-order mark before it is allowed and ignored, as JSON's RFC 8259 permits a
     parser to) holding one record the schema accepts; NUL bytes and surrounding whitespace are stripped first."""
