@@ -332,3 +332,17 @@ def test_reference_lines_draw_the_reference_over_the_sweeps_episodes_only(
     dashed = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
     assert [line.get_label() for line in dashed] == ["ol, same episodes (n=4)"]  # main's 8 cut to the sweep's 4
     assert list(dashed[0].get_ydata()) == [1.0, 1.0]
+
+
+def test_holm_adjusts_step_down_and_interval_and_test_must_agree_for_a_verdict() -> None:
+    from eval_libero.reporting.stats import agreed_direction, holm_adjust
+
+    adjusted = holm_adjust([0.01, 0.04, float("nan"), 0.03, 0.5])
+    assert adjusted[0] == pytest.approx(0.04) and adjusted[3] == pytest.approx(0.09)
+    assert adjusted[1] == pytest.approx(0.09) and adjusted[4] == pytest.approx(0.5)  # monotone: never below a smaller p's
+    assert math.isnan(adjusted[2])
+    assert holm_adjust([0.3, 0.6]) == [0.6, 0.6]
+    assert agreed_direction((0.01, 0.2), 0.01) == 1 and agreed_direction((-0.3, -0.1), 0.001) == -1
+    assert agreed_direction((-0.1, 0.1), 0.5) == 0
+    assert agreed_direction((0.001, 0.2), 0.052) == 2  # the interval excludes 0, the exact test does not: at the margin
+    assert agreed_direction((-0.01, 0.2), 0.04) == 2

@@ -28,6 +28,8 @@ from eval_libero.reporting.plots import plot_coverage, plot_sweep, plot_table
 from eval_libero.reporting.stats import (
     PairedComparison,
     PairedMean,
+    agreed_direction,
+    holm_adjust,
     mean_interval,
     paired_comparison,
     paired_mean_difference,
@@ -161,19 +163,58 @@ def _delta(c: PairedComparison) -> str:
     return f"{100 * c.delta:+.0f} [{100 * lo:+.0f}, {100 * hi:+.0f}]"
 
 
-def _diff(c: PairedComparison) -> str:
-    return "–" if c.n == 0 else f"{_delta(c)} p={c.p_value:.2g} (n={c.n})"
-
-
-def _verdict(c: PairedComparison) -> str:
-    lo, hi = c.interval
+def _diff(c: PairedComparison, holm: float | None = None) -> str:
+    """The paired difference, its interval and exact p, and the Holm-adjusted p when the comparison is one of a
+    family (``None``: a single comparison)."""
     if c.n == 0:
-        return "not measured"
-    if lo > 0:
-        return "better"
-    if hi < 0:
-        return "worse"
-    return "no detectable difference"
+        return "–"
+    adjusted = "" if holm is None else f", Holm {holm:.2g}"
+    return f"{_delta(c)} p={c.p_value:.2g}{adjusted} (n={c.n})"
+
+
+VERDICTS = ("better", "worse", "at the margin", "no detectable difference")
+"""The words of the generated findings: *better* / *worse* when the 95 % interval excludes 0 and the test's p < 0.05
+agree, *at the margin* when one of them excludes "no difference" and the other does not."""
+
+
+WORDS = ("better / worse: the 95 % interval excludes 0 and the test's p < 0.05, before any correction; at the margin: "
+         "one of the two does and the other does not; Holm: the p adjusted for the study's comparisons")
+
+
+def _verdict(interval: tuple[float, float], p_value: float) -> str:
+    return {1: "better", -1: "worse", 0: "no detectable difference", 2: "at the margin"}[
+        agreed_direction(interval, p_value)
+    ]
+
+
+Family = dict[tuple[str, str, float], tuple[Any, float]]
+"""(reference, arm, P) → (paired comparison, its Holm-adjusted p over the study's comparisons of one outcome)."""
+
+
+def _family(studies: Mapping[str, Study], study: Study, levels: Sequence[float], metric: str | None) -> Family:
+    """Every paired comparison of ``study`` (each arm against each reference at each P) of one outcome: success
+    (``metric`` ``None``, McNemar) or ``metric`` (paired t), with Holm's adjustment over all of them."""
+    keys, comparisons = [], []
+    for ref in study.spec.get("references", []):
+        ref_study = reference_study_of(studies, study, ref)
+        for arm in study.arms:
+            if arm.label == ref:
+                continue
+            for p in levels:
+                if metric is None:
+                    c: Any = paired_comparison(study.outcomes(arm.label, p), ref_study.outcomes(ref, p))
+                else:
+                    c = paired_mean_difference(study.values(arm.label, p, metric), ref_study.values(ref, p, metric))
+                keys.append((ref, arm.label, p))
+                comparisons.append(c)
+    pvals = [c.p_value if c.n >= (1 if metric is None else 2) else math.nan for c in comparisons]
+    adjusted = holm_adjust(pvals)
+    return {k: (c, h) for k, c, h in zip(keys, comparisons, adjusted, strict=True)}
+
+
+def _holm_note(family: Family) -> str:
+    m = sum(1 for _, h in family.values() if not math.isnan(h))
+    return f"Holm: p adjusted over the study's {m} paired comparisons of this outcome"
 
 
 
@@ -272,19 +313,19 @@ def _words(verdicts: Mapping[str, Sequence[str]]) -> str:
     return "; ".join(f"{k}: {', '.join(v)}" for k, v in verdicts.items() if v)
 
 
-def _findings(studies: Mapping[str, Study], study: Study, labels: Sequence[str], level: float) -> list[str]:
+def _findings(study: Study, family: Family, labels: Sequence[str], level: float) -> list[str]:
     """One generated line per reference: which of ``labels`` are better / worse than it at ``level`` (the paired
-    95 % interval excludes 0) and which show no detectable difference; episodes paired as in the tables."""
+    95 % interval and the exact test agree), at the margin (they disagree) or show no detectable difference, each
+    with its Holm-adjusted p; episodes paired as in the tables."""
     lines = []
     for ref in study.spec.get("references", []):
-        ref_outcomes = reference_study_of(studies, study, ref).outcomes(ref, level)
-        verdicts: dict[str, list[str]] = {"better": [], "worse": [], "no detectable difference": []}
+        verdicts: dict[str, list[str]] = {v: [] for v in VERDICTS}
         for label in labels:
             if label == ref:
                 continue
-            c = paired_comparison(study.outcomes(label, level), ref_outcomes)
+            c, holm = family[(ref, label, level)]
             if c.n:
-                verdicts[_verdict(c)].append(f"{label} ({100 * c.delta:+.0f})")
+                verdicts[_verdict(c.interval, c.p_value)].append(f"{label} ({100 * c.delta:+.0f}, Holm {holm:.2g})")
         if any(verdicts.values()):
             lines.append(
                 f"- P={level:g}, against {ref}: "
@@ -303,13 +344,13 @@ def _mean_cell(values: Sequence[float]) -> str:
     return f"{mean:.3f} [{low:.3f}, {high:.3f}] (n={len(values)})"
 
 
-def _mean_diff(c: PairedMean) -> str:
+def _mean_diff(c: PairedMean, holm: float) -> str:
     if c.n == 0:
         return "–"
     lo, hi = c.interval
     if math.isnan(lo):
         return f"{c.delta:+.3f} (n={c.n})"
-    return f"{c.delta:+.3f} [{lo:+.3f}, {hi:+.3f}] p={c.p_value:.2g} (n={c.n})"
+    return f"{c.delta:+.3f} [{lo:+.3f}, {hi:+.3f}] p={c.p_value:.2g}, Holm {holm:.2g} (n={c.n})"
 
 
 def _metric_section(studies: Mapping[str, Study], study: Study, levels: Sequence[float]) -> list[str]:
@@ -341,37 +382,32 @@ def _metric_section(studies: Mapping[str, Study], study: Study, levels: Sequence
                 values = list(study.values(arm.label, p, metric).values())
                 row.append(f"{sum(min(1.0, v / 0.95) for v in values) / len(values):.3f}" if values else "–")
             out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    family = _family(studies, study, levels, metric)
     for ref in study.spec.get("references", []):
-        ref_study = reference_study_of(studies, study, ref)
-        out += ["", f"Paired difference in {name} to **{ref}** on the same episodes, 95 % t interval, paired t p:", ""]
+        out += ["", f"Paired difference in {name} to **{ref}** on the same episodes, 95 % t interval, paired t p "
+                f"({_holm_note(family)}):", ""]
         out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
         out.append("|---|" + "---|" * len(levels))
         for arm in study.arms:
             if arm.label == ref:
                 continue
-            row = [
-                _mean_diff(paired_mean_difference(study.values(arm.label, p, metric), ref_study.values(ref, p, metric)))
-                for p in levels
-            ]
+            row = [_mean_diff(*family[(ref, arm.label, p)]) for p in levels]
             out.append(f"| {arm.label} | " + " | ".join(row) + " |")
     lines = []
     for ref in study.spec.get("references", []):
-        ref_study = reference_study_of(studies, study, ref)
         for p in levels:
-            verdicts: dict[str, list[str]] = {"better": [], "worse": [], "no detectable difference": []}
+            verdicts: dict[str, list[str]] = {v: [] for v in VERDICTS}
             for arm in study.arms:
                 if arm.label == ref:
                     continue
-                c = paired_mean_difference(study.values(arm.label, p, metric), ref_study.values(ref, p, metric))
+                c, holm = family[(ref, arm.label, p)]
                 if c.n < 2:
                     continue
-                lo, hi = c.interval
-                verdict = "better" if lo > 0 else "worse" if hi < 0 else "no detectable difference"
-                verdicts[verdict].append(f"{arm.label} ({c.delta:+.3f})")
+                verdicts[_verdict(c.interval, c.p_value)].append(f"{arm.label} ({c.delta:+.3f}, Holm {holm:.2g})")
             if any(verdicts.values()):
                 lines.append(f"- P={p:g}, against {ref}: " + _words(verdicts) + ".")
     if lines:
-        out += ["", f"In words (generated from the paired differences in {name} above):", ""] + lines
+        out += ["", f"In words (generated from the paired differences in {name} above; " + WORDS + "):", ""] + lines
     return out + [""]
 
 
@@ -391,20 +427,21 @@ def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
             err = study.errors(arm.label, p)
             cells.append(_cell(sum(o.values()), len(o)) + (f", {err} err" if err else ""))
         out.append(f"| {arm.label} | " + " | ".join(cells) + " |")
+    family = _family(studies, study, levels, None)
     for ref in study.spec.get("references", []):
-        ref_study = reference_study_of(studies, study, ref)
         out += ["", f"Paired difference to **{ref}** on the same episodes, percentage points, 95 % Newcombe interval, "
-                "exact McNemar p:", ""]
+                f"exact McNemar p ({_holm_note(family)}):", ""]
         out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
         out.append("|---|" + "---|" * len(levels))
         for arm in study.arms:
             if arm.label == ref:
                 continue
-            row = [_diff(paired_comparison(study.outcomes(arm.label, p), ref_study.outcomes(ref, p))) for p in levels]
+            row = [_diff(*family[(ref, arm.label, p)]) for p in levels]
             out.append(f"| {arm.label} | " + " | ".join(row) + " |")
-    found = [line for p in levels for line in _findings(studies, study, [a.label for a in study.arms], p)]
+    found = [line for p in levels for line in _findings(study, family, [a.label for a in study.arms], p)]
     if found:
-        out += ["", "In words (generated from the paired differences above; differences in percentage points):", ""]
+        out += ["", "In words (generated from the paired differences above; differences in percentage points; " + WORDS
+                + "):", ""]
         out += found
     out.append("")
     return out
@@ -464,25 +501,34 @@ def _matrix_section(studies: Mapping[str, Study], study: Study) -> list[str]:
             o = study.outcomes(f"{row} {c}", level)
             cells.append(_cell(sum(o.values()), len(o)))
         out.append(f"| {row} | " + " | ".join(cells) + " |")
+    pairs = [(row, c) for row in rows if row != ref for c in columns]
+    comps = [
+        paired_comparison(study.outcomes(f"{r} {c}", level), study.outcomes(f"{ref} {c}", level)) for r, c in pairs
+    ]
+    holm = dict(zip(pairs, holm_adjust([x.p_value if x.n else math.nan for x in comps]), strict=True))
+    comp_of = dict(zip(pairs, comps, strict=True))
+    m = sum(1 for x in comps if x.n)
     out += ["", f"Paired difference to **{ref} in the same column** on the same episodes, percentage points, 95 % "
-            "Newcombe interval, exact McNemar p:", "", header, rule]
+            f"Newcombe interval, exact McNemar p (Holm: adjusted over the table's {m} comparisons):", "", header, rule]
     verdicts: dict[str, dict[str, list[str]]] = {c: {} for c in columns}
     for row in rows:
         if row == ref:
             continue
         cells = []
         for c in columns:
-            comp = paired_comparison(study.outcomes(f"{row} {c}", level), study.outcomes(f"{ref} {c}", level))
-            cells.append(_diff(comp))
+            comp = comp_of[(row, c)]
+            cells.append(_diff(comp, holm[(row, c)]))
             if comp.n:
-                verdicts[c].setdefault(_verdict(comp), []).append(f"{row} ({100 * comp.delta:+.0f})")
+                verdicts[c].setdefault(_verdict(comp.interval, comp.p_value), []).append(
+                    f"{row} ({100 * comp.delta:+.0f}, Holm {holm[(row, c)]:.2g})"
+                )
         out.append(f"| {row} | " + " | ".join(cells) + " |")
     found = [
         f"- {c}, against {ref} {c}: {_words(found_c)}."
         for c, found_c in verdicts.items() if found_c
     ]
     if found:
-        out += ["", "In words (generated; differences in percentage points):", "", *found]
+        out += ["", "In words (generated; differences in percentage points; " + WORDS + "):", "", *found]
     return [*out, ""]
 
 
@@ -491,19 +537,21 @@ def _sweep_section(studies: Mapping[str, Study], study: Study, plots: list[str])
     out += _check_lines(studies, study)
     out += _matrix_section(studies, study)
     refs = study.spec.get("references", [])
+    levels = [float(v) for v in study.spec["P"]]
+    family = _family(studies, study, levels, None)
+    if study.spec.get("groups"):
+        out += [f"Δ: paired difference on the same episodes, percentage points, 95 % Newcombe interval, exact McNemar "
+                f"p ({_holm_note(family)}).", ""]
     for group in study.spec.get("groups", []):
         out += [f"### {group['title']}", ""]
         out.append("| arm | P | success | " + " | ".join(f"Δ to {r}" for r in refs) + " |")
         out.append("|---|---|---|" + "---|" * len(refs))
         for label in group["arms"]:
-            for p in (float(v) for v in study.spec["P"]):
+            for p in levels:
                 o = study.outcomes(label, p)
-                diffs = [
-                    _diff(paired_comparison(o, reference_study_of(studies, study, r).outcomes(r, p))) for r in refs
-                ]
+                diffs = ["–" if label == r else _diff(*family[(r, label, p)]) for r in refs]
                 out.append(f"| {label} | {p:g} | {_cell(sum(o.values()), len(o))} | " + " | ".join(diffs) + " |")
-        found = [line for p in (float(v) for v in study.spec["P"]) for line in
-                 _findings(studies, study, group["arms"], p)]
+        found = [line for p in levels for line in _findings(study, family, group["arms"], p)]
         out += ([""] + found) if found else []
         out.append("")
     if plots:
@@ -664,7 +712,7 @@ def _claims_table(main: Study, claims: Sequence[Claim], levels: Sequence[float])
         row = []
         for p in levels:
             c = paired_comparison(main.outcomes(a, p), main.outcomes(r, p))
-            row.append(f"{_verdict(c)} ({_delta(c)})" if c.n else _verdict(c))
+            row.append(f"{_verdict(c.interval, c.p_value)} ({_delta(c)}, p={c.p_value:.2g})" if c.n else "not measured")
         out.append(f"| {claim.text} ({a} vs {r}) | " + " | ".join(row) + " |")
     return out
 

@@ -22,6 +22,13 @@ and the quantities reported are
 
 Invariants: swapping A and R negates Δ and mirrors the interval; with no discordant pair Δ = 0 and p = 1.
 
+The interval and the test are two methods: at the margin one can exclude "no difference" while the other does not
+(e.g. an interval just above 0 with p = 0.052). A difference is called *better* / *worse* only when both agree
+(:func:`agreed_direction`); otherwise it is *at the margin*. A study makes many paired comparisons (every arm
+against each reference at every P), so the page gives beside each raw p its Holm-adjusted value over all of the
+study's comparisons (:func:`holm_adjust`: step-down Bonferroni, which controls the family-wise error rate under any
+dependence between the tests).
+
 A continuous outcome (Push-T's coverage in [0, 1]) is compared the same way, pair by pair
 (:func:`paired_mean_difference`): the mean of the n paired differences ``d_i = a_i − r_i``, its 95 % Student t
 interval ``mean ± t(0.975, n − 1) · sd / √n`` and the two-sided paired t p-value (deterministic; with n = 300 and
@@ -32,19 +39,53 @@ with the same t interval.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from eval_libero.reporting.summary import wilson_interval
 
 __all__ = [
+    "ALPHA",
     "PairedComparison",
     "PairedMean",
+    "agreed_direction",
+    "holm_adjust",
     "mcnemar_exact_p",
     "mean_interval",
     "newcombe_paired_interval",
     "paired_comparison",
     "paired_mean_difference",
 ]
+
+
+ALPHA = 0.05
+"""The level of the tests and the complement of the intervals' coverage (95 %)."""
+
+
+def holm_adjust(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjustment of ``p_values`` (in their order; a NaN stays NaN and is not counted): the i-th
+    smallest of m p-values becomes ``max_{j ≤ i} min(1, (m − j + 1) · p_(j))``."""
+    ranked = sorted((p, i) for i, p in enumerate(p_values) if not math.isnan(p))
+    m = len(ranked)
+    out = [math.nan] * len(p_values)
+    running = 0.0
+    for j, (p, i) in enumerate(ranked):
+        running = max(running, min(1.0, (m - j) * p))
+        out[i] = running
+    return out
+
+
+def agreed_direction(interval: tuple[float, float], p_value: float) -> int:
+    """+1 / −1 when the 95 % interval excludes 0 on that side *and* the test's p < :data:`ALPHA`; 0 when neither
+    does; NaN-free ``2`` when they disagree (one excludes "no difference", the other does not)."""
+    low, high = interval
+    side = 1 if low > 0 else -1 if high < 0 else 0
+    significant = not math.isnan(p_value) and p_value < ALPHA
+    if side == 0 and not significant:
+        return 0
+    if side != 0 and significant:
+        return side
+    return 2
 
 
 def mcnemar_exact_p(a_only: int, r_only: int) -> float:
