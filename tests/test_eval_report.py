@@ -93,7 +93,7 @@ def test_page_reports_paired_differences_errors_and_incomplete_cells(tmp_path: P
     assert "24 planned" in page and "sg+ac @ P=0: 3/4" in page and "1 not started" in page
     assert "**incomplete**" in page
     assert "BID beats vanilla" not in page  # no bid arm: the claim is not checked
-    assert "- P=0, against ol: no detectable difference: cl (+50), sg+ac (+33)." in page  # generated words
+    assert "- P=0, against ol: no detectable difference: cl (+50, Holm 1), sg+ac (+33, Holm 1)." in page  # generated
 
 
 def test_an_arm_planned_on_fewer_init_states_is_complete_at_its_own_n(tmp_path: Path) -> None:
@@ -203,7 +203,7 @@ def test_arms_from_another_study_pair_across_studies_and_the_check_compares_matc
     assert "| ol L=100 | 1 | 50 % [15, 85] (2/4) | -25 [" in page  # paired with main's ol on the 4 episodes
     assert "L = 0 against main: 2 episodes are in both; 2 have the same outcome and 1 the same" in page
     assert (results / "rt" / "sweeps.png").is_file()
-    assert "- P=1, against ol L=0: no detectable difference: ol L=100 (-25)." in page
+    assert "- P=1, against ol L=0: no detectable difference: ol L=100 (-25, Holm 1)." in page
     assert "realtime`: 8 of 8" not in page and "`rt`: 8 of 8 planned episodes" in page
     (results / "rt" / "study.json").write_text(
         json.dumps({**json.loads((results / "rt" / "study.json").read_text()),
@@ -245,7 +245,7 @@ def test_the_matrix_pairs_each_method_with_the_reference_in_the_same_column(tmp_
     assert "| ol | 100 % [51, 100] (4/4) | 50 % [15, 85] (2/4) |" in page
     assert "| cl | 25 % [5, 70] (1/4) | 100 % [51, 100] (4/4) |" in page
     assert "| cl | -75 [" in page and "| +50 [" in page  # cl vs ol at L=0, and at L=100: not vs ol L=0 (+0)
-    assert "- L=100, against ol L=100: no detectable difference: cl (+50)." in page
+    assert "- L=100, against ol L=100: no detectable difference: cl (+50, Holm 0.5)." in page
     bad = {**matrix, "rows": ["ol", "sg"]}
     _study(tmp_path / "b" / "rt", records, kind="sweep", P=[1], arms=arms, matrix=bad, groups=[])
     with pytest.raises(ValueError, match=r"matrix names arms it does not have: \['sg L=0', 'sg L=100'\]"):

@@ -12,7 +12,7 @@ from typing import ClassVar
 
 from torch import Tensor
 
-from eval_libero.methods import Method, param, register
+from eval_libero.methods import Method, method, param
 from sgac_vla.execution.rules import Merge, RowState, Rule
 
 
@@ -31,13 +31,9 @@ class RepeatFirstRule(Rule):
         return Merge(replanned=True)
 
 
-@register
-@dataclass(frozen=True)
+@method("repeat", executor=None)  # its own rule, not a library executor
 class RepeatFirstMethod(Method):
     """``repeat``: the first action of every chunk, ``k`` times."""
-
-    name = "repeat"
-    EXECUTOR = None  # its own rule, not a library executor
 
     k: int = param(2)
 

@@ -15,7 +15,7 @@ method      class                                                   module
 ==========  ======================================================  ============================================
 
 Importing this package imports every module in it, so a method defined in a new module of the package (a subclass
-of :class:`~eval_libero.methods.base.Method` decorated with :func:`~eval_libero.methods.base.register`) is
+of :class:`~eval_libero.methods.base.Method` decorated with :func:`~eval_libero.methods.base.method`) is
 registered without touching any other file. Layer: above ``policies``, below ``run``.
 """
 
@@ -31,6 +31,7 @@ from eval_libero.methods.base import (
     Method,
     check_names,
     from_record,
+    method,
     method_names,
     method_spec,
     param,
@@ -48,6 +49,7 @@ __all__ = [
     "check_names",
     "default_params",
     "from_record",
+    "method",
     "method_names",
     "method_spec",
     "param",

@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from eval_libero.methods.base import Method, param, register
+from eval_libero.methods.base import Method, method, param
 from sgac_vla.execution import PAPER_AC
 from sgac_vla.executors import executor_defaults
 
@@ -90,14 +90,9 @@ class AdaptiveOptions(Method):
         super().check_schedule(realtime, where)
 
 
-@register
-@dataclass(frozen=True)
+@method("ac", executor="ac", order=6)
 class AdaptiveChunkingMethod(AdaptiveOptions):
     """``ac``: keep, blend or replace the plan at every query by the first-action similarity."""
-
-    name = "ac"
-    order = 6
-    EXECUTOR = "ac"
 
     def check(self, source: PolicySource) -> None:
         if self.probe is not None and not source.has_ddim_sampler:

@@ -24,36 +24,25 @@ parameter, a new meaning) raises :data:`RECORD_FORMAT` and adds its step to :fun
 ``tests/test_methods.py`` decodes every committed record and checks that it encodes back to its own bytes.
 
 Adding a method is one new module in :mod:`eval_libero.methods` defining a subclass decorated with
-:func:`register` (the package imports each of its modules): docs/eval_libero.md, "Adding a method".
+:func:`method` (the package imports each of its modules): docs/eval_libero.md, "Adding a method".
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, dataclass_transform
 
 from sgac_vla import SGACConfig
 from sgac_vla.executors import executor_defaults
 
 if TYPE_CHECKING:
     from eval_libero.policies import PolicySource
-    from sgac_vla.execution.rules import ExecutionRule
+    from sgac_vla.execution.rules import Rule
     from sgac_vla.executors import ActionStats
-
-__all__ = [
-    "METHODS",
-    "RECORD_FORMAT",
-    "Method",
-    "from_record",
-    "method_names",
-    "method_spec",
-    "param",
-    "register",
-]
 
 RECORD_FORMAT = 1
 """The version of the record format (:attr:`Method.params`, :attr:`Method.label`, :func:`from_record`)."""
@@ -78,6 +67,18 @@ def register[M: type[Method]](cls: M) -> M:
     METHODS.clear()
     METHODS.update(ordered)
     return cls
+
+
+@dataclass_transform(frozen_default=True, field_specifiers=(field,))
+def method[M: type[Method]](name: str, *, executor: str | None, order: float = 1000.0) -> Callable[[M], M]:
+    """Class decorator: the class as a frozen dataclass method named ``name`` (its ``EXECUTOR`` ``executor``, its
+    place ``order`` in listings), registered (:func:`register`). The one line a method's module writes above it."""
+
+    def wrap(cls: M) -> M:
+        cls.name, cls.EXECUTOR, cls.order = name, executor, order
+        return register(dataclass(frozen=True)(cls))
+
+    return wrap
 
 
 def method_names() -> tuple[str, ...]:
@@ -120,6 +121,10 @@ class Method:
     EXECUTOR: ClassVar[str | None]
     guided: ClassVar[bool] = False
     rtc: ClassVar[bool] = False
+    uses_weak_model: ClassVar[bool] = False
+    """The guidance is against a weaker checkpoint (AutoGuidance's ``negative="weak"``)."""
+    samples_weak_model: ClassVar[bool] = False
+    """The executor draws samples of a weaker checkpoint beside the strong ones (BID's forward contrast)."""
     order: ClassVar[float] = 1000.0
     """Where ``--methods`` and error messages list the method (the built-in ones 1–9, a new one after them)."""
 
@@ -193,16 +198,6 @@ class Method:
         return self.rule().name if self.EXECUTOR is None else self.EXECUTOR
 
     @property
-    def uses_weak_model(self) -> bool:
-        """The guidance is against a weaker checkpoint (AutoGuidance's ``negative="weak"``)."""
-        return False
-
-    @property
-    def samples_weak_model(self) -> bool:
-        """The executor draws samples of a weaker checkpoint beside the strong ones (BID's forward contrast)."""
-        return False
-
-    @property
     def needs_action_stats(self) -> bool:
         """The rule compares actions in the checkpoint's normalised space (AC's ``stats: checkpoint``)."""
         return False
@@ -239,7 +234,7 @@ class Method:
         """The method as its typed configuration (no runtime objects: no weak model, raw AC statistics)."""
         return self.config()
 
-    def rule(self, action_stats: ActionStats | None = None) -> ExecutionRule:
+    def rule(self, action_stats: ActionStats | None = None) -> Rule:
         """The rule its driver runs (``action_stats`` as in :meth:`config`)."""
         return self.config(action_stats=action_stats).executor.rule()
 

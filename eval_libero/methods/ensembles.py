@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from eval_libero.methods.base import Method, param, register
+from eval_libero.methods.base import Method, method, param
 from eval_libero.methods.open_loop import Prefetch
 from sgac_vla.executors import executor_defaults
 
@@ -44,32 +44,20 @@ class WeakCheckpoint(Method):
         super().check_files()
 
 
-@register
-@dataclass(frozen=True)
+@method("ema", executor="ema", order=3)
 class TemporalEnsembleMethod(Method):
     """``ema``: query every step, execute the exponentially weighted average of the predictions for it."""
-
-    name = "ema"
-    order = 3
-    EXECUTOR = "ema"
 
     lam: float = param(_EMA["lam"])
 
 
-@register
-@dataclass(frozen=True)
+@method("bid", executor="bid", order=4)
 class BidirectionalDecodingMethod(WeakCheckpoint, Prefetch):
     """``bid``: sample ``num_samples`` chunks per query and execute ``h`` actions of the most coherent one."""
 
-    name = "bid"
-    order = 4
-    EXECUTOR = "bid"
+    samples_weak_model = True
 
     h: int = param(_BID["h"])
     num_samples: int = param(_BID["num_samples"])
     num_modes: int = param(_BID["num_modes"])
     beta: float = param(_BID["beta"])
-
-    @property
-    def samples_weak_model(self) -> bool:
-        return True

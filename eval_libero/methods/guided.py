@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from eval_libero.methods.adaptive import AdaptiveOptions
-from eval_libero.methods.base import Method, param, register
+from eval_libero.methods.base import Method, method, param
 from eval_libero.methods.ensembles import WeakCheckpoint
 from sgac_vla.guidance import DEFAULT_W, PastObservation, check_schedule, check_weight
 
@@ -30,20 +30,20 @@ GUIDED_EXECUTORS: tuple[str, ...] = ("ac", "cl", "ema", "ol")
 """Executors ``sg`` / ``ag`` may name (BID samples N chunks per step: it is its own method)."""
 
 
-def _check_weight_schedule(method: Method, schedule: str, kind: str) -> None:
+def _check_weight_schedule(spec: Method, schedule: str, kind: str) -> None:
     try:
         check_schedule(schedule)
     except ValueError as err:
-        raise ValueError(f"methods.{method.name}.w_schedule: {err}") from None
+        raise ValueError(f"methods.{spec.name}.w_schedule: {err}") from None
     if schedule != "constant" and kind == "activation":
-        raise ValueError(f"methods.{method.name}.w_schedule {schedule!r} varies w over denoising steps; "
+        raise ValueError(f"methods.{spec.name}.w_schedule {schedule!r} varies w over denoising steps; "
                          "activation steering (kind: activation) steers one forward pass and has none")
 
 
-def _check_executor(method: Method, executor: str) -> None:
+def _check_executor(spec: Method, executor: str) -> None:
     if executor not in GUIDED_EXECUTORS:
         raise ValueError(
-            f"method {method.name!r}: executor must be one of {sorted(GUIDED_EXECUTORS)}, got {executor!r}"
+            f"method {spec.name!r}: executor must be one of {sorted(GUIDED_EXECUTORS)}, got {executor!r}"
         )
 
 
@@ -82,14 +82,9 @@ class SelfGuidance(Method):
         return {**flat, "options": options} if options else flat
 
 
-@register
-@dataclass(frozen=True)
+@method("sg", executor="cl", order=5)
 class SelfGuidanceMethod(SelfGuidance):
     """``sg``: self-guidance run by ``executor``."""
-
-    name = "sg"
-    order = 5
-    EXECUTOR = "cl"
 
     executor: str = param("cl")
 
@@ -105,14 +100,9 @@ class SelfGuidanceMethod(SelfGuidance):
         return {}  # the executor runs at its defaults
 
 
-@register
-@dataclass(frozen=True)
+@method("sg+ac", executor="ac", order=7)
 class SelfGuidedACMethod(SelfGuidance, AdaptiveOptions):
     """``sg+ac``: self-guidance run by adaptive chunking."""
-
-    name = "sg+ac"
-    order = 7
-    EXECUTOR = "ac"
 
     def check(self, source: Any) -> None:
         if self.probe is not None:
@@ -121,15 +111,11 @@ class SelfGuidedACMethod(SelfGuidance, AdaptiveOptions):
         super().check(source)
 
 
-@register
-@dataclass(frozen=True)
+@method("ag", executor="cl", order=8)
 class AutoGuidanceMethod(WeakCheckpoint):
     """``ag``: guidance against a weaker checkpoint, run by ``executor``."""
-
-    name = "ag"
-    order = 8
-    EXECUTOR = "cl"
     guided = True
+    uses_weak_model = True
 
     w: float = param(DEFAULT_W)
     executor: str = param("cl")
@@ -138,10 +124,6 @@ class AutoGuidanceMethod(WeakCheckpoint):
     @property
     def executor_name(self) -> str:
         return self.executor
-
-    @property
-    def uses_weak_model(self) -> bool:
-        return True
 
     def validate(self) -> None:
         check_weight(self.w)

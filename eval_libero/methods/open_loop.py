@@ -13,10 +13,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from eval_libero.methods.base import Method, param, register
+from eval_libero.methods.base import Method, method, param
 
 if TYPE_CHECKING:
-    from sgac_vla.execution.rules import ExecutionRule
+    from sgac_vla.execution.rules import Rule
     from sgac_vla.executors import ActionStats
 
 __all__ = ["OL_DEFAULT_H", "ClosedLoopMethod", "OpenLoopMethod", "Prefetch"]
@@ -44,7 +44,7 @@ class Prefetch(Method):
             )
         super().check_schedule(realtime, where)
 
-    def rule(self, action_stats: ActionStats | None = None) -> ExecutionRule:
+    def rule(self, action_stats: ActionStats | None = None) -> Rule:
         config = self.config(action_stats=action_stats)
         return config.executor.rule(**({"prefetch": True} if self.prefetch else {}))
 
@@ -56,14 +56,9 @@ def resolve_h(values: dict[str, Any], n_action_steps: int | None) -> dict[str, A
     return values
 
 
-@register
-@dataclass(frozen=True)
+@method("ol", executor="ol", order=1)
 class OpenLoopMethod(Prefetch):
     """``ol``: execute ``h`` actions of each chunk, then query."""
-
-    name = "ol"
-    order = 1
-    EXECUTOR = "ol"
 
     h: int | None = param(None)
 
@@ -72,11 +67,6 @@ class OpenLoopMethod(Prefetch):
         return resolve_h(values, n_action_steps)
 
 
-@register
-@dataclass(frozen=True)
+@method("cl", executor="cl", order=2)
 class ClosedLoopMethod(Method):
     """``cl``: query every step, execute the first action."""
-
-    name = "cl"
-    order = 2
-    EXECUTOR = "cl"

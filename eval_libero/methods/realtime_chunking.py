@@ -9,16 +9,15 @@ otherwise 0.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from eval_libero.methods.base import Method, param, register
+from eval_libero.methods.base import Method, method, param
 from eval_libero.methods.open_loop import resolve_h
 from sgac_vla.execution import RTCRule
 
 if TYPE_CHECKING:
     from eval_libero.policies import PolicySource
-    from sgac_vla.execution.rules import ExecutionRule
+    from sgac_vla.execution.rules import Rule
     from sgac_vla.executors import ActionStats
 
 __all__ = ["RTC_SCHEDULES", "RealTimeChunkingMethod"]
@@ -26,14 +25,9 @@ __all__ = ["RTC_SCHEDULES", "RealTimeChunkingMethod"]
 RTC_SCHEDULES: tuple[str, ...] = ("zeros", "ones", "linear", "exp")
 
 
-@register
-@dataclass(frozen=True)
+@method("rtc", executor="ol", order=9)
 class RealTimeChunkingMethod(Method):
     """``rtc``: OL's chunks (``h``) by real-time chunking."""
-
-    name = "rtc"
-    order = 9
-    EXECUTOR = "ol"
     rtc = True
 
     h: int | None = param(None)
@@ -55,7 +49,7 @@ class RealTimeChunkingMethod(Method):
             raise ValueError(f"methods.rtc.schedule must be one of {', '.join(RTC_SCHEDULES)}, got {schedule!r}")
         super().validate()
 
-    def rule(self, action_stats: ActionStats | None = None) -> ExecutionRule:
+    def rule(self, action_stats: ActionStats | None = None) -> Rule:
         return RTCRule(h=int(self.h))  # type: ignore[arg-type]  # resolved by build
 
     def rtc_options(self) -> dict[str, Any]:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -212,6 +212,22 @@ def _family(studies: Mapping[str, Study], study: Study, levels: Sequence[float],
     return {k: (c, h) for k, c, h in zip(keys, comparisons, adjusted, strict=True)}
 
 
+def _paired_tables(
+    study: Study, family: Family, levels: Sequence[float], cell: Callable[[Any, float], str], title: str
+) -> list[str]:
+    """One table per reference: each other arm's paired comparison at each P (``cell``), ``title`` formatted with
+    the reference."""
+    out: list[str] = []
+    for ref in study.spec.get("references", []):
+        out += ["", f"{title.format(ref=ref)} ({_holm_note(family)}):", ""]
+        out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
+        out.append("|---|" + "---|" * len(levels))
+        for arm in study.arms:
+            if arm.label != ref:
+                out.append(f"| {arm.label} | " + " | ".join(cell(*family[(ref, arm.label, p)]) for p in levels) + " |")
+    return out
+
+
 def _holm_note(family: Family) -> str:
     m = sum(1 for _, h in family.values() if not math.isnan(h))
     return f"Holm: p adjusted over the study's {m} paired comparisons of this outcome"
@@ -383,16 +399,8 @@ def _metric_section(studies: Mapping[str, Study], study: Study, levels: Sequence
                 row.append(f"{sum(min(1.0, v / 0.95) for v in values) / len(values):.3f}" if values else "–")
             out.append(f"| {arm.label} | " + " | ".join(row) + " |")
     family = _family(studies, study, levels, metric)
-    for ref in study.spec.get("references", []):
-        out += ["", f"Paired difference in {name} to **{ref}** on the same episodes, 95 % t interval, paired t p "
-                f"({_holm_note(family)}):", ""]
-        out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
-        out.append("|---|" + "---|" * len(levels))
-        for arm in study.arms:
-            if arm.label == ref:
-                continue
-            row = [_mean_diff(*family[(ref, arm.label, p)]) for p in levels]
-            out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    title = f"Paired difference in {name} to **{{ref}}** on the same episodes, 95 % t interval, paired t p"
+    out += _paired_tables(study, family, levels, _mean_diff, title)
     lines = []
     for ref in study.spec.get("references", []):
         for p in levels:
@@ -428,16 +436,8 @@ def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
             cells.append(_cell(sum(o.values()), len(o)) + (f", {err} err" if err else ""))
         out.append(f"| {arm.label} | " + " | ".join(cells) + " |")
     family = _family(studies, study, levels, None)
-    for ref in study.spec.get("references", []):
-        out += ["", f"Paired difference to **{ref}** on the same episodes, percentage points, 95 % Newcombe interval, "
-                f"exact McNemar p ({_holm_note(family)}):", ""]
-        out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
-        out.append("|---|" + "---|" * len(levels))
-        for arm in study.arms:
-            if arm.label == ref:
-                continue
-            row = [_diff(*family[(ref, arm.label, p)]) for p in levels]
-            out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+    out += _paired_tables(study, family, levels, _diff, "Paired difference to **{ref}** on the same episodes, "
+                          "percentage points, 95 % Newcombe interval, exact McNemar p")
     found = [line for p in levels for line in _findings(study, family, [a.label for a in study.arms], p)]
     if found:
         out += ["", "In words (generated from the paired differences above; differences in percentage points; " + WORDS
