@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from torch import Tensor
@@ -46,7 +46,6 @@ from sgac_vla.execution.rules import (
     PAPER_TAU,
     ACRule,
     ActionStats,
-    Metric,
     Rule,
 )
 
@@ -260,73 +259,65 @@ class AdaptiveChunking(ChunkExecutor):
       new[H−1]), execute the queue's head;
     * otherwise → replace the queue with the new chunk and execute new[0].
 
-    The defaults are the shipped rule (:data:`~sgac_vla.execution.rules.DEFAULT_AC`, docs/adaptive_rules.md): a
-    query every 2nd step (``period=2``, half closed loop's model calls), τ = −1 (every chunk kept), λ = 0.5. The
-    paper's AC (a query every step, τ = 0.97, append) is :meth:`paper`.
+    The rule is :class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`: a comparison, a keep policy and a
+    schedule (:class:`~sgac_vla.execution.rules.Comparison`, :class:`~sgac_vla.execution.rules.KeepPolicy`,
+    :class:`~sgac_vla.execution.rules.Schedule`). The default is the shipped rule
+    (:data:`~sgac_vla.execution.rules.DEFAULT_AC_RULE`, docs/adaptive_rules.md): a query every 2nd step
+    (``period=2``, half closed loop's model calls), τ = −1 (every chunk kept), λ = 0.5. The paper's AC (a query
+    every step, τ = 0.97, append) is :meth:`paper`.
 
     Args:
-        policy: chunk policy, ``obs -> (B, H, D)``.
-        tau: threshold τ. For ``cos`` in [−1, 1] (−1 shipped: always keep; the paper's 0.97 closed-loop setting,
-            0.99 open-loop setting), or ``math.inf`` to always replan (exactly closed loop at ``period=1``); for
-            ``l1``/``l2`` a distance ≥ 0 (0.1 in the paper) must be given.
-        metric: ``"cos"`` (default), ``"l1"`` or ``"l2"``.
-        stats: compare in a normalised action space (:class:`ActionStats` or a stats mapping) instead of raw.
-        chunk: use only the first ``chunk`` actions of every predicted chunk (e.g. the ``n_action_steps`` a
-            policy was trained to execute), so H = ``chunk``; ``None``: all H. A policy returning fewer actions is
-            an error.
-        center, window, gripper, keep, confirm, probe, append, blend, period: the rule's options
-            (:class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`: scale without offset, compare k actions, the
-            gripper from the newest chunk, a keep retains m actions, n confirming samples — ``policy`` then
-            returns ``(B, n, H, D)`` —, a probe after k denoising steps — ``policy`` then takes ``probe=``, as
-            :class:`~sgac_vla.diffusion.source.LeRobotChunks` over a DiffusionPolicy does —, a keep that appends
-            nothing, a keep that blends like EMA, a query only every m steps); at their paper values (``None`` /
-            1 / ``True``) the paper's AC.
+        policy: chunk policy, ``obs -> (B, H, D)`` (``(B, n, H, D)`` with ``confirm=n``; it takes ``probe=`` with a
+            probe, as :class:`~sgac_vla.diffusion.source.LeRobotChunks` over a DiffusionPolicy does).
+        rule: the rule (default: the shipped one); ``options`` are set over it.
+        horizon: expected chunk length H of the policy (with ``chunk``: checked, and H becomes ``chunk``).
+        options: the rule's options by name — ``tau``, ``metric``, ``stats``, ``center``, ``window``, ``gripper``
+            (the comparison), ``append``, ``keep``, ``blend`` (the keep policy), ``period``, ``confirm``,
+            ``probe`` (the schedule), ``chunk``, or the parts ``comparison`` / ``keeping`` / ``schedule`` (see
+            :class:`~sgac_vla.execution.rules.AdaptiveChunkingRule`) — and the runtime arguments of
+            :class:`ChunkExecutor` (``latency``, ``idle``, ``measure``).
+
+    Every option is also an attribute of the executor (``executor.tau`` is ``executor.rule.tau``).
     """
 
     def __init__(
         self,
         policy: ChunkPolicy,
-        tau: float = DEFAULT_TAU,
-        metric: Metric = rules.AdaptiveChunkingRule.metric,
-        stats: ActionStats | Mapping[str, Any] | None = None,
-        chunk: int | None = None,
+        rule: rules.AdaptiveChunkingRule | None = None,
         horizon: int | None = None,
-        *,
-        center: bool = rules.AdaptiveChunkingRule.center,
-        window: int = rules.AdaptiveChunkingRule.window,
-        gripper: int | None = None,
-        keep: int | None = None,
-        confirm: int = rules.AdaptiveChunkingRule.confirm,
-        probe: int | None = None,
-        append: bool = rules.AdaptiveChunkingRule.append,
-        blend: float | None = rules.AdaptiveChunkingRule.blend,
-        period: int = rules.AdaptiveChunkingRule.period,
-        **runtime: Any,
+        **options: Any,
     ) -> None:
-        rule = rules.AdaptiveChunkingRule(
-            tau=tau, metric=metric, stats=stats, chunk=chunk, center=center, window=window, gripper=gripper,
-            keep=keep, confirm=confirm, probe=probe, append=append, blend=blend, period=period,
-        )
-        if chunk is not None and horizon is not None:
+        if rule is not None and not isinstance(rule, rules.AdaptiveChunkingRule):
+            raise TypeError(f"AdaptiveChunking's rule must be an AdaptiveChunkingRule (options such as tau are "
+                            f"keywords), got {type(rule).__name__}")
+        settings = {k: options.pop(k) for k in list(options) if k in _AC_SETTINGS}
+        if rule is None:
+            rule = rules.AdaptiveChunkingRule(**settings)
+        elif settings:
+            rule = dataclasses.replace(rule, **settings)
+        if rule.chunk is not None and horizon is not None:
             rule.check_horizon(horizon)
-            horizon = chunk
-        super().__init__(policy, rule, horizon, **runtime)
+            horizon = rule.chunk
+        super().__init__(policy, rule, horizon, **options)
 
     @classmethod
     def paper(cls, policy: ChunkPolicy, horizon: int | None = None, **options: Any) -> AdaptiveChunking:
-        """The paper's AC (:data:`~sgac_vla.execution.rules.PAPER_AC`: a query every step, keep while
+        """The paper's AC (:data:`~sgac_vla.execution.rules.PAPER_AC_RULE`: a query every step, keep while
         cos(queue[0], new[0]) ≥ 0.97 and append new[H−1], else replace), with ``options`` (any of the rule's, e.g.
         ``tau=0.99``, and runtime arguments) over it."""
-        return cls(policy, horizon=horizon, **{**PAPER_AC, **options})
-
-    tau = _rule_parameter("tau", "The threshold τ.")
-    metric = _rule_parameter("metric", "``cos``, ``l1`` or ``l2``.")
-    stats = _rule_parameter("stats", "The normalisation the comparison uses, or ``None`` (raw actions).")
-    chunk = _rule_parameter("chunk", "Actions of each chunk AC uses (``None``: all).")
+        return cls(policy, rules.PAPER_AC_RULE, horizon, **options)
 
     def similarity(self, a: Tensor, b: Tensor) -> Tensor:
-        """:meth:`ACRule.similarity`: ``(B, D)`` × ``(B, D)`` → ``(B,)``."""
-        return self.rule.compare.similarity(a, b)  # type: ignore[attr-defined]
+        """:meth:`ACRule.similarity` of the rule's comparison: ``(B, D)`` × ``(B, D)`` → ``(B,)``."""
+        return self.rule.comparison.similarity(a, b)  # type: ignore[attr-defined]
+
+
+_AC_SETTINGS: frozenset[str] = frozenset(rules.AdaptiveChunkingRule.option_defaults()) | {
+    "comparison", "keeping", "schedule"}
+"""What :class:`AdaptiveChunking` hands to its rule: the flat options and the parts."""
+for _name in rules.AdaptiveChunkingRule.option_defaults():
+    setattr(AdaptiveChunking, _name, _rule_parameter(_name, f"The rule's ``{_name}``."))
+del _name
 
 
 class BidirectionalDecoding(ChunkExecutor):
@@ -428,20 +419,18 @@ EXECUTORS: dict[str, type[ChunkExecutor]] = {
 def executor_defaults(name: str) -> dict[str, Any]:
     """The parameters of executor ``name`` and their defaults (``inspect.Parameter.empty``: required).
 
-    Read off the rule's fields (:data:`~sgac_vla.execution.rules.RULES`), so each default (e.g. ``tau``) is
-    written only there. ``prefetch`` is a scheduling option of real-time runs, not an executor parameter.
+    Read off the rule (:meth:`~sgac_vla.execution.rules.Rule.option_defaults`: its fields; AC's: its parts' fields
+    at the shipped rule's values), so each default (e.g. ``tau``) is written only there. ``prefetch`` is a scheduling
+    option of real-time runs, not an executor parameter.
 
     Raises:
         ValueError: unknown ``name``.
     """
     if name not in EXECUTORS:
         raise ValueError(f"unknown executor {name!r}; registered: {sorted(EXECUTORS)}")
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(rules.RULES[name]):  # type: ignore[arg-type]
-        if f.name == "prefetch":
-            continue
-        out[f.name] = inspect.Parameter.empty if f.default is dataclasses.MISSING else f.default
-    return out
+    defaults = rules.RULES[name].option_defaults()
+    return {k: inspect.Parameter.empty if v is dataclasses.MISSING else v for k, v in defaults.items()
+            if k != "prefetch"}
 
 
 def nullable_parameters(name: str) -> frozenset[str]:
@@ -452,10 +441,7 @@ def nullable_parameters(name: str) -> frozenset[str]:
         ValueError: unknown ``name``.
     """
     executor_defaults(name)
-    return frozenset(
-        f.name for f in dataclasses.fields(rules.RULES[name])  # type: ignore[arg-type]
-        if "None" in str(f.type)
-    )
+    return rules.RULES[name].nullable_options()
 
 
 def make_rule(name: str, **params: Any) -> Rule:
@@ -466,11 +452,11 @@ def make_rule(name: str, **params: Any) -> Rule:
     """
     if name not in rules.RULES:
         raise ValueError(f"unknown executor {name!r}; registered: {sorted(rules.RULES)}")
-    known = {f.name: f for f in dataclasses.fields(rules.RULES[name])}  # type: ignore[arg-type]
+    known = rules.RULES[name].option_defaults()
     unknown = sorted(set(params) - set(known))
     if unknown:
         raise ValueError(f"executor {name!r} has no parameter {unknown}; its parameters: {sorted(known)}")
-    missing = sorted(k for k, f in known.items() if f.default is dataclasses.MISSING and k not in params)
+    missing = sorted(k for k, default in known.items() if default is dataclasses.MISSING and k not in params)
     if missing:
         raise ValueError(f"executor {name!r} needs {missing}")
     return rules.RULES[name](**params)

@@ -17,6 +17,7 @@ Write the table (only from a reference rule): ``.venv/bin/python tests/test_ac_d
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -28,7 +29,16 @@ import numpy as np
 import pytest
 import torch
 
-from sgac_vla.execution import ActionStats, Latency, Probe
+from sgac_vla.execution import (
+    DEFAULT_AC_RULE,
+    ActionStats,
+    AdaptiveChunkingRule,
+    Comparison,
+    KeepPolicy,
+    Latency,
+    Probe,
+    Schedule,
+)
 from sgac_vla.executors import AdaptiveChunking
 
 TABLE = Path(__file__).parent / "data" / "ac_decisions.npz"
@@ -170,6 +180,18 @@ def _from_options(source: Source, options: dict[str, Any], latency: Latency) -> 
     return AdaptiveChunking(source, latency=latency, **options)
 
 
+def _from_parts(source: Source, options: dict[str, Any], latency: Latency) -> AdaptiveChunking:
+    """The case's rule composed by hand: each part from its own defaults and the case's fields of it (every case
+    but the shipped default sets ``tau``, ``blend`` and ``period``, where the shipped parts differ from those)."""
+    if not options:
+        return AdaptiveChunking.from_rule(source, DEFAULT_AC_RULE, latency=latency)
+    assert {"tau", "blend", "period"} <= set(options)
+    parts = [cls(**{f.name: options[f.name] for f in dataclasses.fields(cls) if f.name in options})
+             for cls in (Comparison, KeepPolicy, Schedule)]
+    rule = AdaptiveChunkingRule(*parts, chunk=options.get("chunk"))
+    return AdaptiveChunking(source, rule, latency=latency)
+
+
 def _check(got: dict[str, np.ndarray], want: Any) -> None:
     assert str(got["cases"]) == str(want["cases"]), "the cases changed: the table no longer describes them"
     assert str(got["streams_sha256"]) == str(want["streams_sha256"]), "the chunk streams changed (NumPy's PCG64?)"
@@ -194,6 +216,10 @@ def test_the_table_is_small_and_its_cases_both_keep_and_replace(table: Any) -> N
 
 def test_every_option_combination_decides_and_acts_as_the_table_says(table: Any) -> None:
     _check(record(_from_options), table)
+
+
+def test_the_rule_composed_of_its_parts_decides_and_acts_as_the_table_says(table: Any) -> None:
+    _check(record(_from_parts), table)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ rule        wants / merge (``C'`` the aligned chunk, ``Q`` the row's plan)
 ``ol``      wants when the plan holds ≤ 0 actions (``prefetch``: ≤ k̂; ``h = 1``: every step); Q ← C'[:h]
 ``cl``      ``ol`` with ``h = 1``: every step (under latency the next call starts as the previous one arrives)
 ``ema``     every step; Q ← C' with its first min(|Q|, |C'|) actions λ·Q + (1 − λ)·C' (C' alone when Q is empty)
-``ac``      every ``period`` steps (shipped: 2; the paper's: 1); keep when sim(Q[0], C'[0]) passes τ (shipped:
+``ac``      every ``period`` steps (shipped: 2; the paper's: 1); keep when sim(Q, C') passes τ (shipped:
             τ = −1, always): Q ← λ·Q + (1 − λ)·C' on the overlap, C' beyond it (shipped λ = 0.5; the paper's:
             Q ⧺ C'[|Q|:]), else (or Q empty) Q ← C'
 ``bid``     like ``ol``; the N candidates C'ₙ are scored against the previous selection (advanced with time)
@@ -25,7 +25,32 @@ rule        wants / merge (``C'`` the aligned chunk, ``Q`` the row's plan)
 With latency 0 (every chunk merged at the step it was asked for) the rules are the paper's executors: OL executes
 ``h`` actions per chunk, EMA blends the H − 1 overlapping actions, AC (:meth:`AdaptiveChunkingRule.paper`) compares
 the queue head with the new head and appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their fields
-are the executor's parameters, and each default is written once, here.
+are the executor's parameters (:meth:`Rule.option_defaults`), and each default is written once, here.
+
+AC's parts. :class:`AdaptiveChunkingRule` is three frozen parts, each with its own checks, plus a trim (``chunk``):
+
+=====================  ==============================================================================================
+part                   question, options (at the paper's value)
+=====================  ==============================================================================================
+:class:`Comparison`    how similar is the new chunk to the plan, and is that an agreement? sim(Q, C') = the mean
+                       over the first ``window`` (1) steps of the action similarity (``metric``: ``cos``; ``l1`` /
+                       ``l2`` distances) in ``stats``' space (raw; ``center``: True), the ``gripper`` dimension
+                       (None) left out; agree when sim ≥ ``tau`` (0.97; a distance: ≤ τ)
+:class:`KeepPolicy`    what the plan becomes when it agrees: ``append`` (True): Q ⧺ C'[|Q|:]; ``keep`` m (None):
+                       Q[:m] ⧺ C'[m:]; ``blend`` λ (None): λ·Q + (1 − λ)·C' on the overlap; ``append=False``: Q as
+                       it is. A disagreement replaces it: Q ← C'
+:class:`Schedule`      when to ask and when a disagreement counts: every ``period`` (1) steps or when the plan ran
+                       out; ``confirm`` n (1) samples per query, a disagreement only when none agrees; ``probe`` k
+                       (None): the sampler stops after k denoising steps when its x̂₀ agrees
+=====================  ==============================================================================================
+
+Invariants of the composition: an agreeing chunk never replaces the plan and a disagreeing one always does; with
+several samples the one nearest the plan is merged; the gripper command the comparison leaves out comes from that
+chunk over the whole overlap; a merge's ``kept`` count dates the old plan's surviving actions. Two named
+compositions: :data:`PAPER_AC_RULE` (every part at its default) and :data:`DEFAULT_AC_RULE`, the shipped rule and
+``AdaptiveChunkingRule()``'s default (τ = −1, ``blend`` 0.5, ``period`` 2). :data:`PAPER_AC` / :data:`DEFAULT_AC` are
+the options in which the two differ, as mappings for configs. The flat options (``AdaptiveChunkingRule(tau=...,
+blend=...)``) set fields of the parts by name, over the shipped rule's parts.
 """
 
 from __future__ import annotations
@@ -43,9 +68,11 @@ from torch import Tensor
 
 __all__ = [
     "DEFAULT_AC",
+    "DEFAULT_AC_RULE",
     "DEFAULT_TAU",
     "METRICS",
     "PAPER_AC",
+    "PAPER_AC_RULE",
     "PAPER_TAU",
     "RULES",
     "ACRule",
@@ -53,6 +80,8 @@ __all__ = [
     "AdaptiveChunkingRule",
     "BidirectionalRule",
     "ClosedLoopRule",
+    "Comparison",
+    "KeepPolicy",
     "Merge",
     "Metric",
     "OpenLoopRule",
@@ -60,21 +89,12 @@ __all__ = [
     "RTCRule",
     "RowState",
     "Rule",
+    "Schedule",
     "TemporalEnsembleRule",
 ]
 
 PAPER_TAU: float = 0.97
 """AC's cosine threshold in the paper's closed-loop setting (0.99 in its open-loop setting)."""
-PAPER_AC: Mapping[str, Any] = MappingProxyType({"tau": PAPER_TAU, "blend": None, "period": 1})
-"""The paper's AC (:meth:`AdaptiveChunkingRule.paper`): a query every step, keep while cos(Q[0], C'[0]) ≥ 0.97
-(appending the new chunk's far end), else replace."""
-DEFAULT_AC: Mapping[str, Any] = MappingProxyType({"tau": -1.0, "blend": 0.5, "period": 2})
-"""The shipped default of :class:`AdaptiveChunkingRule` (docs/adaptive_rules.md, chosen by the rule
-pre-registered there on the reporting set): a query every 2nd control step, every chunk kept (τ = −1: any cosine
-passes) and blended into the plan with λ = 0.5 — temporal ensembling at half closed loop's model calls. It never
-replaces a plan: on both built-in policies the replacement decision lost to blending (the page's numbers)."""
-DEFAULT_TAU: float = DEFAULT_AC["tau"]
-"""τ of the shipped default (:data:`DEFAULT_AC`); the paper's is :data:`PAPER_TAU`."""
 
 Metric = Literal["cos", "l1", "l2"]
 METRICS: tuple[str, ...] = ("cos", "l1", "l2")
@@ -191,8 +211,19 @@ class Rule(ABC):
         return {}
 
     def params(self) -> dict[str, Any]:
-        """The rule's parameters (its dataclass fields)."""
+        """The rule's parameters (its dataclass fields): ``type(rule)(**rule.params()) == rule``."""
         return {f.name: getattr(self, f.name) for f in fields(self)}  # type: ignore[arg-type]
+
+    @classmethod
+    def option_defaults(cls) -> dict[str, Any]:
+        """The keyword options the rule is built from and their defaults (``dataclasses.MISSING``: required); by
+        default its dataclass fields."""
+        return {f.name: f.default for f in fields(cls)}  # type: ignore[arg-type]
+
+    @classmethod
+    def nullable_options(cls) -> frozenset[str]:
+        """The options of :meth:`option_defaults` that take ``None`` as a value (read off the field types)."""
+        return frozenset(f.name for f in fields(cls) if "None" in str(f.type))  # type: ignore[arg-type]
 
     def describe(self) -> dict[str, Any]:
         """Name and parameters, for result logs."""
@@ -327,6 +358,15 @@ class ActionStats:
         return 2 * (actions - lo) / (hi - lo).clamp_min(1e-8) - 1
 
 
+def _action_similarity(metric: str, a: Tensor, b: Tensor) -> Tensor:
+    """``cos``: cosine similarity; ``l1`` / ``l2``: mean absolute / Euclidean distance, over the last dim."""
+    if metric == "cos":
+        return torch.nn.functional.cosine_similarity(a, b, dim=-1, eps=1e-8)
+    if metric == "l1":
+        return (a - b).abs().mean(dim=-1)
+    return torch.linalg.vector_norm(a - b, dim=-1)
+
+
 @dataclass(frozen=True)
 class ACRule:
     """AC's keep-or-replace comparison of two actions.
@@ -339,6 +379,7 @@ class ACRule:
             (default: the paper's 0.97).
         metric: ``"cos"``, ``"l1"`` or ``"l2"``.
         stats: compare in a normalised action space (:class:`ActionStats` or a stats mapping) instead of raw.
+        center: with ``stats``, subtract the offset before scaling (``False``: scale only, zero motion stays zero).
     """
 
     tau: float = PAPER_TAU
@@ -366,131 +407,323 @@ class ACRule:
         """Similarity (``cos``) or distance (``l1``/``l2``) between actions ``(B, D)`` and ``(B, D)`` → ``(B,)``."""
         if isinstance(self.stats, ActionStats):
             a, b = self.stats.normalize(a, self.center), self.stats.normalize(b, self.center)
-        if self.metric == "cos":
-            return torch.nn.functional.cosine_similarity(a, b, dim=-1, eps=1e-8)
-        if self.metric == "l1":
-            return (a - b).abs().mean(dim=-1)
-        return torch.linalg.vector_norm(a - b, dim=-1)
+        return _action_similarity(self.metric, a, b)
 
     def keep(self, similarity: Tensor) -> Tensor:
         """Where the plan is kept, given :meth:`similarity`'s values (same shape, bool)."""
         return similarity >= self.tau if self.metric == "cos" else similarity <= self.tau
 
 
+def _check_pairs(first: Tensor, second: Tensor, quantile: float) -> None:
+    if first.shape != second.shape or first.dim() != 3:
+        raise ValueError(f"calibration needs two (B, H, D) sample sets of one shape, got {tuple(first.shape)} "
+                         f"and {tuple(second.shape)}")
+    if not 0.0 < float(quantile) < 1.0:
+        raise ValueError(f"quantile must lie in (0, 1), got {quantile!r}")
+
+
 @dataclass(frozen=True)
-class AdaptiveChunkingRule(Rule):
-    """Adaptive chunking: ask for a chunk (every ``period`` steps); keep the plan while it agrees with the new chunk.
+class Comparison(ACRule):
+    """AC's comparison: how similar a new chunk is to the plan, and whether that similarity is an agreement.
 
-    The paper's rule (:meth:`paper`, :data:`PAPER_AC`: ``tau=0.97, blend=None, period=1``, every other option at its
-    default): a chunk every step; keep when sim(Q[0], C'[0]) passes τ, appending C'[|Q|:] (the new chunk's far
-    end); otherwise, or with no plan, Q ← C'. The shipped default (:data:`DEFAULT_AC`: ``tau=-1, blend=0.5,
-    period=2``) is the rule the reporting-set numbers support (docs/adaptive_rules.md): a chunk every 2nd step,
-    always kept and blended with λ = 0.5. The options change what is compared and what a keep retains; each
-    reduces to the paper's rule at its paper value (``None`` / 1 / ``True``), and ``tau=math.inf`` with ``period=1``
-    is closed loop whatever the others are:
+    With the plan Q ``(T, D)`` and the new chunk C' ``(T', D)``, aligned (Q[i] and C'[i] are planned for the same
+    control step), k = min(``window``, T, T') and s the action similarity of :class:`ACRule` (``cos``, or the
+    ``l1`` / ``l2`` distance):
 
-    * ``window = k``: compare the next k actions, sim = mean over i < k of sim(Q[i], C'[i]) (k is cut to the
-      shorter of the two);
-    * ``gripper = g``: compare the other dimensions only; the gripper command (dimension g) always comes from the
-      newest chunk over the whole plan, so it reacts every step and never replans the arm;
-    * ``stats`` with ``center=False``: compare actions divided by the per-dimension scale, without the offset;
-    * ``keep = m``: a keep retains only the plan's next m actions, the rest comes from the new chunk
-      (Q ← Q[:m] ⧺ C'[m:]), so an executed action is at most m steps old (``m = 0``: closed loop);
-    * ``confirm = n``: n samples per step (one batched call); keep when any of them agrees with the plan (the
-      nearest agreeing one supplies what the keep appends), else replace the plan by the sample nearest to it —
-      a sample that merely disagrees by noise no longer replaces the plan with an outlier;
-    * ``probe = k``: each call asks the sampler to stop after k denoising steps when the clean-sample prediction
-      there agrees with the plan (a :class:`Probe` from :meth:`request`, answered by :meth:`agrees`; the sampler
-      is :func:`sgac_vla.diffusion.probe.probed_generate_actions`): a keep then costs k of the K denoiser
-      evaluations and appends that prediction's far end; a disagreement finishes the same sample (K in all) and
-      merges it as above. ``k >= K`` is the rule without a probe. Latency 0 only (the probe compares with the
-      plan at the step it was asked), one sample per step (not with ``confirm``);
-    * ``append = False``: a keep appends nothing (Q is left as it is, so it runs down one action per step); the
-      plan is replaced when a chunk disagrees or when it has run out — open loop that replans early on
-      disagreement. With ``probe``, a keep then never puts the early prediction x̂₀ into the plan. Not with
-      ``keep``;
-    * ``blend = λ``: a keep merges as EMA does, Q ← λ·Q + (1 − λ)·C' on the overlap and C' beyond it, instead of
-      keeping Q's actions as they are; a disagreement still replaces Q by C'. ``λ = 1`` is the paper's keep
-      (Q ⧺ C'[|Q|:]); with a threshold every chunk passes (``tau=-1`` for ``cos``) it is EMA with weight λ, and with
-      ``tau=math.inf`` closed loop. Not with ``keep`` or ``append=False``;
-    * ``period = m``: ask for a chunk only every m steps (and whenever the plan has run out), executing the plan in
-      between — the rule's compute is 1/m of closed loop's. ``m = 1`` is the paper's every-step query; with
-      ``tau=math.inf`` it is open loop with ``h = m``.
+        sim(Q, C') = (1/k) Σ_{i<k} s(φ(Q[i]), φ(C'[i])),
+
+    φ normalising every dimension with ``stats`` (raw actions without) and then dropping the ``gripper``
+    dimension. The chunk agrees with the plan when sim ≥ τ (``cos``) or sim ≤ τ (a distance). The gripper
+    dimension is never compared; it follows the newest chunk instead (:meth:`newest_gripper`), so a gripper
+    command never replans the arm and reacts at every query.
 
     Attributes:
-        tau, metric, stats, center: the comparison (:class:`ACRule`).
-        chunk: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
-            ``None``: all H.
-        window, gripper, keep, confirm, probe, append, blend, period: see above (``None`` / 1 / ``True``: the
-            paper's rule; ``blend`` and ``period`` default to the shipped 0.5 and 2).
+        tau, metric, stats, center: the action comparison (:class:`ACRule`; τ is unitless for ``cos``, in action
+            units — or normalised units with ``stats`` — for a distance).
+        window: k ≥ 1, the planned actions compared (1: the heads, the paper's).
+        gripper: index ≥ 0 of the gripper dimension in D, or ``None``: every dimension is compared.
+
+    The defaults are the paper's comparison (τ = 0.97 on the heads' cosine, raw actions, every dimension).
     """
 
-    name: ClassVar[str] = "ac"
-    tau: float = DEFAULT_TAU
-    metric: Metric = "cos"
-    stats: ActionStats | Mapping[str, Any] | None = None
-    chunk: int | None = None
-    center: bool = True
     window: int = 1
     gripper: int | None = None
-    keep: int | None = None
-    confirm: int = 1
-    probe: int | None = None
-    append: bool = True
-    blend: float | None = DEFAULT_AC["blend"]
-    period: int = DEFAULT_AC["period"]
-
-    @classmethod
-    def paper(cls, **options: Any) -> AdaptiveChunkingRule:
-        """The paper's AC (:data:`PAPER_AC`), with ``options`` (any field, e.g. ``tau=0.99``, ``window=3``) over it."""
-        return cls(**{**PAPER_AC, **options})
 
     def __post_init__(self) -> None:
-        compare = ACRule(tau=self.tau, metric=self.metric, stats=self.stats, center=self.center)
-        object.__setattr__(self, "tau", compare.tau)
-        object.__setattr__(self, "stats", compare.stats)
-        object.__setattr__(self, "_compare", compare)
-        object.__setattr__(self, "_raw_compare", dataclasses.replace(compare, stats=None))
-        chunk = self.chunk
-        if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
-            raise ValueError(f"chunk (actions of each chunk AC uses) must be an int >= 1 or None, got {chunk!r}")
+        super().__post_init__()
         _check_int("window (actions AC compares)", self.window)
         if self.gripper is not None:
             _check_int("gripper (index of the gripper dimension)", self.gripper, 0)
+
+    def chunk_similarity(self, plan: Tensor, new: Tensor) -> Tensor:
+        """sim(Q, C') of a plan ``(T, D)`` and a chunk ``(T', D)`` (class docstring): shape ``(1,)``, float32 on the
+        CPU (normalised over all D first, then the gripper dropped)."""
+        k = min(self.window, plan.shape[0], new.shape[0])
+        a, b = plan[:k], new[:k]
+        if isinstance(self.stats, ActionStats):  # the stats cover every dimension, the gripper's included
+            a, b = self.stats.normalize(a, self.center), self.stats.normalize(b, self.center)
+        if self.gripper is not None:
+            dims = [d for d in range(a.shape[-1]) if d != self.gripper]
+            a, b = a[..., dims], b[..., dims]
+        sims = _action_similarity(self.metric, a, b).float().cpu()
+        return sims[:1] if k == 1 else sims.mean(dim=0, keepdim=True)
+
+    def nearest(self, similarities: Tensor) -> int:
+        """The index of the chunk nearest the plan among ``(n,)`` similarities (the largest cosine, the smallest
+        distance; the first of ties)."""
+        return int(torch.argmax(similarities) if self.metric == "cos" else torch.argmin(similarities))
+
+    def newest_gripper(self, merged: Tensor, new: Tensor) -> Tensor:
+        """``merged`` ``(T, D)`` with its gripper command taken from ``new`` ``(T', D)`` on their overlap (a new
+        tensor; ``merged`` itself when every dimension is compared)."""
+        if self.gripper is None:
+            return merged
+        n = min(merged.shape[0], new.shape[0])
+        merged = merged.clone()
+        merged[:n, self.gripper] = new[:n, self.gripper]
+        return merged
+
+    def calibrated(self, first: Tensor, second: Tensor, quantile: float = 0.05) -> Comparison:
+        """This comparison with τ set from a policy's own sampling noise.
+
+        ``first`` and ``second`` are two chunks sampled at each of ``B`` observations, ``(B, H, D)`` each; τ becomes
+        the ``quantile`` of their :meth:`chunk_similarity` values (the 1 − ``quantile`` quantile of the distances
+        for ``l1`` / ``l2``), clamped to τ's range, so two samples of the same observation — a static phase —
+        disagree with probability ≈ ``quantile``.
+        """
+        _check_pairs(first, second, quantile)
+        sims = torch.cat([self.chunk_similarity(a, b) for a, b in zip(first, second, strict=True)])
+        q = float(quantile) if self.metric == "cos" else 1.0 - float(quantile)
+        tau = float(torch.quantile(sims.double(), q))
+        return dataclasses.replace(self, tau=min(max(tau, -1.0), 1.0) if self.metric == "cos" else max(tau, 0.0))
+
+
+@dataclass(frozen=True)
+class KeepPolicy:
+    """What the plan becomes when the new chunk agrees with it (a *keep*); a disagreement always replaces it.
+
+    With the plan Q ``(T, D)`` and the chosen chunk C' ``(T', D)``, aligned (:class:`Comparison`):
+
+    * replace (no agreement, or no plan): Q ← C';
+    * keep, ``append`` (the default, the paper's): Q ← Q ⧺ C'[T:] — the plan's actions as they are, the new
+      chunk's far end appended;
+    * keep, ``keep = m``: Q ← Q[:m] ⧺ C'[m:] — only the next m planned actions survive, so an executed action is at
+      most m steps old (``m = 0``: a keep is a replacement, closed loop);
+    * keep, ``blend = λ``: Q ← λ·Q + (1 − λ)·C' on the overlap, C' beyond it (EMA's merge; λ = 1 is ``append``);
+    * keep, ``append = False``: Q unchanged (it runs down one action per step and is replaced when a chunk
+      disagrees or when it has run out: open loop that replans early on disagreement).
+
+    Attributes:
+        append: a keep appends the new chunk's far end (``False``: a keep leaves Q as it is).
+        keep: m ≥ 0 planned actions a keep retains, or ``None``: all of them.
+        blend: λ ∈ [0, 1], the weight of the old plan in a keep, or ``None``: no blend.
+
+    Invariants: at most one of ``keep``, ``blend`` and ``append=False`` is set; after a keep the merged plan's first
+    :meth:`kept` count of actions are Q's, unchanged and at their positions (their ages carry over), the rest are
+    C''s (``blend``: none are Q's alone, so the count is 0).
+    """
+
+    append: bool = True
+    keep: int | None = None
+    blend: float | None = None
+
+    def __post_init__(self) -> None:
         if self.keep is not None:
             _check_int("keep (planned actions a keep retains)", self.keep, 0)
-        _check_int("confirm (samples per step)", self.confirm)
-        _check_int("period (control steps between AC's queries)", self.period)
         if self.blend is not None:
             object.__setattr__(self, "blend", _check_float("blend", self.blend, 0.0, 1.0,
                                                            "weight of the old plan in a keep"))
-            if self.keep is not None or not self.append:
+            if self.keep is not None or self.append is False:
                 raise ValueError(f"blend={self.blend} merges the whole overlap; it cannot be combined with "
                                  f"{'keep=' + str(self.keep) if self.keep is not None else 'append=False'} (the "
                                  f"shipped default blends: pass blend=None, or start from "
                                  f"AdaptiveChunkingRule.paper())")
-        if self.probe is not None:
-            _check_int("probe (denoising steps before the keep/replace question)", self.probe)
-            if self.confirm > 1:
-                raise ValueError(f"probe={self.probe} takes one sample per step; it cannot be combined with "
-                                 f"confirm={self.confirm}")
         if not isinstance(self.append, bool):
             raise ValueError(f"append (whether a keep appends the new chunk's far end) must be true or false, got "
                              f"{self.append!r}")
         if not self.append and self.keep is not None:
             raise ValueError(f"append=False keeps the whole plan; it cannot be combined with keep={self.keep}")
-        object.__setattr__(self, "sampled", self.confirm > 1)  # several samples per row: (N, H, D) candidates
-        object.__setattr__(self, "requests", self.probe is not None)  # each call carries the row's probe
+
+    def kept(self, plan: Tensor, new: Tensor) -> tuple[Tensor, int]:
+        """The plan after a keep of ``plan`` ``(T, D)`` with the chosen chunk ``new`` ``(T', D)``, and how many of its
+        first actions are the old plan's (class docstring)."""
+        if not self.append:
+            return plan, plan.shape[0]
+        if self.blend is not None:
+            return ema_merge(plan, new, self.blend), 0
+        m = plan.shape[0] if self.keep is None else min(self.keep, plan.shape[0])
+        return torch.cat([plan[:m], new[m:]], dim=0), m
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """When AC asks for a chunk, how many samples a query draws, and when a disagreement counts.
+
+    * ``period = m``: a row asks every m control steps, and whenever its plan has run out, executing its plan in
+      between (AC's compute is 1/m of closed loop's; m = 1: every step, the paper's);
+    * ``confirm = n``: a query draws n samples in one batched call (the policy returns ``(B, n, H, D)``); the plan
+      is kept when any of them agrees (the nearest agreeing one is merged) and replaced by the sample nearest to it
+      only when none does, so noise in one sample no longer replaces the plan with an outlier;
+    * ``probe = k``: each call asks the sampler to stop after k denoising steps when its clean-sample prediction
+      x̂₀ already agrees with the plan (a :class:`Probe`; the sampler is
+      :func:`sgac_vla.diffusion.probe.probed_generate_actions`): a keep then costs k of the K denoiser evaluations
+      and merges x̂₀; a disagreement finishes the sample. Latency 0 only, one sample per query.
+
+    Attributes:
+        period: m ≥ 1, control steps between queries.
+        confirm: n ≥ 1, samples per query.
+        probe: k ≥ 1 denoising steps before the keep-or-replace question, or ``None``: no probe.
+
+    Invariants: ``probe`` with ``confirm = 1`` only. The defaults are the paper's (every step, one sample).
+    """
+
+    period: int = 1
+    confirm: int = 1
+    probe: int | None = None
+
+    def __post_init__(self) -> None:
+        _check_int("confirm (samples per step)", self.confirm)
+        _check_int("period (control steps between AC's queries)", self.period)
+        if self.probe is not None:
+            _check_int("probe (denoising steps before the keep/replace question)", self.probe)
+            if self.confirm > 1:
+                raise ValueError(f"probe={self.probe} takes one sample per step; it cannot be combined with "
+                                 f"confirm={self.confirm}")
 
     @property
-    def compare(self) -> ACRule:
-        """The keep-or-replace comparison."""
-        return self._compare  # type: ignore[attr-defined]
+    def sampled(self) -> bool:
+        """A query draws several samples per row (``(N, H, D)`` candidates)."""
+        return self.confirm > 1
+
+    def wants(self, row: RowState) -> bool:
+        """Whether ``row`` asks now: every step at ``period = 1``, else once ``period`` actions ran since its last
+        query or its plan is empty."""
+        return self.period == 1 or row.left == 0 or row.executed >= self.period
+
+    def request(self, expected_delay: int, agrees: Callable[[Tensor], bool] | None) -> dict[str, Any]:
+        """``{"probe": Probe(probe, agrees)}`` for a call with a probe (``agrees``: the row's question; ``None``: a
+        row without a plan, which never agrees), else nothing.
+
+        Raises:
+            ValueError: a probe while the call is expected to take ``expected_delay`` > 0 control steps.
+        """
+        if self.probe is None:
+            return {}
+        if expected_delay:
+            raise ValueError(f"ac: probe={self.probe} needs latency 0; the next call is expected to take "
+                             f"{expected_delay} control steps")
+        return {"probe": Probe(self.probe, agrees if agrees is not None else (lambda chunk: False))}
+
+
+_PARTS: tuple[tuple[str, type], ...] = (("comparison", Comparison), ("keeping", KeepPolicy), ("schedule", Schedule))
+"""AC's parts: the rule's field and its class."""
+_OPTION_PART: dict[str, str] = {f.name: part for part, cls in _PARTS for f in fields(cls)}
+"""Each of AC's flat options (a field of one part) and the part that holds it."""
+
+
+@dataclass(frozen=True, init=False)
+class AdaptiveChunkingRule(Rule):
+    """Adaptive chunking: ask for a chunk (every ``period`` steps); keep the plan while it agrees with the new chunk.
+
+    The rule is three parts and a trim:
+
+    * :attr:`comparison` (:class:`Comparison`): how similar the new chunk is to the plan, and whether it agrees;
+    * :attr:`keeping` (:class:`KeepPolicy`): what the plan becomes when it agrees (a disagreement replaces it);
+    * :attr:`schedule` (:class:`Schedule`): when a row asks, how many samples it draws, whether the sampler is
+      asked early;
+    * :attr:`chunk`: use only the first ``chunk`` actions of every chunk (e.g. the policy's ``n_action_steps``);
+      ``None``: all H.
+
+    At a query with plan Q and the aligned new chunk(s): no plan → Q ← C'[0]; else the comparison scores each
+    sample, the nearest one is chosen, and if any agrees the keep policy merges it into Q (the gripper command,
+    when the comparison leaves it out, taken from the chosen chunk), else Q ← the chosen sample.
+
+    Two named compositions: :data:`PAPER_AC_RULE` (:meth:`paper`; every part at its own default: τ = 0.97 on the
+    heads' cosine, append, every step) and :data:`DEFAULT_AC_RULE`, the shipped rule and the default of
+    ``AdaptiveChunkingRule()`` (τ = −1: every chunk agrees, blend λ = 0.5, every 2nd step; docs/adaptive_rules.md).
+    ``tau=math.inf`` with ``period=1`` is closed loop whatever the other options are; with ``period=m`` it is
+    open loop with ``h = m``.
+
+    Construction: ``AdaptiveChunkingRule(comparison, keeping, schedule, chunk, **options)``: a part not given is
+    the shipped rule's; ``options`` are the parts' fields by name (``tau``, ``metric``, ``stats``, ``center``,
+    ``window``, ``gripper``; ``append``, ``keep``, ``blend``; ``period``, ``confirm``, ``probe``), each set on its
+    part. Every option can be read off the rule by the same name (``rule.tau`` is ``rule.comparison.tau``), and
+    ``dataclasses.replace(rule, tau=0.99)`` changes one.
+
+    Attributes:
+        comparison, keeping, schedule: the parts.
+        chunk: actions of each chunk the rule uses, ≥ 1, or ``None``: all.
+    """
+
+    name: ClassVar[str] = "ac"
+    comparison: Comparison
+    keeping: KeepPolicy
+    schedule: Schedule
+    chunk: int | None = None
+
+    def __init__(
+        self,
+        comparison: Comparison | None = None,
+        keeping: KeepPolicy | None = None,
+        schedule: Schedule | None = None,
+        chunk: int | None = None,
+        **options: Any,
+    ) -> None:
+        unknown = sorted(set(options) - set(_OPTION_PART))
+        if unknown:
+            raise TypeError(f"AdaptiveChunkingRule takes no option {unknown}; its options: {list(_OPTION_PART)} "
+                            f"and chunk, or the parts comparison, keeping, schedule")
+        given = {"comparison": comparison, "keeping": keeping, "schedule": schedule}
+        for part, cls in _PARTS:
+            value = given[part]
+            if value is None:
+                value = getattr(DEFAULT_AC_RULE, part)  # a part not given: the shipped rule's
+            elif not isinstance(value, cls):
+                raise TypeError(f"AdaptiveChunkingRule {part} must be a {cls.__name__}, got {type(value).__name__}")
+            mine = {k: v for k, v in options.items() if _OPTION_PART[k] == part}
+            object.__setattr__(self, part, dataclasses.replace(value, **mine) if mine else value)
+        if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+            raise ValueError(f"chunk (actions of each chunk AC uses) must be an int >= 1 or None, got {chunk!r}")
+        object.__setattr__(self, "chunk", chunk)
+        object.__setattr__(self, "sampled", self.schedule.sampled)  # several samples per row: (N, H, D) candidates
+        object.__setattr__(self, "requests", self.schedule.probe is not None)  # each call carries the row's probe
+
+    @classmethod
+    def paper(cls, **options: Any) -> AdaptiveChunkingRule:
+        """The paper's AC (:data:`PAPER_AC_RULE`), with ``options`` (any option or part, e.g. ``tau=0.99``,
+        ``window=3``) over it."""
+        return cls(**{**PAPER_AC_RULE.parts(), **options})
+
+    @classmethod
+    def option_defaults(cls) -> dict[str, Any]:
+        """The flat options and their defaults: the shipped rule's (:data:`DEFAULT_AC_RULE`)."""
+        return DEFAULT_AC_RULE.params()
+
+    @classmethod
+    def nullable_options(cls) -> frozenset[str]:
+        """The flat options that take ``None`` as a value (read off the parts' field types)."""
+        parts = (f for _, part in _PARTS for f in fields(part))
+        return frozenset(f.name for f in parts if "None" in str(f.type)) | {"chunk"}
+
+    def parts(self) -> dict[str, Any]:
+        """``{"comparison": ..., "keeping": ..., "schedule": ..., "chunk": ...}``: the rule's own fields."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def params(self) -> dict[str, Any]:
+        """The flat options (each part's fields, then ``chunk``): ``AdaptiveChunkingRule(**rule.params())`` is the
+        rule."""
+        out = {name: getattr(getattr(self, part), name) for name, part in _OPTION_PART.items()}
+        return {**out, "chunk": self.chunk}
+
+    @property
+    def compare(self) -> Comparison:
+        """The comparison (:attr:`comparison`; as an :class:`ACRule`, the comparison of two actions)."""
+        return self.comparison
 
     @property
     def num_samples(self) -> int:
         """Samples per step (``confirm``)."""
-        return self.confirm
+        return self.schedule.confirm
 
     def check_horizon(self, horizon: int) -> None:
         if self.chunk is not None and self.chunk > horizon:
@@ -504,43 +737,18 @@ class AdaptiveChunkingRule(Rule):
         return chunk[..., : self.chunk, :]
 
     def wants(self, row: RowState, expected_delay: int) -> bool:
-        return self.period == 1 or row.left == 0 or row.executed >= self.period
-
-    def _arm(self, actions: Tensor) -> Tensor:
-        if self.gripper is None:
-            return actions
-        dims = [d for d in range(actions.shape[-1]) if d != self.gripper]
-        return actions[..., dims]
+        return self.schedule.wants(row)
 
     def similarity(self, plan: Tensor, new: Tensor) -> Tensor:
-        """The rule's similarity (or distance) of a plan ``(T, D)`` and a chunk ``(T', D)``, shape ``(1,)``: the
-        mean over the first ``window`` shared steps, on the compared dimensions (normalised over all D first,
-        then the gripper dropped)."""
-        k = min(self.window, plan.shape[0], new.shape[0])
-        a, b = plan[:k], new[:k]
-        compare = self.compare
-        if self.gripper is not None and isinstance(compare.stats, ActionStats):  # the stats cover every dimension
-            a, b = compare.stats.normalize(a, self.center), compare.stats.normalize(b, self.center)
-            compare = self._raw_compare  # type: ignore[attr-defined]
-        sims = compare.similarity(self._arm(a), self._arm(b)).float().cpu()
-        return sims[:1] if k == 1 else sims.mean(dim=0, keepdim=True)
+        """:meth:`Comparison.chunk_similarity` of a plan ``(T, D)`` and a chunk ``(T', D)``: shape ``(1,)``."""
+        return self.comparison.chunk_similarity(plan, new)
 
     def calibrated(self, first: Tensor, second: Tensor, quantile: float = 0.05) -> AdaptiveChunkingRule:
-        """This rule with τ set from the policy's own sampling noise.
-
-        ``first`` and ``second`` are two chunks sampled at each of ``B`` observations, ``(B, H, D)`` each; τ becomes
-        the ``quantile`` of their similarities (the 1 − ``quantile`` quantile of their distances for ``l1`` /
-        ``l2``), so two samples of the same observation — a static phase — replan with probability ≈ ``quantile``.
-        """
-        if first.shape != second.shape or first.dim() != 3:
-            raise ValueError(f"calibration needs two (B, H, D) sample sets of one shape, got {tuple(first.shape)} "
-                             f"and {tuple(second.shape)}")
-        if not 0.0 < float(quantile) < 1.0:
-            raise ValueError(f"quantile must lie in (0, 1), got {quantile!r}")
-        sims = torch.cat([self.similarity(a, b) for a, b in zip(self.trim(first), self.trim(second), strict=True)])
-        q = float(quantile) if self.metric == "cos" else 1.0 - float(quantile)
-        tau = float(torch.quantile(sims.double(), q))
-        return dataclasses.replace(self, tau=min(max(tau, -1.0), 1.0) if self.metric == "cos" else max(tau, 0.0))
+        """This rule with τ set from the policy's own sampling noise (:meth:`Comparison.calibrated` on the trimmed
+        chunks ``(B, H, D)``)."""
+        _check_pairs(first, second, quantile)
+        comparison = self.comparison.calibrated(self.trim(first), self.trim(second), quantile)
+        return dataclasses.replace(self, comparison=comparison)
 
     def agrees(self, row: RowState, chunk: Tensor) -> bool:
         """Whether the rule keeps ``row``'s plan given ``chunk`` (``(T, D)``, or ``(1, T, D)``), aligned to the current
@@ -549,32 +757,13 @@ class AdaptiveChunkingRule(Rule):
         if row.fresh or plan is None or plan.shape[0] == 0:
             return False
         new = self.trim(chunk[0] if chunk.dim() == 3 else chunk).to(device=plan.device, dtype=plan.dtype)
-        return bool(self.compare.keep(self.similarity(plan, new))[0])
+        return bool(self.comparison.keep(self.similarity(plan, new))[0])
 
     def request(self, row: RowState | None, expected_delay: int) -> dict[str, Any]:
         """With ``probe``: ``{"probe": Probe(probe, agrees)}`` for the row's call (the sampler asks
         :meth:`agrees` after ``probe`` steps); else nothing."""
-        if self.probe is None:
-            return {}
-        if expected_delay:
-            raise ValueError(f"ac: probe={self.probe} needs latency 0; the next call is expected to take "
-                             f"{expected_delay} control steps")
-        if row is None:  # before the first chunk: nothing to keep
-            return {"probe": Probe(self.probe, lambda chunk: False)}
-        return {"probe": Probe(self.probe, lambda chunk: self.agrees(row, chunk))}
-
-    def _keep(self, plan: Tensor, new: Tensor) -> tuple[Tensor, int]:
-        """Q[:m] ⧺ C'[m:] and m (``keep=None``: m = |Q|, the paper's append)."""
-        m = plan.shape[0] if self.keep is None else min(self.keep, plan.shape[0])
-        return torch.cat([plan[:m], new[m:]], dim=0), m
-
-    def _gripper_from(self, merged: Tensor, new: Tensor) -> Tensor:
-        if self.gripper is None:
-            return merged
-        n = min(merged.shape[0], new.shape[0])
-        merged = merged.clone()
-        merged[:n, self.gripper] = new[:n, self.gripper]
-        return merged
+        agrees = None if row is None else (lambda chunk: self.agrees(row, chunk))
+        return self.schedule.request(expected_delay, agrees)
 
     def merge(self, row: RowState, new: Tensor, weak: Tensor | None = None) -> Merge:
         row.executed = 0  # actions run since this query (``period``)
@@ -583,37 +772,66 @@ class AdaptiveChunkingRule(Rule):
         if row.fresh or plan is None or plan.shape[0] == 0:
             row.plan = candidates[0]
             return Merge(replanned=True)
-        sims = torch.cat([self.similarity(plan, c) for c in candidates])  # (n,)
-        keeps = self.compare.keep(sims)
-        nearest = int(torch.argmax(sims) if self.metric == "cos" else torch.argmin(sims))
-        if not self.sampled and self.keep is None and self.gripper is None and self.append and self.blend is None:
-            if bool(keeps[0]):
-                row.plan = torch.cat([plan, new[plan.shape[0] :]], dim=0)
-                return Merge(replanned=False, similarity=float(sims[0]), kept=plan.shape[0])
-            row.plan = new
-            return Merge(replanned=True, similarity=float(sims[0]))
-        chosen = candidates[nearest]  # the agreeing sample nearest the plan, or (none agrees) the nearest one
-        if bool(keeps.any()):
-            if not self.append:  # the plan as it is: it runs down and is replaced when it disagrees or runs out
-                row.plan = self._gripper_from(plan, chosen)
-                return Merge(replanned=False, similarity=float(sims[nearest]), kept=plan.shape[0])
-            if self.blend is not None:  # EMA's merge: every planned action is partly the new chunk's (age 0)
-                row.plan = self._gripper_from(ema_merge(plan, chosen, self.blend), chosen)
-                return Merge(replanned=False, similarity=float(sims[nearest]))
-            merged, m = self._keep(plan, chosen)
-            row.plan = self._gripper_from(merged, chosen)  # the arm's kept actions keep their age
-            return Merge(replanned=False, similarity=float(sims[nearest]), kept=m)
-        row.plan = chosen
-        return Merge(replanned=True, similarity=float(sims[nearest]))
+        compare = self.comparison
+        sims = torch.cat([compare.chunk_similarity(plan, c) for c in candidates])  # (n,)
+        nearest = compare.nearest(sims) if self.sampled else 0
+        chosen = candidates[nearest] if self.sampled else new  # the agreeing sample nearest the plan, or the nearest
+        similarity = float(sims[nearest])
+        if not bool(compare.keep(sims).any()):
+            row.plan = chosen
+            return Merge(replanned=True, similarity=similarity)
+        merged, kept = self.keeping.kept(plan, chosen)
+        row.plan = compare.newest_gripper(merged, chosen)  # the arm's kept actions keep their age
+        return Merge(replanned=False, similarity=similarity, kept=kept)
 
     def describe(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"executor": self.name, "tau": self.tau, "metric": self.metric,
-                               "normalized": self.stats is not None}
+        """``tau``, ``metric``, whether the comparison is ``normalized``, ``chunk`` when set, and every other option
+        away from its part's default (the paper's value)."""
+        out: dict[str, Any] = {"executor": self.name, "tau": self.comparison.tau, "metric": self.comparison.metric,
+                               "normalized": self.comparison.stats is not None}
         if self.chunk is not None:
             out["chunk"] = self.chunk
-        defaults = {"center": True, "window": 1, "gripper": None, "keep": None, "confirm": 1, "probe": None,
-                    "append": True, "blend": None, "period": 1}
-        return {**out, **{k: getattr(self, k) for k, v in defaults.items() if getattr(self, k) != v}}
+        for part, cls in _PARTS:
+            value = getattr(self, part)
+            out.update({f.name: getattr(value, f.name) for f in fields(cls)
+                        if f.name not in ("tau", "metric", "stats") and getattr(value, f.name) != f.default})
+        return out
+
+
+def _option_property(name: str, part: str) -> property:
+    doc = f"``{name}`` of :attr:`{part}` (read-only; ``dataclasses.replace(rule, {name}=...)`` changes it)."
+    return property(lambda self: getattr(getattr(self, part), name), doc=doc)
+
+
+for _name, _part in _OPTION_PART.items():
+    setattr(AdaptiveChunkingRule, _name, _option_property(_name, _part))
+del _name, _part
+
+PAPER_AC_RULE: AdaptiveChunkingRule = AdaptiveChunkingRule(Comparison(), KeepPolicy(), Schedule())
+"""The paper's AC: a query every step; keep while cos(Q[0], C'[0]) ≥ 0.97, appending the new chunk's far end
+(C'[H−1] in steady state); otherwise, or with no plan, Q ← C'. Every part at its own default."""
+DEFAULT_AC_RULE: AdaptiveChunkingRule = AdaptiveChunkingRule(
+    Comparison(tau=-1.0), KeepPolicy(blend=0.5), Schedule(period=2)
+)
+"""The shipped AC, ``AdaptiveChunkingRule()`` (docs/adaptive_rules.md, chosen by the rule pre-registered there on
+the reporting set): a query every 2nd control step, every chunk kept (τ = −1: any cosine passes) and blended into
+the plan with λ = 0.5 — temporal ensembling at half closed loop's model calls. It never replaces a plan: on both
+built-in policies the replacement decision lost to blending (the page's numbers)."""
+
+
+def _options_apart(rule: AdaptiveChunkingRule, other: AdaptiveChunkingRule) -> MappingProxyType[str, Any]:
+    theirs = other.params()
+    return MappingProxyType({k: v for k, v in rule.params().items() if v != theirs[k]})
+
+
+PAPER_AC: Mapping[str, Any] = _options_apart(PAPER_AC_RULE, DEFAULT_AC_RULE)
+"""The paper's AC as options over the shipped one, ``{"tau": 0.97, "blend": None, "period": 1}``:
+``AdaptiveChunkingRule(**PAPER_AC) == PAPER_AC_RULE`` (what configs and ``executor_params`` pass)."""
+DEFAULT_AC: Mapping[str, Any] = _options_apart(DEFAULT_AC_RULE, PAPER_AC_RULE)
+"""The shipped AC as options over the paper's, ``{"tau": -1.0, "blend": 0.5, "period": 2}``:
+``AdaptiveChunkingRule.paper(**DEFAULT_AC) == DEFAULT_AC_RULE``."""
+DEFAULT_TAU: float = DEFAULT_AC_RULE.comparison.tau
+"""τ of the shipped default (:data:`DEFAULT_AC_RULE`); the paper's is :data:`PAPER_TAU`."""
 
 
 def _pairwise_chunk_distance(a: Tensor, b: Tensor) -> Tensor:
