@@ -24,8 +24,9 @@ rule        wants / merge (``C'`` the aligned chunk, ``Q`` the row's plan)
 
 With latency 0 (every chunk merged at the step it was asked for) the rules are the paper's executors: OL executes
 ``h`` actions per chunk, EMA blends the H − 1 overlapping actions, AC (:meth:`AdaptiveChunkingRule.paper`) compares
-the queue head with the new head and appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their fields
-are the executor's parameters (:meth:`Rule.option_defaults`), and each default is written once, here.
+the queue head with the new head and appends ``new[H−1]`` when it keeps. Rules are frozen dataclasses: their
+fields (AC's: its parts' fields) are the executor's parameters (:meth:`Rule.option_defaults`), and each default is
+written once, here.
 
 AC's parts. :class:`AdaptiveChunkingRule` is three frozen parts, each with its own checks, plus a trim (``chunk``):
 
@@ -535,9 +536,9 @@ class KeepPolicy:
                                                            "weight of the old plan in a keep"))
             if self.keep is not None or self.append is False:
                 raise ValueError(f"blend={self.blend} merges the whole overlap; it cannot be combined with "
-                                 f"{'keep=' + str(self.keep) if self.keep is not None else 'append=False'} (the "
-                                 f"shipped default blends: pass blend=None, or start from "
-                                 f"AdaptiveChunkingRule.paper())")
+                                 f"{'keep=' + str(self.keep) if self.keep is not None else 'append=False'} (pass "
+                                 f"blend=None: the shipped rule's keep policy blends, AdaptiveChunkingRule.paper()'s "
+                                 f"does not)")
         if not isinstance(self.append, bool):
             raise ValueError(f"append (whether a keep appends the new chunk's far end) must be true or false, got "
                              f"{self.append!r}")
