@@ -370,13 +370,26 @@ def _check_latency_bound(
         )
 
 
-@dataclass
+class LoadedModel:
+    """The policy's model loaded once while a run is prepared, handed to the backend once (:meth:`take`): a backend
+    that loads its own (Ray's actors, worker processes) frees it."""
+
+    def __init__(self, model: Any) -> None:
+        self._model = model
+
+    def take(self) -> Any:
+        """The model, once (then ``None``)."""
+        model, self._model = self._model, None
+        return model
+
+
+@dataclass(frozen=True)
 class RunPlan:
     """Everything a run needs, validated before any episode (what :func:`prepare_run` returns).
 
     Attributes:
         source: the resolved ``--policy``; shared: its loaded model (``source.load_shared()``), handed to the
-            backend once (:meth:`take_shared`); horizon: the policy's chunk length H (``None``: unknown).
+            backend once (:meth:`LoadedModel.take`); horizon: the policy's chunk length H (``None``: unknown).
         methods, levels, noise, benchmark, tasks, episodes, first_init, seeds: the plan's axes.
         workers, envs_per_worker, ray: the backend (``ray``: :class:`~eval_libero.run.ray_backend.RayOptions` for
             ``--backend ray``, else ``None``).
@@ -386,7 +399,7 @@ class RunPlan:
     """
 
     source: PolicySource
-    shared: Any
+    shared: LoadedModel
     horizon: int | None
     methods: list[Method]
     levels: list[float]
@@ -407,11 +420,6 @@ class RunPlan:
     sweeps: list[tuple[str, str]]
     resume_from: list[str] | None
     lock: OutputLock
-
-    def take_shared(self) -> Any:
-        """The loaded model, once (the plan then holds none: a backend that loads its own frees it)."""
-        shared, self.shared = self.shared, None
-        return shared
 
     def planned(self) -> list[Any]:
         """The run's episodes (:func:`~eval_libero.run.planning.plan_episodes` of the plan's axes)."""
@@ -590,7 +598,7 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         raise ValueError(f"--out {str(out)!r}: {exc}") from None
     return RunPlan(
         source=source,
-        shared=shared,
+        shared=LoadedModel(shared),
         horizon=horizon,
         methods=methods,
         levels=levels,
@@ -736,7 +744,7 @@ def _run(args: argparse.Namespace, plan: RunPlan, episodes: Sequence[Any]) -> in
         print(f"sgac-eval: seeded {out / 'results.jsonl'} with {seeded} record(s) from {file}")
     common = {"setup": plan.setup, "max_attempts": plan.max_attempts}
     if plan.ray is not None:
-        plan.take_shared()  # the actors load their own
+        plan.shared.take()  # the actors load their own
         records = run_episodes_ray(
             episodes,
             plan.source,
@@ -755,7 +763,7 @@ def _run(args: argparse.Namespace, plan: RunPlan, episodes: Sequence[Any]) -> in
             settings=plan.settings,
             workers=plan.workers,
             progress=not args.no_progress,
-            shared=plan.take_shared(),
+            shared=plan.shared.take(),
             envs_per_worker=plan.envs_per_worker,
             **common,
         )
