@@ -3,7 +3,8 @@
 Imports are read from the source (module-level and function-level alike; ``if TYPE_CHECKING:`` blocks are not
 imports at run time). Layers of ``eval_libero`` (low to high): ``core``; ``sim``; the benchmark environments
 (``benchmarks`` without the Push-T tools that train and record); ``policies``; ``run``; ``config`` (the YAML front
-end over the methods' defaults), ``reporting``, ``training`` and the Push-T tools; ``cli``. ``sgac_vla`` (the
+end over the methods' defaults), ``reporting``, ``training``, the Push-T tools and ``vla_eval`` (the vla-eval
+server and benchmark); ``cli``. ``sgac_vla`` (the
 library) imports nothing of ``eval_libero``.
 """
 
@@ -68,7 +69,7 @@ def _layer(module: str) -> int:
         return 5
     return {
         "core": 0, "sim": 1, "benchmarks": 2, "constant_policy": 2, "policies": 3, "run": 4, "config": 5,
-        "reporting": 5, "training": 5, "cli": 6,
+        "reporting": 5, "training": 5, "vla_eval": 5, "cli": 6,
     }[top]
 
 

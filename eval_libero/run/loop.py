@@ -15,9 +15,11 @@ row follows its own method's rule, so OL, CL, EMA, AC and BID rows can share a w
    row), delivered to the asking slots' drivers with the call's wall time;
 4. every running slot's driver acts and its environment steps.
 
-A slot whose episode ended takes the next episode at once. Guided methods run in *waves*: the guidance of one guided
-arm is installed on the model (and handed explicitly to the rows that record observations for it) while only
-episodes of that arm run; episodes of another arm wait until the wave drains. A handle that forgets single rows
+A slot whose episode ended takes the next episode at once. :class:`ExternalRow` is one slot whose environment lives
+elsewhere (a vla-eval benchmark client): by the same steps 1–4, each observation handed in gives the action back
+instead of stepping an environment. Guided methods run in *waves*: the guidance of one guided arm is installed
+on the model (and handed explicitly to the rows that record observations for it) while only episodes
+of that arm run; episodes of another arm wait until the wave drains. A handle that forgets single rows
 (``reset(rows=...)``) lets a refilled row restart its own past while the others stay guided; with one that cannot,
 rows of a wave start together (synchronous waves). Several guided rows need a LeRobot DiffusionPolicy or π0-family
 checkpoint.
@@ -56,6 +58,7 @@ from sgac_vla.execution import ChunkDriver
 
 __all__ = [
     "EpisodeLoop",
+    "ExternalRow",
     "SharedEpisodeLoop",
     "batch_order",
     "run_loop",
@@ -871,6 +874,117 @@ class SharedEpisodeLoop:
             with self._cond:
                 self._failure = exc
                 self._cond.notify_all()
+
+
+class ExternalRow:
+    """One slot of an :class:`EpisodeLoop` (N = 1) whose environment lives elsewhere: the caller hands in each
+    control step's observation and gets the action back (a model server answering a remote benchmark).
+
+    Per step it runs exactly the loop's per-row path — observe and commit the observation (the row's history and a
+    live guidance handle record it), one call when the slot's driver wants a chunk (its rule, BID's weak samples,
+    RTC's arguments, AC's probe), delivery, ``driver.act()`` — with the episode seeded as :meth:`EpisodeLoop.admit`
+    seeds it (``torch.manual_seed(seed)`` and the row's noise generator), so an episode whose environment is reset
+    to the same (task, init, seed, P) gets the same actions as ``sgac-eval`` gives it (the world pauses for each
+    call: latency 0, no ``--realtime``). A guided method's guidance is installed on the model for the episode and
+    removed by :meth:`end`; one model serves one guided row at a time.
+
+    Args:
+        source: the policy source (not the scripted expert, which reads the simulator itself).
+        settings: the environment settings the remote benchmark runs with (its name: the control period).
+        shared: ``source.load_shared()`` when already loaded (e.g. once per server).
+    """
+
+    def __init__(self, source: PolicySource, settings: EnvSettings, shared: Any = _UNLOADED) -> None:
+        self._loop = EpisodeLoop(source, settings, 1, shared)
+        self._slot = self._loop._slots[0]
+
+    @property
+    def shared(self) -> Any:
+        """What the row's policy runs on (``source.load_shared()``), loaded on the first :meth:`start`."""
+        return self._loop._shared
+
+    @property
+    def driver(self) -> ChunkDriver | None:
+        """The running episode's driver (``None`` between episodes)."""
+        return self._slot.driver
+
+    @property
+    def running(self) -> bool:
+        """An episode is running (started and not ended)."""
+        return self._slot.episode is not None
+
+    def start(self, episode: Episode, obs: dict[str, Any]) -> None:
+        """Start ``episode`` (its method, seed and identity) at its first observation ``obs``.
+
+        Raises:
+            ValueError: the method cannot run on this policy (e.g. a guided method without a model).
+            RuntimeError: an episode is still running (call :meth:`end` first).
+        """
+        loop, slot = self._loop, self._slot
+        if slot.episode is not None:
+            raise RuntimeError("ExternalRow.start: an episode is running; end() it first")
+        loop._ensure_loaded()
+        rows = loop._rows
+        assert rows is not None
+        if episode.method.guided:
+            loop._set_wave(episode.method)
+        if slot.policy is None:
+            slot.policy = loop.source.bind_shared(None, loop._shared)  # type: ignore[arg-type] - no local env
+            rows.bound(slot)
+        slot.episode, slot.started, slot.latencies, slot.world = episode, time.perf_counter(), [], []
+        slot.record, slot.done, slot.frames = base_record(episode), False, None
+        torch.manual_seed(episode.seed)
+        slot.generator = torch.Generator().manual_seed(episode.seed)
+        loop._prepare(episode.method, slot)
+        slot.noise, slot.chunk = None, None
+        slot.obs = obs
+        rows.start(slot)
+
+    def act(self, obs: dict[str, Any] | None = None) -> np.ndarray:
+        """The action ``(D,)`` (float32, the benchmark's units) for this step's observation ``obs`` (``None``: the
+        one :meth:`start` was given, on the first step).
+
+        Raises:
+            RuntimeError: no episode is running, or the policy call failed (the message says why).
+        """
+        loop, slot, rows = self._loop, self._slot, self._loop._rows
+        if slot.episode is None or slot.driver is None or rows is None:
+            raise RuntimeError("ExternalRow.act: no episode is running; start() one first")
+        if obs is not None:
+            slot.obs = obs
+        rows.observe(slot)
+        rows.commit([slot])
+        loop._call(rows, [slot])
+        if slot.done:
+            raise RuntimeError(str(slot.record.get("error")))
+        return slot.driver.act()[0].detach().cpu().numpy()
+
+    def summary(self) -> dict[str, Any]:
+        """The running episode's counts so far: control ``steps``, ``model_calls``, ``replans`` (AC's replaced
+        plans) and, for a LeRobot DiffusionPolicy, ``denoiser_evals``."""
+        driver = self._slot.driver
+        if driver is None:
+            return {}
+        out: dict[str, Any] = {
+            "steps": len(driver.trace),
+            "model_calls": int(driver.num_queries),
+            "replans": int(sum(bool(t.replanned[0]) for t in driver.trace)),
+        }
+        if "denoiser_evals" in self._slot.record:
+            out["denoiser_evals"] = int(self._slot.record["denoiser_evals"])
+        return out
+
+    def end(self) -> None:
+        """End the running episode (if any) and remove its guidance from the model."""
+        slot = self._slot
+        slot.episode, slot.driver, slot.record, slot.done, slot.obs = None, None, {}, False, {}
+        if self._loop._wave is not None:
+            self._loop._set_wave(None)
+
+    def close(self) -> None:
+        """End the episode and drop the policy."""
+        self.end()
+        self._loop.close()
 
 
 def run_loop(
