@@ -21,9 +21,10 @@ server's ``observation_params`` (its policy's convention, camera size, render pa
 unless the config sets them. Actions are ``{"actions": (D,)}`` in the benchmark's units (LIBERO: 7-d OSC deltas
 and gripper; Push-T: the agent's absolute (2,) target in px); a server that adds ``queried`` / ``replanned`` flags
 (:class:`~eval_libero.vla_eval.server.SGACModelServer`) gets ``model_calls`` / ``replans`` counted in the
-episode's metrics. Live mode's stale-tick hold is the harness's idle rule (``params.idle``; LIBERO ``still``: zero
-motion with the gripper kept, LIBERO's no-op before the first action; Push-T ``repeat``: the last target, the
-agent's position before the first).
+episode's metrics (and the flags in the step rows, beside the harness's world fields: LIBERO ``gripper``,
+``hand_bowl_mm``, ``bowl_plate_mm``; Push-T ``coverage``). Live mode's stale-tick hold is the harness's idle
+rule (``params.idle``; LIBERO ``still``: zero motion with the gripper kept, LIBERO's no-op before the first action;
+Push-T ``repeat``: the last target, the agent's position before the first).
 
 Invariants: an episode is deterministic given (task, init, seed, P) and the actions; parameters are checked in
 the constructor, so a bad value fails the run before any episode with a ``ValueError`` naming ``params.<key>``.
@@ -258,12 +259,14 @@ class MovingTargetBenchmark(StepBenchmark):
         act = np.asarray(raw, dtype=np.float32).reshape(-1)
         if act.shape[0] != self.bench.action_dim:
             raise ValueError(f"{self.bench.title} takes {self.bench.action_dim}-d actions, got shape {act.shape}")
-        self._counts["model_calls"] += int(bool(action.get("queried", False)))
-        self._counts["replans"] += int(bool(action.get("replanned", False)))
+        flags = {k: bool(action[k]) for k in ("queried", "replanned") if k in action}
+        self._counts["model_calls"] += int(flags.get("queried", False))
+        self._counts["replans"] += int(flags.get("replanned", False))
         world = env.world(act)
         result = env.step(act)
         self._episode["step"] += 1
-        self._recorder.record_step(action=act, done=bool(result.done), success=bool(result.success), **world)
+        self._recorder.record_step(action=act, done=bool(result.done), success=bool(result.success), **flags,
+                                   **world)
         self._frame()
         return StepResult(obs=result.obs, reward=float(result.success), done=bool(result.done),
                           info={"success": bool(result.success)})

@@ -30,8 +30,10 @@ and one guided episode runs at a time (the guidance records one row's past).
 from __future__ import annotations
 
 import logging
+import re
 import threading
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -69,7 +71,10 @@ def _method(method: str, flat: Mapping[str, Any], params: Mapping[str, Any] | No
     try:
         spec = method_spec(method, overrides, n_action_steps=source.n_action_steps())
     except ValueError as exc:
-        bad = next((k for k in overrides if f"{k!r}" in str(exc)), None)
+        text = str(exc)
+        bad = next((k for k in overrides if f"{k!r}" in text), None)  # "has no parameter 'k'"
+        if bad is None:  # a value out of range: the message names the parameter as a word
+            bad = next((k for k in overrides if re.search(rf"(?<![\w.+-]){re.escape(k)}\b", text)), None)
         where = "args.method" if bad is None else f"args.{bad}" if bad in flat else f"args.params.{bad}"
         raise ValueError(f"{where}: {exc}") from None
     try:
@@ -213,12 +218,52 @@ class SGACModelServer(PredictModelServer):
                 "replanned": bool(last.replanned[0])}
 
 
-def main() -> None:
+def _server_argv(argv: list[str], scratch: Path) -> list[str]:
+    """``argv`` for vla-eval's ``run_server`` with each ``--config`` YAML (vla-eval's server-config layout:
+    ``extends``, ``script``, ``args`` with ``port`` / ``host`` inside) rewritten as ``run_server`` reads it: ``port``
+    and ``host`` lifted out of ``args`` to ``--port`` / ``--host`` (as ``vla-eval serve`` does), placed before the
+    remaining arguments so the command line still overrides them."""
+    import yaml
+    from vla_eval.cli.config_loader import load_config
+
+    out: list[str] = []
+    lifted: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        path = argv[i + 1] if arg == "--config" and i + 1 < len(argv) else None
+        if arg.startswith("--config="):
+            path = arg.partition("=")[2]
+        if path is None:
+            out.append(arg)
+            i += 1
+            continue
+        config = load_config(path)
+        args = dict(config.get("args") or {})
+        for key in ("host", "port"):
+            if key in args:
+                lifted += [f"--{key}", str(args.pop(key))]
+        config["args"] = args
+        target = scratch / f"server-{len(lifted)}-{Path(path).name}"
+        target.write_text(yaml.safe_dump(config), encoding="utf-8")
+        out += ["--config", str(target)]
+        i += 1 if arg.startswith("--config=") else 2
+    return lifted + out
+
+
+def main(argv: list[str] | None = None) -> None:
     """``python -m eval_libero.vla_eval.server [--config YAML] [--port N] [--args.<key> VALUE ...]``: vla-eval's
-    server entry point (``run_server``) for :class:`SGACModelServer`."""
+    server entry point (``run_server``) for :class:`SGACModelServer`; a ``--config`` is a vla-eval server YAML
+    (``configs/vla_eval/server_*.yaml``)."""
+    import sys
+    import tempfile
+
     from vla_eval.model_servers.serve import run_server
 
-    run_server(SGACModelServer)
+    with tempfile.TemporaryDirectory(prefix="sgac-vla-eval-") as scratch:
+        args = _server_argv(list(sys.argv[1:] if argv is None else argv), Path(scratch))
+        sys.argv = [sys.argv[0], *args]
+        run_server(SGACModelServer)
 
 
 if __name__ == "__main__":
