@@ -10,7 +10,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml $(PLUGIN)/pyproject.toml $(ENGINES)/pyproject.toml constraints.txt
 	@test -x $(VENV)/bin/python || $$(scripts/python312.sh) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q --upgrade pip
-	$(VENV)/bin/python -m pip install -c constraints.txt -e '.[all,dev]' -e ./$(PLUGIN) -e ./$(ENGINES)   # the plugins: --env.type=libero_moving, --inference.type=sgac; pins: constraints.txt
+	$(VENV)/bin/python -m pip install -c constraints.txt -e '.[all,dev]' -e ./$(PLUGIN) -e ./$(ENGINES)   # the plugins: --env.type=libero_moving, --inference.type=sgac; all: lerobot, libero, ray, pusht, vla-eval; pins: constraints.txt
 	@rm -f $(VENV)/.installed-* && touch $@
 
 demo: $(STAMP)

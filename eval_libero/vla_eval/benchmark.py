@@ -19,12 +19,13 @@ policies read; torch tensors of the ``lerobot`` conventions travel as NumPy arra
 model server seeds its sampler with it, as ``sgac-eval`` does) and ``env_step`` (control steps so far). The model
 server's ``observation_params`` (its policy's convention, camera size, render passes) configure the environment
 unless the config sets them. Actions are ``{"actions": (D,)}`` in the benchmark's units (LIBERO: 7-d OSC deltas
-and gripper; Push-T: the agent's absolute (2,) target in px); a server that adds ``queried`` / ``replanned`` flags
-(:class:`~eval_libero.vla_eval.server.SGACModelServer`) gets ``model_calls`` / ``replans`` counted in the
-episode's metrics (and the flags in the step rows, beside the harness's world fields: LIBERO ``gripper``,
-``hand_bowl_mm``, ``bowl_plate_mm``; Push-T ``coverage``). Live mode's stale-tick hold is the harness's idle
-rule (``params.idle``; LIBERO ``still``: zero motion with the gripper kept, LIBERO's no-op before the first action;
-Push-T ``repeat``: the last target, the agent's position before the first).
+and gripper; Push-T: the agent's absolute (2,) target in px); a server that adds its episode's ``model_calls`` /
+``replans`` so far, or ``queried`` / ``replanned`` flags per step
+(:class:`~eval_libero.vla_eval.server.SGACModelServer` sends both), gets them in the episode's metrics (the
+newest count, else the flags summed; and the flags in the step rows, beside the harness's world fields: LIBERO
+``gripper``, ``hand_bowl_mm``, ``bowl_plate_mm``; Push-T ``coverage``). Live mode's stale-tick hold is the
+harness's idle rule (``params.idle``; LIBERO ``still``: zero motion with the gripper kept, LIBERO's no-op before
+the first action; Push-T ``repeat``: the last target, the agent's position before the first).
 
 Invariants: an episode is deterministic given (task, init, seed, P) and the actions; parameters are checked in
 the constructor, so a bad value fails the run before any episode with a ``ValueError`` naming ``params.<key>``.
@@ -260,8 +261,12 @@ class MovingTargetBenchmark(StepBenchmark):
         if act.shape[0] != self.bench.action_dim:
             raise ValueError(f"{self.bench.title} takes {self.bench.action_dim}-d actions, got shape {act.shape}")
         flags = {k: bool(action[k]) for k in ("queried", "replanned") if k in action}
-        self._counts["model_calls"] += int(flags.get("queried", False))
-        self._counts["replans"] += int(flags.get("replanned", False))
+        for key, flag in (("model_calls", "queried"), ("replans", "replanned")):
+            total = action.get(key)
+            if isinstance(total, int) and not isinstance(total, bool):  # the server's count so far
+                self._counts[key] = max(self._counts[key], total)
+            else:
+                self._counts[key] += int(flags.get(flag, False))
         world = env.world(act)
         result = env.step(act)
         self._episode["step"] += 1

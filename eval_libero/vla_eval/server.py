@@ -13,7 +13,9 @@ The executor runs here, not in vla-eval's chunk buffer: each session's episode h
 ``EPISODE_START`` and dropped at ``EPISODE_END``. Every observation gives one action: the row observes it (the
 policy's history and a live guidance handle record it), calls the model when the rule wants a chunk (guided under
 ``sg`` / ``sg+ac``), merges the chunk by the rule (AC's comparison, EMA's blend, BID's selection) and returns the
-plan's head as ``{"actions": (D,), "queried": bool, "replanned": bool}``. The episode's sampler is seeded with the
+plan's head as ``{"actions": (D,), "queried": bool, "replanned": bool, "model_calls": int, "replans": int}``
+(this step's call and replan, and the episode's counts so far: in live mode the benchmark applies only the newest
+action per tick, so the counts survive where a step's flags are overwritten). The episode's sampler is seeded with the
 observation's ``episode_seed`` (:class:`~eval_libero.vla_eval.benchmark.MovingTargetBenchmark` sends it; else the
 task's ``episode_idx``), as ``sgac-eval`` seeds it, so a synchronous vla-eval run gives ``sgac-eval``'s actions.
 
@@ -214,8 +216,10 @@ class SGACModelServer(PredictModelServer):
         driver = row.driver
         assert driver is not None
         last = driver.trace[-1]
+        counts = row.summary()
         return {"actions": np.asarray(action, dtype=np.float32), "queried": bool(last.queried[0]),
-                "replanned": bool(last.replanned[0])}
+                "replanned": bool(last.replanned[0]), "model_calls": counts["model_calls"],
+                "replans": counts["replans"]}
 
 
 def _server_argv(argv: list[str], scratch: Path) -> list[str]:
