@@ -339,7 +339,7 @@ def test_holm_adjusts_step_down_and_interval_and_test_must_agree_for_a_verdict()
 
     adjusted = holm_adjust([0.01, 0.04, float("nan"), 0.03, 0.5])
     assert adjusted[0] == pytest.approx(0.04) and adjusted[3] == pytest.approx(0.09)
-    assert adjusted[1] == pytest.approx(0.09) and adjusted[4] == pytest.approx(0.5)  # monotone: never below a smaller p's
+    assert adjusted[1] == pytest.approx(0.09) and adjusted[4] == pytest.approx(0.5)  # monotone
     assert math.isnan(adjusted[2])
     assert holm_adjust([0.3, 0.6]) == [0.6, 0.6]
     assert agreed_direction((0.01, 0.2), 0.01) == 1 and agreed_direction((-0.3, -0.1), 0.001) == -1

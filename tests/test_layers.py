@@ -2,9 +2,10 @@
 
 Imports are read from the source (module-level and function-level alike; ``if TYPE_CHECKING:`` blocks are not
 imports at run time). Layers of ``eval_libero`` (low to high): ``core``; ``sim``; the benchmark environments
-(``benchmarks`` without the Push-T tools that train and record); ``policies``; ``methods``; ``run``; ``config`` (the YAML front
-end over the methods' defaults), ``reporting``, ``training`` and the Push-T tools; ``cli``. ``sgac_vla`` (the
-library) imports nothing of ``eval_libero``.
+(``benchmarks`` without the Push-T tools that train and record); ``policies``; ``methods`` (the method registry);
+``run``; ``config`` (the YAML front end over the methods' defaults), ``reporting``, ``training``, the Push-T tools
+and ``vla_eval`` (the vla-eval server and benchmark); ``cli``. ``sgac_vla`` (the library) imports nothing of
+``eval_libero``.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def _layer(module: str) -> int:
         return 6
     return {
         "core": 0, "sim": 1, "benchmarks": 2, "constant_policy": 2, "policies": 3, "methods": 4, "run": 5, "config": 6,
-        "reporting": 6, "training": 6, "cli": 7,
+        "reporting": 6, "training": 6, "vla_eval": 6, "cli": 7,
     }[top]
 
 
