@@ -120,8 +120,8 @@ def _steps(tmp: Path, name: str) -> list[dict[str, Any]]:
 
 def _harness_record(steps: int) -> dict[str, Any]:
     """The same episode (sg+ac, P = 1, task 0, init 0, base seed 7) through the harness's own loop."""
+    from eval_libero.methods import method_spec
     from eval_libero.policies import resolve_policy
-    from eval_libero.run.arms import method_spec
     from eval_libero.run.loop import run_loop
     from eval_libero.run.planning import EnvSettings, plan_episodes
 

@@ -124,6 +124,13 @@ class Benchmark(ABC):
     move_unit: ClassVar[str]
     """The unit of the ``move`` level P."""
     action_dim: ClassVar[int]
+    action_space: ClassVar[str]
+    """What an action means: ``eef_delta`` (LIBERO's 7-D end-effector delta: position, axis-angle rotation,
+    gripper) or ``absolute_xy_px`` (Push-T's 2-D agent target in pixels)."""
+    instructed: ClassVar[bool] = False
+    """Its observations carry a language instruction (``task``)."""
+    outcome_metrics: ClassVar[tuple[str, ...]] = ()
+    """Per-episode numbers its records carry beside ``success`` (Push-T: ``max_coverage``, ``final_coverage``)."""
     control_hz: ClassVar[int]
     """Control steps per second of simulated time (the real-time mode's control period, an episode video's frame
     rate)."""
@@ -188,3 +195,17 @@ def get_benchmark(name: str, where: str = "--benchmark") -> Benchmark:
         module, _, cls = BENCHMARKS[name].partition(":")
         _INSTANCES[name] = getattr(importlib.import_module(module), cls)()
     return _INSTANCES[name]
+
+
+def benchmark_of_convention(convention: str) -> Benchmark:
+    """The registered benchmark whose environments provide observation ``convention`` (a policy's), the first in
+    registration order.
+
+    Raises:
+        ValueError: no benchmark provides it.
+    """
+    for name in BENCHMARK_NAMES:
+        bench = get_benchmark(name)
+        if convention in bench.conventions:
+            return bench
+    raise ValueError(f"no benchmark provides observation convention {convention!r}")

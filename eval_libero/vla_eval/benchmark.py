@@ -41,7 +41,7 @@ import numpy as np
 from vla_eval.benchmarks.base import StepBenchmark, StepResult
 from vla_eval.specs import GRIPPER_CLOSE_POS, LANGUAGE, POSITION_DELTA, RAW, ROTATION_AA, DimSpec
 
-from eval_libero.benchmarks.base import BENCHMARK_NAMES, BenchmarkEnv, get_benchmark
+from eval_libero.benchmarks.base import BENCHMARK_NAMES, Benchmark, BenchmarkEnv, get_benchmark
 from eval_libero.config import render_settings
 from eval_libero.core import episode_seed
 from eval_libero.run.planning import EnvSettings
@@ -51,6 +51,13 @@ from eval_libero.sim.env_defaults import check_image_size, check_render
 __all__ = ["MovingTargetBenchmark", "wire_observation"]
 
 OBS_MODES = ("lowdim", "camera")
+
+
+def action_spec(bench: Benchmark) -> dict[str, DimSpec]:
+    """vla-eval's description of ``bench``'s actions (:attr:`~eval_libero.benchmarks.base.Benchmark.action_space`)."""
+    if bench.action_space == "eef_delta":
+        return {"position": POSITION_DELTA, "rotation": ROTATION_AA, "gripper": GRIPPER_CLOSE_POS}
+    return {"actions": DimSpec("actions", int(bench.action_dim), bench.action_space)}
 
 
 def wire_observation(obs: Mapping[str, Any]) -> dict[str, Any]:
@@ -204,18 +211,15 @@ class MovingTargetBenchmark(StepBenchmark):
     def get_metric_keys(self) -> dict[str, str]:
         """``success`` (rate), the server's ``model_calls`` / ``replans`` per episode, Push-T's coverage."""
         keys = {"success": "mean", "model_calls": "mean", "replans": "mean"}
-        if self.bench.name == "pusht":
-            keys.update(max_coverage="mean", final_coverage="mean")
+        keys.update(dict.fromkeys(self.bench.outcome_metrics, "mean"))
         return keys
 
     def get_action_spec(self) -> dict[str, DimSpec]:
-        if self.bench.name == "libero_spatial":
-            return {"position": POSITION_DELTA, "rotation": ROTATION_AA, "gripper": GRIPPER_CLOSE_POS}
-        return {"actions": DimSpec("actions", int(self.bench.action_dim), "absolute_xy_px")}
+        return action_spec(self.bench)
 
     def get_observation_spec(self) -> dict[str, DimSpec]:
         spec = {"observation.state": RAW, "observation.environment_state": RAW}
-        if self.bench.name == "libero_spatial":
+        if self.bench.instructed:
             spec["task"] = LANGUAGE
         return spec
 

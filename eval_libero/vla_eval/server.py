@@ -41,13 +41,16 @@ from typing import Any
 import numpy as np
 from vla_eval.model_servers.base import SessionContext
 from vla_eval.model_servers.predict import PredictModelServer
-from vla_eval.specs import GRIPPER_CLOSE_POS, POSITION_DELTA, ROTATION_AA, DimSpec
+from vla_eval.specs import DimSpec
 
+from eval_libero.benchmarks.base import benchmark_of_convention
+from eval_libero.methods import Method, method_spec
 from eval_libero.policies import PolicySource, ScriptedSource, resolve_policy
-from eval_libero.run.arms import MethodSpec, check_methods, method_spec
+from eval_libero.run.arms import check_methods
 from eval_libero.run.loop import ExternalRow
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.sim.conventions import LEROBOT_CONVENTIONS
+from eval_libero.vla_eval.benchmark import action_spec
 
 __all__ = ["FLAT_PARAMS", "SGACModelServer", "main"]
 
@@ -57,7 +60,7 @@ FLAT_PARAMS: tuple[str, ...] = ("w", "kind", "layers", "executor")
 """Method parameters the server takes as arguments of their own (the others go in ``params``)."""
 
 
-def _method(method: str, flat: Mapping[str, Any], params: Mapping[str, Any] | None, source: PolicySource) -> MethodSpec:
+def _method(method: str, flat: Mapping[str, Any], params: Mapping[str, Any] | None, source: PolicySource) -> Method:
     """The method spec of the server's arguments; ``ValueError`` naming ``args.<key>``."""
     if not isinstance(method, str):
         raise ValueError(f"args.method must be a method name, got {method!r}")
@@ -135,8 +138,8 @@ class SGACModelServer(PredictModelServer):
         self.source = source
         flat = {"w": w, "kind": kind, "layers": layers, "executor": executor}
         self.spec = _method(method, flat, params, source)
-        benchmark = "pusht" if source.convention == "pusht" else "libero_spatial"
-        self.settings = EnvSettings(benchmark=benchmark, convention=source.convention)
+        self.benchmark = benchmark_of_convention(source.convention)
+        self.settings = EnvSettings(benchmark=self.benchmark.name, convention=source.convention)
         self.shared = source.load_shared()  # the weights load here, before the server accepts connections
         self._rows: dict[str, ExternalRow] = {}
         self._fallback_seed: dict[str, int] = {}
@@ -152,9 +155,7 @@ class SGACModelServer(PredictModelServer):
         return out
 
     def get_action_spec(self) -> dict[str, DimSpec]:
-        if self.settings.benchmark == "libero_spatial":
-            return {"position": POSITION_DELTA, "rotation": ROTATION_AA, "gripper": GRIPPER_CLOSE_POS}
-        return {"actions": DimSpec("actions", 2, "absolute_xy_px")}
+        return action_spec(self.benchmark)
 
     def get_observation_spec(self) -> dict[str, DimSpec]:
         return {}

@@ -92,6 +92,8 @@ class LiberoSpatial(Benchmark):
     control_hz = 20
     idle_actions = ("still", "repeat")
     action_dim = 7
+    action_space = "eef_delta"
+    instructed = True
 
     def check_level(self, P: float, where: str = "--P", settings: EnvSettings | None = None) -> float:  # noqa: N803
         """A finite plate speed >= 0 cm/s that the plate bounds hold in one control step."""

@@ -118,6 +118,8 @@ class PushT(Benchmark):
     control_hz = 10
     idle_actions = ("repeat",)
     action_dim = 2
+    action_space = "absolute_xy_px"
+    outcome_metrics = ("max_coverage", "final_coverage")
     shortest_episode = 300
     run_defaults = {"tasks": [0], "levels": [0.0, 1.0, 2.0, 3.0], "episodes": 100}  # noqa: RUF012
     quick_defaults = {"tasks": [0], "levels": [0.0, 2.0], "episodes": 3}  # noqa: RUF012
