@@ -55,6 +55,8 @@ class Adapter:
 
 
 ADAPTERS: dict[str, Adapter] = {}
+"""The registered adapters by ``method=`` name (``velocity``, ``epsilon``, ``activation`` built in); automatic
+dispatch tries them by descending :attr:`Adapter.priority`. Add one with :func:`register_adapter`."""
 
 
 def register_adapter(

@@ -59,6 +59,8 @@ __all__ = [
 ]
 
 GUIDANCE_MODES: tuple[str, ...] = ("batched", "cached")
+"""The values of :attr:`GuidanceConfig.mode`: ``batched`` (current and past in one 2B pass) or ``cached`` (the past
+call's prefix KV cache or block outputs reused, one B pass); ``None`` leaves the adapter's default."""
 GUIDANCE_KEYS: tuple[str, ...] = ("w", "kind", "negative", "delta_t", "mode", "layers")
 """The flat keys :meth:`SGACConfig.from_flat` gives to :class:`GuidanceConfig`; the rest go to the executor."""
 

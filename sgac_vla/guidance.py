@@ -156,7 +156,10 @@ def schedule_factor(schedule: str, progress: float) -> float:
 
 # ---------------------------------------------------------------------------------------------- negatives
 NegativeKind = Literal["observation", "timestep", "model"]
+"""The type of :attr:`NegativeBranch.kind`: what a negative branch changes (see :data:`NEGATIVE_KINDS`)."""
 NEGATIVE_KINDS: tuple[str, ...] = ("observation", "timestep", "model")
+"""The kinds of negative branch: another ``observation`` (:class:`ObservationNegative`), a shifted noise level
+(``timestep``, :class:`TimestepNegative`) or another ``model`` (:class:`ModelNegative`); adapters dispatch on it."""
 
 
 @dataclass
@@ -360,6 +363,9 @@ class WeakModel(ModelNegative):
 
 
 NEGATIVES: dict[str, Callable[..., NegativeBranch]] = {}
+"""The registered negative branches: ``negative=`` name → factory taking keyword parameters (``scale``, ``seed``,
+``weak_model``, ...) and returning a :class:`NegativeBranch`; built in: ``past``, ``noised``, ``timestep``, ``weak``.
+Add one with :func:`register_negative`; :func:`resolve_negative` builds one from a name."""
 
 
 def register_negative(name: str, factory: Callable[..., NegativeBranch]) -> None:

@@ -134,7 +134,8 @@ class SGACInferenceEngine(SyncInferenceEngine):
         config: the engine's flags.
         policy: the checkpoint's policy as LeRobot loaded it (π0, π0.5, SmolVLA or DiffusionPolicy); guided in
             place until :meth:`stop`.
-        preprocessor, postprocessor: the checkpoint's processors.
+        preprocessor: the checkpoint's preprocessor (raw observation → the policy's batch).
+        postprocessor: the checkpoint's postprocessor (the policy's action → the robot's units).
         dataset_features: LeRobot's rollout features (``["action"]["names"]``: the action dimensions, in order).
         ordered_action_keys: the robot's action keys in dispatch order.
         task: the language instruction.

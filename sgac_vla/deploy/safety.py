@@ -57,7 +57,10 @@ def check_finite(actions: Tensor, names: Sequence[str] | None = None) -> None:
 
 
 BoundsSource = Literal["minmax", "quantile", "mean_std"]
+"""Which of a checkpoint's action statistics give the clamp's bounds (see :data:`BOUNDS_SOURCES`)."""
 BOUNDS_SOURCES: tuple[str, ...] = ("minmax", "quantile", "mean_std")
+"""The clamp's bound sources: ``minmax`` (the dataset's range), ``quantile`` (its 1st–99th percentiles, ``q01`` /
+``q99``) or ``mean_std`` (``mean`` ± ``num_std``·``std``); see :meth:`ActionBounds.from_stats`."""
 
 
 def _vector(value: Any, what: str) -> Tensor:

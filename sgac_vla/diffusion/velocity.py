@@ -85,6 +85,8 @@ FLOW_FAMILIES: tuple[FlowFamily, ...] = (
     FlowFamily("PI0Policy", chunk_entry="predict_action_chunk", noise_arg=None, state_arg=True),
     FlowFamily("SmolVLAPolicy", chunk_entry="_get_action_chunk", noise_arg=0, state_arg=False),
 )
+"""The LeRobot flow-matching policy classes velocity guidance supports, and where it plugs into each (π0.5 first:
+``PI05Policy`` is matched by class name before ``PI0Policy``)."""
 
 
 def flow_family(policy: Any) -> FlowFamily:

@@ -17,6 +17,8 @@ from torch import Tensor
 __all__ = ["PositionSpec", "TokenPositions"]
 
 PositionSpec = slice | range | int | Sequence[int] | Tensor | None
+"""Which tokens (dim 1 of a block output ``(B, T, C)``) to steer: ``None`` = all, a slice or range, one index, a
+sequence of indices, an index tensor or a boolean mask of length T (:class:`TokenPositions` resolves it per T)."""
 
 
 class TokenPositions:

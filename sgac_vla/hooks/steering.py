@@ -60,7 +60,10 @@ from sgac_vla.patching import PatchSet
 __all__ = ["SteeringMode", "MODES", "ActivationSteeringHandle", "apply_activation_steering"]
 
 SteeringMode = Literal["batched", "cached"]
+"""The type of ``mode=``: ``batched`` (the caller stacks [current; past] into 2B rows) or ``cached`` (one B forward,
+the previous call's block outputs stored and used as the past)."""
 MODES: tuple[str, ...] = ("batched", "cached")
+"""The activation-steering modes (:data:`SteeringMode`); ``cached`` is the default."""
 
 _handle_ids = itertools.count()
 

@@ -32,14 +32,21 @@ from sgac_vla.patching import PatchSet
 __all__ = ["TapKind", "SteerFn", "TAP_KINDS", "DEFAULT_TAPS", "default_tap", "install_tap"]
 
 TapKind = Literal["output", "residual_mlp"]
+"""How a block's output is read and rewritten: ``output`` (a forward hook on the block) or ``residual_mlp`` (for
+owners that run the block's attention and MLP inline and never call ``block.forward``)."""
 SteerFn = Callable[[Tensor], Tensor | None]
+"""``steer(out) -> new_out | None``: given a block output ``(B, T, C)``, the rewritten output, or ``None`` to leave
+it unchanged."""
 
 TAP_KINDS: tuple[str, ...] = ("output", "residual_mlp")
+"""The tap kinds :func:`install_tap` knows (:data:`TapKind`)."""
 
 DEFAULT_TAPS: dict[str, TapKind] = {
     # SmolVLMWithExpertModel.forward runs the VLM layers' attention and MLP inline, never layer.forward.
     "model.vlm_with_expert.vlm.model.text_model.layers": "residual_mlp",
 }
+"""The tap a block-stack path needs when it is not ``output``: block-stack path → :data:`TapKind`
+(:func:`default_tap` reads it)."""
 
 
 def default_tap(path: str) -> TapKind:
