@@ -7,6 +7,7 @@ strict: true
 use_directory_urls: false
 exclude_docs: |
   history/
+  _ext/
 validation:
   omitted_files: warn
   absolute_links: warn
@@ -14,6 +15,7 @@ validation:
   anchors: warn
 theme:
   name: material
+  font: false   # system fonts: the site loads nothing from outside itself (no Google Fonts request)
   features:
     - navigation.sections
     - navigation.top
@@ -28,6 +30,8 @@ plugins:
         python:
           paths: [.]
           options:
+            # the docstrings' reStructuredText tables, literal blocks and roles, as Markdown
+            extensions: [docs/_ext/rst_markdown.py:RstToMarkdown]
             docstring_style: google
             show_source: false
             show_root_heading: true

@@ -18,6 +18,7 @@ from __future__ import annotations
 import functools
 import http.server
 import importlib
+import importlib.util
 import os
 import re
 import shutil
@@ -119,6 +120,33 @@ def test_every_documented_module_and_exported_name_has_a_docstring() -> None:
     assert not PENDING_DOCSTRINGS - missing, (
         f"these have a docstring now: remove them from PENDING_DOCSTRINGS: {sorted(PENDING_DOCSTRINGS - missing)}"
     )
+
+
+def _rst_markdown():
+    spec = importlib.util.spec_from_file_location("rst_markdown", ROOT / "docs" / "_ext" / "rst_markdown.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_reference_renders_rst_tables_literal_blocks_and_roles_as_markdown() -> None:
+    convert = _rst_markdown().to_markdown
+    table = (
+        "Intro:\n\n=====  ==========\nname   what\n=====  ==========\n"
+        "``a``  first, which\n       goes on\n``b``  x | y\n=====  ==========\n\nEnd."
+    )
+    assert convert(table) == (
+        "Intro:\n\n| name | what |\n|---|---|\n| ``a`` | first, which goes on |\n| ``b`` | x \\| y |\n\nEnd."
+    )
+    headless = "=====  ====\n``a``  one\n=====  ===="
+    assert convert(headless) == "|  |  |\n|---|---|\n| ``a`` | one |"
+    literal = convert("Use it::\n\n    x = f(1)\n      y\n\nAfter.")
+    assert literal == "Use it:\n\n```python\nx = f(1)\n  y\n```\n\nAfter."
+    assert convert("see :func:`guide`, :class:`~sgac_vla.execution.driver.ChunkDriver`, :mod:`.source`") == (
+        "see `guide`, `ChunkDriver`, `source`"
+    )
+    plain = "Args:\n    w: weight (≥ 0).\n\nReturns:\n    The handle."
+    assert convert(plain) == plain
 
 
 # --------------------------------------------------------------------------------------------------------- README
@@ -242,6 +270,8 @@ def test_every_exported_name_has_an_anchor_in_the_built_reference(site: Path) ->
     absent = []
     for module_path in documented_modules():
         for name, target in _exported(module_path).items():
+            if target in PENDING_DOCSTRINGS:
+                continue  # the reference shows no name without a docstring (mkdocs.yml: show_if_no_docstring)
             if target not in ids and f"{module_path}.{name}" not in ids:
                 absent.append(target or f"{module_path}.{name}")
     assert not absent, f"exported but not shown in the API reference: {absent}"
