@@ -74,6 +74,7 @@ __all__ = [
 ]
 
 ChunkPolicy = Callable[..., Tensor]
+"""A chunk policy: ``obs -> (B, H, D)`` actions (``(B, N, H, D)`` samples for a sampled rule such as BID)."""
 
 
 def _rule_parameter(name: str, doc: str) -> property:

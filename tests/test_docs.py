@@ -33,18 +33,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 API_PAGES = ROOT / "docs" / "api"
 
-PENDING_DOCSTRINGS = {
-    # Names without a docstring in modules another change is rewriting now (sgac_vla/execution/,
-    # sgac_vla/executors.py) or that this change does not touch (eval_libero/). Each entry must still be missing:
-    # give one a docstring and remove it here.
-    "sgac_vla.executors.ChunkPolicy",
-    "sgac_vla.execution.rules.METRICS",
-    "sgac_vla.execution.rules.Metric",
-    "sgac_vla.execution.latency.LATENCY_MODELS",
-    "sgac_vla.execution.latency.LatencyModel",
-    "eval_libero.methods.adaptive.AC_STATS",
-    "eval_libero.methods.realtime_chunking.RTC_SCHEDULES",
-}
+PENDING_DOCSTRINGS: set[str] = set()
+"""Names allowed to lack a docstring for now (none)."""
 
 FORBIDDEN = re.compile(r"(?i)\b(session|issue)\s+#?[0-9]")
 """A session or an issue named by number: the project speaks of studies, commits and dates instead."""

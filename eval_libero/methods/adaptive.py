@@ -34,6 +34,7 @@ __all__ = ["AC_STATS", "PAPER_AC_PARAMS", "AdaptiveChunkingMethod", "AdaptiveOpt
 
 _AC = executor_defaults("ac")
 AC_STATS: tuple[str, ...] = ("raw", "checkpoint")
+"""AC's comparison spaces (``stats``): the env's raw actions, or the checkpoint's normalised action space."""
 PAPER_AC_PARAMS: dict[str, Any] = dict(PAPER_AC)
 """The paper's AC as ``ac`` / ``sg+ac`` parameters (τ = 0.97, ``blend: null``, ``period: 1``)."""
 

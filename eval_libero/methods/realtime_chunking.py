@@ -23,6 +23,7 @@ if TYPE_CHECKING:
 __all__ = ["RTC_SCHEDULES", "RealTimeChunkingMethod"]
 
 RTC_SCHEDULES: tuple[str, ...] = ("zeros", "ones", "linear", "exp")
+"""LeRobot RTC's prefix attention schedules (``schedule``: how the inpainted prefix's weights fall off)."""
 
 
 @method("rtc", executor="ol", order=9)

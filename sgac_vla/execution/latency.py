@@ -19,7 +19,9 @@ CONTROL_PERIOD_MS: float = 50.0
 """One control step at 20 Hz, milliseconds."""
 
 LatencyModel = Literal["fixed", "measured"]
+"""How long a policy call takes: ``fixed`` (a given L in ms) or ``measured`` (each call's own wall time)."""
 LATENCY_MODELS: tuple[str, ...] = ("fixed", "measured")
+"""The values :data:`LatencyModel` takes."""
 
 def delay_steps(latency_ms: float, period_ms: float = CONTROL_PERIOD_MS) -> int:
     """k = ⌈L / Δ⌉: control steps a call of ``latency_ms`` spans (0 for L = 0; 100 ms → 2 at 20 Hz).

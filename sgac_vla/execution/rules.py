@@ -98,7 +98,9 @@ PAPER_TAU: float = 0.97
 """AC's cosine threshold in the paper's closed-loop setting (0.99 in its open-loop setting)."""
 
 Metric = Literal["cos", "l1", "l2"]
+"""AC's comparison of two actions: cosine similarity (higher is closer), or L1 / L2 distance (lower is closer)."""
 METRICS: tuple[str, ...] = ("cos", "l1", "l2")
+"""The values :data:`Metric` takes."""
 
 
 @dataclass
