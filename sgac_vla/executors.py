@@ -106,6 +106,12 @@ class ChunkExecutor:
         idle: IdleRule | None = None,
         measure: Callable[[], float] | None = None,
     ) -> None:
+        if hasattr(policy, "select_action") and hasattr(policy, "predict_action_chunk"):
+            raise TypeError(
+                f"{type(policy).__name__} is a LeRobot policy, not a chunk policy (obs -> (B, H, D)); wrap it instead: "
+                "sgac_vla.diffusion.SGACPolicy(policy, w=..., executor=...).select_action(obs) runs this executor "
+                "on it with LeRobot's own observation handling"
+            )
         if not callable(policy):
             raise TypeError(f"policy must be callable (obs -> chunk), got {type(policy).__name__}")
         if weak is not None and not callable(weak):

@@ -205,3 +205,14 @@ def test_normalized_comparison():
     ac = AdaptiveChunking.paper(lambda obs: torch.zeros(1, 2, 2), tau=0.5, metric="l2", stats=stats)
     a, b = torch.tensor([[0.0, 100.0]]), torch.tensor([[0.0, 150.0]])
     assert ac.similarity(a, b).item() == pytest.approx(0.5)
+
+
+def test_a_lerobot_policy_or_a_wrong_shape_is_refused_naming_the_right_entry_point() -> None:
+    from sgac_vla.testing.lerobot_policies import make_tiny_diffusion
+
+    policy = make_tiny_diffusion()
+    with pytest.raises(TypeError, match=r"is a LeRobot policy, not a chunk policy.*sgac_vla\.diffusion\.SGACPolicy"):
+        AdaptiveChunking(policy)
+    one_action = AdaptiveChunking(lambda obs: torch.zeros(1, 4))  # select_action's (B, D), not a chunk
+    with pytest.raises(ValueError, match=r"shape \(1, 4\); expected \(B, H, D\).*SGACPolicy"):
+        one_action.step({})

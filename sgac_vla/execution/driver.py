@@ -94,7 +94,10 @@ def _check_chunk(chunk: Any, rank: int, what: str) -> Tensor:
         raise ValueError(f"{what}: the policy must return a Tensor, got {type(chunk).__name__}")
     if chunk.dim() != rank:
         shape = "(B, H, D)" if rank == 3 else "(B, N, H, D)"
-        raise ValueError(f"{what}: the policy returned a chunk of shape {tuple(chunk.shape)}; expected {shape}")
+        raise ValueError(
+            f"{what}: the policy returned a chunk of shape {tuple(chunk.shape)}; expected {shape} (a LeRobot policy's "
+            "select_action returns one action (B, D): wrap the policy with sgac_vla.diffusion.SGACPolicy instead)"
+        )
     if not torch.isfinite(chunk).all():
         raise ValueError(f"{what}: the policy returned a chunk with NaN or inf values")
     return chunk
