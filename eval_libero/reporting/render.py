@@ -25,6 +25,7 @@ from typing import Any
 
 from eval_libero.reporting.merge import read_platforms, record_identity, reference_study_of
 from eval_libero.reporting.plots import plot_coverage, plot_sweep, plot_table
+from eval_libero.reporting.provenance import order_line
 from eval_libero.reporting.stats import (
     PairedComparison,
     PairedMean,
@@ -421,7 +422,8 @@ def _metric_section(studies: Mapping[str, Study], study: Study, levels: Sequence
 
 def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
     levels = [float(p) for p in study.spec["P"]]
-    out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
+    out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), "",
+           order_line(study.folder), ""]
     out += _check_lines(studies, study)
     if study.metric is not None:
         out += _metric_section(studies, study, levels)
@@ -533,7 +535,8 @@ def _matrix_section(studies: Mapping[str, Study], study: Study) -> list[str]:
 
 
 def _sweep_section(studies: Mapping[str, Study], study: Study, plots: list[str]) -> list[str]:
-    out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), ""]
+    out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), "",
+           order_line(study.folder), ""]
     out += _check_lines(studies, study)
     out += _matrix_section(studies, study)
     refs = study.spec.get("references", [])

@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from eval_libero.reporting.merge import RESULTS_DIR, export_records, load_studies, load_study
+from eval_libero.reporting.provenance import ORDER_PREFIX, UNCHECKED_ORDER
 from eval_libero.reporting.render import PAGE, render_page
 from eval_libero.reporting.runner import run_study
 
@@ -61,6 +62,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     target = Path(args.page)
     if args.check:
         current = target.read_text(encoding="utf-8") if target.is_file() else ""
+        if UNCHECKED_ORDER in page:  # no git history here: the committed page's order lines cannot be regenerated
+            print(f"{target}: the order of events is not checked (no full git history)", file=sys.stderr)
+            current, page = (_without_order_lines(text) for text in (current, page))
         if current != page:
             command = "python -m eval_libero.reporting.report"
             print(f"{target} is out of date with {results_dir}: run `{command}`", file=sys.stderr)
@@ -69,6 +73,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     target.write_text(page, encoding="utf-8")
     print(f"wrote {target}")
     return 0
+
+
+def _without_order_lines(page: str) -> str:
+    return "".join(line for line in page.splitlines(keepends=True) if not line.startswith(ORDER_PREFIX))
 
 
 if __name__ == "__main__":
