@@ -20,7 +20,16 @@ adapters that use them, when they are used.
 
 from sgac_vla.adapters import ADAPTERS, apply_self_guidance, register_adapter
 from sgac_vla.composition import ChunkSource, Composition, ExecutorConfig, GuidanceConfig, SGACConfig
-from sgac_vla.execution import ChunkDriver, Latency, Rule
+from sgac_vla.execution import (
+    DEFAULT_AC_RULE,
+    PAPER_AC_RULE,
+    ChunkDriver,
+    Comparison,
+    KeepPolicy,
+    Latency,
+    Rule,
+    Schedule,
+)
 from sgac_vla.executors import (
     EXECUTORS,
     ACRule,
@@ -52,6 +61,11 @@ from sgac_vla.history import ObservationHistory
 __version__ = "0.1.0"
 
 __all__ = [
+    "DEFAULT_AC_RULE",
+    "PAPER_AC_RULE",
+    "Comparison",
+    "KeepPolicy",
+    "Schedule",
     "ADAPTERS",
     "EXECUTORS",
     "NEGATIVES",
