@@ -40,8 +40,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from eval_libero.benchmarks.base import BENCHMARK_NAMES, get_benchmark
-from eval_libero.config import QUICK_RUN, load_config, render_settings
+from eval_libero.benchmarks.base import BENCHMARK_NAMES, Benchmark, get_benchmark
+from eval_libero.config import QUICK_GUIDED, QUICK_RUN, load_config, render_settings
 from eval_libero.methods import METHODS, Method, check_names, method_spec
 from eval_libero.policies import PolicySource, resolve_policy
 from eval_libero.reporting.summary import (
@@ -449,20 +449,9 @@ def prepare_run(args: argparse.Namespace) -> RunPlan:
         raise
 
 
-def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
-    config = load_config(args.config)
-    where = f"--config {args.config}" if args.config else "the built-in config"
-    run = config["run"]
-    bench = get_benchmark(args.benchmark or run["benchmark"])
-    if args.policy is None:
-        args.policy = bench.default_policy
-    flags = {name: getattr(args, name, None) for name in _RUN_FLAGS}
-    quick = args.config is None and all(v is None for v in flags.values())
-    defaults = (
-        {**QUICK_RUN, **bench.quick_defaults} if quick
-        else {**run, "levels": config["moving_target"]["levels"], "noise": config["noise"]["levels"],
-              **(bench.run_defaults if args.config is None else {})}
-    )
+def _output_folder(args: argparse.Namespace, defaults: Mapping[str, Any], held: list[OutputLock]) -> Path:
+    """``--out``: a folder (or nothing yet) whose record files are not links; a folder that exists is locked now,
+    before the policy loads (the lock goes into ``held``)."""
     out = Path(args.out or defaults["out"])
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {str(out)!r}: exists and is not a folder")
@@ -472,6 +461,12 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         for name in (RESULTS_FILE, SETUP_FILE):
             refuse_symlink(out / name)
         lock.acquire()
+    return out
+
+
+def _loaded_policy(args: argparse.Namespace, config: Mapping[str, Any], bench: Benchmark) -> tuple[PolicySource, Any]:
+    """``--policy`` resolved and loaded once (a checkpoint that cannot load is refused here), in a convention the
+    benchmark provides: ``(source, loaded model)``."""
     pol = config["policy"]
     source: PolicySource = resolve_policy(
         args.policy,
@@ -489,11 +484,25 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         detail = " ".join(f"{type(exc).__name__}: {exc}".split())
         raise ValueError(f"--policy {args.policy!r}: cannot load the policy: {detail}") from None
     bench.check_convention(source.convention, args.policy)
-    horizon = source.chunk_horizon(shared)
+    return source, shared
+
+
+def _run_methods(  # noqa: PLR0913 - the run's method sources: flags, defaults, config, sweeps
+    args: argparse.Namespace,
+    flags: Mapping[str, Any],
+    defaults: Mapping[str, Any],
+    config: Mapping[str, Any],
+    source: PolicySource,
+    quick: bool,
+    horizon: int | None,
+    where: str,
+) -> list[Method]:
+    """``--methods`` (or the defaults: guided methods added for a policy with a model in the quick run, dropped for
+    one without) built from the config's ``methods:`` section, swept, and checked against the policy and H."""
     names = _split(flags["methods"]) or list(defaults["methods"])
     if flags["methods"] is None:
         if source.guidable and quick:
-            names = [*names, "sg", "sg+ac"]
+            names = [*names, *QUICK_GUIDED]
         elif not source.guidable:
             dropped = [n for n in names if n in METHODS and METHODS[n].guided]
             if dropped:
@@ -506,12 +515,30 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
             methods.append(method_spec(name, config["methods"].get(name), n_action_steps=source.n_action_steps()))
         except ValueError as exc:
             raise ValueError(f"{where}: methods.{name}: {exc}") from None
-    sweeps = list(getattr(args, "sweep", None) or [])
-    methods = _apply_sweeps(methods, sweeps, config)
+    methods = _apply_sweeps(methods, list(getattr(args, "sweep", None) or []), config)
     check_methods(methods, source)
     _check_horizon(methods, horizon, args.policy, where)
+    return methods
+
+
+@dataclass(frozen=True)
+class _Axes:
+    """The plan's axes, checked: move levels (and the flag that gave them), noise levels, tasks, init states,
+    seeds."""
+
+    levels: list[float]
+    level_flag: str
+    noise: list[float]
+    tasks: list[int]
+    episodes: int
+    first_init: int
+    seeds: list[int]
+
+
+def _run_axes(flags: Mapping[str, Any], defaults: Mapping[str, Any], run: Mapping[str, Any], bench: Benchmark) -> _Axes:
+    """``--P``, ``--noise``, ``--tasks``, ``--episodes``, ``--first-init``, ``--seeds`` (or their defaults) in range
+    for ``bench``, repeats dropped."""
     levels = _floats(_split(flags["P"]), "--P") if flags["P"] else [float(v) for v in defaults["levels"]]
-    level_flag = "--P" if flags["P"] else "the default levels"
     for level in levels:
         if not level >= 0 or level == float("inf"):
             raise ValueError(f"--P: perturbation level must be a finite move level >= 0 ({bench.move_unit}), "
@@ -537,8 +564,18 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
     for seed in seeds:
         if seed < 0:
             raise ValueError(f"--seeds: base seeds must be integers >= 0, got {seed}")
-    levels, tasks, seeds = _unique(levels, "--P"), _unique(tasks, "--tasks"), _unique(seeds, "--seeds")
-    noise = _unique(noise, "--noise")
+    return _Axes(
+        levels=_unique(levels, "--P"), level_flag="--P" if flags["P"] else "the default levels",
+        noise=_unique(noise, "--noise"), tasks=_unique(tasks, "--tasks"), episodes=episodes, first_init=first_init,
+        seeds=_unique(seeds, "--seeds"),
+    )
+
+
+def _run_backend(
+    args: argparse.Namespace, defaults: Mapping[str, Any], run: Mapping[str, Any], source: PolicySource,
+    methods: Sequence[Method],
+) -> tuple[int, int, RayOptions | None]:
+    """``(workers, envs per worker, Ray options)``: counts >= 1, batched rows only for policies whose rows stack."""
     workers = args.workers if args.workers is not None else int(defaults.get("workers", run["workers"]))
     if workers < 1:
         raise ValueError(f"--workers: must be >= 1, got {workers}")
@@ -549,7 +586,15 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         raise ValueError(f"--envs-per-worker: must be >= 1, got {envs}")
     if envs > 1:
         _check_batchable(source, methods, args.policy)
-    ray_options = _ray_options(args, workers)
+    return workers, envs, _ray_options(args, workers)
+
+
+def _run_settings(  # noqa: PLR0913 - the environment's sources: config, flags, policy, benchmark, axes
+    args: argparse.Namespace, config: Mapping[str, Any], source: PolicySource, bench: Benchmark, axes: _Axes,
+    out: Path,
+) -> EnvSettings:
+    """The environment settings (the config's ``env`` / ``moving_target`` / ``noise``, the policy's own image size
+    and render), each move level checked against them."""
     env_cfg, mt = config["env"], config["moving_target"]
     image_size, render = env_choice(env_cfg, source)
     settings = EnvSettings(
@@ -563,33 +608,69 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         benchmark=bench.name,
         noise_correlation=float(config["noise"]["correlation"]),
     )
-    for level in levels:
-        bench.check_level(level, level_flag, settings)
+    for level in axes.levels:
+        bench.check_level(level, axes.level_flag, settings)
     if getattr(args, "video", False):
         settings = replace(settings, video_dir=str(out / "videos"))
-    realtime = _realtime_settings(args, env_cfg["realtime"], where)
+    return settings
+
+
+def _run_realtime(  # noqa: PLR0913 - real time's sources: flags, config, methods, policy, benchmark
+    args: argparse.Namespace, config: Mapping[str, Any], methods: Sequence[Method], horizon: int | None,
+    bench: Benchmark, settings: EnvSettings, where: str,
+) -> tuple[EnvSettings, RealtimeSettings | None]:
+    """``--realtime`` / ``--latency-ms`` / ``env.realtime``: what each method's schedule needs or forbids, an idle
+    rule that holds the benchmark's robot, latencies the episodes can bear; the settings with real time in them."""
+    realtime = _realtime_settings(args, config["env"]["realtime"], where)
     for method in methods:
         method.check_schedule(realtime is not None, where)
-    if realtime is not None and realtime.idle not in bench.idle_actions:
+    if realtime is None:
+        return settings, None
+    if realtime.idle not in bench.idle_actions:
         raise ValueError(
             f"{where}: env.realtime.idle = {realtime.idle!r} does not hold the {bench.title} robot still (its actions "
             f"are absolute targets: a zero action drives it to the origin); use one of {', '.join(bench.idle_actions)}"
         )
-    if realtime is not None:  # batched rows run in real time too (eval_libero.batched wraps each row's executor)
-        settings = replace(settings, realtime=realtime)
-        try:
-            check_realtime(realtime, [m.name for m in methods], horizon, 1000.0 / bench.control_hz)
-        except ValueError as exc:
-            raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
-        flag = getattr(args, "latency_ms", None) is not None
-        steps = settings.max_steps if settings.max_steps is not None else bench.shortest_episode
-        _check_latency_bound(realtime, methods, steps, flag, where, 1000.0 / bench.control_hz)
+    settings = replace(settings, realtime=realtime)  # batched rows run in real time too
+    try:
+        check_realtime(realtime, [m.name for m in methods], horizon, 1000.0 / bench.control_hz)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc} (policy {args.policy!r})") from None
+    flag = getattr(args, "latency_ms", None) is not None
+    steps = settings.max_steps if settings.max_steps is not None else bench.shortest_episode
+    _check_latency_bound(realtime, methods, steps, flag, where, 1000.0 / bench.control_hz)
+    return settings, realtime
+
+
+def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
+    config = load_config(args.config)
+    where = f"--config {args.config}" if args.config else "the built-in config"
+    run = config["run"]
+    bench = get_benchmark(args.benchmark or run["benchmark"])
+    if args.policy is None:
+        args.policy = bench.default_policy
+    flags = {name: getattr(args, name, None) for name in _RUN_FLAGS}
+    quick = args.config is None and all(v is None for v in flags.values())
+    defaults = (
+        {**QUICK_RUN, **bench.quick_defaults} if quick
+        else {**run, "levels": config["moving_target"]["levels"], "noise": config["noise"]["levels"],
+              **(bench.run_defaults if args.config is None else {})}
+    )
+    out = _output_folder(args, defaults, held)
+    lock = held[-1]
+    source, shared = _loaded_policy(args, config, bench)
+    horizon = source.chunk_horizon(shared)
+    methods = _run_methods(args, flags, defaults, config, source, quick, horizon, where)
+    axes = _run_axes(flags, defaults, run, bench)
+    workers, envs, ray_options = _run_backend(args, defaults, run, source, methods)
+    settings = _run_settings(args, config, source, bench, axes, out)
+    settings, realtime = _run_realtime(args, config, methods, horizon, bench, settings, where)
     resume_from = getattr(args, "resume_from", None)  # argparse: a list of files (nargs="+") or None
     for file in resume_from or ():
         if not Path(file).is_file():
             raise ValueError(f"--resume-from: no records file {file!r}")
-    planned = plan_episodes(methods, levels, tasks, episodes, seeds, first_init, realtime=realtime, noise=noise,
-                            benchmark=bench.name)
+    planned = plan_episodes(methods, axes.levels, axes.tasks, axes.episodes, axes.seeds, axes.first_init,
+                            realtime=realtime, noise=axes.noise, benchmark=bench.name)
     setup = run_setup(source, settings, planned, envs)
     lock.acquire()  # the resume check and everything after it run under the folder's lock
     try:
@@ -601,13 +682,13 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         shared=LoadedModel(shared),
         horizon=horizon,
         methods=methods,
-        levels=levels,
-        noise=noise,
+        levels=axes.levels,
+        noise=axes.noise,
         benchmark=bench.name,
-        tasks=tasks,
-        episodes=episodes,
-        first_init=first_init,
-        seeds=seeds,
+        tasks=axes.tasks,
+        episodes=axes.episodes,
+        first_init=axes.first_init,
+        seeds=axes.seeds,
         workers=workers,
         envs_per_worker=envs,
         ray=ray_options,
@@ -616,7 +697,7 @@ def _prepare_run(args: argparse.Namespace, held: list[OutputLock]) -> RunPlan:
         setup=setup,
         max_attempts=run["max_attempts"],
         config=config,
-        sweeps=[parse_sweep(text)[:2] for text in sweeps],
+        sweeps=[parse_sweep(text)[:2] for text in getattr(args, "sweep", None) or []],
         resume_from=resume_from,
         lock=lock,
     )

@@ -54,7 +54,8 @@ from eval_libero.sim.env_defaults import check_env_defaults, check_image_size, c
 from eval_libero.sim.moving_target import CONTROL_PERIOD_S, Bounds, max_plate_speed
 
 __all__ = [
-    "CHECKS", "DEFAULT_CONFIG", "QUICK_RUN", "check_config", "check_env_defaults", "load_config", "merge_config",
+    "CHECKS", "DEFAULT_CONFIG", "QUICK_GUIDED", "QUICK_RUN", "check_config", "check_env_defaults", "load_config",
+    "merge_config",
 ]
 
 DEFAULT_CONFIG: dict[str, Any] = {
@@ -95,6 +96,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
     },
 }
 """Built-in defaults; ``configs/libero_spatial.yaml`` spells out the same values."""
+
+QUICK_GUIDED: tuple[str, ...] = ("sg", "sg+ac")
+"""The guided methods the quick run adds when the policy has a model to guide."""
 
 QUICK_RUN: dict[str, Any] = {
     "methods": ["ol", "cl", "ema", "bid", "ac"],
