@@ -94,6 +94,7 @@ from torch import Tensor
 from sgac_vla.adapters import apply_self_guidance
 from sgac_vla.composition import ExecutorConfig
 from sgac_vla.deploy.flags import ExecutorFlags, GuidanceFlags
+from sgac_vla.deploy.guard import GuardFlags
 from sgac_vla.execution.driver import ChunkDriver
 from sgac_vla.execution.latency import Latency
 from sgac_vla.handle import GuidanceHandle
@@ -122,9 +123,12 @@ TRACE_LIMIT = 10_000
 @dataclass
 class SGACServerConfig(ServerConfig):
     """LeRobot's ``ServerConfig`` (``--deployment``, ``--model.*``, ``--execution.*``, ``--zenoh.*``,
-    ``--features``...) plus the ``--sgac.*`` guidance flags (:class:`~sgac_vla.deploy.flags.GuidanceFlags`)."""
+    ``--features``...) plus the ``--sgac.*`` guidance flags (:class:`~sgac_vla.deploy.flags.GuidanceFlags`) and the
+    ``--guard.*`` inbound decode limits (:class:`~sgac_vla.deploy.guard.GuardFlags`: derived from the deployment by
+    default)."""
 
     sgac: GuidanceFlags = field(default_factory=GuidanceFlags)
+    guard: GuardFlags = field(default_factory=GuardFlags)
 
 
 def guided_identity(identity: str, flags: GuidanceFlags) -> str:
@@ -195,7 +199,10 @@ def build_service(cfg: SGACServerConfig) -> PolicyService:
             max_input_chars=cfg.language.max_input_chars,
             max_output_chars=cfg.language.max_output_chars,
         )
-        server = PolicyServer(worker, ZenohTransport(cfg.zenoh))
+        transport = cfg.guard.transport(
+            ZenohTransport(cfg.zenoh), runner.capabilities, max_input_chars=cfg.language.max_input_chars
+        )
+        server = PolicyServer(worker, transport)  # type: ignore[arg-type]  # a GuardedTransport forwards every call
     except BaseException:
         handle.remove()
         raise
