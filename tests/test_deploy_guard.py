@@ -4,7 +4,7 @@ served deployment.
 * the limits follow the declared features (unit, no network);
 * a bounded fuzz of the guard's decode: random bytes and mutated valid and hostile messages, each case's peak
   traced memory (``tracemalloc``) at most ``K × (message bytes + D)``, D the deployment's declared decoded bytes;
-  LeRobot's default limits break that bound on a hostile JPEG of 810 bytes (≈ 100 MB traced);
+  LeRobot's default limits break that bound on a hostile message of 813 bytes (≈ 100 MB traced);
 * a real guarded server on 127.0.0.1 (the tiny SmolVLA of ``tests/test_deploy_remote.py``, one server for the
   module) refuses and counts hostile messages of a few hundred bytes and still serves a normal client.
 """
@@ -506,7 +506,7 @@ def test_a_guarded_server_refuses_hostile_messages_and_still_serves(guarded_serv
                              "observation.images.front": _rgb(_jpeg_bomb(), [4096, 4096, 3])}}
         bomb.pop("model_continuation"), bomb.pop("canonical_continuation")
         observation = _pack("observation", bomb, instance, client.session_id, uuid4().hex, client.generation)
-        assert len(observation) < 1200
+        assert len(observation) < 1500  # the 813-byte bomb inside a complete observation
         expected = {"shape": 2, "structure": 2, "payload_bytes": 1}
         assert transport.stats["refused"] == expected  # a query is answered (or dropped) after it is counted
         for payload, reason in ((observation, "shape"), (b"\xc1" + bytes(300), "msgpack"),

@@ -49,10 +49,11 @@ payload's contents (the first :data:`LOG_FIRST` per reason, then every :data:`LO
 **Invariants.** (1) Every payload the server's pumps decode has already decoded within the deployment's limits,
 and LeRobot's decode is deterministic and its defaults are no tighter, so the server's own decode of it allocates
 no more. (2) Peak traced memory of the guard's decode of a message of n bytes is at most ``k × (n + D)``
-(``tests/test_deploy_guard.py`` states k and fuzzes it); Pillow's pixel buffer (4 bytes per pixel, outside
-``tracemalloc``) is at most ``4 × max_image_pixels`` per image. (3) Time: a payload over the byte bound is refused
-before any parse; a passed payload is decoded twice (guard, then server), each linear in its bytes apart from
-the JPEG decoder's work, which the byte and pixel bounds limit.
+(``tests/test_deploy_guard.py`` states k = 20 for its deployment and fuzzes it); a refused query's error reply
+adds MessagePack's fixed 256 KiB packer buffer, as every reply LeRobot encodes does; Pillow's pixel buffer
+(4 bytes per pixel, outside ``tracemalloc``) is at most ``4 × max_image_pixels`` per image. (3) Time: a payload
+over the byte bound is refused before any parse; a passed payload is decoded twice (guard, then server), each
+linear in its bytes apart from the JPEG decoder's work, which the byte and pixel bounds limit.
 
 No ``from __future__ import annotations``: draccus parses :class:`GuardFlags` inside the server's config and needs
 its annotations as objects.
@@ -540,6 +541,12 @@ class GuardedTransport:
         inner = self.transport.declare_queryable(key, capacity=capacity, reply_timeout=reply_timeout)
         return GuardedQueryable(inner, self.guard, key)
 
+    def close(self) -> None:
+        """Close the real transport, logging what the guard passed and refused."""
+        stats = self.stats
+        logger.info("Inbound decode guard: %d messages passed, refused %s", stats["passed"], stats["refused"] or "none")
+        self.transport.close()
+
     def __getattr__(self, name: str) -> Any:
         return getattr(self.transport, name)
 
@@ -548,7 +555,7 @@ class GuardedTransport:
         return self
 
     def __exit__(self, *_: Any) -> None:
-        self.transport.close()
+        self.close()
 
 
 # ============================================================================================================ flags
