@@ -7,6 +7,8 @@
                                          (guided chunks), ``--inference.type=sgac_remote`` (the robot side's
                                          merges through the library's ``ChunkDriver``)
 :mod:`sgac_vla.deploy.rollout`           ``sgac-rollout``: guided chunks under LeRobot's RTC engine (and sync)
+:mod:`sgac_vla.deploy.guard`             the policy server's inbound messages decoded first within limits
+                                         derived from the served features (``--guard.*``)
 :mod:`sgac_vla.deploy.flags`             the guidance / executor / clamp flags all of them share
 :mod:`sgac_vla.deploy.safety`            clamp to the dataset's action range; non-finite actions refused
 :mod:`sgac_vla.deploy.timing`            achieved control Hz and policy latency p50 / p95
