@@ -127,3 +127,17 @@ def test_errors_are_counted_apart_from_failures_and_each_episode_once() -> None:
     (cell,) = summarize([ok, failed, crashed])
     assert (cell.successes, cell.trials, cell.errors) == (1, 2, 1)
     assert "(n=2, 1 err)" in markdown_table([cell])
+
+
+def test_the_ac_trace_plot_shades_the_task_phases(tmp_path) -> None:
+    from eval_libero.reporting.summary import _phase_spans, plot_ac_trace
+    from eval_libero.reporting.traces import phases
+
+    trace = {"replanned": [True, False, True, False, False, True], "similarity": [None, 0.99, 0.5, 0.98, 0.97, 0.2],
+             "gripper": [-1, -1, 1, 1, 1, 1], "bowl_plate_mm": [300, 300, 250, 120, 40, 20]}
+    assert phases(trace) == ["reach", "reach", "carry", "carry", "place", "place"]
+    assert _phase_spans(phases(trace)) == [("reach", 0, 2), ("carry", 2, 4), ("place", 4, 6)]
+    record = {"key": "k", "method": "ac", "params": {"tau": 0.97}, "P": 2.0, "task": 0, "init": 0, "success": True,
+              "trace": trace}
+    out = plot_ac_trace(record, tmp_path / "ac_trace.png")
+    assert out.is_file() and out.stat().st_size > 1000

@@ -244,8 +244,26 @@ def plot_success_vs_level(cells: Sequence[Cell], path: str | os.PathLike[str]) -
     return _save(plt, fig, path)
 
 
+PHASE_COLOURS = {"reach": "#e8f1fb", "carry": "#fdf1e0", "place": "#e9f6e9"}
+"""The background of each task phase in the AC trace plot (:func:`eval_libero.reporting.traces.phases`)."""
+
+
+def _phase_spans(phases: Sequence[str]) -> list[tuple[str, int, int]]:
+    """``(phase, first step, last step + 1)`` of each run of one phase."""
+    spans: list[tuple[str, int, int]] = []
+    for i, phase in enumerate(phases):
+        if spans and spans[-1][0] == phase:
+            spans[-1] = (phase, spans[-1][1], i + 1)
+        else:
+            spans.append((phase, i, i + 1))
+    return spans
+
+
 def plot_ac_trace(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Path:
-    """PNG of one AC episode: similarity per step (τ dashed) and the steps where the plan was replaced."""
+    """PNG of one AC episode: similarity per step (τ dashed), the steps where the plan was replaced and, for a
+    trace with the world arrays (LIBERO's gripper and distances), the task phase of every step as the background
+    (reach, carry, place)."""
+    from eval_libero.reporting.traces import phases
     trace = record.get("trace")
     if not trace:
         raise ValueError(f"record {record.get('key')} has no AC trace")
@@ -253,7 +271,14 @@ def plot_ac_trace(record: Mapping[str, Any], path: str | os.PathLike[str]) -> Pa
     sims = [math.nan if s is None else s for s in trace["similarity"]]
     steps = range(len(sims))
     fig, ax = plt.subplots(figsize=(7, 3), dpi=110)
-    ax.plot(steps, sims, lw=1, label="similarity")
+    if trace.get("gripper"):
+        shown: set[str] = set()
+        for phase, first, end in _phase_spans(phases(trace)):
+            ax.axvspan(first - 0.5, end - 0.5, color=PHASE_COLOURS[phase], lw=0,
+                       label=None if phase in shown else phase)
+            shown.add(phase)
+    measured = [(i, v) for i, v in zip(steps, sims, strict=True) if not math.isnan(v)]  # queried steps only
+    ax.plot([i for i, _ in measured], [v for _, v in measured], lw=1, marker=".", ms=3, label="similarity")
     tau = record["params"].get("tau")
     if tau is not None and math.isfinite(float(tau)):
         ax.axhline(float(tau), ls="--", color="gray", lw=1, label=f"τ = {tau}")
