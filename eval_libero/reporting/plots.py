@@ -7,20 +7,23 @@
   study's references drawn over the sweep's own episodes.
 
 Each returns the paths it wrote relative to the page's folder; what the page says does not depend on them
-(:mod:`eval_libero.reporting.render`). The phase plot is :func:`eval_libero.reporting.traces.plot_phases`.
+(:mod:`eval_libero.reporting.render`), and the phase plot of the traces (:func:`plot_phases`).
 """
 
 from __future__ import annotations
 
+import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from eval_libero.reporting.merge import record_identity, reference_study_of
 from eval_libero.reporting.study import Study
 from eval_libero.reporting.summary import _pyplot, _save, _success_axes, wilson_interval
+from eval_libero.reporting.traces import PHASES, phase_stats
 
-__all__ = ["coverage_curves", "plot_coverage", "plot_sweep", "plot_table"]
+__all__ = ["coverage_curves", "plot_coverage", "plot_phases", "plot_sweep", "plot_table"]
 
 
 def plot_table(study: Study, page_dir: Path) -> list[str]:
@@ -155,3 +158,47 @@ def plot_sweep(study: Study, page_dir: Path, studies: Mapping[str, Study]) -> li
         axes[0][0].set_xticks(sorted(ticks))
         _success_axes(axes[0][0])
     return [os.path.relpath(_save(plt, fig, study.folder / "sweeps.png"), page_dir)]
+
+
+def plot_phases(
+    arms: Sequence[tuple[str, Sequence[Mapping[str, Any]], Sequence[Mapping[str, Any]]]],
+    path: str | os.PathLike[str],
+    title: str = "",
+) -> Path:
+    """PNG in the manner of the paper's Fig. 4: per phase, each arm's replans per step and mean executed-action age,
+    split by outcome; ``arms`` holds ``(label, traces of its successes, traces of its failures)``."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(13.5, 3.8), dpi=110)
+    slots = 2 * max(1, len(arms))  # per phase, each arm's successes then its failures
+    width = 0.8 / slots
+    for j, (label, wins, losses) in enumerate(arms):
+        for ax, metric in ((axes[0], "replan_rate"), (axes[1], "age")):
+            for k, (traces, hatch, alpha) in enumerate(((wins, "", 0.9), (losses, "//", 0.45))):
+                stats = phase_stats(traces)
+                values = [getattr(stats, metric)(p) for p in PHASES]
+                offset = (2 * j + k - (slots - 1) / 2) * width
+                ax.bar(
+                    [x + offset for x in range(len(PHASES))],
+                    values,
+                    width=width * 0.95,
+                    color=f"C{j}",
+                    alpha=alpha,
+                    hatch=hatch,
+                    label=f"{label} ({'success' if not hatch else 'failure'})",
+                )
+        stats = phase_stats([*wins, *losses])
+        sims = [stats.similarity(p) for p in PHASES]
+        if not all(math.isnan(s) for s in sims):
+            axes[2].plot(range(len(PHASES)), sims, marker="o", color=f"C{j}", label=label)
+    for ax, ylabel in zip(axes, ("replans per control step", "executed action's age (steps)",
+                                 "mean AC similarity"), strict=True):
+        ax.set_xticks(range(len(PHASES)), list(PHASES))
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    if axes[0].get_legend_handles_labels()[0]:  # no arm with traces: nothing to name
+        axes[0].legend(fontsize=6, ncol=2)
+    if axes[2].get_legend_handles_labels()[0]:  # no AC arm: no similarity to draw
+        axes[2].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    return _save(plt, fig, path)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from eval_libero.reporting.merge import read_platforms, record_identity, reference_study_of
-from eval_libero.reporting.plots import plot_coverage, plot_sweep, plot_table
+from eval_libero.reporting.plots import plot_coverage, plot_phases, plot_sweep, plot_table
 from eval_libero.reporting.provenance import order_line
 from eval_libero.reporting.stats import (
     PairedComparison,
@@ -37,7 +37,7 @@ from eval_libero.reporting.stats import (
 )
 from eval_libero.reporting.study import FROM_STUDY, Arm, Study, episode_id, record_value
 from eval_libero.reporting.summary import wilson_interval
-from eval_libero.reporting.traces import PHASES, TRACE_FILE, phase_stats, plot_phases
+from eval_libero.reporting.traces import PHASES, TRACE_FILE, phase_stats
 
 __all__ = ["PAGE", "PAPER_CLAIMS", "PAPER_SENSITIVITY", "PAPER_TABLES", "Claim", "PaperTable", "render_page"]
 

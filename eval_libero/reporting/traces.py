@@ -21,8 +21,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
-import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +35,6 @@ __all__ = [
     "PhaseStats",
     "phase_stats",
     "phases",
-    "plot_phases",
     "read_traces",
     "write_traces",
 ]
@@ -161,49 +159,3 @@ def phase_stats(traces: Iterable[Mapping[str, Any]]) -> PhaseStats:
     for trace in traces:
         stats.add(trace)
     return stats
-
-
-def plot_phases(
-    arms: Sequence[tuple[str, Sequence[Mapping[str, Any]], Sequence[Mapping[str, Any]]]],
-    path: str | os.PathLike[str],
-    title: str = "",
-) -> Path:
-    """PNG in the manner of the paper's Fig. 4: per phase, each arm's replans per step and mean executed-action age,
-    split by outcome; ``arms`` holds ``(label, traces of its successes, traces of its failures)``."""
-    from eval_libero.reporting.summary import _pyplot, _save
-
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(13.5, 3.8), dpi=110)
-    slots = 2 * max(1, len(arms))  # per phase, each arm's successes then its failures
-    width = 0.8 / slots
-    for j, (label, wins, losses) in enumerate(arms):
-        for ax, metric in ((axes[0], "replan_rate"), (axes[1], "age")):
-            for k, (traces, hatch, alpha) in enumerate(((wins, "", 0.9), (losses, "//", 0.45))):
-                stats = phase_stats(traces)
-                values = [getattr(stats, metric)(p) for p in PHASES]
-                offset = (2 * j + k - (slots - 1) / 2) * width
-                ax.bar(
-                    [x + offset for x in range(len(PHASES))],
-                    values,
-                    width=width * 0.95,
-                    color=f"C{j}",
-                    alpha=alpha,
-                    hatch=hatch,
-                    label=f"{label} ({'success' if not hatch else 'failure'})",
-                )
-        stats = phase_stats([*wins, *losses])
-        sims = [stats.similarity(p) for p in PHASES]
-        if not all(math.isnan(s) for s in sims):
-            axes[2].plot(range(len(PHASES)), sims, marker="o", color=f"C{j}", label=label)
-    for ax, ylabel in zip(axes, ("replans per control step", "executed action's age (steps)",
-                                 "mean AC similarity"), strict=True):
-        ax.set_xticks(range(len(PHASES)), list(PHASES))
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-    if axes[0].get_legend_handles_labels()[0]:  # no arm with traces: nothing to name
-        axes[0].legend(fontsize=6, ncol=2)
-    if axes[2].get_legend_handles_labels()[0]:  # no AC arm: no similarity to draw
-        axes[2].legend(fontsize=7)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    return _save(plt, fig, path)
