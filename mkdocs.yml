@@ -73,6 +73,7 @@ nav:
       - Ray backend: ray_backend.md
       - The built-in policy: default_policy.md
       - The Push-T policy: pusht_policy.md
+      - Push-T Table 1, measured: pusht_table1.md
       - The camera policy: camera_policy.md
   - Deployment:
       - deploy_so100.md
