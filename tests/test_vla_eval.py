@@ -262,3 +262,9 @@ def test_server_config_lifts_port_and_host_out_of_args(tmp_path: Path) -> None:
     assert "port" not in rewritten["args"] and rewritten["args"]["method"] == "sg+ac"
     server = SGACModelServer(**rewritten["args"])  # the shipped config is valid
     assert server.spec.name == "sg+ac" and server.get_observation_params()["convention"] == "lowdim"
+
+
+def test_the_server_listens_on_loopback_unless_a_host_is_named(tmp_path: Path) -> None:
+    assert _server_argv(["--port", "9"], tmp_path)[:2] == ["--host", "127.0.0.1"]  # vla-eval's own default: 0.0.0.0
+    assert "127.0.0.1" not in _server_argv(["--host", "0.0.0.0", "--port", "9"], tmp_path)
+    assert "127.0.0.1" not in _server_argv(["--address", "10.0.0.2:9"], tmp_path)

@@ -56,6 +56,11 @@ __all__ = ["FLAT_PARAMS", "SGACModelServer", "main"]
 
 logger = logging.getLogger(__name__)
 
+DEFAULT_HOST = "127.0.0.1"
+"""Where the server listens when neither the command line nor its YAML names a host: loopback. vla-eval's protocol
+has no authentication and its server reads messages of any size (SECURITY.md); serve another machine only on a
+network you trust, with ``--host`` / ``--address``."""
+
 FLAT_PARAMS: tuple[str, ...] = ("w", "kind", "layers", "executor")
 """Method parameters the server takes as arguments of their own (the others go in ``params``)."""
 
@@ -253,6 +258,8 @@ def _server_argv(argv: list[str], scratch: Path) -> list[str]:
         target.write_text(yaml.safe_dump(config), encoding="utf-8")
         out += ["--config", str(target)]
         i += 1 if arg.startswith("--config=") else 2
+    if not any(a in ("--host", "--address") or a.startswith(("--host=", "--address=")) for a in lifted + out):
+        lifted = ["--host", DEFAULT_HOST, *lifted]  # loopback unless asked: vla-eval's own default is 0.0.0.0
     return lifted + out
 
 
