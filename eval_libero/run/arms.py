@@ -23,17 +23,7 @@ from sgac_vla.execution import ChunkDriver
 if TYPE_CHECKING:
     from torch import Tensor
 
-__all__ = ["arm_driver", "build_method", "check_methods", "load_weak_model", "method_config", "weak_checkpoint_for"]
-
-
-def weak_checkpoint_for(spec: Method, shipped: str | None) -> str | None:
-    """The weak checkpoint directory ``spec`` uses (:meth:`~eval_libero.methods.Method.weak_path`: its
-    ``weak_checkpoint`` parameter, else ``shipped``, the policy's own ``<checkpoint>/weak``, else ``None``).
-
-    Raises:
-        ValueError: a method that cannot run without one (``ag``) and neither is given.
-    """
-    return spec.weak_path(shipped)
+__all__ = ["arm_driver", "build_method", "check_methods", "load_weak_model", "method_config"]
 
 
 def check_methods(specs: Sequence[Method], source: PolicySource) -> None:

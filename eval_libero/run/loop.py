@@ -52,7 +52,7 @@ from eval_libero.benchmarks.base import BenchmarkEnv, get_benchmark
 from eval_libero.benchmarks.noise import ExecutionNoise
 from eval_libero.methods import Method
 from eval_libero.policies import EpisodePolicy, PolicySource
-from eval_libero.run.arms import arm_driver, load_weak_model, weak_checkpoint_for
+from eval_libero.run.arms import arm_driver, load_weak_model
 from eval_libero.run.planning import EnvSettings, Episode
 from eval_libero.run.records import base_record, close_record
 from sgac_vla.execution import ChunkDriver, drive_many
@@ -565,7 +565,7 @@ class EpisodeLoop:
             self._ensure_loaded()
             assert self._rows is not None
             model = self._shared[0] if isinstance(self._shared, tuple) else getattr(self._shared, "model", None)
-            path = weak_checkpoint_for(spec, self.source.weak_checkpoint()) if spec.uses_weak_model else None
+            path = spec.weak_path(self.source.weak_checkpoint()) if spec.uses_weak_model else None
             weak = None if path is None else self._weak_model(path)
             config = spec.config(weak_model=weak)
             assert config.guidance is not None
@@ -634,7 +634,7 @@ class EpisodeLoop:
             hold = lambda: torch.as_tensor(env.hold_action(), dtype=torch.float32)  # noqa: E731
         slot.driver = arm_driver(spec, slot.policy, self.settings.realtime, 1000.0 / self.benchmark.control_hz, hold)
         slot.rtc_options = spec.rtc_options() if spec.rtc else {}
-        path = weak_checkpoint_for(spec, self.source.weak_checkpoint()) if spec.samples_weak_model else None
+        path = spec.weak_path(self.source.weak_checkpoint()) if spec.samples_weak_model else None
         slot.weak_model = None if path is None else self._weak_model(path)
 
     def _fail(self, slot: _Slot, exc: BaseException) -> None:
