@@ -281,7 +281,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     policy = load_policy(args.policy, weak=args.weak, num_inference_steps=args.ddim)
     outcomes = evaluate_open_loop(policy, _seeds(args.seeds), P=args.P, steps=args.steps, spread=args.spread)
     summary = summarize(outcomes)
-    summary.update(policy=str(policy.path), P=args.P, steps=args.steps,
+    root = POLICY_DIR.parents[2]
+    where = policy.path.resolve()
+    shown = where.relative_to(root) if where.is_relative_to(root) else where  # the repo's own: no machine path
+    summary.update(policy=str(shown), P=args.P, steps=args.steps,
                    ddim=int(policy.policy.config.num_inference_steps), seeds=args.seeds)
     print(json.dumps(summary, indent=1))
     if args.out:
