@@ -4,8 +4,11 @@ Reads the MP4s ``sgac-eval --video`` writes (``OUT/videos/*.mp4``), keeps every 
 panel to ``--size`` px, writes a caption bar (label and control step) under each panel, and holds the last frame of
 a shorter episode until the longest ends::
 
-    python scripts/side_by_side_gif.py runs/video/videos/cl_*.mp4=CL runs/video/videos/sg_*.mp4="SG w=2.23" \
-        --every 2 --size 192 --fps 10 --out docs/results/pusht_table1/episode_dev0_P1.gif
+    sgac-eval --config docs/results/pusht_table1/paper.yaml --policy pusht --P 1 --first-init 0 --episodes 1 \
+        --seeds 0 --methods ol cl sg sg+ac --video --workers 1 --out runs/video
+    V=runs/video/videos S=P1_task0_init0_seed2968811710.mp4
+    python scripts/side_by_side_gif.py "$V/ol_$S=OL" "$V/cl_$S=CL" "$V/sg_$S=SG w=2.23" "$V/sg+ac_$S=SG+AC (paper)" \
+        --every 4 --size 128 --fps 10 --out docs/results/pusht_policy/episode_dev0_P1.gif
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 CAPTION_PX = 18
+PALETTE_COLOURS = 32  # flat-shaded scenes: a small palette keeps the GIF small
 
 
 def read_frames(path: Path) -> list[np.ndarray]:
@@ -38,7 +42,7 @@ def compose(panels: list[tuple[str, list[np.ndarray]]], every: int, size: int) -
             image = Image.fromarray(frames[min(step, len(frames) - 1)]).resize((size, size), Image.BILINEAR)
             canvas.paste(image, (k * size, 0))
             draw.text((k * size + 4, size + 3), f"{label}  step {min(step, len(frames) - 1)}", fill="black")
-        out.append(canvas)
+        out.append(canvas.quantize(colors=PALETTE_COLOURS, method=Image.Quantize.MEDIANCUT))
     return out
 
 

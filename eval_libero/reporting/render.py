@@ -399,6 +399,16 @@ def _metric_section(studies: Mapping[str, Study], study: Study, levels: Sequence
                 values = list(study.values(arm.label, p, metric).values())
                 row.append(f"{sum(min(1.0, v / 0.95) for v in values) / len(values):.3f}" if values else "–")
             out.append(f"| {arm.label} | " + " | ".join(row) + " |")
+        finals = {
+            arm.label: [list(study.values(arm.label, p, "final_coverage").values()) for p in levels]
+            for arm in study.arms
+        }
+        if any(v for rows in finals.values() for v in rows):  # where the block ended, not its best moment
+            out += ["", "Mean final coverage (at the episode's last step: where the block ended), 95 % t interval:", ""]
+            out.append("| method | " + " | ".join(f"P={p:g}" for p in levels) + " |")
+            out.append("|---|" + "---|" * len(levels))
+            for label, rows in finals.items():
+                out.append(f"| {label} | " + " | ".join(_mean_cell(v) for v in rows) + " |")
     family = _family(studies, study, levels, metric)
     title = f"Paired difference in {name} to **{{ref}}** on the same episodes, 95 % t interval, paired t p"
     out += _paired_tables(study, family, levels, _mean_diff, title)
