@@ -51,6 +51,8 @@ def test_a_coverage_study_renders_means_quoted_rows_and_paired_differences(tmp_p
     assert "| *Vanilla (paper)* | 0.322 |" in page and "quoted, not measured here: a paper" in page
     assert "| cl | +0.100 [" in page and "(n=3) |" in page
     assert "| cl | 0.737 |" in page  # DP's score: mean of min(1, coverage / 0.95)
+    final = page[page.index("Mean final coverage"):]
+    assert "| ol | 0.300 [0.176, 0.424] (n=3) |" in final  # where the block ended: the records' final_coverage
 
 
 def test_coverage_curves_average_the_committed_traces_holding_an_early_end(tmp_path: Path) -> None:
