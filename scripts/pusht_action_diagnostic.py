@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from eval_libero.benchmarks.pusht import benchmark as pusht_benchmark
+from eval_libero.benchmarks.pusht.policy import parse_seeds
 from eval_libero.methods import method_spec
 from eval_libero.policies import resolve_policy
 from eval_libero.run.loop import EpisodeLoop
@@ -108,21 +109,19 @@ def _metrics(steps: list[dict[str, Any]], drift: float) -> dict[str, Any]:
     }
 
 
-def _seeds(spec: str) -> list[int]:
-    first, _, last = spec.partition("-")
-    return list(range(int(first), int(last or first) + 1))
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", default="0-15", help="development reset seeds, FIRST-LAST within 0-99")
+    parser.add_argument("--seeds", default="0-15", help="development reset seeds within 0-99, e.g. 0-15 or 0-7,20")
     parser.add_argument("--P", type=float, default=1.0, help="move level, px per control step")
     parser.add_argument("--ddim", type=int, default=30)
     parser.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
-    seeds = _seeds(args.seeds)
-    if min(seeds) < 0 or max(seeds) > 99:
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError:
+        parser.error(f"--seeds: expected e.g. 0-15 or 0-7,20, got {args.seeds!r}")
+    if not seeds or min(seeds) < 0 or max(seeds) > 99:
         parser.error(f"--seeds: development states are reset seeds 0-99, got {args.seeds!r}")
     torch.set_num_threads(1)
     log = _Log()

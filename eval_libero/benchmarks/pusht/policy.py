@@ -38,6 +38,7 @@ __all__ = [
     "evaluate_open_loop",
     "load_policy",
     "main",
+    "parse_seeds",
     "summarize",
 ]
 
@@ -254,7 +255,8 @@ def summarize(outcomes: Sequence[EpisodeOutcome]) -> dict[str, Any]:
     return out
 
 
-def _seeds(spec: str) -> list[int]:
+def parse_seeds(spec: str) -> list[int]:
+    """Reset seeds from a spec such as ``"0-99"`` or ``"0-9,20,30-31"`` (ranges inclusive), in the order given."""
     seeds: list[int] = []
     for part in spec.split(","):
         lo, _, hi = part.partition("-")
@@ -279,7 +281,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     policy = load_policy(args.policy, weak=args.weak, num_inference_steps=args.ddim)
-    outcomes = evaluate_open_loop(policy, _seeds(args.seeds), P=args.P, steps=args.steps, spread=args.spread)
+    outcomes = evaluate_open_loop(policy, parse_seeds(args.seeds), P=args.P, steps=args.steps, spread=args.spread)
     summary = summarize(outcomes)
     root = POLICY_DIR.parents[2]
     where = policy.path.resolve()
