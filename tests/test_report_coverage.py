@@ -78,3 +78,42 @@ def test_coverage_curves_average_the_committed_traces_holding_an_early_end(tmp_p
     })
     curve, n = coverage_curves(load_study(folder), "ol", 0.0)
     assert n == 2 and curve == pytest.approx([0.3, 0.58, 0.63, 0.68])
+
+
+def _block_study(folder: Path, covers: dict[str, list[float]], levels: list[int]) -> None:
+    """A Push-T-like study over init states 100–299 (two blocks of 100) with ``covers[method]`` at P = 1, in init
+    order (fewer than 200: the rest not yet run)."""
+    folder.mkdir(exist_ok=True)
+    spec = {"title": "blocks", "kind": "table", "benchmark": "pusht", "metric": "max_coverage", "P": levels,
+            "tasks": [0], "inits": list(range(100, 300)), "seeds": [0], "references": ["ol"],
+            "arms": [{"label": "ol", "method": "ol"}, {"label": "cl", "method": "cl"}], "commands": []}
+    (folder / "study.json").write_text(json.dumps(spec))
+    lines = []
+    for method, values in covers.items():
+        for init, cover in zip(range(100, 300), values, strict=False):
+            lines.append(json.dumps({
+                "key": f"{method}-{init}", "method": method, "params": {}, "P": 1.0, "task": 0, "init": init,
+                "seed": 0, "success": cover >= 0.95, "steps": 400, "model_calls": 50, "replans": 50, "error": None,
+                "max_coverage": cover, "final_coverage": cover,
+            }))
+    (folder / "results.jsonl").write_text("\n".join(lines) + "\n")
+
+
+def test_a_complete_block_is_read_once_and_its_reading_stays_frozen_as_later_blocks_arrive(tmp_path: Path) -> None:
+    ol = [0.5 + 0.004 * (i % 100) for i in range(200)]
+    cl = [v + (0.06 if i % 3 else -0.02) for i, v in enumerate(ol)]
+    _block_study(tmp_path / "s", {"ol": ol[:100], "cl": cl[:150]}, [1, 2])  # block 2 partly run
+    page = render_page(load_studies(tmp_path), page_dir=tmp_path, plots=False)
+    assert "Init states 100–199, P=1 (n=100 per arm):" in page
+    assert "Init states 200–299" not in page and "Init states 100–199, P=2" not in page  # not complete there
+    reading = page[page.index("Init states 100–199, P=1"):]
+    reading = reading[:reading.index("\n\n", reading.index("| cl |"))]
+    c = paired_mean_difference(dict(enumerate(cl[:100])), dict(enumerate(ol[:100])))
+    expected_pb = min(1.0, 2 * c.p_value)  # m = 1 reference × 1 other arm × 2 planned levels
+    assert f"| cl | {mean_interval(cl[:100])[0]:.3f} [" in reading
+    assert f"{c.delta:+.3f} [{c.interval[0]:+.3f}, {c.interval[1]:+.3f}] p={c.p_value:.2g}, p_B {expected_pb:.2g}" \
+        in reading
+    assert "p × 2, the comparisons of one outcome the complete study plans" in page
+    _block_study(tmp_path / "s", {"ol": ol, "cl": cl}, [1, 2])  # the second block completes
+    later = render_page(load_studies(tmp_path), page_dir=tmp_path, plots=False)
+    assert reading in later and "Init states 200–299, P=1 (n=100 per arm):" in later

@@ -4,7 +4,9 @@ Per study: completeness (planned episodes with an outcome, cells complete / part
 sizes, platforms), then its tables — success per arm and P with the 95 % Wilson interval, and the paired difference
 to each reference (Newcombe interval, exact McNemar p; :mod:`eval_libero.reporting.stats`), with a continuous
 ``metric`` its means and paired t intervals — and the lines "in words" generated from those intervals ("better" /
-"worse": the paired interval excludes 0). Sweeps add their groups and ``matrix``; studies with committed traces
+"worse": the paired interval excludes 0); a continuous-outcome study with several blocks of 100 init states also
+its frozen per-block readings (:func:`_block_readings`), which a hand-written page can quote as they never change.
+Sweeps add their groups and ``matrix``; studies with committed traces
 their replans, freshness and similarity (:mod:`eval_libero.reporting.traces`); every study its model compute per
 control step. The page ends with the paper's published numbers and claims, which are data in one place
 (:data:`PAPER_TABLES`, :data:`PAPER_CLAIMS`, :data:`PAPER_SENSITIVITY`), checked on the main study's paired episodes.
@@ -430,6 +432,80 @@ def _metric_section(studies: Mapping[str, Study], study: Study, levels: Sequence
     return out + [""]
 
 
+READING_BLOCK = 100
+"""Init states per block reading (:func:`_block_readings`): the paper's unit, 100 episodes per seed."""
+
+
+def _block_readings(studies: Mapping[str, Study], study: Study, levels: Sequence[float]) -> list[str]:
+    """Frozen readings of a continuous-outcome study: for each consecutive :data:`READING_BLOCK` of its planned
+    init states and each P at which every arm (and each reference) has an outcome for every episode of that block,
+    each arm's mean ``metric`` and success, and its paired differences to each reference on the block's episodes,
+    each p also multiplied by ``m``, the number of comparisons of one outcome the complete study plans (each arm
+    against each reference at each P): Bonferroni over the study's whole planned family, never smaller than Holm's
+    adjustment over it would be for the same p values.
+
+    Invariant: a reading, once shown, never changes as later blocks or levels are recorded — its episodes and its
+    ``m`` are fixed by the plan — so a page may quote it; the study's main tables keep growing. A block with an
+    episode that ended in an error is not read."""
+    metric = study.metric
+    inits = [int(i) for i in study.spec["inits"]]
+    if metric is None or len(inits) < 2 * READING_BLOCK or any(a.inits is not None for a in study.arms):
+        return []
+    refs = list(study.spec.get("references", []))
+    per_block = len(study.spec["tasks"]) * READING_BLOCK * len(study.spec["seeds"])
+    planned = sum(1 for ref in refs for a in study.arms if a.label != ref) * len(levels)
+    out: list[str] = []
+    for start in range(0, len(inits) - READING_BLOCK + 1, READING_BLOCK):
+        block = set(inits[start:start + READING_BLOCK])
+        for p in levels:
+            def within(d: Mapping[tuple[Any, ...], Any], block: set[int] = block) -> dict[tuple[Any, ...], Any]:
+                return {k: v for k, v in d.items() if k[1] in block}
+
+            def source(label: str) -> Study:
+                return reference_study_of(studies, study, label) if label in refs else study
+
+            labels = [a.label for a in study.arms] + [r for r in refs if r not in {a.label for a in study.arms}]
+            values = {lab: within(source(lab).values(lab, p, metric)) for lab in labels}
+            outcomes = {lab: within(source(lab).outcomes(lab, p)) for lab in labels}
+            if any(len(values[lab]) < per_block or len(outcomes[lab]) < per_block for lab in labels):
+                continue
+            keys = [(ref, a.label) for ref in refs for a in study.arms if a.label != ref]
+            mean_diff = {k: paired_mean_difference(values[k[1]], values[k[0]]) for k in keys}
+            win_diff = {k: paired_comparison(outcomes[k[1]], outcomes[k[0]]) for k in keys}
+            if not out:
+                out += ["", f"Readings by block of {READING_BLOCK} init states (frozen: a block is read at a P once "
+                        "every arm has all its episodes there, and its numbers never change as later blocks are "
+                        f"recorded; p_B: the paired p × {planned}, the comparisons of one outcome the complete study "
+                        "plans, capped at 1 — Bonferroni over its whole planned family, at least as strict as Holm "
+                        "over it):"]
+            lo_init, hi_init = min(block), max(block)
+            out += ["", f"Init states {lo_init}–{hi_init}, P={p:g} (n={per_block} per arm):", ""]
+            head = ["method", f"mean {metric.replace('_', ' ')}", "success"]
+            head += [f"Δ {metric.replace('_', ' ')} to {ref}" for ref in refs]
+            head += [f"Δ success to {ref} (points)" for ref in refs]
+            out.append("| " + " | ".join(head) + " |")
+            out.append("|---|" + "---|" * (len(head) - 1))
+            for a in study.arms:
+                mean, lo, hi = mean_interval(list(values[a.label].values()))
+                wins_a = sum(outcomes[a.label].values())
+                row = [a.label, f"{mean:.3f} [{lo:.3f}, {hi:.3f}]", _cell(wins_a, len(outcomes[a.label]))]
+                for ref in refs:
+                    if a.label == ref:
+                        row.append("–")
+                        continue
+                    c = mean_diff[(ref, a.label)]
+                    row.append(f"{c.delta:+.3f} [{c.interval[0]:+.3f}, {c.interval[1]:+.3f}] p={c.p_value:.2g}, "
+                               f"p_B {min(1.0, planned * c.p_value):.2g}")
+                for ref in refs:
+                    if a.label == ref:
+                        row.append("–")
+                        continue
+                    w = win_diff[(ref, a.label)]
+                    row.append(f"{_delta(w)} p={w.p_value:.2g}, p_B {min(1.0, planned * w.p_value):.2g}")
+                out.append("| " + " | ".join(row) + " |")
+    return out
+
+
 def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
     levels = [float(p) for p in study.spec["P"]]
     out = [f"## {study.spec['title']}", "", study.spec.get("purpose", ""), "", _plan_line(study), "",
@@ -455,6 +531,7 @@ def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
         out += ["", "In words (generated from the paired differences above; differences in percentage points; " + WORDS
                 + "):", ""]
         out += found
+    out += _block_readings(studies, study, levels)
     out.append("")
     return out
 
