@@ -114,6 +114,8 @@ def test_a_complete_block_is_read_once_and_its_reading_stays_frozen_as_later_blo
     assert f"{c.delta:+.3f} [{c.interval[0]:+.3f}, {c.interval[1]:+.3f}] p={c.p_value:.2g}, p_B {expected_pb:.2g}" \
         in reading
     assert "p × 2, the comparisons of one outcome the complete study plans" in page
+    inside = page[page.index("| method | mean final coverage | traced |"):]
+    assert f"| cl | {mean_interval(cl[:100])[0]:.3f} [" in inside and "| 0 | – | – | – | – |" in inside  # no traces
     _block_study(tmp_path / "s", {"ol": ol, "cl": cl}, [1, 2])  # the second block completes
     later = render_page(load_studies(tmp_path), page_dir=tmp_path, plots=False)
     assert reading in later and "Init states 200–299, P=1 (n=100 per arm):" in later

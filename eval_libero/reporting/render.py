@@ -503,7 +503,36 @@ def _block_readings(studies: Mapping[str, Study], study: Study, levels: Sequence
                     w = win_diff[(ref, a.label)]
                     row.append(f"{_delta(w)} p={w.p_value:.2g}, p_B {min(1.0, planned * w.p_value):.2g}")
                 out.append("| " + " | ".join(row) + " |")
+            out += _block_inside(studies, study, p, block)
     return out
+
+
+def _block_inside(studies: Mapping[str, Study], study: Study, level: float, block: set[int]) -> list[str]:
+    """A block reading's second table: per arm, where the block ended (mean final coverage) and, from the committed
+    traces of the block's episodes (an imported arm's from its own study), replans per step, the executed actions'
+    mean and largest age and the mean similarity its rule measured."""
+    rows = []
+    for arm in study.arms:
+        records = [r for r in study.records if arm.matches(r) and float(r["P"]) == level and r.get("error") is None
+                   and int(r["init"]) in block]
+        finals = [float(r["final_coverage"]) for r in records if "final_coverage" in r]
+        traces = []
+        for r in records:
+            source = studies.get(r[FROM_STUDY], study) if r.get(FROM_STUDY) else study
+            trace = source.traces.get(record_identity(r))
+            if trace is not None:
+                traces.append(trace)
+        steps = sum(len(t["replanned"]) for t in traces)
+        ages = [a for t in traces for a in t["age"] if a is not None]
+        sims = [v for t in traces for v in t["similarity"] if v is not None]
+        rows.append(
+            f"| {arm.label} | {_mean_cell(finals)} | {len(traces)} | "
+            f"{_num(sum(sum(t['replanned']) for t in traces) / steps if steps else math.nan)} | "
+            f"{_num(sum(ages) / len(ages) if ages else math.nan, 1)} | {max(ages) if ages else '–'} | "
+            f"{_num(sum(sims) / len(sims) if sims else math.nan, 3)} |"
+        )
+    return ["", "| method | mean final coverage | traced | replans per step | mean age | largest age | "
+            "mean similarity |", "|---|---|---|---|---|---|---|", *rows]
 
 
 def _table_section(studies: Mapping[str, Study], study: Study) -> list[str]:
