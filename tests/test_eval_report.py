@@ -346,3 +346,39 @@ def test_holm_adjusts_step_down_and_interval_and_test_must_agree_for_a_verdict()
     assert agreed_direction((-0.1, 0.1), 0.5) == 0
     assert agreed_direction((0.001, 0.2), 0.052) == 2  # the interval excludes 0, the exact test does not: at the margin
     assert agreed_direction((-0.01, 0.2), 0.04) == 2
+
+
+def test_run_skips_a_command_its_run_folder_marks_complete_and_reruns_it_when_that_changes(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """A command that ended with status 0 and no error record is not started again; one whose records file changed
+    since, or whose latest record of an episode is an error (a resume retries it), is."""
+    results = tmp_path / "results"
+    _study(results / "s", [], commands=[["--methods", "ol"], ["--methods", "cl"]])
+    calls: list[list[str]] = []
+    errors = {"cl": "RuntimeError: boom"}
+
+    def fake_call(args: list[str]) -> int:
+        calls.append(args)
+        out = Path(args[args.index("--out") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        method = args[args.index("--methods") + 1]
+        record = _record(method, 1, 0, 10, True, error=errors.get(method))
+        (out / "results.jsonl").write_text(json.dumps(record) + "\n")
+        return 0
+
+    monkeypatch.setattr(runner.subprocess, "call", fake_call)
+    monkeypatch.chdir(tmp_path)
+    assert runner.run_study("s", None, results) == 0 and len(calls) == 2
+    assert (tmp_path / "runs/studies/s/0" / runner.DONE_FILE).is_file()
+    assert not (tmp_path / "runs/studies/s/1" / runner.DONE_FILE).exists()  # its episode ended in an error
+    calls.clear()
+    assert runner.run_study("s", None, results) == 0
+    assert [c[c.index("--methods") + 1] for c in calls] == ["cl"]  # the complete command is skipped
+    assert len(merge.read_records(results / "s" / "results.jsonl")) == 2  # and its records still exported
+    with open(tmp_path / "runs/studies/s/0/results.jsonl", "a") as f:
+        f.write(json.dumps(_record("ol", 1, 0, 11, True)) + "\n")  # the folder changed after it was marked
+    calls.clear()
+    errors.clear()
+    assert runner.run_study("s", None, results) == 0
+    assert [c[c.index("--methods") + 1] for c in calls] == ["ol", "cl"]
