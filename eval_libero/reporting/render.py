@@ -522,15 +522,8 @@ def _block_inside(studies: Mapping[str, Study], study: Study, level: float, bloc
             trace = source.traces.get(record_identity(r))
             if trace is not None:
                 traces.append(trace)
-        steps = sum(len(t["replanned"]) for t in traces)
-        ages = [a for t in traces for a in t["age"] if a is not None]
-        sims = [v for t in traces for v in t["similarity"] if v is not None]
-        rows.append(
-            f"| {arm.label} | {_mean_cell(finals)} | {len(traces)} | "
-            f"{_num(sum(sum(t['replanned']) for t in traces) / steps if steps else math.nan)} | "
-            f"{_num(sum(ages) / len(ages) if ages else math.nan, 1)} | {max(ages) if ages else '–'} | "
-            f"{_num(sum(sims) / len(sims) if sims else math.nan, 3)} |"
-        )
+        rows.append(f"| {arm.label} | {_mean_cell(finals)} | {len(traces)} | {_num(_replan_rate(traces))} | "
+                    f"{_age_similarity_cells(traces)} |")
     return ["", "| method | mean final coverage | traced | replans per step | mean age | largest age | "
             "mean similarity |", "|---|---|---|---|---|---|---|", *rows]
 
@@ -745,6 +738,21 @@ def _traces_section(study: Study, plots: bool, page_dir: Path) -> list[str]:
     ]
 
 
+def _replan_rate(traces: Sequence[Mapping[str, Any]]) -> float:
+    """Replans per control step over ``traces`` (NaN without steps)."""
+    steps = sum(len(t["replanned"]) for t in traces)
+    return sum(sum(t["replanned"]) for t in traces) / steps if steps else math.nan
+
+
+def _age_similarity_cells(traces: Sequence[Mapping[str, Any]]) -> str:
+    """``"mean age | largest age | mean similarity"`` of the executed actions over ``traces`` (control steps; the
+    similarity its rule measured at its queries)."""
+    ages = [a for t in traces for a in t["age"] if a is not None]
+    sims = [v for t in traces for v in t["similarity"] if v is not None]
+    return (f"{_num(sum(ages) / len(ages) if ages else math.nan, 1)} | {max(ages) if ages else '–'} | "
+            f"{_num(sum(sims) / len(sims) if sims else math.nan, 3)}")
+
+
 def _plain_traces_section(study: Study) -> list[str]:
     """For a benchmark without LIBERO's grasp phases: per arm and P, replans per step (by outcome), the executed
     actions' mean and largest age, and the mean similarity the rule measured, from the committed traces."""
@@ -755,17 +763,9 @@ def _plain_traces_section(study: Study) -> list[str]:
             traces = [*wins, *losses]
             if not traces:
                 continue
-
-            def rate(group: list[dict[str, Any]]) -> float:
-                steps = sum(len(t["replanned"]) for t in group)
-                return sum(sum(t["replanned"]) for t in group) / steps if steps else math.nan
-
-            ages = [a for t in traces for a in t["age"] if a is not None]
-            sims = [v for t in traces for v in t["similarity"] if v is not None]
             rows.append(
-                f"| {arm.label} | {level:g} | {len(wins)}/{len(losses)} | {_num(rate(wins))} / {_num(rate(losses))} | "
-                f"{_num(sum(ages) / len(ages) if ages else math.nan, 1)} | {max(ages) if ages else '–'} | "
-                f"{_num(sum(sims) / len(sims) if sims else math.nan, 3)} |"
+                f"| {arm.label} | {level:g} | {len(wins)}/{len(losses)} | {_num(_replan_rate(wins))} / "
+                f"{_num(_replan_rate(losses))} | {_age_similarity_cells(traces)} |"
             )
     if not rows:
         return []
