@@ -436,6 +436,11 @@ READING_BLOCK = 100
 """Init states per block reading (:func:`_block_readings`): the paper's unit, 100 episodes per seed."""
 
 
+def _p_and_bonferroni(p_value: float, m: int) -> str:
+    """``"p=0.014, p_B 0.57"``: a paired p and the same p multiplied by ``m`` comparisons, capped at 1."""
+    return f"p={p_value:.2g}, p_B {min(1.0, m * p_value):.2g}"
+
+
 def _block_readings(studies: Mapping[str, Study], study: Study, levels: Sequence[float]) -> list[str]:
     """Frozen readings of a continuous-outcome study: for each consecutive :data:`READING_BLOCK` of its planned
     init states and each P at which every arm (and each reference) has an outcome for every episode of that block,
@@ -454,19 +459,17 @@ def _block_readings(studies: Mapping[str, Study], study: Study, levels: Sequence
     refs = list(study.spec.get("references", []))
     per_block = len(study.spec["tasks"]) * READING_BLOCK * len(study.spec["seeds"])
     planned = sum(1 for ref in refs for a in study.arms if a.label != ref) * len(levels)
+    labels = [a.label for a in study.arms] + [r for r in refs if r not in {a.label for a in study.arms}]
+    holder = {lab: reference_study_of(studies, study, lab) if lab in refs else study for lab in labels}
+    # each arm's episodes at each P, read once: episode id (task, init, seed, P) → value / success
+    all_values = {(lab, p): holder[lab].values(lab, p, metric) for lab in labels for p in levels}
+    all_outcomes = {(lab, p): holder[lab].outcomes(lab, p) for lab in labels for p in levels}
     out: list[str] = []
     for start in range(0, len(inits) - READING_BLOCK + 1, READING_BLOCK):
         block = set(inits[start:start + READING_BLOCK])
         for p in levels:
-            def within(d: Mapping[tuple[Any, ...], Any], block: set[int] = block) -> dict[tuple[Any, ...], Any]:
-                return {k: v for k, v in d.items() if k[1] in block}
-
-            def source(label: str) -> Study:
-                return reference_study_of(studies, study, label) if label in refs else study
-
-            labels = [a.label for a in study.arms] + [r for r in refs if r not in {a.label for a in study.arms}]
-            values = {lab: within(source(lab).values(lab, p, metric)) for lab in labels}
-            outcomes = {lab: within(source(lab).outcomes(lab, p)) for lab in labels}
+            values = {lab: {k: v for k, v in all_values[(lab, p)].items() if k[1] in block} for lab in labels}
+            outcomes = {lab: {k: v for k, v in all_outcomes[(lab, p)].items() if k[1] in block} for lab in labels}
             if any(len(values[lab]) < per_block or len(outcomes[lab]) < per_block for lab in labels):
                 continue
             keys = [(ref, a.label) for ref in refs for a in study.arms if a.label != ref]
@@ -494,14 +497,14 @@ def _block_readings(studies: Mapping[str, Study], study: Study, levels: Sequence
                         row.append("–")
                         continue
                     c = mean_diff[(ref, a.label)]
-                    row.append(f"{c.delta:+.3f} [{c.interval[0]:+.3f}, {c.interval[1]:+.3f}] p={c.p_value:.2g}, "
-                               f"p_B {min(1.0, planned * c.p_value):.2g}")
+                    row.append(f"{c.delta:+.3f} [{c.interval[0]:+.3f}, {c.interval[1]:+.3f}] "
+                               f"{_p_and_bonferroni(c.p_value, planned)}")
                 for ref in refs:
                     if a.label == ref:
                         row.append("–")
                         continue
                     w = win_diff[(ref, a.label)]
-                    row.append(f"{_delta(w)} p={w.p_value:.2g}, p_B {min(1.0, planned * w.p_value):.2g}")
+                    row.append(f"{_delta(w)} {_p_and_bonferroni(w.p_value, planned)}")
                 out.append("| " + " | ".join(row) + " |")
             out += _block_inside(studies, study, p, block)
     return out
