@@ -11,7 +11,7 @@ absolute agent target, px), the agent's position and the block's pose. Per episo
 - ``path``: the agent's path length over the episode, px;
 - ``pushed``: the block's displacement not explained by the drift, summed over the episode, px (how much the
   agent actually moved the block);
-- ``max_coverage`` and ``final_coverage``, as the records.
+- ``max_coverage`` (over the reset state and every step) and ``final_coverage``, as the records.
 
 Arms: ``cl`` and ``sg`` at w ∈ {0.5, 1, 2.23} (closed loop, Δt = 1), at P = 1 by default. Output: one JSON with the
 per-episode rows and per-arm means::
@@ -66,7 +66,13 @@ class _Log:
             if id(env) in log.current and log.current[id(env)]:
                 log.done.append(log.current[id(env)])
             out = reset(env, init, seed, P)
-            log.current[id(env)] = [{"init": int(init), "block": np.array(env._env.block_pose, dtype=float)}]
+            log.current[id(env)] = [
+                {
+                    "init": int(init),
+                    "block": np.array(env._env.block_pose, dtype=float),
+                    "coverage": float(env._env.coverage),
+                }
+            ]
             return out
 
         def logged_step(env: Any, action: np.ndarray) -> Any:
@@ -104,7 +110,7 @@ def _metrics(steps: list[dict[str, Any]], drift: float) -> dict[str, Any]:
         "outside": float(np.mean(np.any((actions < 0) | (actions > ARENA_PX), axis=1))),
         "path": float(np.linalg.norm(np.diff(agents, axis=0), axis=1).sum()),
         "pushed": float(np.linalg.norm(moved, axis=1).sum()),
-        "max_coverage": float(max(r["coverage"] for r in rows)),
+        "max_coverage": float(max(r["coverage"] for r in steps)),  # the reset's too, as the records
         "final_coverage": float(rows[-1]["coverage"]),
     }
 

@@ -27,7 +27,7 @@ def _load(name: str) -> ModuleType:
 def test_action_metrics_on_a_synthetic_episode() -> None:
     diag = _load("pusht_action_diagnostic")
     drift = 1.0
-    head = {"init": 7, "block": np.array([100.0, 100.0, 0.0])}
+    head = {"init": 7, "block": np.array([100.0, 100.0, 0.0]), "coverage": 0.05}
     rows = []
     for t in range(1, 5):
         # targets 10 px to the right of the agent, the agent moves 3 px per step, the block only drifts
@@ -42,6 +42,9 @@ def test_action_metrics_on_a_synthetic_episode() -> None:
     assert m["outside"] == pytest.approx(0.25)
     assert m["lead"] == pytest.approx((10 + 10 + 10 + (600 - 12)) / 4)
     assert m["max_coverage"] == pytest.approx(0.4) and m["final_coverage"] == pytest.approx(0.4)
+    # the reset state counts towards the max, as in the records: a block pushed off a goal it started on
+    m = diag._metrics([{**head, "coverage": 0.9}, *rows], drift)
+    assert m["max_coverage"] == pytest.approx(0.9) and m["final_coverage"] == pytest.approx(0.4)
 
 
 def test_action_diagnostic_refuses_reporting_states_before_any_work(tmp_path: Path) -> None:
